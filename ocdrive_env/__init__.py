@@ -1,0 +1,1 @@
+"""OCDrive world: urban town and highway scenes on highway-env."""

@@ -1,0 +1,72 @@
+"""World configuration: one frozen dataclass per scene, validated on construction.
+
+This is the only place that knows the defaults; everything else receives a config object.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from .errors import OCDriveError, check_choice, check_range
+from .world.highway import HighwayLayout
+from .world.town import TownLayout
+
+SCENES = ("urban", "highway")
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """How a world is populated and timed.
+
+    Attributes:
+        scene: ``"urban"`` (a town of intersections) or ``"highway"`` (a circuit).
+        n_vehicles: traffic vehicles kept in the town (urban) or near the ego (highway).
+        n_pedestrians: pedestrians kept in the town (urban only; ignored on the highway).
+        speed_limit_kmh: for every vehicle, the ego's "fast" target included.
+        frame_hz: frames per second of the camera and the policy.
+        physics_substeps: ego integration steps per frame.
+        time_of_day_h: fixed hour of the day in [8, 19], or None to sample one per episode.
+        midblock_crossing_prob: per sidewalk block walked, chance a pedestrian crosses mid-block.
+        town, highway: geometry of the generated scenes.
+    """
+
+    scene: str = "urban"
+    n_vehicles: int | None = None
+    n_pedestrians: int | None = None
+    speed_limit_kmh: float = 20.0
+    frame_hz: float = 12.0
+    physics_substeps: int = 3
+    time_of_day_h: float | None = None
+    midblock_crossing_prob: float = 0.15
+    town: TownLayout = field(default_factory=TownLayout)
+    highway: HighwayLayout = field(default_factory=HighwayLayout)
+
+    def __post_init__(self) -> None:
+        check_choice("scene", self.scene, SCENES)
+        if self.n_vehicles is None:
+            object.__setattr__(self, "n_vehicles", 30 if self.scene == "urban" else 24)
+        if self.n_pedestrians is None:
+            object.__setattr__(self, "n_pedestrians", 30 if self.scene == "urban" else 0)
+        for name, hi in (("n_vehicles", 200), ("n_pedestrians", 300)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise OCDriveError(f"{name}={v!r} must be an integer in [0, {hi}]")
+            check_range(name, v, 0, hi)
+        check_range("speed_limit_kmh", self.speed_limit_kmh, 0.0, 130.0, low_open=True)
+        check_range("frame_hz", self.frame_hz, 1.0, 60.0)
+        if not isinstance(self.physics_substeps, int) or not 1 <= self.physics_substeps <= 20:
+            raise OCDriveError(f"physics_substeps={self.physics_substeps!r} must be an integer in [1, 20]")
+        if self.time_of_day_h is not None:
+            check_range("time_of_day_h", self.time_of_day_h, 8.0, 19.0)
+        check_range("midblock_crossing_prob", self.midblock_crossing_prob, 0.0, 1.0)
+        if self.town.nx < 3 or self.town.ny < 3:
+            raise OCDriveError(f"town of {self.town.nx}x{self.town.ny} intersections is too small; need at least 3x3")
+
+    @property
+    def speed_limit(self) -> float:
+        """m/s."""
+        return self.speed_limit_kmh / 3.6
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.frame_hz

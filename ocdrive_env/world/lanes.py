@@ -1,0 +1,173 @@
+"""Lanes compiled to polylines, for fast vectorised position queries.
+
+highway-env's lanes (``StraightLane``, ``PolyLaneFixedWidth``) are exact but answer one point at a
+time, and its ``RoadNetwork.get_closest_lane_index`` scans every lane. The simulator instead keeps
+every lane as a polyline sampled about every metre, all concatenated in one table, so the
+positions of all vehicles come from one ``np.searchsorted`` and the lane under a point comes from a
+uniform grid of segments.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class LaneInfo:
+    """Topology and semantics of one lane (the geometry lives in :class:`LaneTable`).
+
+    Attributes:
+        index: position in the table.
+        key: highway-env lane index ``(from_node, to_node, lane_id)``.
+        width: metres.
+        successors: lanes a vehicle may continue into at the end of this one.
+        kind: ``"road"`` (between intersections), ``"connector"`` (inside an intersection) or ``"loop"``.
+        turn: for connectors, ``"straight"``, ``"left"`` or ``"right"``.
+        node: for connectors, the intersection node; for road lanes, the node it ends at.
+        start_node: for road lanes, the node it starts at.
+        priority: right-of-way rank of a connector (higher goes first).
+        left, right: adjacent same-direction lanes (highway lane changes), or -1.
+        crosswalks: ``(crosswalk_index, s_start, s_end)`` bands of this lane covered by a zebra crossing.
+        stop_back_m: distance from the end of a road lane back to its stop line.
+    """
+
+    index: int
+    key: tuple
+    width: float
+    successors: list[int]
+    kind: str
+    turn: str = "straight"
+    node: int = -1
+    start_node: int = -1
+    priority: int = 0
+    left: int = -1
+    right: int = -1
+    crosswalks: list[tuple[int, float, float]] | None = None
+    stop_back_m: float = 0.5
+
+
+class LaneTable:
+    """All lanes of a scene as concatenated polylines.
+
+    Args:
+        polylines: one ``float[n_i, 2]`` per lane (n_i >= 2), in driving direction.
+        closed: per lane, whether the polyline is a loop (its last point joins its first).
+    """
+
+    def __init__(self, polylines: list[np.ndarray], closed: list[bool] | None = None) -> None:
+        closed = closed or [False] * len(polylines)
+        pts, cum, offsets, seg_lane = [], [], [0], []
+        total = 0.0
+        lengths = []
+        for i, p in enumerate(polylines):
+            p = np.asarray(p, dtype=np.float64)
+            if closed[i]:
+                p = np.vstack([p, p[:1]])
+            seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+            c = np.concatenate([[0.0], np.cumsum(seg)])
+            pts.append(p)
+            cum.append(c + total)
+            lengths.append(c[-1])
+            # a tiny gap between lanes keeps the global cumulative abscissa strictly increasing
+            total += c[-1] + 1.0
+            offsets.append(offsets[-1] + len(p))
+            seg_lane.append(np.full(len(p) - 1, i))
+        self.n_lanes = len(polylines)
+        self.points = np.vstack(pts)
+        self.cum = np.concatenate(cum)
+        self.point_offset = np.asarray(offsets)
+        self.start_s = self.cum[self.point_offset[:-1]]
+        self.length = np.asarray(lengths)
+        self.closed = np.asarray(closed, dtype=bool)
+        # per point: heading of the segment that starts there (last point: previous segment)
+        d = np.diff(self.points, axis=0)
+        h = np.arctan2(d[:, 1], d[:, 0])
+        self.seg_heading = np.concatenate([h, h[-1:]])
+        last = self.point_offset[1:] - 1
+        self.seg_heading[last] = self.seg_heading[last - 1]
+        self.seg_lane = np.concatenate(seg_lane)
+        self.seg_start = np.concatenate([np.arange(self.point_offset[i], self.point_offset[i + 1] - 1) for i in range(self.n_lanes)])
+        self._grid: dict[tuple[int, int], np.ndarray] | None = None
+
+    # ------------------------------------------------------------------ queries along lanes
+    def locate(self, lane: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Point index and fraction for arc-length ``s`` on ``lane`` (both ``[N]``)."""
+        lane = np.asarray(lane, dtype=np.int64)
+        s = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.length[lane])
+        g = self.start_s[lane] + s
+        i = np.searchsorted(self.cum, g, side="right") - 1
+        hi = self.point_offset[lane + 1] - 2
+        i = np.clip(i, self.point_offset[lane], hi)
+        seg = self.cum[i + 1] - self.cum[i]
+        frac = np.where(seg > 0, (g - self.cum[i]) / np.where(seg > 0, seg, 1.0), 0.0)
+        return i, np.clip(frac, 0.0, 1.0)
+
+    def pose(self, lane: np.ndarray, s: np.ndarray, lateral: np.ndarray | float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Positions ``[N, 2]`` and headings ``[N]`` at ``s`` along ``lane``, ``lateral`` metres to the left."""
+        i, f = self.locate(lane, s)
+        xy = self.points[i] * (1 - f)[:, None] + self.points[i + 1] * f[:, None]
+        h = self.seg_heading[i]
+        lateral = np.asarray(lateral, dtype=np.float64)
+        if np.any(lateral != 0):
+            xy = xy + np.stack([-np.sin(h), np.cos(h)], -1) * np.broadcast_to(lateral, h.shape)[:, None]
+        return xy, h
+
+    def transfer(self, lane_from: np.ndarray, s: np.ndarray, lane_to: np.ndarray) -> np.ndarray:
+        """Arc length on ``lane_to`` abreast of ``s`` on ``lane_from`` (lanes sampled point for point)."""
+        i, f = self.locate(lane_from, s)
+        j = i - self.point_offset[lane_from] + self.point_offset[lane_to]
+        j = np.clip(j, self.point_offset[lane_to], self.point_offset[np.asarray(lane_to) + 1] - 2)
+        return self.cum[j] - self.start_s[lane_to] + f * (self.cum[j + 1] - self.cum[j])
+
+    def polyline(self, lane: int) -> np.ndarray:
+        return self.points[self.point_offset[lane]:self.point_offset[lane + 1]]
+
+    # ------------------------------------------------------------------ queries by position
+    def _build_grid(self, cell: float) -> None:
+        self._cell = cell
+        a = self.points[self.seg_start]
+        b = self.points[self.seg_start + 1]
+        lo = np.floor(np.minimum(a, b) / cell).astype(int) - 1
+        hi = np.floor(np.maximum(a, b) / cell).astype(int) + 1
+        grid: dict[tuple[int, int], list[int]] = {}
+        for k in range(len(a)):
+            for cx in range(lo[k, 0], hi[k, 0] + 1):
+                for cy in range(lo[k, 1], hi[k, 1] + 1):
+                    grid.setdefault((cx, cy), []).append(k)
+        self._grid = {key: np.asarray(v) for key, v in grid.items()}
+
+    def nearest(self, xy: np.ndarray, heading: float | None = None, max_heading_diff: float = np.pi / 2,
+                cell: float = 8.0) -> tuple[int, float, float, float] | None:
+        """The lane nearest a point, optionally only among lanes heading within ``max_heading_diff``.
+
+        Returns ``(lane, s, lateral, lane_heading)`` (lateral > 0 left of the lane), or ``None``
+        when no lane passes within about one grid cell.
+        """
+        if self._grid is None:
+            self._build_grid(cell)
+        key = (int(np.floor(xy[0] / self._cell)), int(np.floor(xy[1] / self._cell)))
+        cand = self._grid.get(key)
+        if cand is None:
+            return None
+        p0 = self.seg_start[cand]
+        a, b = self.points[p0], self.points[p0 + 1]
+        ab = b - a
+        L2 = np.maximum((ab * ab).sum(1), 1e-12)
+        t = np.clip(((xy - a) * ab).sum(1) / L2, 0.0, 1.0)
+        proj = a + ab * t[:, None]
+        d = xy - proj
+        dist = np.hypot(d[:, 0], d[:, 1])
+        hd = self.seg_heading[p0]
+        if heading is not None:
+            diff = np.abs((hd - heading + np.pi) % (2 * np.pi) - np.pi)
+            dist = np.where(diff <= max_heading_diff, dist, np.inf)
+        k = int(np.argmin(dist))
+        if not np.isfinite(dist[k]):
+            return None
+        lane = int(self.seg_lane[cand[k]])
+        s = float(self.cum[p0[k]] - self.start_s[lane] + t[k] * np.sqrt(L2[k]))
+        c, sn = np.cos(hd[k]), np.sin(hd[k])
+        lateral = float(-sn * d[k, 0] + c * d[k, 1])
+        return lane, s, lateral, float(hd[k])

@@ -1,0 +1,119 @@
+"""What a scene looks like to anyone outside the simulator: static geometry and agent arrays.
+
+Coordinates everywhere in OCDrive: metres, right-handed, x east, y north, z up; headings in
+radians, counter-clockwise from +x. Traffic drives on the right.
+
+The camera (``ocdrive_env.camera``) and the top-down map read only these two structures, so
+they never depend on how the simulator stores its state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Agent kinds (also the box classes of the observation).
+VEHICLE = 0
+PEDESTRIAN = 1
+
+# Ground layers, painted in this order (later on top).
+GROUND_GRASS = 0
+GROUND_SIDEWALK = 1
+GROUND_ROAD = 2
+GROUND_CROSSWALK = 3
+GROUND_MARKING_WHITE = 4
+GROUND_MARKING_YELLOW = 5
+
+
+@dataclass(frozen=True)
+class StaticScene:
+    """Static, flat-ground geometry of one location.
+
+    Attributes:
+        bounds: (xmin, ymin, xmax, ymax) of everything in the scene, metres.
+        sidewalks: list of polygons, each ``float64[N, 2]`` (x, y), counter-clockwise.
+        roads: list of drivable asphalt polygons, ``float64[N, 2]``.
+        crosswalk_stripes: list of zebra stripe quads, ``float64[4, 2]``.
+        markings_white: list of solid white lines as polygons ``float64[N, 2]`` (already
+            given their painted width; dashed lines are split into one polygon per dash).
+        markings_yellow: as ``markings_white``, yellow centre lines.
+        building_footprints: ``float64[B, 4, 2]`` corners of each building, counter-clockwise.
+        building_heights: ``float64[B]`` metres.
+        building_colors: ``uint8[B, 3]`` RGB.
+    """
+
+    bounds: tuple[float, float, float, float]
+    sidewalks: list[np.ndarray] = field(default_factory=list)
+    roads: list[np.ndarray] = field(default_factory=list)
+    crosswalk_stripes: list[np.ndarray] = field(default_factory=list)
+    markings_white: list[np.ndarray] = field(default_factory=list)
+    markings_yellow: list[np.ndarray] = field(default_factory=list)
+    building_footprints: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 2)))
+    building_heights: np.ndarray = field(default_factory=lambda: np.zeros((0,)))
+    building_colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
+
+    def ground_layers(self) -> list[tuple[int, list[np.ndarray]]]:
+        """(layer, polygons) in painting order, for rasterisers."""
+        return [
+            (GROUND_SIDEWALK, self.sidewalks),
+            (GROUND_ROAD, self.roads),
+            (GROUND_CROSSWALK, self.crosswalk_stripes),
+            (GROUND_MARKING_WHITE, self.markings_white),
+            (GROUND_MARKING_YELLOW, self.markings_yellow),
+        ]
+
+
+@dataclass
+class AgentArrays:
+    """Every road user except the ego at one instant, one row per agent.
+
+    Attributes:
+        ids: ``int64[N]`` stable object ids (unique within an episode, never reused; > 0).
+        kind: ``int64[N]`` ``VEHICLE`` or ``PEDESTRIAN``.
+        xy: ``float64[N, 2]`` centre of the footprint on the ground.
+        heading: ``float64[N]`` radians.
+        length, width, height: ``float64[N]`` metres (footprint length along heading).
+        color: ``uint8[N, 3]`` RGB body colour.
+        speed: ``float64[N]`` m/s along heading.
+    """
+
+    ids: np.ndarray
+    kind: np.ndarray
+    xy: np.ndarray
+    heading: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    height: np.ndarray
+    color: np.ndarray
+    speed: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+    @staticmethod
+    def empty() -> "AgentArrays":
+        z = np.zeros((0,))
+        return AgentArrays(
+            ids=np.zeros((0,), np.int64), kind=np.zeros((0,), np.int64), xy=np.zeros((0, 2)),
+            heading=z, length=z, width=z, height=z, color=np.zeros((0, 3), np.uint8), speed=z,
+        )
+
+    def corners(self) -> np.ndarray:
+        """``float64[N, 4, 2]`` footprint corners, counter-clockwise from front-right."""
+        return box_corners(self.xy, self.heading, self.length, self.width)
+
+
+def box_corners(xy: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
+    """Footprint corners of oriented rectangles.
+
+    Args:
+        xy: ``float[N, 2]`` centres. heading, length, width: ``float[N]``.
+    Returns:
+        ``float64[N, 4, 2]``: front-right, front-left, rear-left, rear-right (counter-clockwise).
+    """
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    c, s = np.cos(heading), np.sin(heading)
+    fwd = np.stack([c, s], -1) * (np.asarray(length) / 2)[..., None]
+    left = np.stack([-s, c], -1) * (np.asarray(width) / 2)[..., None]
+    return np.stack([xy + fwd - left, xy + fwd + left, xy - fwd + left, xy - fwd - left], axis=1)

@@ -1,0 +1,413 @@
+"""The simulator: one scene, its traffic and pedestrians, and the ego, stepped at the frame rate.
+
+``World`` is what the Gymnasium environments wrap. It knows nothing about cameras or policies:
+it takes ``(throttle, steer, brake)`` and reports, per frame, what happened (:class:`FrameEvents`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from ..config import WorldConfig
+from ..locations import Location
+from .ego import Ego, EgoParams
+from .geometry import boxes_overlap, points_in_convex
+from .highway import Highway, HighwayLayout, generate_highway
+from .pedestrians import Pedestrians
+from .scene import AgentArrays, StaticScene, box_corners
+from .town import Town, TownLayout, generate_town
+from .traffic import Traffic
+
+NO_COLLISION, VEHICLE_COLLISION, PEDESTRIAN_COLLISION, STATIC_COLLISION = "none", "vehicle", "pedestrian", "static"
+
+
+@lru_cache(maxsize=8)
+def cached_town(seed: int, layout: TownLayout) -> Town:
+    return generate_town(seed, layout)
+
+
+@lru_cache(maxsize=4)
+def cached_highway(seed: int, layout: HighwayLayout) -> Highway:
+    return generate_highway(seed, layout)
+
+
+@dataclass(frozen=True)
+class FrameEvents:
+    """What happened to the ego during one frame.
+
+    Attributes:
+        collision: ``"none"``, ``"vehicle"``, ``"pedestrian"`` or ``"static"`` (a building or barrier):
+            what the ego is in contact with at the end of the frame (most severe first: pedestrian,
+            vehicle, static). Contact lasts while the bodies overlap; an incident starts on the first
+            frame of contact (``new_collision``).
+        new_collision: contact began this frame.
+        collided_ids: ids of the road users in contact (static objects have none).
+        offroad: the ego's centre is outside the drivable surface.
+        progress_m: metres driven along the road this frame (the displacement projected on the
+            direction of the lane under the ego; 0 when no lane runs the ego's way).
+        x, y, heading, speed: ego pose and speed after the frame.
+    """
+
+    collision: str
+    new_collision: bool
+    collided_ids: tuple[int, ...]
+    offroad: bool
+    progress_m: float
+    x: float
+    y: float
+    heading: float
+    speed: float
+
+
+class World:
+    """A scene with traffic, pedestrians and the ego.
+
+    Args:
+        config: population and timing.
+        location: where (see :mod:`ocdrive_env.locations`).
+    """
+
+    def __init__(self, config: WorldConfig, location: Location) -> None:
+        self.config = config
+        self.location_spec = location
+        self.ego_params = EgoParams()
+        self.rng = np.random.default_rng(0)
+        self.location: Location | None = None
+        self.geometry: Town | Highway | None = None
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def scene(self) -> StaticScene:
+        return self.geometry.scene
+
+    @property
+    def network(self):
+        """The highway-env ``RoadNetwork`` of the current location."""
+        return self.geometry.network
+
+    @property
+    def lanes(self):
+        return self.geometry.lanes
+
+    @property
+    def lane_info(self):
+        return self.geometry.lane_info
+
+    @property
+    def is_urban(self) -> bool:
+        return self.config.scene == "urban"
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, seed: int | None = None) -> None:
+        """Start a new episode; the same seed gives the same episode, bit for bit."""
+        self.rng = np.random.default_rng(seed)
+        loc = self.location_spec.resolve(self.rng)
+        self.location = loc
+        cfg = self.config
+        if self.is_urban:
+            self.geometry = cached_town(loc.seed, cfg.town)
+        else:
+            self.geometry = cached_highway(loc.seed, cfg.highway)
+        g = self.geometry
+        self._drivable = np.array(g.drivable)
+        fps = g.scene.building_footprints
+        self._static = fps
+        self._static_centre = fps.mean(axis=1) if len(fps) else np.zeros((0, 2))
+        self._static_radius = np.linalg.norm(fps - self._static_centre[:, None], axis=-1).max(1) if len(fps) else np.zeros(0)
+        self.time_s = 0.0
+        self.frame = 0
+        self.time_of_day_h = cfg.time_of_day_h if cfg.time_of_day_h is not None else float(self.rng.uniform(8.0, 19.0))
+        self._next_id = 1
+        self.traffic = Traffic(g.lanes, g.lane_info, getattr(g, "conflicts", None), self.rng, cfg.speed_limit)
+        self.pedestrians = Pedestrians(*self._ped_graph(), rng=self.rng, midblock_prob=cfg.midblock_crossing_prob) \
+            if self.is_urban else None
+        self._place_ego()
+        self._in_contact: tuple[int, ...] | str = ()
+        self._contact_kind = NO_COLLISION
+        self._populate(initial=True)
+
+    def _ped_graph(self):
+        t: Town = self.geometry
+        pairs: dict[tuple[int, int], tuple[int, int]] = {}
+        by_edge: dict[int, list[tuple[int, int]]] = {}
+        for a, b, eid in t.ped_sidewalk_edges:
+            by_edge.setdefault(eid, []).append((a, b))
+        for sides in by_edge.values():
+            if len(sides) == 2:
+                (a1, b1), (a2, b2) = sides
+                pairs[(a1, b1)], pairs[(b1, a1)] = (a2, b2), (b2, a2)
+                pairs[(a2, b2)], pairs[(b2, a2)] = (a1, b1), (b1, a1)
+        centres = np.array([cw.quad.mean(0) for cw in t.crosswalks])
+        return t.ped_nodes, t.ped_edges, pairs, centres
+
+    def _place_ego(self) -> None:
+        g, rng = self.geometry, self.rng
+        loc_rng = np.random.default_rng(np.random.SeedSequence([self.location.seed, 0xE60]))
+        if self.is_urban:
+            # the location's intersection: an interior node chosen by the location seed
+            interior = [k for k, (i, j) in enumerate(g.grid_index)
+                        if 0 < i < g.layout.nx - 1 and 0 < j < g.layout.ny - 1] or list(range(len(g.nodes)))
+            self.start_node = int(interior[loc_rng.integers(len(interior))])
+            approach = [li for li in g.lane_info if li.kind == "road" and li.node == self.start_node]
+            li = approach[rng.integers(len(approach))]
+            s = max(2.0, float(g.lanes.length[li.index] - rng.uniform(20.0, 35.0)))
+            speed = 0.0
+        else:
+            self.start_node = -1
+            station = float(loc_rng.uniform(0, g.length_m))
+            k = int(rng.integers(g.n_lanes))
+            li = g.lane_info[k]   # direction A lanes come first
+            s = station
+            speed = self.config.speed_limit * 0.8
+        xy, h = g.lanes.pose(np.array([li.index]), np.array([s]))
+        self.ego = Ego(x=float(xy[0, 0]), y=float(xy[0, 1]), heading=float(h[0]), speed=speed, params=self.ego_params)
+        self.start_pose = (self.ego.x, self.ego.y, self.ego.heading)
+
+    def _new_id(self) -> int:
+        i = self._next_id
+        self._next_id += 1
+        return i
+
+    # ------------------------------------------------------------------ population
+    def _ego_station(self) -> float:
+        g: Highway = self.geometry
+        d = (g.centre[:, 0] - self.ego.x) ** 2 + (g.centre[:, 1] - self.ego.y) ** 2
+        return float(np.argmin(d))
+
+    def _populate(self, initial: bool = False) -> None:
+        cfg, rng, tr = self.config, self.rng, self.traffic
+        ego = self.ego.xy
+        if self.is_urban:
+            g: Town = self.geometry
+            road = tr.road_lanes
+            weights = g.lanes.length[road] / g.lanes.length[road].sum()
+            tries = 0
+            while len(tr) < cfg.n_vehicles and tries < (4 * cfg.n_vehicles if initial else 2):
+                tries += 1
+                lane = int(rng.choice(road, p=weights))
+                L = g.lanes.length[lane]
+                if L < 12:
+                    continue
+                s = float(rng.uniform(4.0, L - 8.0))
+                xy, _ = g.lanes.pose(np.array([lane]), np.array([s]))
+                far = 20.0 if initial else 45.0
+                if np.hypot(*(xy[0] - ego)) < far or not tr.free_spot(lane, s):
+                    continue
+                tr.add(self._new_id(), lane, s)
+            # despawn vehicles stuck for long, out of the ego's way
+            if not initial and self.frame % 12 == 0 and len(tr):
+                stuck = np.nonzero((tr.stopped_for > 40.0) & (np.hypot(*(tr.xy - ego).T) > 40.0))[0]
+                if len(stuck):
+                    tr.remove(stuck)
+            peds = self.pedestrians
+            tries = 0
+            edges = g.ped_sidewalk_edges
+            while len(peds) < cfg.n_pedestrians and tries < (4 * cfg.n_pedestrians if initial else 2):
+                tries += 1
+                a, b, _ = edges[rng.integers(len(edges))]
+                if rng.random() < 0.5:
+                    a, b = b, a
+                frac = float(rng.uniform(0.05, 0.95))
+                p = g.ped_nodes[a] + frac * (g.ped_nodes[b] - g.ped_nodes[a])
+                if np.hypot(*(p - ego)) < (8.0 if initial else 40.0):
+                    continue
+                peds.add(self._new_id(), a, b, frac)
+        else:
+            g: Highway = self.geometry
+            n_c = len(g.centre)
+            ego_st = self._ego_station()
+            if len(tr):
+                st = self._stations()
+                rel = (st - ego_st + n_c / 2) % n_c - n_c / 2
+                far = np.nonzero(np.abs(rel) * (g.length_m / n_c) > 320.0)[0]
+                if len(far):
+                    tr.remove(far)
+            tries = 0
+            step_m = g.length_m / n_c
+            while len(tr) < cfg.n_vehicles and tries < (6 * cfg.n_vehicles if initial else 2):
+                tries += 1
+                lane = int(rng.integers(len(g.lane_info)))
+                if initial:
+                    rel_m = float(rng.uniform(-220, 220))
+                    if abs(rel_m) < 20:
+                        continue
+                else:
+                    rel_m = float(rng.choice([-1, 1]) * rng.uniform(150, 260))
+                ci = int(round(ego_st + rel_m / step_m)) % n_c
+                j = ci if lane < g.n_lanes else n_c - 1 - ci
+                s = float(g.lanes.cum[g.lanes.point_offset[lane] + j] - g.lanes.start_s[lane])
+                if not tr.free_spot(lane, s, 15.0):
+                    continue
+                tr.add(self._new_id(), lane, s)
+
+    def _stations(self) -> np.ndarray:
+        g: Highway = self.geometry
+        tr = self.traffic
+        i, _ = g.lanes.locate(tr.lane, tr.s)
+        j = i - g.lanes.point_offset[tr.lane]
+        n_c = len(g.centre)
+        return np.where(tr.lane < g.n_lanes, j, n_c - 1 - j).astype(np.float64)
+
+    # ------------------------------------------------------------------ stepping
+    def agents(self) -> AgentArrays:
+        """Every road user but the ego (vehicles first, then pedestrians)."""
+        a = self.traffic.arrays()
+        if self.pedestrians is None or len(self.pedestrians) == 0:
+            return a
+        b = self.pedestrians.arrays()
+        return AgentArrays(*[np.concatenate([getattr(a, f), getattr(b, f)]) for f in
+                             ("ids", "kind", "xy", "heading", "length", "width", "height", "color", "speed")])
+
+    def ego_corners(self) -> np.ndarray:
+        e, p = self.ego, self.ego_params
+        return box_corners(np.array([[e.x, e.y]]), np.array([e.heading]), np.array([p.length_m]), np.array([p.width_m]))[0]
+
+    def step(self, throttle: float, steer: float, brake: float) -> FrameEvents:
+        """Advance one frame under a constant ego command (throttle, brake in [0, 1]; steer in
+        [-1, 1], positive right)."""
+        cfg = self.config
+        dt = cfg.dt
+        x0, y0 = self.ego.x, self.ego.y
+        sub = dt / cfg.physics_substeps
+        for _ in range(cfg.physics_substeps):
+            self.ego.step(throttle, steer, brake, sub)
+        ego_xy = self.ego.xy
+        peds = self.pedestrians
+        tr = self.traffic
+        ego_r = self.ego_params.width_m / 2
+        if peds is not None and len(peds):
+            crossing = peds.crossing_mask()
+            obs_xy = np.vstack([ego_xy[None], peds.xy[crossing]])
+            obs_r = np.concatenate([[ego_r], np.full(int(crossing.sum()), 0.35)])
+            busy = peds.crosswalk_busy(len(self.geometry.crosswalks))
+        else:
+            obs_xy, obs_r = ego_xy[None], np.array([ego_r])
+            busy = np.zeros(len(getattr(self.geometry, "crosswalks", [])), bool)
+        node_xy = self.geometry.nodes if self.is_urban else None
+        tr.step(dt, obs_xy, obs_r, busy, ego_xy if self.is_urban else None, None, node_xy)
+        if peds is not None:
+            veh_xy = np.vstack([tr.xy, ego_xy[None]])
+            veh_h = np.concatenate([tr.heading, [self.ego.heading]])
+            veh_v = np.concatenate([tr.v, [self.ego.speed]])
+            peds.step(dt, veh_xy, veh_h, veh_v)
+        self.time_s += dt
+        self.frame += 1
+        self._populate()
+        return self._events(x0, y0)
+
+    def _events(self, x0: float, y0: float) -> FrameEvents:
+        e = self.ego
+        corners = self.ego_corners()
+        kind, ids = self._contacts(corners)
+        new = kind != NO_COLLISION and (self._contact_kind == NO_COLLISION or
+                                        (kind != STATIC_COLLISION and not set(ids) <= set(self._in_contact)))
+        self._contact_kind, self._in_contact = kind, ids
+        offroad = not bool(points_in_convex(e.xy[None], self._drivable).any())
+        near = self.lanes.nearest(e.xy, e.heading, max_heading_diff=np.radians(60))
+        if near is not None:
+            h = near[3]
+            progress = (e.x - x0) * np.cos(h) + (e.y - y0) * np.sin(h)
+        else:
+            progress = 0.0
+        return FrameEvents(collision=kind, new_collision=bool(new), collided_ids=ids, offroad=offroad,
+                           progress_m=float(progress), x=e.x, y=e.y, heading=e.heading, speed=e.speed)
+
+    def _contacts(self, corners: np.ndarray) -> tuple[str, tuple[int, ...]]:
+        e = self.ego
+        reach = np.hypot(self.ego_params.length_m, self.ego_params.width_m) / 2
+        hits: dict[str, list[int]] = {PEDESTRIAN_COLLISION: [], VEHICLE_COLLISION: []}
+        for kind, group in ((VEHICLE_COLLISION, self.traffic), (PEDESTRIAN_COLLISION, self.pedestrians)):
+            if group is None or len(group) == 0:
+                continue
+            d = np.hypot(group.xy[:, 0] - e.x, group.xy[:, 1] - e.y)
+            if kind == VEHICLE_COLLISION:
+                r = np.hypot(group.length, group.width) / 2
+                near = np.nonzero(d < reach + r)[0]
+                if len(near):
+                    bc = box_corners(group.xy[near], group.heading[near], group.length[near], group.width[near])
+                    hits[kind] = [int(group.ids[i]) for i in near[boxes_overlap(corners, bc)]]
+            else:
+                near = np.nonzero(d < reach + 0.5)[0]
+                if len(near):
+                    bc = box_corners(group.xy[near], group.heading[near], np.full(len(near), 0.45), np.full(len(near), 0.55))
+                    hits[kind] = [int(group.ids[i]) for i in near[boxes_overlap(corners, bc)]]
+        if hits[PEDESTRIAN_COLLISION]:
+            return PEDESTRIAN_COLLISION, tuple(hits[PEDESTRIAN_COLLISION] + hits[VEHICLE_COLLISION])
+        if hits[VEHICLE_COLLISION]:
+            return VEHICLE_COLLISION, tuple(hits[VEHICLE_COLLISION])
+        if len(self._static):
+            d = np.hypot(self._static_centre[:, 0] - e.x, self._static_centre[:, 1] - e.y)
+            near = np.nonzero(d < reach + self._static_radius)[0]
+            if len(near) and boxes_overlap(corners, self._static[near]).any():
+                return STATIC_COLLISION, ()
+        return NO_COLLISION, ()
+
+    # ------------------------------------------------------------------ recovery
+    def nearest_lane(self, xy: np.ndarray | None = None, heading: float | None = None):
+        """``(lane, s, lateral, lane_heading)`` of the lane under a point (default: the ego), preferring
+        lanes running the ego's way; None far from every lane."""
+        xy = self.ego.xy if xy is None else xy
+        heading = self.ego.heading if heading is None else heading
+        near = self.lanes.nearest(xy, heading, max_heading_diff=np.radians(100))
+        if near is None:
+            near = self.lanes.nearest(xy)
+        if near is None:   # far off the road: search the whole table
+            d = np.hypot(self.lanes.points[:, 0] - xy[0], self.lanes.points[:, 1] - xy[1])
+            i = int(np.argmin(d))
+            lane = int(np.searchsorted(self.lanes.point_offset, i, side="right") - 1)
+            s = float(self.lanes.cum[min(i, self.lanes.point_offset[lane + 1] - 2)] - self.lanes.start_s[lane])
+            return lane, s, 0.0, float(self.lanes.seg_heading[i])
+        return near
+
+    def clear_collision(self) -> None:
+        """Separate the ego from whatever it touches so that driving can continue.
+
+        Road users in contact are removed (respawned elsewhere later, keeping the density); if the
+        ego touches a static object or is off the road, it is put back on the centre of the
+        nearest lane running its way, a few metres back, at rest.
+        """
+        kind, ids = self._contacts(self.ego_corners())
+        if ids:
+            rows = np.nonzero(np.isin(self.traffic.ids, ids))[0]
+            if len(rows):
+                self.traffic.remove(rows)
+            if self.pedestrians is not None:
+                prow = np.nonzero(np.isin(self.pedestrians.ids, ids))[0]
+                for r in sorted(prow, reverse=True):
+                    self._remove_pedestrian(int(r))
+        offroad = not bool(points_in_convex(self.ego.xy[None], self._drivable).any())
+        if self._contacts(self.ego_corners())[0] == STATIC_COLLISION or offroad:
+            lane, s, _, _ = self.nearest_lane()
+            s = max(0.0, s - 3.0)
+            xy, h = self.lanes.pose(np.array([lane]), np.array([s]))
+            self.ego.x, self.ego.y, self.ego.heading = float(xy[0, 0]), float(xy[0, 1]), float(h[0])
+            self.ego.speed, self.ego.steer_angle = 0.0, 0.0
+        self._contact_kind, self._in_contact = NO_COLLISION, ()
+
+    def _remove_pedestrian(self, row: int) -> None:
+        p = self.pedestrians
+        keep = np.ones(len(p), bool)
+        keep[row] = False
+        for name in ("ids", "xy", "heading", "speed", "v", "height", "color", "state", "crosswalk", "waited"):
+            setattr(p, name, getattr(p, name)[keep])
+        for name in ("node", "prev_node", "plan"):
+            lst = getattr(p, name)
+            del lst[row]
+
+    def traffic_collisions(self) -> int:
+        """Pairs of traffic vehicles whose bodies overlap now (should stay 0)."""
+        tr = self.traffic
+        n = len(tr)
+        if n < 2:
+            return 0
+        bc = box_corners(tr.xy, tr.heading, tr.length * 0.95, tr.width * 0.95)
+        count = 0
+        for i in range(n - 1):
+            d = np.hypot(*(tr.xy[i + 1:] - tr.xy[i]).T)
+            near = np.nonzero(d < 6.0)[0] + i + 1
+            if len(near):
+                count += int(boxes_overlap(bc[i], bc[near]).sum())
+        return count

@@ -1,0 +1,380 @@
+"""Traffic vehicles: lane-following IDM drivers on the compiled lane graph.
+
+Each vehicle lives on a lane at an arc length ``s`` (a Frenet state), so its position costs one
+vectorised lookup and it never searches for its lane. Longitudinal control is the Intelligent
+Driver Model (highway-env's ``IDMVehicle`` law, with urban parameters) against the nearest of:
+the vehicle ahead along its route, a stop line it may not pass yet, an occupied zebra crossing,
+or anything standing in its corridor (the ego, a pedestrian crossing mid-block).
+
+Right of way at intersections is a reservation: a vehicle may enter a connector (a path
+through an intersection box) only when it is first in its lane, no conflicting connector is
+reserved or occupied, no vehicle with higher priority is about to enter a conflicting one, its
+exit crosswalk is clear and its exit lane has room. highway-env's ``RegulatedRoad`` instead
+deep-copies vehicles to predict pairwise conflicts every tick; reservations are O(vehicles) and
+cannot deadlock, because a reservation is only taken when the whole path is free.
+
+On the highway (loop lanes with left/right neighbours) vehicles change lanes with a MOBIL-like
+rule: a slower leader, a bigger gap next door, and a safe gap behind.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .lanes import LaneInfo, LaneTable
+from .scene import VEHICLE, AgentArrays
+
+CAR_COLORS = np.array([
+    [200, 30, 30], [30, 60, 170], [230, 230, 230], [25, 25, 25], [150, 150, 155], [200, 170, 20],
+    [20, 120, 60], [120, 20, 30], [90, 140, 200], [240, 120, 20], [100, 80, 60], [180, 180, 190],
+], dtype=np.uint8)
+
+
+@dataclass(frozen=True)
+class DriverParams:
+    """IDM parameters (the law of highway-env's ``IDMVehicle``; urban values)."""
+
+    accel_max: float = 2.0          # m/s^2
+    decel_comfort: float = 3.0      # m/s^2
+    decel_max: float = 8.0          # m/s^2, emergency
+    min_gap_m: float = 2.5          # jam distance
+    time_headway_s: float = 1.2
+    delta: float = 4.0
+    lookahead_m: float = 45.0
+    turn_speed_factor: float = 0.65  # on turning connectors
+    yield_time_s: float = 4.0        # a lower-priority vehicle waits for one this close (time)
+    max_wait_s: float = 8.0          # after waiting this long at a stop line, go when paths are free
+    lane_change_duration_s: float = 2.5
+
+
+def idm(v: np.ndarray, v0: np.ndarray, gap: np.ndarray, dv: np.ndarray, p: DriverParams) -> np.ndarray:
+    """IDM acceleration. ``gap`` bumper to bumper (inf when free), ``dv`` = own speed - leader speed."""
+    v0 = np.maximum(v0, 0.1)
+    s_star = p.min_gap_m + np.maximum(0.0, v * p.time_headway_s + v * dv / (2 * np.sqrt(p.accel_max * p.decel_comfort)))
+    free = 1 - (v / v0) ** p.delta
+    inter = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.05)) ** 2, 0.0)
+    return np.clip(p.accel_max * (free - inter), -p.decel_max, p.accel_max)
+
+
+class Traffic:
+    """All traffic vehicles of a scene (structure of arrays; rows are vehicles)."""
+
+    def __init__(self, lanes: LaneTable, info: list[LaneInfo], conflicts: list[set[int]] | None,
+                 rng: np.random.Generator, speed_limit: float, params: DriverParams = DriverParams()) -> None:
+        self.lanes, self.info, self.rng, self.p = lanes, info, rng, params
+        self.conflicts = conflicts or [set() for _ in info]
+        self.speed_limit = float(speed_limit)
+        self.ids = np.zeros(0, np.int64)
+        self.lane = np.zeros(0, np.int64)
+        self.s = np.zeros(0)
+        self.v = np.zeros(0)
+        self.v0 = np.zeros(0)
+        self.length = np.zeros(0)
+        self.width = np.zeros(0)
+        self.height = np.zeros(0)
+        self.color = np.zeros((0, 3), np.uint8)
+        self.lat = np.zeros(0)        # lateral offset during a lane change, decays to 0
+        self.stopped_for = np.zeros(0)  # seconds at standstill
+        self.routes: list[list[int]] = []   # upcoming lanes, route[0] is the next one
+        self.reserved: list[int] = []       # connector reserved, or -1
+        self.prev: list[int] = []           # lane before the current one
+        self.lc_timer = np.zeros(0)
+        self.xy = np.zeros((0, 2))
+        self.heading = np.zeros(0)
+        self.accel = np.zeros(0)
+        self.is_connector = np.array([li.kind == "connector" for li in info])
+        self.road_lanes = np.array([li.index for li in info if li.kind != "connector"])
+        # connectors leaving the same approach lane share their first metres
+        self.siblings: list[list[int]] = [[] for _ in info]
+        for li in info:
+            cons = [c for c in li.successors if info[c].kind == "connector"]
+            for c in cons:
+                self.siblings[c] = [o for o in cons if o != c]
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    # ------------------------------------------------------------------ population
+    def _extend_route(self, k: int) -> None:
+        r = self.routes[k]
+        last = r[-1] if r else int(self.lane[k])
+        while len(r) < 3:
+            succ = self.info[last].successors
+            if not succ:
+                break
+            last = int(succ[self.rng.integers(len(succ))]) if len(succ) > 1 else int(succ[0])
+            r.append(last)
+
+    def add(self, vid: int, lane: int, s: float, v: float | None = None) -> None:
+        """Place a new vehicle (random size and colour) at ``s`` on ``lane``."""
+        rng = self.rng
+        kind = rng.random()
+        if kind < 0.8:
+            L, W, H = rng.uniform(4.0, 4.8), rng.uniform(1.7, 1.9), rng.uniform(1.4, 1.6)
+        elif kind < 0.95:
+            L, W, H = rng.uniform(5.0, 5.6), rng.uniform(1.9, 2.1), rng.uniform(1.9, 2.3)
+        else:
+            L, W, H = rng.uniform(7.0, 9.0), rng.uniform(2.3, 2.5), rng.uniform(2.8, 3.3)
+        v0 = self.speed_limit * rng.uniform(0.8, 1.0)
+        self.ids = np.append(self.ids, vid)
+        self.lane = np.append(self.lane, lane)
+        self.s = np.append(self.s, s)
+        self.v = np.append(self.v, v0 * 0.8 if v is None else v)
+        self.v0 = np.append(self.v0, v0)
+        self.length = np.append(self.length, L)
+        self.width = np.append(self.width, W)
+        self.height = np.append(self.height, H)
+        self.color = np.vstack([self.color, CAR_COLORS[rng.integers(len(CAR_COLORS))]])
+        self.lat = np.append(self.lat, 0.0)
+        self.stopped_for = np.append(self.stopped_for, 0.0)
+        self.lc_timer = np.append(self.lc_timer, rng.uniform(0, 2))
+        self.accel = np.append(self.accel, 0.0)
+        self.routes.append([])
+        self.reserved.append(-1)
+        self.prev.append(-1)
+        self._extend_route(len(self.ids) - 1)
+        self._update_pose()
+
+    def remove(self, rows: np.ndarray) -> None:
+        """Despawn the vehicles at ``rows``."""
+        keep = np.ones(len(self.ids), bool)
+        keep[np.asarray(rows, dtype=np.int64)] = False
+        for name in ("ids", "lane", "s", "v", "v0", "length", "width", "height", "color", "lat",
+                     "stopped_for", "lc_timer", "accel", "xy", "heading"):
+            setattr(self, name, getattr(self, name)[keep])
+        self.routes = [r for r, k in zip(self.routes, keep) if k]
+        self.reserved = [r for r, k in zip(self.reserved, keep) if k]
+        self.prev = [r for r, k in zip(self.prev, keep) if k]
+
+    def free_spot(self, lane: int, s: float, clearance: float = 12.0) -> bool:
+        on = self.lane == lane
+        return not np.any(np.abs(self.s[on] - s) < clearance)
+
+    def _update_pose(self) -> None:
+        if len(self.ids) == 0:
+            self.xy = np.zeros((0, 2))
+            self.heading = np.zeros(0)
+            return
+        self.xy, self.heading = self.lanes.pose(self.lane, self.s, self.lat)
+
+    def arrays(self) -> AgentArrays:
+        return AgentArrays(ids=self.ids.copy(), kind=np.full(len(self.ids), VEHICLE, np.int64), xy=self.xy.copy(),
+                           heading=self.heading.copy(), length=self.length.copy(), width=self.width.copy(),
+                           height=self.height.copy(), color=self.color.copy(), speed=self.v.copy())
+
+    # ------------------------------------------------------------------ one tick
+    def step(self, dt: float, obstacles_xy: np.ndarray, obstacles_radius: np.ndarray,
+             crosswalk_busy: np.ndarray, ego_xy: np.ndarray | None, node_extent: np.ndarray | None,
+             node_xy: np.ndarray | None) -> None:
+        """Advance every vehicle by ``dt`` seconds.
+
+        Args:
+            obstacles_xy: ``float[M, 2]`` things to stop for when in a vehicle's corridor (the ego,
+                pedestrians off the crosswalks). obstacles_radius: ``float[M]`` their half size.
+            crosswalk_busy: ``bool[C]`` crosswalks with a pedestrian on them.
+            ego_xy: the ego position (kept out of intersections it is inside), or None.
+            node_extent, node_xy: intersection boxes, for the ego check (urban only).
+        """
+        n = len(self.ids)
+        if n == 0:
+            return
+        p, L = self.p, self.lanes.length
+        gap = np.full(n, np.inf)
+        lead_v = np.zeros(n)
+        # vehicles on each lane, sorted by s
+        by_lane: dict[int, list[int]] = {}
+        for k in np.argsort(self.s, kind="stable"):
+            by_lane.setdefault(int(self.lane[k]), []).append(int(k))
+        occupied = set(int(l) for l in self.lane[self.is_connector[self.lane]])
+        # a vehicle that just left a connector still has its tail in the box
+        for k in range(n):
+            if self.prev[k] >= 0 and self.is_connector[self.prev[k]] and self.s[k] < self.length[k] + 1.0:
+                occupied.add(self.prev[k])
+        reserved = set(r for r in self.reserved if r >= 0) | occupied
+        first_in_lane = {ks[-1] for ks in by_lane.values()}
+        approaching: list[tuple[int, int, float]] = []   # (vehicle, connector, time to stop line)
+
+        for k in range(n):
+            lane_k = int(self.lane[k])
+            s_k = float(self.s[k])
+            half = self.length[k] / 2
+            # leader along the route
+            ks = by_lane[lane_k]
+            pos = ks.index(k)
+            dist_base = -s_k
+            path = [lane_k] + self.routes[k]
+            for depth, ln in enumerate(path):
+                if dist_base > p.lookahead_m:
+                    break
+                cand = by_lane.get(ln, [])
+                if depth == 0:
+                    cand = ks[pos + 1:]
+                elif self.siblings[ln]:
+                    cand = cand + [j for o in self.siblings[ln] for j in by_lane.get(o, [])
+                                   if self.s[j] < self.length[j] + 8.0]
+                    cand.sort(key=lambda j: self.s[j])
+                if cand:
+                    j = cand[0]
+                    g = dist_base + self.s[j] - half - self.length[j] / 2
+                    if g < gap[k]:
+                        gap[k], lead_v[k] = g, self.v[j]
+                    break
+                dist_base += L[ln]
+            # stop line before a connector not yet reserved
+            nxt = self.routes[k][0] if self.routes[k] else -1
+            if nxt >= 0 and self.is_connector[nxt] and not self.is_connector[lane_k] and self.reserved[k] != nxt:
+                to_line = L[lane_k] - s_k - half
+                approaching.append((k, nxt, to_line / max(self.v[k], 0.5)))
+                stop = to_line - self.info[lane_k].stop_back_m
+                if stop < gap[k]:
+                    gap[k], lead_v[k] = max(stop, 0.0), 0.0
+            # occupied crosswalks ahead on the route
+            base = -s_k
+            for ln in path:
+                if base > p.lookahead_m:
+                    break
+                for cw, a, b in self.info[ln].crosswalks:
+                    if crosswalk_busy[cw]:
+                        d_front = base + a - half
+                        d_back = base + b + half
+                        if d_back > 0 and d_front > -0.5:   # not yet on it
+                            g = d_front - 1.0
+                            if g < gap[k]:
+                                gap[k], lead_v[k] = max(g, 0.0), 0.0
+                base += L[ln]
+
+        # corridor obstacles (ego, jaywalkers), vectorised
+        if len(obstacles_xy):
+            c, s_ = np.cos(self.heading), np.sin(self.heading)
+            d = obstacles_xy[None, :, :] - self.xy[:, None, :]
+            lon = d[..., 0] * c[:, None] + d[..., 1] * s_[:, None]
+            lat = -d[..., 0] * s_[:, None] + d[..., 1] * c[:, None]
+            reach = self.width[:, None] / 2 + obstacles_radius[None, :] + 0.6
+            ahead = (lon > 0) & (lon < p.lookahead_m) & (np.abs(lat) < reach)
+            g = np.where(ahead, lon - self.length[:, None] / 2 - obstacles_radius[None, :], np.inf)
+            gmin = g.min(axis=1)
+            closer = gmin < gap
+            gap = np.where(closer, np.maximum(gmin - 1.0, 0.0), gap)
+            lead_v = np.where(closer, 0.0, lead_v)
+
+        # intersection reservations, first come first served within a tick
+        for k, con, ttl in sorted(approaching, key=lambda a: a[2]):
+            if int(self.lane[k]) not in by_lane or by_lane[int(self.lane[k])][-1] != k:
+                continue
+            if ttl * max(self.v[k], 0.5) > max(self.v[k] ** 2 / (2 * p.decel_comfort) + 6.0, 8.0):
+                continue  # not close enough to decide yet
+            if self._may_enter(k, con, reserved, approaching, crosswalk_busy, by_lane, ego_xy, node_xy, node_extent):
+                self.reserved[k] = con
+                reserved.add(con)
+
+        # speeds and positions
+        v0 = self.v0.copy()
+        turning = np.array([self.info[int(l)].turn != "straight" for l in self.lane])
+        v0[turning] *= p.turn_speed_factor
+        for k in range(n):
+            r = self.routes[k]
+            if r and self.info[r[0]].turn != "straight" and L[self.lane[k]] - self.s[k] < 15:
+                v0[k] = min(v0[k], self.v0[k] * p.turn_speed_factor)
+        dv = self.v - lead_v
+        a = idm(self.v, v0, gap, dv, p)
+        self.accel = a
+        self.v = np.maximum(self.v + a * dt, 0.0)
+        self.s = self.s + self.v * dt
+        self.stopped_for = np.where(self.v < 0.1, self.stopped_for + dt, 0.0)
+        self.lat = self.lat * np.exp(-dt / (p.lane_change_duration_s / 4))
+        # lane transitions
+        for k in np.nonzero(self.s >= L[self.lane])[0]:
+            while self.s[k] >= L[self.lane[k]]:
+                self.s[k] -= L[self.lane[k]]
+                old = int(self.lane[k])
+                if self.lanes.closed[old]:
+                    continue
+                nxt = self.routes[k].pop(0) if self.routes[k] else old
+                self.prev[k] = old
+                self.lane[k] = nxt
+                if self.reserved[k] == nxt:
+                    pass
+                elif self.is_connector[old]:
+                    self.reserved[k] = -1
+                self._extend_route(k)
+        for k in range(n):
+            if self.reserved[k] >= 0 and self.lane[k] != self.reserved[k] and self.is_connector[self.prev[k]] \
+                    and self.prev[k] == self.reserved[k]:
+                self.reserved[k] = -1
+        self._lane_changes(dt, by_lane)
+        self._update_pose()
+
+    def _may_enter(self, k, con, reserved, approaching, crosswalk_busy, by_lane, ego_xy, node_xy, node_extent) -> bool:
+        if any(c in reserved for c in self.conflicts[con]):
+            return False
+        prio = self.info[con].priority
+        # a vehicle that has waited long at the line stops yielding to approaching traffic (it
+        # still needs every conflicting path free): no one starves on a minor road
+        patient = self.stopped_for[k] > self.p.max_wait_s
+        for j, cj, ttl in ([] if patient else approaching):
+            if j != k and cj in self.conflicts[con] and self.info[cj].priority > prio and ttl < self.p.yield_time_s \
+                    and by_lane[int(self.lane[j])][-1] == j:
+                return False
+        exit_lane = self.info[con].successors[0]
+        for cw, a, b in self.info[exit_lane].crosswalks:
+            if crosswalk_busy[cw]:
+                return False
+        on_exit = by_lane.get(exit_lane, [])
+        if on_exit and self.s[on_exit[0]] - self.length[on_exit[0]] / 2 < self.length[k] + 3.0:
+            return False
+        if ego_xy is not None:
+            pts = self.lanes.polyline(con)
+            if np.min(np.hypot(pts[:, 0] - ego_xy[0], pts[:, 1] - ego_xy[1])) < 3.5:
+                return False
+            ext_pts = self.lanes.polyline(exit_lane)[:6]
+            if np.min(np.hypot(ext_pts[:, 0] - ego_xy[0], ext_pts[:, 1] - ego_xy[1])) < 3.0:
+                return False
+        return True
+
+    def _lane_changes(self, dt: float, by_lane: dict[int, list[int]]) -> None:
+        """MOBIL-like lane changes on lanes that have neighbours (the highway)."""
+        self.lc_timer -= dt
+        for k in np.nonzero(self.lc_timer <= 0)[0]:
+            self.lc_timer[k] = self.rng.uniform(1.0, 3.0)
+            li = self.info[int(self.lane[k])]
+            if li.left < 0 and li.right < 0:
+                continue
+            own_gap = self._gap_ahead(k, int(self.lane[k]), self.s[k], by_lane)
+            if own_gap > 30 or self.v[k] > 0.95 * self.v0[k]:
+                continue
+            for target in (li.left, li.right):
+                if target < 0:
+                    continue
+                s_t = float(self.lanes.transfer(np.array([self.lane[k]]), np.array([self.s[k]]), np.array([target]))[0])
+                ahead = self._gap_ahead(k, target, s_t, by_lane)
+                behind = self._gap_behind(k, target, s_t, by_lane)
+                if ahead > own_gap + 8 and behind > 8 + self.v[k] * 1.0:
+                    side = 1.0 if target == li.left else -1.0
+                    self.lane[k] = target
+                    self.s[k] = s_t
+                    self.lat[k] = -side * self.info[target].width
+                    by_lane.setdefault(target, []).append(int(k))
+                    break
+
+    def _others(self, lane: int, by_lane: dict[int, list[int]], k: int) -> list[int]:
+        return [j for j in by_lane.get(lane, []) if j != k and self.lane[j] == lane]
+
+    def _gap_ahead(self, k: int, lane: int, s: float, by_lane) -> float:
+        best = np.inf
+        Ln = self.lanes.length[lane]
+        for j in self._others(lane, by_lane, k):
+            d = (self.s[j] - s) % Ln if self.lanes.closed[lane] else self.s[j] - s
+            if 0 <= d < best:
+                best = d - (self.length[j] + self.length[k]) / 2
+        return best
+
+    def _gap_behind(self, k: int, lane: int, s: float, by_lane) -> float:
+        best = np.inf
+        Ln = self.lanes.length[lane]
+        for j in self._others(lane, by_lane, k):
+            d = (s - self.s[j]) % Ln if self.lanes.closed[lane] else s - self.s[j]
+            if 0 <= d < best:
+                best = d - (self.length[j] + self.length[k]) / 2
+        return best
