@@ -37,7 +37,7 @@ class Location:
         return Location(self.scene, "train", seed, f"{self.scene}/train-{seed}")
 
 
-def test_locations(scene: str | None = None) -> list[str]:
+def held_out_locations(scene: str | None = None) -> list[str]:
     """The held-out location names, e.g. ``["urban/test-0", ..., "highway/test-1"]``."""
     scenes = [scene] if scene else ["urban", "highway"]
     return [f"{s}/test-{k}" for s in scenes for k in range(N_TEST[s])]

@@ -128,8 +128,9 @@ def generate_highway(seed: int, layout: HighwayLayout = HighwayLayout()) -> High
     roads = _strip(centre, normal, -half, half, chunk)
     drivable = []
     nxt = np.roll(np.arange(len(centre)), -1)
-    drivable = [np.array([centre[i] - normal[i] * half, centre[nxt[i]] - normal[nxt[i]] * half,
-                          centre[nxt[i]] + normal[nxt[i]] * half, centre[i] + normal[i] * half]) for i in range(len(centre))]
+    # counter-clockwise quads (right side first) for the point-in-polygon test
+    drivable = [np.array([centre[i] + normal[i] * half, centre[nxt[i]] + normal[nxt[i]] * half,
+                          centre[nxt[i]] - normal[nxt[i]] * half, centre[i] - normal[i] * half]) for i in range(len(centre))]
     white, yellow = [], []
     edge = med + n_lanes * w
     for sign in (1.0, -1.0):
