@@ -8,11 +8,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..config import WorldConfig
-from ..locations import Location
 from .ego import Ego, EgoParams
 from .geometry import boxes_overlap, points_in_convex
 from .highway import Highway, HighwayLayout, generate_highway
@@ -20,6 +19,10 @@ from .pedestrians import Pedestrians
 from .scene import AgentArrays, StaticScene, box_corners
 from .town import Town, TownLayout, generate_town
 from .traffic import Traffic
+
+if TYPE_CHECKING:
+    from ..config import WorldConfig
+    from ..locations import Location
 
 NO_COLLISION, VEHICLE_COLLISION, PEDESTRIAN_COLLISION, STATIC_COLLISION = "none", "vehicle", "pedestrian", "static"
 

@@ -149,8 +149,11 @@ class Traffic:
         self.prev = [r for r, k in zip(self.prev, keep) if k]
 
     def free_spot(self, lane: int, s: float, clearance: float = 12.0) -> bool:
-        on = self.lane == lane
-        return not np.any(np.abs(self.s[on] - s) < clearance)
+        """Whether no vehicle (on any lane, lane-changers included) is within ``clearance`` metres."""
+        if len(self.ids) == 0:
+            return True
+        xy, _ = self.lanes.pose(np.array([lane]), np.array([s]))
+        return not bool(np.any(np.hypot(self.xy[:, 0] - xy[0, 0], self.xy[:, 1] - xy[0, 1]) < clearance))
 
     def _update_pose(self) -> None:
         if len(self.ids) == 0:
@@ -187,6 +190,12 @@ class Traffic:
         by_lane: dict[int, list[int]] = {}
         for k in np.argsort(self.s, kind="stable"):
             by_lane.setdefault(int(self.lane[k]), []).append(int(k))
+            if abs(self.lat[k]) > 0.6:
+                # half-way through a lane change, the body still blocks the lane it left
+                li = self.info[int(self.lane[k])]
+                origin = li.left if self.lat[k] > 0 else li.right
+                if origin >= 0:
+                    by_lane.setdefault(origin, []).append(int(k))
         occupied = set(int(l) for l in self.lane[self.is_connector[self.lane]])
         # a vehicle that just left a connector still has its tail in the box
         for k in range(n):
@@ -359,7 +368,7 @@ class Traffic:
                     break
 
     def _others(self, lane: int, by_lane: dict[int, list[int]], k: int) -> list[int]:
-        return [j for j in by_lane.get(lane, []) if j != k and self.lane[j] == lane]
+        return [j for j in by_lane.get(lane, []) if j != k]
 
     def _gap_ahead(self, k: int, lane: int, s: float, by_lane) -> float:
         best = np.inf

@@ -1,0 +1,201 @@
+"""Benchmarks: frames per second of our worlds beside highway-env's ``intersection-v0``.
+
+Run ``python -m experiments.bench`` (all sections) or ``--only world,detector``. Everything runs
+pinned to one core; each figure is the median of ``--repeats`` timed runs, and the ratios compare
+runs made side by side in the same process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _pin_one_core() -> None:
+    try:
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    except (AttributeError, OSError):
+        pass
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _median_rate(fn, frames: int, repeats: int) -> float:
+    rates = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn(frames)
+        rates.append(frames / (time.perf_counter() - t))
+    return statistics.median(rates)
+
+
+def bench_intersection_v0(frames: int, repeats: int) -> dict:
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the envs)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = gym.make("intersection-v0", config={"policy_frequency": 12, "simulation_frequency": 12})
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    n_veh = []
+
+    def run(n):
+        for _ in range(n):
+            _, _, term, trunc, _ = env.step(int(rng.integers(3)))
+            n_veh.append(len(env.unwrapped.road.vehicles))
+            if term or trunc:
+                env.reset()
+
+    fps = _median_rate(run, frames, repeats)
+    return {"fps": fps, "mean_vehicles": float(np.mean(n_veh))}
+
+
+def bench_world(scene: str, frames: int, repeats: int) -> dict:
+    from ocdrive_env.config import WorldConfig
+    from ocdrive_env.control import PIDController
+    from ocdrive_env.locations import parse_location
+    from ocdrive_env.world.sim import World
+
+    cfg = WorldConfig(scene=scene)
+    w = World(cfg, parse_location(scene, "test-0"))
+    w.reset(seed=0)
+    pid = PIDController(cfg.speed_limit)
+
+    def run(n):
+        for _ in range(n):
+            # keep to the lane: the same cheap lane-keeping as a user's scripted driver
+            lane, s, lat, h = w.nearest_lane()
+            err = (h - w.ego.heading + np.pi) % (2 * np.pi) - np.pi
+            act = 3 * (0 if err > 0.05 else 2 if err < -0.05 else 1) + 1
+            w.step(*pid(act, w.ego.speed, w.ego.yaw_rate))
+
+    fps = _median_rate(run, frames, repeats)
+    agents = len(w.traffic) + (len(w.pedestrians) if w.pedestrians is not None else 0)
+    return {"fps": fps, "vehicles": len(w.traffic), "agents": agents}
+
+
+def bench_render(frames: int, repeats: int) -> dict:
+    """Camera render time on a real urban frame with many agents in view, and the camera's own
+    synthetic 40-agent scene."""
+    from ocdrive_env.camera import Camera, benchmark_render
+    from ocdrive_env.config import WorldConfig
+    from ocdrive_env.locations import parse_location
+    from ocdrive_env.world.sim import World
+
+    synth = benchmark_render(n_frames=frames)
+    w = World(WorldConfig(scene="urban", n_vehicles=60, n_pedestrians=60), parse_location("urban", "test-0"))
+    w.reset(seed=0)
+    cam = Camera(w.scene)
+    times, in_view = [], []
+    for _ in range(repeats):
+        for _ in range(frames):
+            t = time.perf_counter()
+            f = cam.render(w.ego.x, w.ego.y, w.ego.heading, w.agents(), w.time_of_day_h)
+            times.append(time.perf_counter() - t)
+            in_view.append(len(f.boxes))
+            w.step(0.0, 0.0, 1.0)
+    ms = synth["median_ms"] if isinstance(synth, dict) and "median_ms" in synth else float("nan")
+    return {"synthetic_40_agents_ms": ms, "urban_ms": 1e3 * statistics.median(times),
+            "urban_mean_boxes": float(np.mean(in_view))}
+
+
+def bench_env(frames: int, repeats: int) -> dict:
+    import gymnasium as gym
+    import ocdrive_env  # noqa: F401
+
+    out = {}
+    for env_id in ("OCDrive-Urban-v0", "OCDrive-Highway-v0"):
+        for boxes in ("gt", "noisy"):
+            env = gym.make(env_id, boxes=boxes, location="test-0", episode_s=3600)
+            env.reset(seed=0)
+            rng = np.random.default_rng(0)
+
+            def run(n):
+                for _ in range(n):
+                    env.step(int(rng.choice([3, 3, 3, 4, 0, 6])))
+
+            out[f"{env_id}/{boxes}"] = _median_rate(run, frames, repeats)
+    return out
+
+
+def bench_detector_on_env(frames: int) -> dict:
+    """Recall and precision of the noisy detector against ground truth on real env frames."""
+    import gymnasium as gym
+    import ocdrive_env  # noqa: F401
+    from ocdrive_env.detector import NoisyDetector, evaluate, format_table
+
+    gts, dets = [], []
+    for env_id in ("OCDrive-Urban-v0", "OCDrive-Highway-v0"):
+        env = gym.make(env_id, location="test-1", episode_s=3600)
+        det = NoisyDetector(seed=0)
+        env.reset(seed=1)
+        for t in range(frames):
+            _, _, _, _, info = env.step(3 if t % 30 else 4)
+            g = info["gt_boxes"]
+            dets.append(det.detect(g["boxes"], g["ids"], g["class"], g["visible_fraction"], (96, 160)))
+            gts.append({"boxes": g["boxes"], "box_class": g["class"], "visible_fraction": g["visible_fraction"]})
+    res = evaluate(gts, dets)
+    return {"table": format_table(res), "result": res}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", default="world,render,env,detector",
+                    help="comma-separated sections among world, render, env, detector (default: all)")
+    ap.add_argument("--frames", type=int, default=600, help="frames per timed run (default 600)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per figure; the median is reported (default 3)")
+    ap.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
+    args = ap.parse_args(argv)
+    if args.frames <= 0 or args.repeats <= 0:
+        print("error: --frames and --repeats must be positive", file=sys.stderr)
+        return 2
+    _pin_one_core()
+    sections = set(args.only.split(","))
+    results: dict = {}
+    if "world" in sections:
+        ref = bench_intersection_v0(min(args.frames, 300), args.repeats)
+        urban = bench_world("urban", args.frames, args.repeats)
+        hw = bench_world("highway", args.frames, args.repeats)
+        results["world"] = {"intersection-v0": ref, "urban": urban, "highway": hw}
+        print("World step at 12 Hz, one core (median of %d runs)" % args.repeats)
+        print(f"  {'world':<18}{'agents':>8}{'frames/s':>11}{'vs intersection-v0':>21}")
+        print(f"  {'intersection-v0':<18}{ref['mean_vehicles']:>8.0f}{ref['fps']:>11.0f}{1.0:>20.1f}x")
+        for name, r in (("OCDrive urban", urban), ("OCDrive highway", hw)):
+            print(f"  {name:<18}{r['agents']:>8d}{r['fps']:>11.0f}{r['fps'] / ref['fps']:>20.1f}x")
+    if "render" in sections:
+        r = bench_render(min(args.frames, 300), args.repeats)
+        results["render"] = r
+        print("\nCamera render, 96x160, one core (median ms per frame)")
+        print(f"  synthetic scene, 40 agents in view: {r['synthetic_40_agents_ms']:.2f} ms")
+        print(f"  urban test-0, 60 vehicles + 60 pedestrians ({r['urban_mean_boxes']:.1f} boxes/frame): "
+              f"{r['urban_ms']:.2f} ms")
+    if "env" in sections:
+        ref = results.get("world", {}).get("intersection-v0") or bench_intersection_v0(min(args.frames, 300), args.repeats)
+        r = bench_env(args.frames, args.repeats)
+        results["env"] = {"intersection-v0": ref["fps"], **r}
+        print("\nFull env.step with camera and boxes, one core (median frames/s)")
+        print(f"  {'env':<30}{'frames/s':>10}{'vs intersection-v0':>21}")
+        print(f"  {'intersection-v0 (Kinematics)':<30}{ref['fps']:>10.0f}{1.0:>20.1f}x")
+        for k, v in r.items():
+            print(f"  {k:<30}{v:>10.0f}{v / ref['fps']:>20.1f}x")
+    if "detector" in sections:
+        r = bench_detector_on_env(min(args.frames, 600))
+        results["detector"] = r["result"]
+        print("\nNoisy detector vs ground truth on env frames (urban + highway test-1, IoU 0.5)")
+        print(r["table"])
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(results, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
