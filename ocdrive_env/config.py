@@ -44,9 +44,9 @@ class WorldConfig:
     def __post_init__(self) -> None:
         check_choice("scene", self.scene, SCENES)
         if self.n_vehicles is None:
-            object.__setattr__(self, "n_vehicles", 30 if self.scene == "urban" else 24)
+            object.__setattr__(self, "n_vehicles", 40 if self.scene == "urban" else 24)
         if self.n_pedestrians is None:
-            object.__setattr__(self, "n_pedestrians", 30 if self.scene == "urban" else 0)
+            object.__setattr__(self, "n_pedestrians", 40 if self.scene == "urban" else 0)
         for name, hi in (("n_vehicles", 200), ("n_pedestrians", 300)):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool):

@@ -97,7 +97,7 @@ class OCDriveEnv(gym.Env):
     * ``location``: ``"train"`` (a random training location per episode), ``"train-N"``,
       ``"test-K"`` (held out: urban 0-5, highway 0-1) or an integer seed outside the training
       range (a fresh location).
-    * ``n_vehicles`` / ``n_pedestrians``: density (defaults: urban 30 / 30, highway 24 / 0).
+    * ``n_vehicles`` / ``n_pedestrians``: density (defaults: urban 40 / 40, highway 24 / 0).
     * ``render_mode="rgb_array"``: the camera with its boxes beside a top-down map.
 
     ## Version History
