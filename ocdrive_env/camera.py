@@ -86,6 +86,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ocdrive_env.errors import OCDriveError
 from ocdrive_env.world.scene import (
     GROUND_CROSSWALK,
     GROUND_GRASS,
@@ -147,7 +148,7 @@ _TPL_START = np.cumsum(_TPL_COUNT) - _TPL_COUNT
 
 def _check(name: str, value: float, ok: bool, accepted: str) -> None:
     if not ok:
-        raise ValueError(f"CameraConfig.{name}={value!r} is out of range; accepted: {accepted}")
+        raise OCDriveError(f"CameraConfig.{name}={value!r} is out of range; accepted: {accepted}")
 
 
 @dataclass(frozen=True)

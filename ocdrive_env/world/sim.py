@@ -289,8 +289,7 @@ class World:
         else:
             obs_xy, obs_r = ego_xy[None], np.array([ego_r])
             busy = np.zeros(len(getattr(self.geometry, "crosswalks", [])), bool)
-        node_xy = self.geometry.nodes if self.is_urban else None
-        tr.step(dt, obs_xy, obs_r, busy, ego_xy if self.is_urban else None, None, node_xy)
+        tr.step(dt, obs_xy, obs_r, busy, ego_xy if self.is_urban else None)
         if peds is not None:
             veh_xy = np.vstack([tr.xy, ego_xy[None]])
             veh_h = np.concatenate([tr.heading, [self.ego.heading]])

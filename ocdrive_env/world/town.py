@@ -96,12 +96,6 @@ class Town:
         return (2 if major else 1) * self.layout.lane_width_m
 
 
-def _lanes_each_way(town_major_x, town_major_y, gi, gj, axis) -> int:
-    if axis == 0:
-        return 2 if gj[1] in town_major_x else 1
-    return 2 if gi[0] in town_major_y else 1
-
-
 def _bezier(p0: np.ndarray, c: np.ndarray, p1: np.ndarray, step: float = 1.0) -> np.ndarray:
     approx = np.linalg.norm(c - p0) + np.linalg.norm(p1 - c)
     n = max(8, int(np.ceil(approx / step)) + 1)
@@ -229,6 +223,7 @@ def generate_town(seed: int, layout: TownLayout = TownLayout()) -> Town:
                                                 node=q, start_node=p)
 
     # connectors
+    connector_count: dict[tuple[str, str], int] = {}
     for c in range(len(grid_index)):
         for din, p in arms[c].items():
             u_in = -DIRS[din]                      # travelling from p towards c
@@ -273,8 +268,10 @@ def generate_town(seed: int, layout: TownLayout = TownLayout()) -> Town:
                         ctrl = s0 + u_in * t
                         pts = _bezier(s0, ctrl, e0, 1.0)
                     prio = 4 * prio_road + 2 * ew_bonus + (0 if turn == "left" else 1)
-                    ci = add_lane((f"i{c}_{p}", f"o{c}_{q}", len([i for i in infos if i.key[:2] == (f"i{c}_{p}", f"o{c}_{q}")])),
-                                  pts, "connector", turn=turn, node=c, start_node=c, priority=prio)
+                    key = (f"i{c}_{p}", f"o{c}_{q}")
+                    n_same = connector_count.get(key, 0)
+                    connector_count[key] = n_same + 1
+                    ci = add_lane((*key, n_same), pts, "connector", turn=turn, node=c, start_node=c, priority=prio)
                     infos[lin].successors.append(ci)
                     infos[ci].successors.append(lout)
 
@@ -371,7 +368,6 @@ def generate_town(seed: int, layout: TownLayout = TownLayout()) -> Town:
             if d not in (0, 1):
                 continue
             eid = edge_ids.setdefault((c, q), len(edge_ids))
-            sides = ((1,), (1, -1)) if False else None
             for s_ in (1, -1):
                 if d == 0:   # east: north side sy=+1 and south side sy=-1
                     a = landing[(c, 0, 1, s_)]
@@ -411,8 +407,6 @@ def generate_town(seed: int, layout: TownLayout = TownLayout()) -> Town:
                 x0 = nodes[c][0] + u[0] * hx
                 x1 = nodes[c][0] + u[0] * (hxr + sw)
                 sidewalks.append(_aabb(min(x0, x1) - 0.0, nodes[c][1] - hyr - sw, max(x0, x1), nodes[c][1] + hyr + sw))
-                if hx > hxr:  # the margin strip of the box is asphalt only where an arm uses it
-                    pass
             else:
                 y0 = nodes[c][1] + u[1] * hy
                 y1 = nodes[c][1] + u[1] * (hyr + sw)
@@ -432,9 +426,8 @@ def generate_town(seed: int, layout: TownLayout = TownLayout()) -> Town:
         full_a, full_b = nodes[c], nodes[q]
         Lf = float(np.linalg.norm(full_b - full_a))
         midf = (full_a + full_b) / 2
-        hx_c = extent[c][1 if d == 0 else 0] - layout.box_margin_m
         for s_ in (1, -1):
-            sidewalks.append(_rect(midf + r * s_ * (hw + sw / 2), u, Lf / 2 + (sw if False else 0.0), sw / 2))
+            sidewalks.append(_rect(midf + r * s_ * (hw + sw / 2), u, Lf / 2, sw / 2))
         # markings: centre line (yellow), lane separators (white dashed), edge lines, stop lines
         a_m = a + u * (cwl + 1.0)
         b_m = b - u * (cwl + 1.0)

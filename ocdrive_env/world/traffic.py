@@ -169,16 +169,15 @@ class Traffic:
 
     # ------------------------------------------------------------------ one tick
     def step(self, dt: float, obstacles_xy: np.ndarray, obstacles_radius: np.ndarray,
-             crosswalk_busy: np.ndarray, ego_xy: np.ndarray | None, node_extent: np.ndarray | None,
-             node_xy: np.ndarray | None) -> None:
+             crosswalk_busy: np.ndarray, ego_xy: np.ndarray | None) -> None:
         """Advance every vehicle by ``dt`` seconds.
 
         Args:
             obstacles_xy: ``float[M, 2]`` things to stop for when in a vehicle's corridor (the ego,
                 pedestrians off the crosswalks). obstacles_radius: ``float[M]`` their half size.
             crosswalk_busy: ``bool[C]`` crosswalks with a pedestrian on them.
-            ego_xy: the ego position (kept out of intersections it is inside), or None.
-            node_extent, node_xy: intersection boxes, for the ego check (urban only).
+            ego_xy: the ego position: no vehicle enters an intersection path that passes near it
+                (urban), or None.
         """
         n = len(self.ids)
         if n == 0:
@@ -202,7 +201,6 @@ class Traffic:
             if self.prev[k] >= 0 and self.is_connector[self.prev[k]] and self.s[k] < self.length[k] + 1.0:
                 occupied.add(self.prev[k])
         reserved = set(r for r in self.reserved if r >= 0) | occupied
-        first_in_lane = {ks[-1] for ks in by_lane.values()}
         approaching: list[tuple[int, int, float]] = []   # (vehicle, connector, time to stop line)
 
         for k in range(n):
@@ -274,7 +272,7 @@ class Traffic:
                 continue
             if ttl * max(self.v[k], 0.5) > max(self.v[k] ** 2 / (2 * p.decel_comfort) + 6.0, 8.0):
                 continue  # not close enough to decide yet
-            if self._may_enter(k, con, reserved, approaching, crosswalk_busy, by_lane, ego_xy, node_xy, node_extent):
+            if self._may_enter(k, con, reserved, approaching, crosswalk_busy, by_lane, ego_xy):
                 self.reserved[k] = con
                 reserved.add(con)
 
@@ -303,9 +301,7 @@ class Traffic:
                 nxt = self.routes[k].pop(0) if self.routes[k] else old
                 self.prev[k] = old
                 self.lane[k] = nxt
-                if self.reserved[k] == nxt:
-                    pass
-                elif self.is_connector[old]:
+                if self.reserved[k] != nxt and self.is_connector[old]:
                     self.reserved[k] = -1
                 self._extend_route(k)
         for k in range(n):
@@ -315,7 +311,7 @@ class Traffic:
         self._lane_changes(dt, by_lane)
         self._update_pose()
 
-    def _may_enter(self, k, con, reserved, approaching, crosswalk_busy, by_lane, ego_xy, node_xy, node_extent) -> bool:
+    def _may_enter(self, k, con, reserved, approaching, crosswalk_busy, by_lane, ego_xy) -> bool:
         if any(c in reserved for c in self.conflicts[con]):
             return False
         prio = self.info[con].priority
