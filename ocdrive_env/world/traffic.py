@@ -85,6 +85,7 @@ class Traffic:
         self.heading = np.zeros(0)
         self.accel = np.zeros(0)
         self.is_connector = np.array([li.kind == "connector" for li in info])
+        self.is_turn = np.array([li.turn != "straight" for li in info])
         self.road_lanes = np.array([li.index for li in info if li.kind != "connector"])
         # connectors leaving the same approach lane share their first metres
         self.siblings: list[list[int]] = [[] for _ in info]
@@ -278,11 +279,11 @@ class Traffic:
 
         # speeds and positions
         v0 = self.v0.copy()
-        turning = np.array([self.info[int(l)].turn != "straight" for l in self.lane])
+        turning = self.is_turn[self.lane]
         v0[turning] *= p.turn_speed_factor
         for k in range(n):
             r = self.routes[k]
-            if r and self.info[r[0]].turn != "straight" and L[self.lane[k]] - self.s[k] < 15:
+            if r and self.is_turn[r[0]] and L[self.lane[k]] - self.s[k] < 15:
                 v0[k] = min(v0[k], self.v0[k] * p.turn_speed_factor)
         dv = self.v - lead_v
         a = idm(self.v, v0, gap, dv, p)
