@@ -20,7 +20,7 @@ index   lateral     longitudinal
 Longitudinal: a PID on speed tracks the target speed: fast = the speed limit, slow = half of it,
 stop = 0; its output is throttle when positive and brake when negative.
 
-Lateral: left and right track a fixed path curvature of ``1 / turn_radius_m`` (default 12 m, an
+Lateral: left and right track a fixed path curvature of ``1 / turn_radius_m`` (default 5.5 m, an
 urban corner) to that side; straight tracks zero curvature. The steering command is the
 kinematic feed-forward ``atan(wheelbase * curvature)`` plus a proportional correction on the
 measured yaw rate. At stop speed the wheels still steer, the car just does not turn.
@@ -63,7 +63,7 @@ class PIDConfig:
     ki_speed: float = 0.15      # per m of integrated error
     kd_speed: float = 0.05
     integral_limit: float = 4.0
-    turn_radius_m: float = 12.0
+    turn_radius_m: float = 5.5
     kp_yaw: float = 0.3         # steer per rad/s of yaw-rate error
     slow_fraction: float = 0.5
     wheelbase_m: float = 2.7

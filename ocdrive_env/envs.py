@@ -40,7 +40,7 @@ class OCDriveEnv(gym.Env):
     ``action_mode="discrete"`` (default): ``Discrete(9)``, lateral {left, straight, right} x
     longitudinal {fast, slow, stop}, ``index = 3 * lateral + longitudinal`` (see
     :mod:`ocdrive_env.control`), executed by the shared PID controller (fast = the speed limit,
-    slow = half of it, stop = 0; left/right a 12 m turning radius).
+    slow = half of it, stop = 0; left/right a 5.5 m turning radius, a tight urban corner).
 
     ``action_mode="continuous"``: ``Box([0, -1, 0], [1, 1, 1], float32)`` = (throttle, steer,
     brake), steer positive to the right.
@@ -157,6 +157,7 @@ class OCDriveEnv(gym.Env):
                                            dtype=np.float32)
         self._last_frame = None
         self._last_boxes = None
+        self._noisy = None
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -203,29 +204,46 @@ class OCDriveEnv(gym.Env):
                                "(throttle in [0, 1], steer in [-1, 1], brake in [0, 1])")
         return float(a[0]), float(a[1]), float(a[2])
 
+    def _gt_boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        frame, K = self._last_frame, MAX_BOXES
+        n = min(len(frame.boxes), K)
+        boxes = np.zeros((K, 4), np.float32)
+        boxes[:n] = frame.boxes[:n]
+        mask = np.zeros(K, np.int8)
+        mask[:n] = 1
+        cls = np.zeros(K, np.int8)
+        cls[:n] = frame.box_class[:n]
+        return boxes, mask, cls, mask.astype(np.float32)
+
+    def _noisy_boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        if self._noisy is None:
+            frame = self._last_frame
+            det = self.detector.detect(frame.boxes, frame.box_ids, frame.box_class, frame.visible_fraction,
+                                       (self.camera_config.height_px, self.camera_config.width_px))
+            p = det.padded(MAX_BOXES)
+            self._noisy = (p["boxes"], p["box_mask"].astype(np.int8), p["box_class"].astype(np.int8),
+                           p["box_score"].astype(np.float32))
+        return self._noisy
+
+    def box_streams(self) -> dict[str, dict[str, np.ndarray]]:
+        """Both box streams of the current frame, ``{"gt": {...}, "noisy": {...}}``, each with the
+        observation's ``boxes``, ``box_mask``, ``box_class`` and ``box_score``.
+
+        The noisy detector runs once per frame whichever stream the observation uses, so asking
+        for both (as dataset collection does) gives the same detections the ``boxes="noisy"``
+        environment would have seen.
+        """
+        keys = ("boxes", "box_mask", "box_class", "box_score")
+        return {"gt": dict(zip(keys, self._gt_boxes())), "noisy": dict(zip(keys, self._noisy_boxes()))}
+
     def _observe(self) -> dict[str, np.ndarray]:
         w = self.world
         e = w.ego
-        frame = self._camera.render(e.x, e.y, e.heading, w.agents(), w.time_of_day_h)
-        self._last_frame = frame
-        K = MAX_BOXES
-        if self.boxes_mode == "gt":
-            n = min(len(frame.boxes), K)
-            boxes = np.zeros((K, 4), np.float32)
-            boxes[:n] = frame.boxes[:n]
-            mask = np.zeros(K, np.int8)
-            mask[:n] = 1
-            cls = np.zeros(K, np.int8)
-            cls[:n] = frame.box_class[:n]
-            score = mask.astype(np.float32)
-        else:
-            det = self.detector.detect(frame.boxes, frame.box_ids, frame.box_class, frame.visible_fraction,
-                                       (self.camera_config.height_px, self.camera_config.width_px))
-            p = det.padded(K)
-            boxes, mask = p["boxes"], p["box_mask"].astype(np.int8)
-            cls, score = p["box_class"].astype(np.int8), p["box_score"]
+        self._last_frame = self._camera.render(e.x, e.y, e.heading, w.agents(), w.time_of_day_h)
+        self._noisy = None
+        boxes, mask, cls, score = self._gt_boxes() if self.boxes_mode == "gt" else self._noisy_boxes()
         self._last_boxes = (boxes, mask, cls, score)
-        return {"image": frame.image, "boxes": boxes, "box_mask": mask, "box_class": cls,
+        return {"image": self._last_frame.image, "boxes": boxes, "box_mask": mask, "box_class": cls,
                 "box_score": score.astype(np.float32), "speed": np.array([min(e.speed, 50.0)], np.float32)}
 
     def _info(self) -> dict[str, Any]:

@@ -107,13 +107,14 @@ class Pedestrians:
 
     @staticmethod
     def gap_ok(point: np.ndarray, veh_xy: np.ndarray, veh_heading: np.ndarray, veh_v: np.ndarray) -> bool:
-        """Whether no vehicle is coming at ``point`` soon (3.5 s plus a margin) or standing on it."""
+        """Whether no vehicle is coming at ``point`` soon (3.5 s plus a margin) or standing close to it."""
         if len(veh_xy) == 0:
             return True
         d = point[None, :] - veh_xy
         dist = np.hypot(d[:, 0], d[:, 1])
         toward = d[:, 0] * np.cos(veh_heading) + d[:, 1] * np.sin(veh_heading) > -2.5
-        reach = np.where(veh_v > 0.5, veh_v * 3.5 + 6.0, 3.8)
+        # a standing car may pull away: keep 6 m from it too
+        reach = np.where(veh_v > 0.5, veh_v * 3.5 + 6.0, 6.0)
         return not bool(np.any(toward & (dist < reach)))
 
     def _plan_next(self, k: int) -> None:

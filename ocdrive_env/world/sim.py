@@ -124,10 +124,17 @@ class World:
         self.frame = 0
         self.time_of_day_h = cfg.time_of_day_h if cfg.time_of_day_h is not None else float(self.rng.uniform(8.0, 19.0))
         self._next_id = 1
+        if self.is_urban:
+            self._node_connectors = [[] for _ in g.nodes]
+            for li in g.lane_info:
+                if li.kind == "connector":
+                    self._node_connectors[li.node].append(li.index)
         self.traffic = Traffic(g.lanes, g.lane_info, getattr(g, "conflicts", None), self.rng, cfg.speed_limit)
         self.pedestrians = Pedestrians(*self._ped_graph(), rng=self.rng, midblock_prob=cfg.midblock_crossing_prob) \
             if self.is_urban else None
         self._place_ego()
+        self._claim: frozenset[int] = frozenset()
+        self._ego_wait_s = 0.0
         self._in_contact: tuple[int, ...] | str = ()
         self._contact_kind = NO_COLLISION
         self._populate(initial=True)
@@ -284,12 +291,19 @@ class World:
         if peds is not None and len(peds):
             crossing = peds.crossing_mask()
             obs_xy = np.vstack([ego_xy[None], peds.xy[crossing]])
-            obs_r = np.concatenate([[ego_r], np.full(int(crossing.sum()), 0.35)])
+            # a crossing pedestrian counts a step wider than its body, so that a car sees it before it
+            # steps in front of the bumper
+            obs_r = np.concatenate([[ego_r], np.full(int(crossing.sum()), 0.9)])
             busy = peds.crosswalk_busy(len(self.geometry.crosswalks))
         else:
             obs_xy, obs_r = ego_xy[None], np.array([ego_r])
             busy = np.zeros(len(getattr(self.geometry, "crosswalks", [])), bool)
-        tr.step(dt, obs_xy, obs_r, busy, ego_xy if self.is_urban else None)
+        e = self.ego
+        if self.is_urban:
+            self._update_claim(dt)
+        tr.step(dt, obs_xy, obs_r, busy, ego_xy if self.is_urban else None,
+                ego_claim=self._claim,
+                ego_pose=None if self.is_urban else (e.x, e.y, e.heading))
         if peds is not None:
             veh_xy = np.vstack([tr.xy, ego_xy[None]])
             veh_h = np.concatenate([tr.heading, [self.ego.heading]])
@@ -299,6 +313,59 @@ class World:
         self.frame += 1
         self._populate()
         return self._events(x0, y0)
+
+    def ego_claim(self) -> frozenset[int]:
+        """Intersection paths the ego holds, as traffic sees it (computed once per frame):
+
+        * the connectors it is driving along;
+        * when it approaches a stop line too fast to stop comfortably before it, every connector
+          leaving its lane (traffic does not pull out in front of a car that cannot stop);
+        * when it has waited at a stop line for ``EGO_TURN_AFTER_S`` seconds, every connector
+          leaving its lane for the next ``EGO_TURN_FOR_S`` seconds: it gets its turn, as a car that
+          has waited long does (then the claim lapses, so a car that never moves cannot block the
+          intersection for good).
+
+        Traffic treats them as reserved, whoever drives the ego.
+        """
+        return self._claim
+
+    EGO_TURN_AFTER_S = 5.0
+    EGO_TURN_FOR_S = 10.0
+
+    def _update_claim(self, dt: float) -> None:
+        e, g = self.ego, self.geometry
+        d = np.hypot(g.nodes[:, 0] - e.x, g.nodes[:, 1] - e.y)
+        node = int(np.argmin(d))
+        ext = g.extent[node]
+        claim: set[int] = set()
+        off = np.abs(e.xy - g.nodes[node])
+        if off[0] < ext[0] + 2.5 and off[1] < ext[1] + 2.5:
+            for c in self._node_connectors[node]:
+                pts = self.lanes.polyline(c)
+                dist = np.hypot(pts[:, 0] - e.x, pts[:, 1] - e.y)
+                i = int(np.argmin(dist))
+                hd = self.lanes.seg_heading[self.lanes.point_offset[c] + min(i, len(pts) - 2)]
+                if dist[i] < 2.5 and abs((hd - e.heading + np.pi) % (2 * np.pi) - np.pi) < np.radians(60):
+                    claim.add(c)
+        waiting = False
+        near = self.lanes.nearest(e.xy, e.heading, max_heading_diff=np.radians(45))
+        if near is not None and self.lane_info[near[0]].kind == "road" and abs(near[2]) < 2.5:
+            lane, s = near[0], near[1]
+            info = self.lane_info[lane]
+            to_line = self.lanes.length[lane] - info.stop_back_m - s - self.ego_params.length_m / 2
+            leaving = [c for c in info.successors if self.lane_info[c].kind == "connector"]
+            if e.speed > 0.5 and to_line < e.speed ** 2 / (2 * 3.0) + 3.0:
+                claim.update(leaving)
+            if leaving and e.speed < 0.5 and to_line < 4.0:
+                waiting = True
+                self._ego_wait_s += dt
+                if self._ego_wait_s > self.EGO_TURN_AFTER_S + self.EGO_TURN_FOR_S:
+                    self._ego_wait_s = 0.0
+                elif self._ego_wait_s > self.EGO_TURN_AFTER_S:
+                    claim.update(leaving)
+        if not waiting:
+            self._ego_wait_s = 0.0
+        self._claim = frozenset(claim)
 
     def _events(self, x0: float, y0: float) -> FrameEvents:
         e = self.ego

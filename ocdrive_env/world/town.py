@@ -44,7 +44,7 @@ class TownLayout:
     lane_width_m: float = 3.5
     sidewalk_width_m: float = 3.0
     crosswalk_length_m: float = 3.0
-    box_margin_m: float = 1.0
+    box_margin_m: float = 4.0
     removed_links: int = 1
     building_setback_m: float = 1.5
 
@@ -101,6 +101,32 @@ def _bezier(p0: np.ndarray, c: np.ndarray, p1: np.ndarray, step: float = 1.0) ->
     n = max(8, int(np.ceil(approx / step)) + 1)
     t = np.linspace(0, 1, n)[:, None]
     return (1 - t) ** 2 * p0 + 2 * (1 - t) * t * c + t ** 2 * p1
+
+
+def _fillet(p0: np.ndarray, corner: np.ndarray, p1: np.ndarray, step: float = 1.0) -> np.ndarray:
+    """A 90-degree turn from ``p0`` to ``p1`` whose tangents meet at ``corner``: a circular arc of
+    the largest radius that fits (the shorter leg), joined by straight pieces to the longer leg.
+    Constant curvature, so a car steering a fixed radius can follow it."""
+    a, b = corner - p0, p1 - corner
+    la, lb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
+    ua, ub = a / la, b / lb
+    r = min(la, lb)
+    t0 = corner - ua * r                      # arc start, on the incoming leg
+    t1 = corner + ub * r                      # arc end, on the outgoing leg
+    centre = t0 + (t1 - corner)               # the corner reflected through the chord's midpoint
+    a0 = np.arctan2(*(t0 - centre)[::-1])
+    a1 = np.arctan2(*(t1 - centre)[::-1])
+    da = (a1 - a0 + np.pi) % (2 * np.pi) - np.pi
+    n = max(6, int(np.ceil(abs(da) * r / step)) + 1)
+    ang = a0 + da * np.linspace(0, 1, n)
+    arc = centre + r * np.stack([np.cos(ang), np.sin(ang)], -1)
+    parts = []
+    if la - r > 1e-6:
+        parts.append(_line(p0, t0, step)[:-1])
+    parts.append(arc)
+    if lb - r > 1e-6:
+        parts.append(_line(t1, p1, step)[1:])
+    return np.vstack(parts)
 
 
 def _line(p0: np.ndarray, p1: np.ndarray, step: float = 1.0) -> np.ndarray:
@@ -266,7 +292,7 @@ def generate_town(seed: int, layout: TownLayout = TownLayout()) -> Town:
                         u_out = (polylines[lout][1] - e0) / np.linalg.norm(polylines[lout][1] - e0)
                         t = float(np.dot(e0 - s0, u_in))
                         ctrl = s0 + u_in * t
-                        pts = _bezier(s0, ctrl, e0, 1.0)
+                        pts = _fillet(s0, ctrl, e0, 1.0)
                     prio = 4 * prio_road + 2 * ew_bonus + (0 if turn == "left" else 1)
                     key = (f"i{c}_{p}", f"o{c}_{q}")
                     n_same = connector_count.get(key, 0)

@@ -81,6 +81,7 @@ class Traffic:
         self.reserved: list[int] = []       # connector reserved, or -1
         self.prev: list[int] = []           # lane before the current one
         self.lc_timer = np.zeros(0)
+        self.held_stopped = np.zeros(0)  # seconds standing still while holding a reservation not yet entered
         self.xy = np.zeros((0, 2))
         self.heading = np.zeros(0)
         self.accel = np.zeros(0)
@@ -131,6 +132,7 @@ class Traffic:
         self.lat = np.append(self.lat, 0.0)
         self.stopped_for = np.append(self.stopped_for, 0.0)
         self.lc_timer = np.append(self.lc_timer, rng.uniform(0, 2))
+        self.held_stopped = np.append(self.held_stopped, 0.0)
         self.accel = np.append(self.accel, 0.0)
         self.routes.append([])
         self.reserved.append(-1)
@@ -143,7 +145,7 @@ class Traffic:
         keep = np.ones(len(self.ids), bool)
         keep[np.asarray(rows, dtype=np.int64)] = False
         for name in ("ids", "lane", "s", "v", "v0", "length", "width", "height", "color", "lat",
-                     "stopped_for", "lc_timer", "accel", "xy", "heading"):
+                     "stopped_for", "lc_timer", "held_stopped", "accel", "xy", "heading"):
             setattr(self, name, getattr(self, name)[keep])
         self.routes = [r for r, k in zip(self.routes, keep) if k]
         self.reserved = [r for r, k in zip(self.reserved, keep) if k]
@@ -170,15 +172,19 @@ class Traffic:
 
     # ------------------------------------------------------------------ one tick
     def step(self, dt: float, obstacles_xy: np.ndarray, obstacles_radius: np.ndarray,
-             crosswalk_busy: np.ndarray, ego_xy: np.ndarray | None) -> None:
+             crosswalk_busy: np.ndarray, ego_xy: np.ndarray | None, ego_claim: frozenset[int] = frozenset(),
+             ego_pose: tuple[float, float, float] | None = None) -> None:
         """Advance every vehicle by ``dt`` seconds.
 
         Args:
             obstacles_xy: ``float[M, 2]`` things to stop for when in a vehicle's corridor (the ego,
-                pedestrians off the crosswalks). obstacles_radius: ``float[M]`` their half size.
+                pedestrians on the road). obstacles_radius: ``float[M]`` their half size.
             crosswalk_busy: ``bool[C]`` crosswalks with a pedestrian on them.
             ego_xy: the ego position: no vehicle enters an intersection path that passes near it
                 (urban), or None.
+            ego_claim: connectors the ego is on or is committed to (too close to stop): treated as
+                reserved, so no vehicle enters a path that conflicts with them.
+            ego_pose: ``(x, y, heading)`` of the ego; no vehicle changes lanes into the ego's flank.
         """
         n = len(self.ids)
         if n == 0:
@@ -201,7 +207,7 @@ class Traffic:
         for k in range(n):
             if self.prev[k] >= 0 and self.is_connector[self.prev[k]] and self.s[k] < self.length[k] + 1.0:
                 occupied.add(self.prev[k])
-        reserved = set(r for r in self.reserved if r >= 0) | occupied
+        reserved = set(r for r in self.reserved if r >= 0) | occupied | set(ego_claim)
         approaching: list[tuple[int, int, float]] = []   # (vehicle, connector, time to stop line)
 
         for k in range(n):
@@ -275,6 +281,7 @@ class Traffic:
                 continue  # not close enough to decide yet
             if self._may_enter(k, con, reserved, approaching, crosswalk_busy, by_lane, ego_xy):
                 self.reserved[k] = con
+                self.held_stopped[k] = 0.0
                 reserved.add(con)
 
         # speeds and positions
@@ -291,6 +298,14 @@ class Traffic:
         self.v = np.maximum(self.v + a * dt, 0.0)
         self.s = self.s + self.v * dt
         self.stopped_for = np.where(self.v < 0.1, self.stopped_for + dt, 0.0)
+        # a vehicle that reserved a path but then had to stop before it (someone stepped onto the
+        # zebra) gives the path back after a while instead of blocking the intersection
+        for k in range(n):
+            if self.reserved[k] >= 0 and self.lane[k] != self.reserved[k] and self.v[k] < 0.3:
+                self.held_stopped[k] += dt
+                if self.held_stopped[k] > 2.0:
+                    self.reserved[k] = -1
+                    self.held_stopped[k] = 0.0
         self.lat = self.lat * np.exp(-dt / (p.lane_change_duration_s / 4))
         # lane transitions
         for k in np.nonzero(self.s >= L[self.lane])[0]:
@@ -309,7 +324,7 @@ class Traffic:
             if self.reserved[k] >= 0 and self.lane[k] != self.reserved[k] and self.is_connector[self.prev[k]] \
                     and self.prev[k] == self.reserved[k]:
                 self.reserved[k] = -1
-        self._lane_changes(dt, by_lane)
+        self._lane_changes(dt, by_lane, ego_pose)
         self._update_pose()
 
     def _may_enter(self, k, con, reserved, approaching, crosswalk_busy, by_lane, ego_xy) -> bool:
@@ -339,8 +354,9 @@ class Traffic:
                 return False
         return True
 
-    def _lane_changes(self, dt: float, by_lane: dict[int, list[int]]) -> None:
-        """MOBIL-like lane changes on lanes that have neighbours (the highway)."""
+    def _lane_changes(self, dt: float, by_lane: dict[int, list[int]], ego_pose=None) -> None:
+        """MOBIL-like lane changes on lanes that have neighbours (the highway); the ego counts as a
+        vehicle of the lane it is in."""
         self.lc_timer -= dt
         for k in np.nonzero(self.lc_timer <= 0)[0]:
             self.lc_timer[k] = self.rng.uniform(1.0, 3.0)
@@ -356,13 +372,23 @@ class Traffic:
                 s_t = float(self.lanes.transfer(np.array([self.lane[k]]), np.array([self.s[k]]), np.array([target]))[0])
                 ahead = self._gap_ahead(k, target, s_t, by_lane)
                 behind = self._gap_behind(k, target, s_t, by_lane)
-                if ahead > own_gap + 8 and behind > 8 + self.v[k] * 1.0:
+                if ahead > own_gap + 8 and behind > 8 + self.v[k] * 1.0 and \
+                        not self._ego_blocks(target, s_t, ego_pose):
                     side = 1.0 if target == li.left else -1.0
                     self.lane[k] = target
                     self.s[k] = s_t
                     self.lat[k] = -side * self.info[target].width
                     by_lane.setdefault(target, []).append(int(k))
                     break
+
+    def _ego_blocks(self, lane: int, s: float, ego_pose) -> bool:
+        if ego_pose is None:
+            return False
+        xy, h = self.lanes.pose(np.array([lane]), np.array([s]))
+        dx, dy = ego_pose[0] - xy[0, 0], ego_pose[1] - xy[0, 1]
+        lon = dx * np.cos(h[0]) + dy * np.sin(h[0])
+        lat = -dx * np.sin(h[0]) + dy * np.cos(h[0])
+        return bool(abs(lat) < 2.8 and -14.0 < lon < 16.0)
 
     def _others(self, lane: int, by_lane: dict[int, list[int]], k: int) -> list[int]:
         return [j for j in by_lane.get(lane, []) if j != k]

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ocdrive_env.control import (ACTION_NAMES, FAST, LEFT, RIGHT, SLOW, STOP, STRAIGHT, PIDController,
+from ocdrive_env.control import (ACTION_NAMES, PIDConfig, FAST, LEFT, RIGHT, SLOW, STOP, STRAIGHT, PIDController,
                                  action_index, split_action)
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.world.ego import Ego
@@ -49,7 +49,7 @@ def test_pid_turns_the_way_the_action_says():
     assert h_left[-1] - h_left[0] > 0.5          # counter-clockwise
     assert h_right[-1] - h_right[0] < -0.5
     assert abs(h_str[-1] - h_str[0]) < 1e-6
-    # the turn follows the documented radius (12 m) once settled
+    # the turn follows the documented radius once settled
     speeds, h, _ = _drive(action_index(LEFT, FAST), seconds=8, v0=20 / 3.6)
-    rate = np.diff(h[-24:]).mean() * 12
-    assert rate / speeds[-1] == pytest.approx(1 / 12.0, rel=0.1)
+    rate = np.diff(np.unwrap(h[-24:])).mean() * 12
+    assert rate / speeds[-1] == pytest.approx(1 / PIDConfig().turn_radius_m, rel=0.1)
