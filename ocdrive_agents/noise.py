@@ -1,0 +1,103 @@
+"""Noise injection during demonstration driving, as in conditional imitation learning
+(Codevilla et al. 2018) and the paper's section IV-A.
+
+Every ``every_s`` seconds of driving the *executed* steering gets a triangular impulse: it ramps
+linearly from 0 to a peak of random sign and size and back to 0 over a random duration. The car
+drifts and the expert, still in control, steers it back; the dataset keeps the expert's clean
+label, so those recovery frames teach a policy how to come back to the lane. The frames under
+noise (their label was not what was executed) and the ``after_frames`` frames that follow (the
+car is still off its line) are flagged, and training drops them by default.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ocdrive_env.errors import OCDriveError, check_range
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Noise schedule and shape.
+
+    Attributes:
+        every_s: seconds between the onsets of two impulses; the first starts ``every_s`` after
+            the episode starts. 0 disables noise.
+        steer_min, steer_max: peak steering offset, in steering units ([-1, 1] is full lock).
+        duration_min_s, duration_max_s: length of one impulse.
+        throttle: also perturb the longitudinal command (a triangular throttle-or-brake pulse).
+        throttle_max: peak of that pulse (positive = extra throttle, negative = brake).
+        after_frames: frames after an impulse flagged as ``after_noise``.
+    """
+
+    every_s: float = 30.0
+    steer_min: float = 0.15
+    steer_max: float = 0.45
+    duration_min_s: float = 0.5
+    duration_max_s: float = 1.25
+    throttle: bool = False
+    throttle_max: float = 0.5
+    after_frames: int = 7
+
+    def __post_init__(self) -> None:
+        check_range("noise every_s", self.every_s, 0.0, 3600.0)
+        check_range("noise steer_max", self.steer_max, 0.0, 1.0)
+        check_range("noise steer_min", self.steer_min, 0.0, self.steer_max)
+        check_range("noise duration_max_s", self.duration_max_s, 0.0, 10.0, low_open=True)
+        check_range("noise duration_min_s", self.duration_min_s, 0.0, self.duration_max_s, low_open=True)
+        if not isinstance(self.after_frames, int) or self.after_frames < 0:
+            raise OCDriveError(f"after_frames={self.after_frames!r} must be a non-negative integer")
+        if self.every_s and self.every_s < self.duration_max_s:
+            raise OCDriveError(f"noise every_s={self.every_s} is shorter than an impulse "
+                               f"(duration_max_s={self.duration_max_s}); give a longer period or 0 to disable")
+
+
+class NoiseInjector:
+    """Applies the schedule frame by frame.
+
+    ``apply(command)`` is called once per frame with the clean ``(throttle, steer, brake)`` and
+    returns ``(executed, under_noise, after_noise)``.
+    """
+
+    def __init__(self, config: NoiseConfig, dt: float, seed: int) -> None:
+        self.cfg = config
+        self.dt = float(dt)
+        self.rng = np.random.default_rng(seed)
+        self.frame = 0
+        self.period = int(round(config.every_s / dt)) if config.every_s > 0 else 0
+        self._impulse: tuple[int, int, float, float] | None = None   # start, length, steer peak, throttle peak
+        self._since_end = config.after_frames + 1
+
+    def _start(self) -> None:
+        c, rng = self.cfg, self.rng
+        n = max(2, int(round(rng.uniform(c.duration_min_s, c.duration_max_s) / self.dt)))
+        peak = float(rng.choice([-1.0, 1.0]) * rng.uniform(c.steer_min, c.steer_max))
+        tpeak = float(rng.uniform(-c.throttle_max, c.throttle_max)) if c.throttle else 0.0
+        self._impulse = (self.frame, n, peak, tpeak)
+
+    def apply(self, command) -> tuple[np.ndarray, bool, bool]:
+        cmd = np.asarray(command, dtype=np.float64).copy()
+        if self.period and self.frame > 0 and self.frame % self.period == 0:
+            self._start()
+        noisy = False
+        if self._impulse is not None:
+            start, n, peak, tpeak = self._impulse
+            k = self.frame - start
+            # triangle over frames 0..n-1: 0 at both ends' outside, peak in the middle
+            tri = 1.0 - abs((k + 1) - (n + 1) / 2) / ((n + 1) / 2)
+            cmd[1] = float(np.clip(cmd[1] + peak * tri, -1.0, 1.0))
+            if tpeak > 0:
+                cmd[0] = float(np.clip(cmd[0] + tpeak * tri, 0.0, 1.0))
+            elif tpeak < 0:
+                cmd[2] = float(np.clip(cmd[2] - tpeak * tri, 0.0, 1.0))
+            noisy = True
+            if k + 1 >= n:
+                self._impulse = None
+                self._since_end = 0
+        else:
+            self._since_end += 1
+        after = (not noisy) and self._since_end <= self.cfg.after_frames
+        self.frame += 1
+        return cmd, noisy, after
