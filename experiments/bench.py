@@ -1,6 +1,10 @@
-"""Benchmarks: frames per second of our worlds beside highway-env's ``intersection-v0``.
+"""Benchmarks: frames per second of our worlds beside highway-env's ``intersection-v0``, and the
+privileged expert's driving quality.
 
-Run ``python -m experiments.bench`` (all sections) or ``--only world,detector``. Everything runs
+Run ``python -m experiments.bench`` (the speed sections) or ``--only world,detector``;
+``--only expert --minutes 20 --workers 2`` drives the expert, the expert through the PID and a
+constant straight-fast driver for 20 simulated minutes each on urban and highway training
+locations (:mod:`ocdrive_agents.quality`). Everything runs
 pinned to one core; each figure is the median of ``--repeats`` timed runs, and the ratios compare
 runs made side by side in the same process.
 """
@@ -146,10 +150,33 @@ def bench_detector_on_env(frames: int) -> dict:
     return {"table": format_table(res), "result": res}
 
 
+def _quality_job(job):
+    from ocdrive_agents.quality import measure
+
+    scene, driver, minutes, seed = job
+    return measure(scene, driver, minutes, seed=seed)
+
+
+def bench_expert(minutes: float, workers: int, seed: int = 0) -> list:
+    import multiprocessing as mp
+
+    jobs = [(scene, drv, minutes, seed) for scene in ("urban", "highway")
+            for drv in ("expert", "expert-pid", "straight-fast")]
+    if workers > 1:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            return pool.map(_quality_job, jobs, chunksize=1)
+    return [_quality_job(j) for j in jobs]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", default="world,render,env,detector",
-                    help="comma-separated sections among world, render, env, detector (default: all)")
+                    help="comma-separated sections among world, render, env, detector, expert "
+                         "(default: the four speed sections)")
+    ap.add_argument("--minutes", type=float, default=20.0,
+                    help="expert section: simulated minutes per driver and scene (default 20)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="expert section: processes driving in parallel (default 1)")
     ap.add_argument("--frames", type=int, default=600, help="frames per timed run (default 600)")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per figure; the median is reported (default 3)")
     ap.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
@@ -157,7 +184,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.frames <= 0 or args.repeats <= 0:
         print("error: --frames and --repeats must be positive", file=sys.stderr)
         return 2
-    _pin_one_core()
+    if args.minutes <= 0 or args.workers <= 0:
+        print("error: --minutes and --workers must be positive", file=sys.stderr)
+        return 2
+    if "expert" not in args.only.split(","):
+        _pin_one_core()
     sections = set(args.only.split(","))
     results: dict = {}
     if "world" in sections:
@@ -191,6 +222,14 @@ def main(argv: list[str] | None = None) -> int:
         results["detector"] = r["result"]
         print("\nNoisy detector vs ground truth on env frames (urban + highway test-1, IoU 0.5)")
         print(r["table"])
+    if "expert" in sections:
+        from ocdrive_agents.quality import format_quality
+
+        rows = bench_expert(args.minutes, args.workers)
+        results["expert"] = [q.to_dict() for q in rows]
+        print(f"\nDriving quality on training locations, {args.minutes:g} simulated minutes per row "
+              "(episodes of 120 s; stuck = no progress for 15 s / 60 s)")
+        print(format_quality(rows))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2, default=float))

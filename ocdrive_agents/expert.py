@@ -184,6 +184,7 @@ class Expert:
         self.waited = 0.0
         self.lc_cooldown = 0.0
         self.lc_timer = 0.0
+        self._hint: dict[int, int] = {}
         self.block = ""     # why the last right-of-way check said no (for debugging and logs)
 
     # ------------------------------------------------------------------ protocol
@@ -195,6 +196,7 @@ class Expert:
         self.waited = 0.0
         self.lc_cooldown = 0.0
         self.lc_timer = 0.0
+        self._hint = {}
         self.last = ExpertState()
 
     def act(self, obs, env) -> np.ndarray:
@@ -212,15 +214,29 @@ class Expert:
         """(s, distance, heading difference) of ``xy`` on ``lane``."""
         L = w.lanes
         o0, o1 = L.point_offset[lane], L.point_offset[lane + 1]
-        a, b = L.points[o0:o1 - 1], L.points[o0 + 1:o1]
+        base = o0
+        if o1 - o0 > 160:
+            # a long lane (the highway loop): search a window around the point nearest last time
+            hint = self._hint.get(lane)
+            if hint is None:
+                d = np.hypot(L.points[o0:o1, 0] - xy[0], L.points[o0:o1, 1] - xy[1])
+                hint = o0 + int(np.argmin(d))
+            lo, hi = max(o0, hint - 40), min(o1, hint + 60)
+            base, o1 = lo, hi
+        a, b = L.points[base:o1 - 1], L.points[base + 1:o1]
         ab = b - a
         l2 = np.maximum((ab * ab).sum(1), 1e-12)
         t = np.clip(((xy - a) * ab).sum(1) / l2, 0.0, 1.0)
         d = xy - (a + ab * t[:, None])
         dist = np.hypot(d[:, 0], d[:, 1])
         i = int(np.argmin(dist))
-        s = float(L.cum[o0 + i] - L.start_s[lane] + t[i] * np.sqrt(l2[i]))
-        return s, float(dist[i]), float(L.seg_heading[o0 + i])
+        if base != o0 and (i == 0 or i == len(dist) - 1) and lane in self._hint:
+            del self._hint[lane]   # walked off the window (or wrapped round the loop): search it all
+            return self._project(w, lane, xy)
+        if o1 - o0 > 160:
+            self._hint[lane] = base + i
+        s = float(L.cum[base + i] - L.start_s[lane] + t[i] * np.sqrt(l2[i]))
+        return s, float(dist[i]), float(L.seg_heading[base + i])
 
     def _extend(self, w, min_m: float = 90.0) -> None:
         info, L = w.lane_info, w.lanes
@@ -272,6 +288,18 @@ class Expert:
         """Points ``[n, 2]`` along the route from the car, their arc length from the car, and the
         route index each point belongs to."""
         L = w.lanes
+        if L.closed[self.route[0]]:
+            ln = self.route[0]
+            o0, o1 = L.point_offset[ln], L.point_offset[ln + 1]
+            n = o1 - o0 - 1                      # the closed polyline repeats its first point last
+            c = L.cum[o0:o1] - L.start_s[ln]
+            i0 = int(np.searchsorted(c, s0, side="right"))
+            step = L.length[ln] / n
+            idx = i0 + np.arange(int(length / step) + 2)
+            A = np.where(idx >= n, c[idx % n] + L.length[ln] - s0, c[idx % n] - s0)
+            P = L.points[o0 + idx % n]
+            xy0, _ = L.pose(np.array([ln]), np.array([s0]))
+            return np.vstack([xy0, P]), np.concatenate([[0.0], A]), np.zeros(len(A) + 1, np.int64)
         pts, arc, owner = [], [], []
         base = -s0
         for k, ln in enumerate(self.route):
