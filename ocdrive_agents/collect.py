@@ -139,6 +139,7 @@ def plan_shards(settings: Settings) -> list[ShardPlan]:
 def _worker(tasks, results, parent_pid: int, lock_fd: int | None) -> None:
     """Worker process: take shards from ``tasks`` until ``None``, write them, report to ``results``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # the main process handles Ctrl-C
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)     # and stops workers with SIGTERM: die quietly
     if lock_fd is not None:
         try:
             os.close(lock_fd)                            # the lock belongs to the main process
@@ -494,7 +495,7 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, previous)
     elapsed = time.perf_counter() - t0
     run = manifest.get("last_run", {})
-    rate = f", {run['frames_per_s']:.0f} frames/s with {run['n_workers']} workers" if run.get("frames_per_s") else ""
+    rate = f", {run['frames_per_s']:.0f} frames/s with {run['n_workers']} worker{'s' if run['n_workers'] != 1 else ''}" if run.get("frames_per_s") else ""
     print(f"wrote {manifest['n_frames']} frames ({manifest['n_episodes']} episodes, {manifest['n_shards']} shards) "
           f"to {args.out} in {elapsed:.1f} s{rate}")
     return 0
