@@ -168,11 +168,67 @@ def bench_expert(minutes: float, workers: int, seed: int = 0) -> list:
     return [_quality_job(j) for j in jobs]
 
 
+def bench_train(data: Path | None, epochs: int = 2) -> dict:
+    """Training frames/s of every model from a real on-disk dataset (read into memory once, as
+    ``ocdrive_agents.train`` does) beside the same model's forward+backward+Adam frames/s on
+    batches of the same dataset already held as torch tensors, in the same process. Batch 128,
+    96x160. ``ratio_with_load`` charges the one-off read to a 3-epoch run."""
+    import tempfile
+
+    import torch
+
+    from ocdrive_agents.collect import Settings, collect
+    from ocdrive_agents.dataset import open_dataset
+    from ocdrive_agents.models import MODEL_NAMES, build_model
+    from ocdrive_agents.train import InMemoryFrames, TrainConfig, _to_torch, select_frames, train
+
+    tmp = Path(tempfile.mkdtemp(prefix="ocdrive-bench-"))
+    if data is None:
+        data = tmp / "urban"
+        collect(Settings(env_id="OCDrive-Urban-v0", frames=6000, seed=0, episode_s=30.0), data, n_workers=2,
+                quiet=True)
+    out = {"data": str(data), "threads": torch.get_num_threads()}
+    ds = open_dataset(data)
+    cfg0 = TrainConfig(model="sparse")
+    tr, _, _ = select_frames(ds, cfg0)
+    store = InMemoryFrames(ds, tr[:128 * 16], "gt")
+    tensors = [_to_torch(b, "gt") for b in store.batches(np.arange(store.n), 128)]
+    for name in MODEL_NAMES:
+        model = build_model(TrainConfig(model=name).model_config(ds.manifest["image_size"]))
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3, weight_decay=1e-4)
+
+        def steps(n_rounds=1):
+            for _ in range(n_rounds):
+                for image, boxes, mask, speed, label in tensors:
+                    loss = torch.nn.functional.cross_entropy(model(image, boxes, mask, speed=speed).logits, label)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    opt.step()
+
+        steps()   # warm-up
+        rates = []
+        for _ in range(3):
+            t = time.perf_counter()
+            steps()
+            rates.append(sum(len(x[-1]) for x in tensors) / (time.perf_counter() - t))
+        pure = statistics.median(rates)
+        s = train(TrainConfig(model=name, epochs=epochs), data, tmp / f"run-{name}", progress=False,
+                  echo=lambda *a: None)
+        n = s["split"]["train_frames"]
+        with_load = 3 * n / (3 * n / s["step_frames_per_s"] + s["load_seconds"])   # a 3-epoch run
+        out[name] = {"pure_fps": pure, "train_fps": s["step_frames_per_s"], "ratio": s["step_frames_per_s"] / pure,
+                     "load_s": s["load_seconds"], "train_frames": n, "fps_3_epochs_with_load": with_load,
+                     "ratio_with_load": with_load / pure, "run_fps_with_validation": s["frames_per_s"]}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", default="world,render,env,detector",
-                    help="comma-separated sections among world, render, env, detector, expert "
-                         "(default: the four speed sections)")
+                    help="comma-separated sections among world, render, env, detector, expert, train "
+                         "(default: the four world speed sections)")
+    ap.add_argument("--data", type=Path, default=None,
+                    help="train section: dataset to train from (default: collect a 6000-frame urban one)")
     ap.add_argument("--minutes", type=float, default=20.0,
                     help="expert section: simulated minutes per driver and scene (default 20)")
     ap.add_argument("--workers", type=int, default=1,
@@ -187,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.minutes <= 0 or args.workers <= 0:
         print("error: --minutes and --workers must be positive", file=sys.stderr)
         return 2
-    if "expert" not in args.only.split(","):
+    if not {"expert", "train"} & set(args.only.split(",")):
         _pin_one_core()
     sections = set(args.only.split(","))
     results: dict = {}
@@ -230,6 +286,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nDriving quality on training locations, {args.minutes:g} simulated minutes per row "
               "(episodes of 120 s; stuck = no progress for 15 s / 60 s)")
         print(format_quality(rows))
+    if "train" in sections:
+        r = bench_train(args.data)
+        results["train"] = r
+        print(f"\nBehavioural cloning, batch 128, 96x160, {r['threads']} torch threads (frames/s; ratio = from disk / "
+              "in-memory tensors)")
+        print(f"  {'model':<16}{'in memory':>10}{'from disk':>10}{'ratio':>7}{'3 epochs+read':>15}{'ratio':>7}")
+        for name, v in r.items():
+            if isinstance(v, dict):
+                print(f"  {name:<16}{v['pure_fps']:>10.0f}{v['train_fps']:>10.0f}{v['ratio']:>7.2f}"
+                      f"{v['fps_3_epochs_with_load']:>15.0f}{v['ratio_with_load']:>7.2f}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2, default=float))
