@@ -431,6 +431,10 @@ class World:
             return lane, s, 0.0, float(self.lanes.seg_heading[i])
         return near
 
+    def contact(self) -> str:
+        """What the ego touches now: ``"none"``, ``"vehicle"``, ``"pedestrian"`` or ``"static"``."""
+        return self._contacts(self.ego_corners())[0]
+
     def clear_collision(self) -> None:
         """Separate the ego from whatever it touches so that driving can continue.
 

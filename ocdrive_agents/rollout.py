@@ -1,0 +1,325 @@
+"""Closed-loop evaluation: ``python -m ocdrive_agents.rollout --model sparse --env OCDrive-Urban-v0``.
+
+Runs ``--rollouts`` rollouts of ``--minutes`` on every chosen held-out location with the
+intervention protocol of :mod:`ocdrive_agents.evaluate`, in parallel worker processes, and
+writes to ``--out`` (default ``runs/eval/<model>-<boxes>``):
+
+* ``rollouts/<location>_r<k>.json``: each rollout as soon as it finishes (a crash loses nothing
+  finished; running the same command again skips the rollouts already there);
+* ``metrics.json`` (schema in :mod:`ocdrive_agents.evaluate`) and ``metrics.csv``;
+* with ``--video``: the first rollout of each location as ``videos/<location>.mp4`` and a few
+  ``frames/*.npz`` (boxes coloured by the selector weight, or the attention map, and the action).
+
+The agent is a learned model (``--model NAME``, weights from ``--checkpoint`` or the standard
+run directory ``runs/<scene>-<model>``), the expert (``--expert``) or the expert's discretised
+action through the PID (``--expert-pid``); all go through the same protocol.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ocdrive_env.errors import OCDriveError
+from ocdrive_env.locations import held_out_locations, parse_location
+
+from .evaluate import PAPER, Protocol, aggregate, protocol_dict, run_rollout
+from .expert import ConstantDriver, Expert, ExpertPID
+
+ENVS = {"OCDrive-Urban-v0": "urban", "OCDrive-Highway-v0": "highway"}
+REFERENCE = ("expert", "expert-pid", "straight-fast")
+
+
+class PolicyDriver:
+    """A trained policy as a :class:`~ocdrive_agents.expert.Driver`: greedy action on the env's
+    observation. ``last`` holds the model's output of the last frame (weights, attention)."""
+
+    action_mode = "discrete"
+
+    def __init__(self, model) -> None:
+        import torch
+
+        self.model = model.eval()
+        self.torch = torch
+        self.last = None
+
+    def reset(self, env, seed: int | None = None) -> None:
+        self.last = None
+
+    def act(self, obs, env) -> int:
+        t = self.torch
+        with t.no_grad():
+            out = self.model(t.from_numpy(obs["image"][None]), t.from_numpy(obs["boxes"][None]),
+                             t.from_numpy(obs["box_mask"][None].astype(np.bool_)),
+                             speed=t.from_numpy(obs["speed"][None]))
+        self.last = out
+        return int(out.logits[0].argmax())
+
+
+def default_checkpoint(scene: str, model: str) -> Path:
+    return Path("runs") / f"{scene}-{model}"
+
+
+def load_agent(model: str, checkpoint: str | None, scene: str):
+    if model == "expert":
+        return Expert()
+    if model == "expert-pid":
+        return ExpertPID()
+    if model == "straight-fast":
+        return ConstantDriver()
+    from .models import load_checkpoint
+
+    path = Path(checkpoint) if checkpoint else default_checkpoint(scene, model)
+    if not path.exists():
+        raise OCDriveError(f"no checkpoint at {path}; train one with: python -m ocdrive_agents.train --model {model} "
+                           f"--data data/{scene} --out {path}   (or pass --checkpoint DIR)")
+    net, _ = load_checkpoint(path)
+    if net.config.name != model:
+        raise OCDriveError(f"checkpoint {path} holds a {net.config.name!r} model, not {model!r}; pass "
+                           f"--model {net.config.name} or another --checkpoint")
+    return PolicyDriver(net)
+
+
+def resolve_locations(spec: str, env: str) -> list[tuple[str, str]]:
+    """``[(scene, location name)]`` for ``--locations`` (``test``, names, or integer seeds)."""
+    scenes = ["urban", "highway"] if env == "all" else [ENVS[env]]
+    out = []
+    for item in [s.strip() for s in spec.split(",") if s.strip()]:
+        if item == "test":
+            out += [(n.split("/")[0], n) for sc in scenes for n in held_out_locations(sc)]
+            continue
+        if "/" in item:
+            sc = item.split("/")[0]
+            if sc not in ENVS.values():
+                raise OCDriveError(f"unknown location {item!r}; held-out ones are {', '.join(held_out_locations())}")
+            loc = parse_location(sc, item)
+            out.append((sc, loc.name))
+            continue
+        if item.isdigit():
+            if len(scenes) != 1:
+                raise OCDriveError(f"a location seed ({item}) needs one --env (OCDrive-Urban-v0 or OCDrive-Highway-v0)")
+            loc = parse_location(scenes[0], int(item))
+            if loc.kind == "train":
+                raise OCDriveError(f"seed {item} is a training location; evaluate on held-out ones (test) or a "
+                                   "seed >= 10000")
+            out.append((scenes[0], loc.name))
+            continue
+        raise OCDriveError(f"unknown location {item!r}; give test, names like urban/test-2, or integer seeds >= 10000")
+    if not out:
+        raise OCDriveError("no locations given; use --locations test")
+    return list(dict.fromkeys(out))
+
+
+def _loc_arg(name: str):
+    """The env's ``location=`` for a location name."""
+    tail = name.split("/", 1)[1]
+    if tail.startswith("seed-"):
+        return int(tail[5:])
+    return tail
+
+
+def _file(out: Path, loc: str, k: int) -> Path:
+    return out / "rollouts" / f"{loc.replace('/', '_')}_r{k}.json"
+
+
+def _job(args) -> dict:
+    (model, checkpoint, scene, loc, k, seed, boxes, protocol, out, video) = args
+    import torch
+
+    torch.set_num_threads(1)
+    agent = load_agent(model, checkpoint, scene)
+    on_frame, writer, saved = None, None, []
+    if video and k == 0:
+        from .report import draw_attention_frame
+        import cv2
+
+        (out / "videos").mkdir(parents=True, exist_ok=True)
+        (out / "frames").mkdir(parents=True, exist_ok=True)
+        state = {"n": 0}
+
+        def on_frame(env, obs, action, intervened):
+            nonlocal writer
+            last = getattr(agent, "last", None)
+            w = a = kept = None
+            if last is not None and not intervened:
+                w = None if last.weights is None else last.weights[0].numpy()
+                kept = None if last.kept is None else last.kept[0].numpy()
+                a = None if last.attention is None else last.attention[0].numpy()
+            act = int(action) if isinstance(action, (int, np.integer)) else None
+            img = draw_attention_frame(obs["image"], obs["boxes"], obs["box_mask"], weights=w, kept=kept,
+                                       attention=a, action=act, intervened=intervened)
+            if writer is None:
+                h, wd = img.shape[:2]
+                writer = cv2.VideoWriter(str(out / "videos" / f"{loc.replace('/', '_')}.mp4"),
+                                         cv2.VideoWriter_fourcc(*"mp4v"), 12, (wd, h))
+            writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            n = state["n"]
+            state["n"] += 1
+            if n % 120 == 60 and len(saved) < 6:
+                d = {"image": obs["image"], "boxes": obs["boxes"], "box_mask": obs["box_mask"],
+                     "action": -1 if act is None else act, "speed": float(obs["speed"][0]), "intervened": intervened}
+                if w is not None:
+                    d["weights"] = w
+                if kept is not None:
+                    d["kept"] = kept
+                if a is not None:
+                    d["attention"] = a
+                p = out / "frames" / f"{loc.replace('/', '_')}_{n:05d}.npz"
+                np.savez_compressed(p, **d)
+                saved.append(p)
+
+    t0 = time.perf_counter()
+    rec = run_rollout(agent, scene, _loc_arg(loc), boxes, seed, protocol, on_frame=on_frame)
+    if writer is not None:
+        writer.release()
+    rec["rollout"] = k
+    rec["wall_s"] = round(time.perf_counter() - t0, 2)
+    rec["frames_per_s"] = round(rec["frames"] / max(rec["wall_s"], 1e-9), 1)
+    path = _file(out, loc, k)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(rec))
+    os.replace(tmp, path)
+    return rec
+
+
+def write_metrics(out: Path, rollouts: list[dict], header: dict) -> dict:
+    doc = aggregate(rollouts, header)
+    tmp = out / "metrics.json.tmp"
+    tmp.write_text(json.dumps(doc, indent=1))
+    os.replace(tmp, out / "metrics.json")
+    keys = ("distance_m", "collisions", "interventions", "collisions_per_100m", "interventions_per_100m",
+            "distance_between_interventions_m")
+    with open(out / "metrics.csv", "w", newline="") as fh:
+        wr = csv.writer(fh)
+        wr.writerow(["group", "name", "n_rollouts"] + [f"{k}_{s}" for k in keys for s in ("mean", "ci_low", "ci_high")])
+        rows = [("overall", "all", doc["overall"])] + [("scene", k, v) for k, v in doc["per_scene"].items()] + \
+               [("location", k, v) for k, v in doc["per_location"].items()]
+        for g, name, m in rows:
+            wr.writerow([g, name, m["n_rollouts"]] + [f"{m[k][s]:.4f}" for k in keys for s in ("mean", "ci_low", "ci_high")])
+    return doc
+
+
+def format_table(doc: dict) -> str:
+    def f(s, p=2):
+        return f"{s['mean']:.{p}f} [{s['ci_low']:.{p}f}, {s['ci_high']:.{p}f}]"
+
+    lines = [f"{'':16s} {'n':>3s} {'km':>6s}  {'collisions/100m':>22s}  {'interventions/100m':>22s}  "
+             f"{'m between interventions':>26s}  by cause (collision/stuck/offroad)"]
+    rows = [("overall", doc["overall"])] + list(doc["per_scene"].items()) + list(doc["per_location"].items())
+    for name, m in rows:
+        c = m["interventions_by_cause"]
+        lines.append(f"{name:16s} {m['n_rollouts']:3d} {m['distance_m']['mean'] * m['n_rollouts'] / 1000:6.2f}  "
+                     f"{f(m['collisions_per_100m'], 3):>22s}  {f(m['interventions_per_100m'], 3):>22s}  "
+                     f"{f(m['distance_between_interventions_m'], 0):>26s}  "
+                     f"{c['collision']}/{c['stuck']}/{c['offroad']}")
+    return "\n".join(lines)
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m ocdrive_agents.rollout", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog="Exit codes: 0 done, 1 error (one line), 2 bad arguments.")
+    who = ap.add_mutually_exclusive_group(required=True)
+    who.add_argument("--model", help="a trained policy: baseline, pixel_attention, dense, sparse, sparse_concat, "
+                                     "heuristic (or straight-fast, a constant driver)")
+    who.add_argument("--expert", action="store_true", help="evaluate the privileged expert (reference row)")
+    who.add_argument("--expert-pid", action="store_true", help="evaluate the expert's discretised action through the PID")
+    ap.add_argument("--checkpoint", help="run directory of the model (default: runs/<scene>-<model>)")
+    ap.add_argument("--env", default="all", choices=("all",) + tuple(ENVS),
+                    help="scene(s) to evaluate on (default: all = urban and highway)")
+    ap.add_argument("--locations", default="test",
+                    help="test (every held-out location of the env), names like urban/test-2, or seeds >= 10000, "
+                         "comma-separated (default: test)")
+    ap.add_argument("--boxes", default="gt", choices=("gt", "noisy"), help="box stream the agent sees (default: gt)")
+    ap.add_argument("--rollouts", type=int, default=None, help="rollouts per location (default: 3; paper protocol 10)")
+    ap.add_argument("--minutes", type=float, default=None, help="simulated minutes per rollout (default: 2; paper 10)")
+    ap.add_argument("--protocol", choices=("default", "paper"), default="default",
+                    help="paper: 10 rollouts x 10 minutes per location (default: 3 x 2)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the rollouts (default: 0)")
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                    help=f"parallel worker processes (default: {os.cpu_count() or 1})")
+    ap.add_argument("--out", type=Path, default=None, help="output directory (default: runs/eval/<model>-<boxes>)")
+    ap.add_argument("--video", action="store_true", help="also write a video and frames of each location's first rollout")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    model = "expert" if args.expert else "expert-pid" if args.expert_pid else args.model
+    base = PAPER if args.protocol == "paper" else Protocol()
+    try:
+        protocol = Protocol(rollouts=args.rollouts if args.rollouts is not None else base.rollouts,
+                            minutes=args.minutes if args.minutes is not None else base.minutes)
+        if args.workers < 1:
+            raise OCDriveError(f"--workers {args.workers} must be at least 1")
+        locs = resolve_locations(args.locations, args.env)
+        from .models import MODEL_NAMES
+
+        if model not in MODEL_NAMES + REFERENCE:
+            raise OCDriveError(f"unknown model {model!r}; choose one of {', '.join(MODEL_NAMES + REFERENCE)}")
+        if args.checkpoint and model in REFERENCE:
+            raise OCDriveError(f"--checkpoint is for trained models, not {model}")
+        for scene in sorted({s for s, _ in locs}):
+            load_agent(model, args.checkpoint, scene)          # fail now, with one line, not in a worker
+    except OCDriveError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = args.out or Path("runs") / "eval" / f"{model}-{args.boxes}"
+    (out / "rollouts").mkdir(parents=True, exist_ok=True)
+    header = {"model": model, "label": f"{model} ({args.boxes})", "boxes": args.boxes,
+              "checkpoint": args.checkpoint, "protocol": protocol_dict(protocol), "seed": args.seed}
+    jobs, done = [], []
+    for li, (scene, loc) in enumerate(locs):
+        for k in range(protocol.rollouts):
+            seed = int(np.random.SeedSequence([args.seed, li, k]).generate_state(1)[0])
+            path = _file(out, loc, k)
+            if path.exists():
+                try:
+                    rec = json.loads(path.read_text())
+                    if rec.get("seed") == seed and rec.get("minutes") == protocol.minutes and rec.get("boxes") == args.boxes:
+                        done.append(rec)
+                        continue
+                except (OSError, json.JSONDecodeError):
+                    pass
+            jobs.append((model, args.checkpoint, scene, loc, k, seed, args.boxes, protocol, out, args.video))
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs) + len(done), initial=len(done), desc=f"rollouts {model}", unit="rollout",
+               dynamic_ncols=True)
+    try:
+        if args.workers > 1 and len(jobs) > 1:
+            with mp.get_context("spawn").Pool(min(args.workers, len(jobs))) as pool:
+                for rec in pool.imap_unordered(_job, jobs):
+                    done.append(rec)
+                    bar.update(1)
+        else:
+            for j in jobs:
+                done.append(_job(j))
+                bar.update(1)
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"\ninterrupted; {len(done)} rollouts kept in {out}/rollouts; run the same command again to finish",
+              file=sys.stderr)
+        return 130
+    except OCDriveError as exc:
+        bar.close()
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    bar.close()
+    doc = write_metrics(out, done, header)
+    print(format_table(doc))
+    fps = [r.get("frames_per_s") for r in done if r.get("frames_per_s")]
+    print(f"metrics in {out / 'metrics.json'}" + (f"; {np.median(fps):.0f} frames/s per worker" if fps else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
