@@ -222,11 +222,37 @@ def bench_train(data: Path | None, epochs: int = 2) -> dict:
     return out
 
 
+def bench_rollout(minutes: float = 1.0, checkpoint: Path | None = None) -> dict:
+    """Closed-loop frames/s on one core (torch 1 thread): sim + camera + model inference through the
+    intervention protocol, urban test-0, for the sparse model (a trained checkpoint if given, else
+    freshly initialised weights: the cost does not depend on them) and for the expert."""
+    import torch
+
+    from ocdrive_agents.evaluate import Protocol, run_rollout
+    from ocdrive_agents.expert import Expert
+    from ocdrive_agents.models import build_model, load_checkpoint
+    from ocdrive_agents.rollout import PolicyDriver
+
+    torch.set_num_threads(1)
+    net = load_checkpoint(checkpoint)[0] if checkpoint else build_model("sparse")
+    out = {}
+    for name, agent in (("sparse", PolicyDriver(net)), ("expert", Expert())):
+        rates = []
+        for rep in range(3):
+            t = time.perf_counter()
+            r = run_rollout(agent, "urban", "test-0", "gt", rep, Protocol(rollouts=1, minutes=minutes))
+            rates.append(r["frames"] / (time.perf_counter() - t))
+        out[name] = {"fps": statistics.median(rates), "frames_intervened_last": r["frames_intervened"]}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", default="world,render,env,detector",
-                    help="comma-separated sections among world, render, env, detector, expert, train "
+                    help="comma-separated sections among world, render, env, detector, expert, train, rollout "
                          "(default: the four world speed sections)")
+    ap.add_argument("--checkpoint", type=Path, default=None,
+                    help="rollout section: a sparse checkpoint to drive (default: fresh weights)")
     ap.add_argument("--data", type=Path, default=None,
                     help="train section: dataset to train from (default: collect a 6000-frame urban one)")
     ap.add_argument("--minutes", type=float, default=20.0,
@@ -243,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.minutes <= 0 or args.workers <= 0:
         print("error: --minutes and --workers must be positive", file=sys.stderr)
         return 2
-    if not {"expert", "train"} & set(args.only.split(",")):
+    if not {"expert", "train"} & set(args.only.split(",")):   # rollout: one core, as the target says
         _pin_one_core()
     sections = set(args.only.split(","))
     results: dict = {}
@@ -296,6 +322,13 @@ def main(argv: list[str] | None = None) -> int:
             if isinstance(v, dict):
                 print(f"  {name:<16}{v['pure_fps']:>10.0f}{v['train_fps']:>10.0f}{v['ratio']:>7.2f}"
                       f"{v['fps_3_epochs_with_load']:>15.0f}{v['ratio_with_load']:>7.2f}")
+    if "rollout" in sections:
+        r = bench_rollout(checkpoint=args.checkpoint)
+        results["rollout"] = r
+        print("\nClosed loop on one core, urban test-0, sim + camera + agent + intervention protocol (median of 3 "
+              "one-minute rollouts)")
+        for name, v in r.items():
+            print(f"  {name:<10}{v['fps']:>8.0f} frames/s")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2, default=float))

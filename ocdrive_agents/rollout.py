@@ -155,7 +155,8 @@ def _job(args) -> dict:
                 a = None if last.attention is None else last.attention[0].numpy()
             act = int(action) if isinstance(action, (int, np.integer)) else None
             img = draw_attention_frame(obs["image"], obs["boxes"], obs["box_mask"], weights=w, kept=kept,
-                                       attention=a, action=act, intervened=intervened)
+                                       attention=a, action=act, intervened=intervened,
+                                       speed=float(obs["speed"][0]))
             if writer is None:
                 h, wd = img.shape[:2]
                 writer = cv2.VideoWriter(str(out / "videos" / f"{loc.replace('/', '_')}.mp4"),
