@@ -225,7 +225,7 @@ def format_table(doc: dict) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m ocdrive_agents.rollout", description=__doc__.split("\n\n")[0],
+    ap = argparse.ArgumentParser(prog="python -m ocdrive_agents.rollout", description=__doc__.split("\n\n")[0].replace("``", ""),
                                  formatter_class=argparse.RawDescriptionHelpFormatter,
                                  epilog="Exit codes: 0 done, 1 error (one line), 2 bad arguments.")
     who = ap.add_mutually_exclusive_group(required=True)

@@ -1,4 +1,4 @@
-"""Behavioural cloning: ``python -m ocdrive_agents.train --model sparse --data data/u --out runs/u-sparse``.
+"""Behavioural cloning: ``python -m ocdrive_agents.train --model sparse --data data/urban --out runs/urban-sparse``.
 
 Trains one policy of :mod:`ocdrive_agents.models` on a demonstration dataset
 (:mod:`ocdrive_agents.dataset`) to predict the expert's discrete action, as the paper does: Adam,
@@ -497,7 +497,7 @@ def _chance_loss(ds, train_idx, val_idx) -> dict:
 # --------------------------------------------------------------------------- CLI
 def _parser() -> argparse.ArgumentParser:
     d = TrainConfig()
-    ap = argparse.ArgumentParser(prog="python -m ocdrive_agents.train", description=__doc__.split("\n\n")[0],
+    ap = argparse.ArgumentParser(prog="python -m ocdrive_agents.train", description=__doc__.split("\n\n")[0].replace("``", ""),
                                  formatter_class=argparse.RawDescriptionHelpFormatter,
                                  epilog="Exit codes: 0 done, 1 error (one line on stderr), 2 bad arguments, "
                                         "130 interrupted (rerun with --resume).")
