@@ -35,6 +35,7 @@ import numpy as np
 
 import ocdrive_env
 from ocdrive_env.errors import OCDriveError
+from ocdrive_env.locations import N_TEST
 
 from .dataset import (MANIFEST_NAME, TMP_SUFFIX, DatasetError, ShardWriter, check_shard, dataset_files,
                       read_manifest, shard_name, write_manifest)
@@ -64,6 +65,11 @@ class Settings:
     driver: str = "expert"
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     expert: ExpertConfig = field(default_factory=ExpertConfig)
+    locations: str = "train"
+
+    def __post_init__(self) -> None:
+        if self.locations not in ("train", "test"):
+            raise OCDriveError(f"locations={self.locations!r} is not valid; choose train or test")
 
     @property
     def episode_frames(self) -> int:
@@ -73,6 +79,7 @@ class Settings:
         """The settings as stored in (and compared against) the manifest."""
         return _jsonable({"env_id": self.env_id, "scene": ENV_SCENES[self.env_id], "frames_requested": self.frames,
                           "seed": self.seed, "episode_s": self.episode_s, "episode_frames": self.episode_frames,
+                          "locations": self.locations,
                           "image_size": list(self.image_size), "driver": self.driver,
                           "noise": _config_dict(self.noise), "expert": _config_dict(self.expert)})
 
@@ -115,12 +122,14 @@ def plan_episodes(settings: Settings) -> list[EpisodeSpec]:
     """The job's episodes, in order: ``frames`` cut into ``episode_frames`` pieces, last one shorter."""
     per = settings.episode_frames
     n = math.ceil(settings.frames / per)
+    n_test = N_TEST[ENV_SCENES[settings.env_id]]
     specs = []
     for i in range(n):
         frames = per if i < n - 1 else settings.frames - per * (n - 1)
         specs.append(EpisodeSpec(env_id=settings.env_id, index=i, seed=episode_seed(settings.seed, i), frames=frames,
                                  image_size=tuple(settings.image_size), driver=settings.driver,
-                                 noise=settings.noise, location="train", expert=settings.expert))
+                                 noise=settings.noise, expert=settings.expert,
+                                 location="train" if settings.locations == "train" else f"test-{i % n_test}"))
     return specs
 
 
@@ -454,6 +463,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--driver", choices=DRIVERS, default="expert",
                    help="expert: its continuous command is executed; expert-pid: its discretised label is "
                         "executed by the shared PID controller (default: expert)")
+    p.add_argument("--locations", choices=("train", "test"), default="train",
+                   help="train: a random training location per episode (default); test: the held-out locations in "
+                        "turn, for evaluation data (the offline study's test set; never train on it)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true",
                       help="continue an interrupted collection in --out (same settings required): keep its complete "
@@ -472,7 +484,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         settings = Settings(env_id=args.env, frames=args.frames, seed=args.seed, episode_s=args.episode_s,
                             image_size=tuple(args.image_size), driver=args.driver,
-                            noise=NoiseConfig(every_s=float(args.noise_every)))
+                            noise=NoiseConfig(every_s=float(args.noise_every)), locations=args.locations)
     except OCDriveError as exc:
         print(f"error: {exc} (see --help)", file=sys.stderr)
         return EXIT_USAGE

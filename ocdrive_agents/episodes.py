@@ -17,6 +17,7 @@ import numpy as np
 
 from ocdrive_env.control import N_ACTIONS
 from ocdrive_env.envs import MAX_BOXES, OCDriveEnv
+from ocdrive_env.locations import parse_location
 
 from .expert import Expert, ExpertConfig, discretise
 from .noise import NoiseConfig, NoiseInjector
@@ -129,6 +130,12 @@ def drive_episode(spec: EpisodeSpec, progress=None, env: OCDriveEnv | None = Non
     if spec.driver not in DRIVERS:
         raise ValueError(f"driver={spec.driver!r} is not valid; choose one of {list(DRIVERS)}")
     env = env or make_env(spec)
+    if env.world_config.scene != ENV_SCENES[spec.env_id] or \
+            (env.camera_config.height_px, env.camera_config.width_px) != tuple(spec.image_size):
+        raise ValueError(f"env of scene {env.world_config.scene} at {env.camera_config.height_px}x"
+                         f"{env.camera_config.width_px} cannot drive {spec.env_id} at {spec.image_size}; use make_env(spec)")
+    # a reused env drives this spec's location (the world keeps its caches)
+    env.location_spec = env.world.location_spec = parse_location(env.world_config.scene, spec.location)
     env.episode_s = max((spec.frames + FUTURE_FRAMES + 2) / 12.0, 1.0)
     obs, info = env.reset(seed=int(spec.seed))
     world = env.world

@@ -83,7 +83,9 @@ class OCDriveEnv(gym.Env):
     ``visible_fraction``), ``ego_pose`` (x, y, heading), ``speed`` (m/s), ``distance_m`` (progress
     this frame), ``collision`` (``"none"``, ``"vehicle"``, ``"pedestrian"``, ``"static"``),
     ``new_collision``, ``offroad``, ``location``, ``time_of_day_h``, ``time_s``, ``command``
-    (the executed throttle, steer, brake).
+    (the executed throttle, steer, brake). With ``expert_labels=True`` also ``expert_action`` (the
+    privileged expert's discrete action for the current state, :mod:`ocdrive_env.expert`; what
+    DAgger labels with) and ``expert_command`` (its continuous command); about 1.5 ms a frame.
 
     ## Arguments
 
@@ -91,7 +93,7 @@ class OCDriveEnv(gym.Env):
     gymnasium.make("OCDrive-Urban-v0", location="train", boxes="gt", action_mode="discrete",
                    image_size=(96, 160), n_vehicles=None, n_pedestrians=None, speed_limit_kmh=20.0,
                    time_of_day_h=None, episode_s=120.0, terminate_on_collision=False,
-                   render_mode=None)
+                   render_mode=None, expert_labels=False)
     ```
 
     * ``location``: ``"train"`` (a random training location per episode), ``"train-N"``,
@@ -112,7 +114,8 @@ class OCDriveEnv(gym.Env):
                  n_vehicles: int | None = None, n_pedestrians: int | None = None,
                  speed_limit_kmh: float = 20.0, time_of_day_h: float | None = None,
                  episode_s: float = 120.0, terminate_on_collision: bool = False,
-                 render_mode: str | None = None, detector: DetectorConfig | None = None) -> None:
+                 render_mode: str | None = None, detector: DetectorConfig | None = None,
+                 expert_labels: bool = False) -> None:
         check_choice("boxes", boxes, BOX_STREAMS)
         check_choice("action_mode", action_mode, ACTION_MODES)
         if render_mode is not None:
@@ -134,6 +137,10 @@ class OCDriveEnv(gym.Env):
         self.episode_s = float(episode_s)
         self.terminate_on_collision = bool(terminate_on_collision)
         self.render_mode = render_mode
+        if not isinstance(expert_labels, bool):
+            raise OCDriveError(f"expert_labels={expert_labels!r} must be True or False")
+        self.expert_labels = expert_labels
+        self._expert = None
         self.world = World(self.world_config, self.location_spec)
         self.pid = PIDController(self.world_config.speed_limit, self.world_config.dt)
         self.detector = NoisyDetector(detector or DetectorConfig())
@@ -172,6 +179,11 @@ class OCDriveEnv(gym.Env):
             self._scene_id = id(self.world.scene)
         self._events = None
         self._command = (0.0, 0.0, 0.0)
+        if self.expert_labels:
+            from .expert import Expert
+
+            self._expert = self._expert or Expert()
+            self._expert.reset(self, seed=episode_seed ^ 0xE)
         obs = self._observe()
         return obs, self._info()
 
@@ -262,7 +274,15 @@ class OCDriveEnv(gym.Env):
             "time_of_day_h": float(w.time_of_day_h),
             "time_s": float(w.time_s),
             "command": tuple(float(c) for c in self._command),
+            **(self._expert_info() if self.expert_labels else {}),
         }
+
+    def _expert_info(self) -> dict[str, Any]:
+        from .expert import discretise
+
+        cmd = self._expert.command(self.world)
+        return {"expert_action": discretise(cmd, self.world.ego.speed, self.world.config.speed_limit, self._expert.cfg),
+                "expert_command": tuple(float(c) for c in cmd)}
 
     def debug_view(self, scale: int = 3) -> np.ndarray:
         """The camera (scaled up) with its boxes, beside a top-down map around the ego."""

@@ -184,3 +184,14 @@ def test_module_runs_as_a_script():
     res = subprocess.run([sys.executable, "-m", "ocdrive_agents.collect", "--frames", "0", "--out", os.devnull],
                          cwd=REPO, capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and res.stderr.startswith("error: argument --frames") and "Traceback" not in res.stderr
+
+
+def test_test_locations_collect_held_out_towns_in_turn(tmp_path):
+    from ocdrive_agents.collect import Settings, collect
+    from ocdrive_agents.dataset import open_dataset
+
+    collect(Settings(env_id="OCDrive-Urban-v0", frames=96, seed=1, episode_s=1.0, image_size=(32, 48),
+                     locations="test"), tmp_path / "t", n_workers=1, quiet=True)
+    ds = open_dataset(tmp_path / "t")
+    assert list(ds.episodes["location"]) == [f"urban/test-{k % 6}" for k in range(8)]
+    assert ds.manifest["locations"] == "test"

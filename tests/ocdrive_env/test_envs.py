@@ -148,3 +148,20 @@ def test_ppo_multi_input_policy_constructs_and_steps():
     obs, _ = env.reset(seed=0)
     action, _ = model.predict(obs, deterministic=True)
     assert env.action_space.contains(int(action))
+
+
+def test_expert_labels_drive_the_car_like_the_expert():
+    env = gym.make("OCDrive-Urban-v0", location="test-1", expert_labels=True, image_size=(48, 80))
+    obs, info = env.reset(seed=4)
+    assert 0 <= info["expert_action"] < 9 and len(info["expert_command"]) == 3
+    dist, hits = 0.0, 0
+    for _ in range(12 * 60):
+        obs, _, _, _, info = env.step(info["expert_action"])   # follow the labels through the PID
+        dist += info["distance_m"]
+        hits += info["new_collision"]
+    assert hits == 0 and dist > 150
+    plain = gym.make("OCDrive-Urban-v0", location="test-1", image_size=(48, 80))
+    _, info = plain.reset(seed=4)
+    assert "expert_action" not in info
+    with pytest.raises(OCDriveError):
+        gym.make("OCDrive-Urban-v0", expert_labels="yes")
