@@ -39,6 +39,7 @@ from ocdrive_env.control import ACTION_NAMES, N_ACTIONS
 from ocdrive_env.errors import OCDriveError
 
 from .dataset import DatasetError, open_dataset
+from .speedbins import N_BINS, SpeedBins
 from .models import MODEL_NAMES, ModelConfig, ModelError, build_model, load_checkpoint, save_checkpoint
 
 RESUME_DIR = "resume"
@@ -68,8 +69,14 @@ class TrainConfig:
     keep_flagged: bool = False
     k: int = 5
     use_speed: bool = False
+    target: str = "action"                 # "action" (9 classes) or "future" (900 joint speed bins)
+    bins: tuple[float, float] | None = None   # future target: (v_max, w_max) of the speed bins
 
     def __post_init__(self) -> None:
+        if self.target not in ("action", "future"):
+            raise TrainError(f"target={self.target!r} is not valid; choose action or future")
+        if self.target == "future" and self.bins is None:
+            raise TrainError("the future target needs its speed bins (v_max, w_max); see ocdrive_agents.speedbins")
         if self.model not in MODEL_NAMES:
             raise TrainError(f"unknown model {self.model!r}; choose one of {', '.join(MODEL_NAMES)}")
         if self.boxes not in ("gt", "noisy"):
@@ -88,12 +95,16 @@ class TrainConfig:
             raise TrainError(f"weight_decay={self.weight_decay!r} must be a non-negative number")
 
     def model_config(self, image_size) -> ModelConfig:
-        return ModelConfig(name=self.model, k=self.k, image_size=tuple(image_size), use_speed=self.use_speed)
+        return ModelConfig(name=self.model, k=self.k, image_size=tuple(image_size), use_speed=self.use_speed,
+                           offline_bins=N_BINS if self.target == "future" else 0)
+
+    def speed_bins(self):
+        return SpeedBins(*self.bins) if self.target == "future" else None
 
 
 # --------------------------------------------------------------------------- data
-def _fields(boxes: str) -> tuple[str, ...]:
-    return ("image", f"{boxes}_boxes", f"{boxes}_box_mask", "speed", "label")
+def _fields(boxes: str, target: str = "action") -> tuple[str, ...]:
+    return ("image", f"{boxes}_boxes", f"{boxes}_box_mask", "speed", "label" if target == "action" else "future_speed")
 
 
 def select_frames(ds, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -125,12 +136,12 @@ class InMemoryFrames:
     """
 
     def __init__(self, ds, indices: np.ndarray, boxes: str, progress: bool = False, readers: int | None = None,
-                 min_parallel_rows: int = 4096) -> None:
+                 min_parallel_rows: int = 4096, target: str = "action") -> None:
         import mmap
 
         self.n = len(indices)
         self.boxes = boxes
-        names = _fields(boxes)
+        names = _fields(boxes, target)
         indices = np.asarray(indices, dtype=np.int64)
         small = [k for k in names if k != "image"]
         self.arrays = ds.get(indices, fields=small) if self.n else {k: np.zeros((0,) + ds.field_info[k][1],
@@ -178,8 +189,9 @@ class StreamedFrames:
     """Frames read from disk as needed: the epoch's order is a shuffle of blocks of consecutive
     rows (fast to read), shuffled again inside a buffer of blocks; a thread reads ahead."""
 
-    def __init__(self, ds, indices: np.ndarray, boxes: str, block: int = 256, buffer_blocks: int = 16) -> None:
-        self.ds, self.indices, self.boxes = ds, indices, boxes
+    def __init__(self, ds, indices: np.ndarray, boxes: str, block: int = 256, buffer_blocks: int = 16,
+                 target: str = "action") -> None:
+        self.ds, self.indices, self.boxes, self.target = ds, indices, boxes, target
         self.n = len(indices)
         self.block, self.buffer_blocks = block, buffer_blocks
 
@@ -194,7 +206,7 @@ class StreamedFrames:
         return np.concatenate(order) if order else np.zeros(0, np.int64)
 
     def batches(self, order: np.ndarray, batch_size: int, start: int = 0):
-        names = _fields(self.boxes)
+        names = _fields(self.boxes, self.target)
         nb = int(math.ceil(len(order) / batch_size))
         q: queue.Queue = queue.Queue(maxsize=4)
         stop = threading.Event()
@@ -224,20 +236,38 @@ class StreamedFrames:
             stop.set()
 
 
-def _to_torch(batch: dict, boxes: str) -> tuple[torch.Tensor, ...]:
+def _to_torch(batch: dict, boxes: str, bins=None) -> tuple[torch.Tensor, ...]:
     image = torch.from_numpy(np.ascontiguousarray(batch["image"]))
     b = torch.from_numpy(np.ascontiguousarray(batch[f"{boxes}_boxes"], dtype=np.float32))
     m = torch.from_numpy(np.ascontiguousarray(batch[f"{boxes}_box_mask"])).bool()
     speed = torch.from_numpy(np.ascontiguousarray(batch["speed"], dtype=np.float32)).reshape(-1, 1)
-    label = torch.from_numpy(np.ascontiguousarray(batch["label"]).astype(np.int64))
+    if bins is None:
+        label = torch.from_numpy(np.ascontiguousarray(batch["label"]).astype(np.int64))
+    else:
+        label = torch.from_numpy(bins.encode(batch["future_speed"]))
     return image, b, m, speed, label
+
+
+def _logits(out, bins):
+    return out.logits if bins is None else out.offline_logits
 
 
 # --------------------------------------------------------------------------- evaluation
 @torch.no_grad()
-def evaluate(model, store, batch_size: int = 256) -> dict:
-    """Loss, accuracy and per-action accuracy (recall) of ``model`` on every frame of ``store``."""
+def evaluate(model, store, batch_size: int = 256, bins=None) -> dict:
+    """Loss, accuracy and per-action accuracy (recall) of ``model`` on every frame of ``store``;
+    with ``bins`` (:class:`~ocdrive_agents.speedbins.SpeedBins`) the 900-way future-speed head instead."""
     model.eval()
+    if bins is not None:
+        total, loss_sum, hit = 0, 0.0, 0
+        for batch in store.batches(np.arange(store.n), batch_size):
+            image, boxes, mask, speed, label = _to_torch(batch, store.boxes, bins)
+            logits = model(image, boxes, mask, speed=speed).offline_logits
+            loss_sum += float(F.cross_entropy(logits, label, reduction="sum"))
+            hit += int((logits.argmax(1) == label).sum())
+            total += len(label)
+        model.train()
+        return {"loss": loss_sum / max(total, 1), "accuracy": hit / max(total, 1), "per_action": {}, "frames": int(total)}
     total, loss_sum = 0, 0.0
     correct = np.zeros(N_ACTIONS)
     count = np.zeros(N_ACTIONS)
@@ -377,7 +407,7 @@ def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, res
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     train_idx, val_idx, split_info = select_frames(ds, cfg)
-    settings = {"config": asdict(cfg), "data": str(data.resolve()), "dataset_frames": len(ds),
+    settings = {"config": json.loads(json.dumps(asdict(cfg))), "data": str(data.resolve()), "dataset_frames": len(ds),
                 "dataset_env": manifest.get("env_id")}
     model = build_model(cfg.model_config(image_size))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -401,14 +431,15 @@ def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, res
     fits = (len(train_idx) + len(val_idx)) * bytes_per < cache_gb * 2 ** 30
     if fits:
         t0 = time.perf_counter()
-        store = InMemoryFrames(ds, train_idx, cfg.boxes, progress=progress)
-        val_store = InMemoryFrames(ds, val_idx, cfg.boxes, progress=False) if len(val_idx) else None
+        store = InMemoryFrames(ds, train_idx, cfg.boxes, progress=progress, target=cfg.target)
+        val_store = InMemoryFrames(ds, val_idx, cfg.boxes, progress=False, target=cfg.target) if len(val_idx) else None
         load_s = time.perf_counter() - t0
     else:
-        store = StreamedFrames(ds, train_idx, cfg.boxes)
-        val_store = StreamedFrames(ds, val_idx, cfg.boxes) if len(val_idx) else None
+        store = StreamedFrames(ds, train_idx, cfg.boxes, target=cfg.target)
+        val_store = StreamedFrames(ds, val_idx, cfg.boxes, target=cfg.target) if len(val_idx) else None
         load_s = 0.0
     nb = int(math.ceil(store.n / cfg.batch_size))
+    bins = cfg.speed_bins()
     log = _Log(out)
     bar = None
     if progress:
@@ -427,9 +458,10 @@ def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, res
             run_loss, run_correct, run_n, t_window = 0.0, 0, 0, time.perf_counter()
             t_epoch = time.perf_counter()
             for b, batch in enumerate(store.batches(order, cfg.batch_size, start=first), start=first):
-                image, boxes, mask, speed, label = _to_torch(batch, cfg.boxes)
+                image, boxes, mask, speed, label = _to_torch(batch, cfg.boxes, bins)
                 out_ = model(image, boxes, mask, speed=speed)
-                loss = F.cross_entropy(out_.logits, label)
+                logits = _logits(out_, bins)
+                loss = F.cross_entropy(logits, label)
                 if not torch.isfinite(loss):
                     raise TrainError(f"the loss became {float(loss)} at epoch {epoch + 1}, batch {b}: training "
                                      f"diverged; lower --lr (now {cfg.lr:g}) or check the dataset; the last good "
@@ -443,7 +475,7 @@ def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, res
                 if stop_after_steps is not None and steps_here >= stop_after_steps:
                     raise KeyboardInterrupt
                 run_loss += loss.item() * len(label)
-                run_correct += int((out_.logits.argmax(1) == label).sum())
+                run_correct += int((logits.argmax(1) == label).sum())
                 run_n += len(label)
                 if bar is not None:
                     bar.update(1)
@@ -459,7 +491,7 @@ def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, res
             loop_s += time.perf_counter() - t_epoch
             metrics = {"epoch": epoch + 1, "step": step}
             if val_store is not None:
-                v = evaluate(model, val_store)
+                v = evaluate(model, val_store, bins=bins)
                 metrics["val"] = v
                 log.row(epoch + 1, step, "val", v, elapsed=time.perf_counter() - t_start)
             history.append(metrics)
@@ -478,20 +510,21 @@ def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, res
     summary = {"settings": settings, "split": split_info, "history": history, "train_seconds": elapsed,
                "load_seconds": load_s, "frames_per_s": frames_done / max(elapsed, 1e-9),
                "step_frames_per_s": frames_done / max(loop_s, 1e-9),
-               "chance_loss": _chance_loss(ds, train_idx, val_idx), "in_memory": bool(fits)}
+               "chance_loss": _chance_loss(ds, train_idx, val_idx, bins), "in_memory": bool(fits)}
     tmp = out / (SUMMARY_FILE + ".tmp")
     tmp.write_text(json.dumps(summary, indent=2))
     os.replace(tmp, out / SUMMARY_FILE)
     return summary
 
 
-def _chance_loss(ds, train_idx, val_idx) -> dict:
+def _chance_loss(ds, train_idx, val_idx, bins=None) -> dict:
     """Cross-entropy of uniform guessing and of the training label frequencies on validation."""
-    labels = ds.column("label")
-    p = np.bincount(labels[train_idx], minlength=N_ACTIONS).astype(float) + 1.0
+    n = N_ACTIONS if bins is None else bins.n_classes
+    labels = ds.column("label") if bins is None else bins.encode(ds.column("future_speed"))
+    p = np.bincount(labels[train_idx], minlength=n).astype(float) + 1.0
     p /= p.sum()
     v = labels[val_idx] if len(val_idx) else labels[train_idx]
-    return {"uniform": float(np.log(N_ACTIONS)), "label_prior": float(-np.log(p[v]).mean())}
+    return {"uniform": float(np.log(n)), "label_prior": float(-np.log(p[v]).mean())}
 
 
 # --------------------------------------------------------------------------- CLI
