@@ -192,7 +192,7 @@ class _Interrupted(Exception):
 
 
 def _run_workers(todo: list[ShardPlan], out: Path, settings: Settings, n_workers: int, total_frames: int,
-                 done_frames: int, lock_fd: int | None) -> None:
+                 done_frames: int, lock_fd: int | None, quiet: bool = False) -> None:
     from tqdm import tqdm
 
     ctx = _mp_context()
@@ -209,7 +209,7 @@ def _run_workers(todo: list[ShardPlan], out: Path, settings: Settings, n_workers
         tasks.put(None)
     remaining = {plan.index for plan in todo}
     bar = tqdm(total=total_frames, initial=done_frames, unit="frame", desc=f"collect {ENV_SCENES[settings.env_id]}",
-               dynamic_ncols=True, smoothing=0.05, mininterval=0.5, file=sys.stderr)
+               dynamic_ncols=True, smoothing=0.05, mininterval=0.5, file=sys.stderr, disable=quiet)
     try:
         while remaining:
             try:
@@ -364,7 +364,7 @@ def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: 
         t0 = time.perf_counter()
         done_frames = sum(p.frames for p in plans if p.index in done)
         if todo:
-            _run_workers(todo, out, settings, n_workers, total, done_frames, lock_fd)
+            _run_workers(todo, out, settings, n_workers, total, done_frames, lock_fd, quiet)
         elapsed = time.perf_counter() - t0
         collected = total - done_frames
         stats = {"last_run": {"n_workers": min(n_workers, max(len(todo), 1)), "frames": collected,

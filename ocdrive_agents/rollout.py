@@ -64,11 +64,24 @@ class PolicyDriver:
         return int(out.logits[0].argmax())
 
 
-def default_checkpoint(scene: str, model: str) -> Path:
-    return Path("runs") / f"{scene}-{model}"
+SHIPPED = Path(__file__).resolve().parent / "checkpoints"
 
 
-def load_agent(model: str, checkpoint: str | None, scene: str):
+def shipped_checkpoint(scene: str, model: str, boxes: str = "gt") -> Path:
+    """Where the package's own trained model of ``scene``/``model``/``boxes`` is (it may not exist)."""
+    return SHIPPED / f"{scene}-{model}-{boxes}"
+
+
+def default_checkpoint(scene: str, model: str, boxes: str = "gt") -> Path:
+    """``runs/<scene>-<model>`` (your own training run) if it exists, else the shipped model."""
+    own = Path("runs") / f"{scene}-{model}"
+    if own.exists():
+        return own
+    shipped = shipped_checkpoint(scene, model, boxes)
+    return shipped if shipped.exists() else own
+
+
+def load_agent(model: str, checkpoint: str | None, scene: str, boxes: str = "gt"):
     if model == "expert":
         return Expert()
     if model == "expert-pid":
@@ -77,7 +90,7 @@ def load_agent(model: str, checkpoint: str | None, scene: str):
         return ConstantDriver()
     from .models import load_checkpoint
 
-    path = Path(checkpoint) if checkpoint else default_checkpoint(scene, model)
+    path = Path(checkpoint) if checkpoint else default_checkpoint(scene, model, boxes)
     if not path.exists():
         raise OCDriveError(f"no checkpoint at {path}; train one with: python -m ocdrive_agents.train --model {model} "
                            f"--data data/{scene} --out {path}   (or pass --checkpoint DIR)")
@@ -135,7 +148,7 @@ def _job(args) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    agent = load_agent(model, checkpoint, scene)
+    agent = load_agent(model, checkpoint, scene, boxes)
     on_frame, writer, saved = None, None, []
     if video and k == 0:
         from .report import draw_attention_frame
@@ -177,8 +190,10 @@ def _job(args) -> dict:
                 np.savez_compressed(p, **d)
                 saved.append(p)
 
+    # a learned model sees the camera at the size it was trained on
+    image_size = tuple(agent.model.config.image_size) if isinstance(agent, PolicyDriver) else (96, 160)
     t0 = time.perf_counter()
-    rec = run_rollout(agent, scene, _loc_arg(loc), boxes, seed, protocol, on_frame=on_frame)
+    rec = run_rollout(agent, scene, _loc_arg(loc), boxes, seed, protocol, on_frame=on_frame, image_size=image_size)
     if writer is not None:
         writer.release()
     rec["rollout"] = k
@@ -189,6 +204,72 @@ def _job(args) -> dict:
     tmp.write_text(json.dumps(rec))
     os.replace(tmp, path)
     return rec
+
+
+def run_evaluation(model: str, locations: list[tuple[str, str]], boxes: str, protocol: Protocol, out: Path,
+                   checkpoint: str | os.PathLike | dict | None = None, seed: int = 0, workers: int = 1, video: bool = False,
+                   progress: bool = True, pool=None) -> dict:
+    """Evaluate one agent on ``locations`` (from :func:`resolve_locations`) and write ``out``.
+
+    ``checkpoint`` is one run directory, or ``{scene: run directory}`` for locations of both
+    scenes; ``None`` uses :func:`default_checkpoint`. ``pool``: a ``multiprocessing`` pool (spawn
+    context) to run the rollouts in, kept by a caller that evaluates many agents. Each rollout is written to ``out/rollouts`` as it finishes; rollouts already there with the
+    same seed, length and boxes are reused, so an interrupted evaluation resumes. Returns the
+    ``metrics.json`` document (also written, with ``metrics.csv``).
+    """
+    out = Path(out)
+    scenes = sorted({s for s, _ in locations})
+    if isinstance(checkpoint, dict):
+        missing = [s for s in scenes if s not in checkpoint]
+        if missing:
+            raise OCDriveError(f"no checkpoint given for scene(s) {', '.join(missing)}")
+        per_scene = {s: str(checkpoint[s]) for s in scenes}
+    else:
+        per_scene = {s: None if checkpoint is None else str(checkpoint) for s in scenes}
+    used = {}
+    for scene in scenes:
+        load_agent(model, per_scene[scene], scene, boxes)   # fail now, with one line, not in a worker
+        if model not in REFERENCE:
+            used[scene] = per_scene[scene] or str(default_checkpoint(scene, model, boxes))
+    (out / "rollouts").mkdir(parents=True, exist_ok=True)
+    header = {"model": model, "label": f"{model} ({boxes})", "boxes": boxes,
+              "checkpoint": None if isinstance(checkpoint, dict) or checkpoint is None else str(checkpoint),
+              "checkpoints": used, "protocol": protocol_dict(protocol), "seed": seed}
+    jobs, done = [], []
+    for li, (scene, loc) in enumerate(locations):
+        for k in range(protocol.rollouts):
+            rseed = int(np.random.SeedSequence([seed, li, k]).generate_state(1)[0])
+            path = _file(out, loc, k)
+            if path.exists():
+                try:
+                    rec = json.loads(path.read_text())
+                    if rec.get("seed") == rseed and rec.get("minutes") == protocol.minutes and rec.get("boxes") == boxes:
+                        done.append(rec)
+                        continue
+                except (OSError, json.JSONDecodeError):
+                    pass
+            jobs.append((model, per_scene[scene], scene, loc, k, rseed, boxes, protocol, out, video))
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs) + len(done), initial=len(done), desc=f"rollouts {model}", unit="rollout",
+               dynamic_ncols=True, disable=not progress)
+    try:
+        if pool is not None and jobs:
+            for rec in pool.imap_unordered(_job, jobs):
+                done.append(rec)
+                bar.update(1)
+        elif workers > 1 and len(jobs) > 1:
+            with mp.get_context("spawn").Pool(min(workers, len(jobs))) as own:
+                for rec in own.imap_unordered(_job, jobs):
+                    done.append(rec)
+                    bar.update(1)
+        else:
+            for j in jobs:
+                done.append(_job(j))
+                bar.update(1)
+    finally:
+        bar.close()
+    return write_metrics(out, done, header)
 
 
 def write_metrics(out: Path, rollouts: list[dict], header: dict) -> dict:
@@ -233,7 +314,8 @@ def _parser() -> argparse.ArgumentParser:
                                      "heuristic (or straight-fast, a constant driver)")
     who.add_argument("--expert", action="store_true", help="evaluate the privileged expert (reference row)")
     who.add_argument("--expert-pid", action="store_true", help="evaluate the expert's discretised action through the PID")
-    ap.add_argument("--checkpoint", help="run directory of the model (default: runs/<scene>-<model>)")
+    ap.add_argument("--checkpoint", help="run directory of the model (default: runs/<scene>-<model> if you trained "
+                                         "one, else the model shipped in ocdrive_agents/checkpoints)")
     ap.add_argument("--env", default="all", choices=("all",) + tuple(ENVS),
                     help="scene(s) to evaluate on (default: all = urban and highway)")
     ap.add_argument("--locations", default="test",
@@ -249,6 +331,8 @@ def _parser() -> argparse.ArgumentParser:
                     help=f"parallel worker processes (default: {os.cpu_count() or 1})")
     ap.add_argument("--out", type=Path, default=None, help="output directory (default: runs/eval/<model>-<boxes>)")
     ap.add_argument("--video", action="store_true", help="also write a video and frames of each location's first rollout")
+    ap.add_argument("--no-report", dest="report", action="store_false",
+                    help="do not draw the figures (default: Figs. 5-7 shapes and the table in OUT/report)")
     return ap
 
 
@@ -269,56 +353,30 @@ def main(argv: list[str] | None = None) -> int:
         if args.checkpoint and model in REFERENCE:
             raise OCDriveError(f"--checkpoint is for trained models, not {model}")
         for scene in sorted({s for s, _ in locs}):
-            load_agent(model, args.checkpoint, scene)          # fail now, with one line, not in a worker
+            load_agent(model, args.checkpoint, scene, args.boxes)   # fail now, with one line, not in a worker
     except OCDriveError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     out = args.out or Path("runs") / "eval" / f"{model}-{args.boxes}"
-    (out / "rollouts").mkdir(parents=True, exist_ok=True)
-    header = {"model": model, "label": f"{model} ({args.boxes})", "boxes": args.boxes,
-              "checkpoint": args.checkpoint, "protocol": protocol_dict(protocol), "seed": args.seed}
-    jobs, done = [], []
-    for li, (scene, loc) in enumerate(locs):
-        for k in range(protocol.rollouts):
-            seed = int(np.random.SeedSequence([args.seed, li, k]).generate_state(1)[0])
-            path = _file(out, loc, k)
-            if path.exists():
-                try:
-                    rec = json.loads(path.read_text())
-                    if rec.get("seed") == seed and rec.get("minutes") == protocol.minutes and rec.get("boxes") == args.boxes:
-                        done.append(rec)
-                        continue
-                except (OSError, json.JSONDecodeError):
-                    pass
-            jobs.append((model, args.checkpoint, scene, loc, k, seed, args.boxes, protocol, out, args.video))
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(jobs) + len(done), initial=len(done), desc=f"rollouts {model}", unit="rollout",
-               dynamic_ncols=True)
     try:
-        if args.workers > 1 and len(jobs) > 1:
-            with mp.get_context("spawn").Pool(min(args.workers, len(jobs))) as pool:
-                for rec in pool.imap_unordered(_job, jobs):
-                    done.append(rec)
-                    bar.update(1)
-        else:
-            for j in jobs:
-                done.append(_job(j))
-                bar.update(1)
+        doc = run_evaluation(model, locs, args.boxes, protocol, out, checkpoint=args.checkpoint, seed=args.seed,
+                             workers=args.workers, video=args.video)
     except KeyboardInterrupt:
-        bar.close()
-        print(f"\ninterrupted; {len(done)} rollouts kept in {out}/rollouts; run the same command again to finish",
+        n = len(list((out / "rollouts").glob("*.json")))
+        print(f"\ninterrupted; {n} rollouts kept in {out}/rollouts; run the same command again to finish",
               file=sys.stderr)
         return 130
     except OCDriveError as exc:
-        bar.close()
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    bar.close()
-    doc = write_metrics(out, done, header)
     print(format_table(doc))
-    fps = [r.get("frames_per_s") for r in done if r.get("frames_per_s")]
+    fps = [r.get("frames_per_s") for r in doc["rollouts"] if r.get("frames_per_s")]
     print(f"metrics in {out / 'metrics.json'}" + (f"; {np.median(fps):.0f} frames/s per worker" if fps else ""))
+    if args.report:
+        from .report import write_report
+
+        rep = write_report([out], out / "report")
+        print(f"figures in {out / 'report'}: " + ", ".join(f.name for f in rep["figures"]))
     return 0
 
 

@@ -142,7 +142,9 @@ def test_rollout_cli_writes_each_rollout_and_metrics(tmp_path, capsys):
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["per_location"]["urban/test-4"]["n_rollouts"] == 2 and doc["model"] == "expert-pid"
     assert (out / "metrics.csv").read_text().startswith("group,name,n_rollouts")
-    assert "urban/test-4" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "urban/test-4" in printed and "figures in" in printed
+    assert (out / "report" / "fig5_driving_performance.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # a second run finds the rollouts done and only re-aggregates
     before = [f.stat().st_mtime_ns for f in files]
     assert rollout_main(["--expert-pid", "--locations", "urban/test-4", "--rollouts", "2", "--minutes", "0.5",
