@@ -70,7 +70,7 @@ def _check_targets(ds, what: str) -> None:
 
 
 def run(models, data: Path, out: Path, fractions=FRACTIONS, test_data: Path | None = None, boxes: str = "gt",
-        epochs: int = 3, seed: int = 0, progress: bool = True) -> dict:
+        epochs: int = 3, seed: int = 0, progress: bool = True, device: str = "cpu") -> dict:
     ds = open_dataset(data)
     _check_targets(ds, "dataset")
     base = TrainConfig(model=models[0], boxes=boxes, epochs=epochs, seed=seed, target="future", bins=(1.0, 1.0))
@@ -94,7 +94,7 @@ def run(models, data: Path, out: Path, fractions=FRACTIONS, test_data: Path | No
             cfg = TrainConfig(model=name, boxes=boxes, epochs=epochs, seed=seed, data_fraction=frac,
                               target="future", bins=(bins.v_max, bins.w_max))
             if not (run_dir / "train.json").exists():
-                train(cfg, data, run_dir, overwrite=True, progress=False, echo=lambda *a: None)
+                train(cfg, data, run_dir, overwrite=True, progress=False, echo=lambda *a: None, device=device)
             model, _ = load_checkpoint(run_dir)
             r = evaluate(model, test_store, bins=bins)
             summary = json.loads((run_dir / "train.json").read_text())

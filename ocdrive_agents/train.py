@@ -258,10 +258,11 @@ def evaluate(model, store, batch_size: int = 256, bins=None) -> dict:
     """Loss, accuracy and per-action accuracy (recall) of ``model`` on every frame of ``store``;
     with ``bins`` (:class:`~ocdrive_agents.speedbins.SpeedBins`) the 900-way future-speed head instead."""
     model.eval()
+    dev = next(model.parameters()).device
     if bins is not None:
         total, loss_sum, hit = 0, 0.0, 0
         for batch in store.batches(np.arange(store.n), batch_size):
-            image, boxes, mask, speed, label = _to_torch(batch, store.boxes, bins)
+            image, boxes, mask, speed, label = (t.to(dev) for t in _to_torch(batch, store.boxes, bins))
             logits = model(image, boxes, mask, speed=speed).offline_logits
             loss_sum += float(F.cross_entropy(logits, label, reduction="sum"))
             hit += int((logits.argmax(1) == label).sum())
@@ -273,10 +274,11 @@ def evaluate(model, store, batch_size: int = 256, bins=None) -> dict:
     count = np.zeros(N_ACTIONS)
     order = np.arange(store.n)
     for batch in store.batches(order, batch_size):
-        image, boxes, mask, speed, label = _to_torch(batch, store.boxes)
+        image, boxes, mask, speed, label = (t.to(dev) for t in _to_torch(batch, store.boxes))
         out = model(image, boxes, mask, speed=speed)
         loss_sum += float(F.cross_entropy(out.logits, label, reduction="sum"))
-        pred = out.logits.argmax(1)
+        pred = out.logits.argmax(1).cpu()
+        label = label.cpu()
         total += len(label)
         np.add.at(count, label.numpy(), 1)
         np.add.at(correct, label.numpy(), (pred == label).numpy().astype(float))
@@ -384,11 +386,20 @@ def _same_settings(a: dict, b: dict) -> list[str]:
 
 def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
           overwrite: bool = False, log_every: int = 50, save_every: int = 200, cache_gb: float = 8.0,
-          progress: bool = True, echo=print, stop_after_steps: int | None = None) -> dict:
+          progress: bool = True, echo=print, stop_after_steps: int | None = None,
+          init_from: str | os.PathLike | None = None, device: str = "cpu") -> dict:
     """Train and return the summary written to ``<out>/train.json``.
 
     ``stop_after_steps`` interrupts the run (``KeyboardInterrupt``) after that many steps in this
     call, as Ctrl-C would: for tests of ``resume``.
+
+    ``device``: the torch device to train on (``"cuda"`` on a GPU machine); it does not change
+    what is trained, so it is not part of the settings a ``resume`` compares.
+
+    ``init_from``: a checkpoint directory (:func:`~ocdrive_agents.models.load_checkpoint`) whose
+    weights the model starts from instead of a fresh initialisation (DAgger's "continue" rounds);
+    its model must have the same architecture. It is recorded in ``train.json`` settings (so a
+    ``resume`` with another one is refused); the optimizer starts fresh.
     """
     out = Path(out)
     data = Path(data)
@@ -408,8 +419,16 @@ def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, res
     torch.manual_seed(cfg.seed)
     train_idx, val_idx, split_info = select_frames(ds, cfg)
     settings = {"config": json.loads(json.dumps(asdict(cfg))), "data": str(data.resolve()), "dataset_frames": len(ds),
-                "dataset_env": manifest.get("env_id")}
+                "dataset_env": manifest.get("env_id"),
+                "init_from": None if init_from is None else str(Path(init_from).resolve())}
     model = build_model(cfg.model_config(image_size))
+    if init_from is not None:
+        _init_weights(model, Path(init_from))
+    try:
+        dev = torch.device(device)
+        model.to(dev)
+    except (RuntimeError, AssertionError) as exc:
+        raise TrainError(f"device {device!r} is not usable here ({str(exc).splitlines()[0]}); use cpu") from None
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start_epoch, start_batch, step = 0, 0, 0
     history: list[dict] = []
@@ -458,7 +477,7 @@ def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, res
             run_loss, run_correct, run_n, t_window = 0.0, 0, 0, time.perf_counter()
             t_epoch = time.perf_counter()
             for b, batch in enumerate(store.batches(order, cfg.batch_size, start=first), start=first):
-                image, boxes, mask, speed, label = _to_torch(batch, cfg.boxes, bins)
+                image, boxes, mask, speed, label = (t.to(dev, non_blocking=True) for t in _to_torch(batch, cfg.boxes, bins))
                 out_ = model(image, boxes, mask, speed=speed)
                 logits = _logits(out_, bins)
                 loss = F.cross_entropy(logits, label)
@@ -517,6 +536,21 @@ def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, res
     return summary
 
 
+def _init_weights(model, path: Path) -> None:
+    """Copy the weights of the checkpoint ``path`` into ``model`` (same architecture required)."""
+    from .models import CheckpointError, load_weights_into, read_checkpoint_config, read_checkpoint_weights
+
+    try:
+        config, _ = read_checkpoint_config(path)
+        if config.name != model.config.name:
+            raise TrainError(f"init_from={str(path)!r} holds a {config.name!r} model, not {model.config.name!r}; "
+                             "start from a checkpoint of the same model")
+        state, meta = read_checkpoint_weights(path)
+        load_weights_into(model, state, f"init_from={str(path)!r}", saved_model=meta.get("model"))
+    except CheckpointError as exc:
+        raise TrainError(str(exc)) from None
+
+
 def _chance_loss(ds, train_idx, val_idx, bins=None) -> dict:
     """Cross-entropy of uniform guessing and of the training label frequencies on validation."""
     n = N_ACTIONS if bins is None else bins.n_classes
@@ -558,6 +592,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--cache-gb", type=float, default=8.0,
                     help="read the frames into memory when they fit in this many GiB, else stream them (default: 8)")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: 0 = torch's choice)")
+    ap.add_argument("--device", default="cpu", help="torch device, e.g. cuda (default: cpu)")
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true", help="continue the interrupted run in --out (same flags)")
     g.add_argument("--overwrite", action="store_true", help="delete the run in --out and start again")
@@ -583,7 +618,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary = train(cfg, args.data, args.out, resume=args.resume, overwrite=args.overwrite,
                         log_every=args.log_every, save_every=args.save_every, cache_gb=args.cache_gb,
-                        progress=not args.quiet)
+                        progress=not args.quiet, device=args.device)
     except KeyboardInterrupt:
         print(f"\ninterrupted; run the same command with --resume to continue from the last checkpoint in "
               f"{args.out}", file=sys.stderr)
