@@ -1,0 +1,160 @@
+"""The whole study at the tiny scale: every stage runs on real data it makes, every table and
+figure is written and well-formed, a rerun resumes, bad input is one line."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from experiments import paper
+from experiments.paper_report import claims
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    root = tmp_path_factory.mktemp("study")
+    work, out = root / "work", root / "out"
+    rc = paper.main(["--scale", "tiny", "--work", str(work), "--out", str(out), "--workers", "2"])
+    assert rc == 0
+    return work, out
+
+
+def _png_ok(path):
+    import matplotlib.image as mpimg
+
+    assert path.read_bytes()[:8] == PNG, path
+    img = mpimg.imread(path)
+    assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100, (path, img.shape)
+    assert float(np.std(img[..., :3])) > 0.01, f"{path} is blank"
+
+
+def test_every_table_and_figure_is_written(study):
+    work, out = study
+    names = {p.name for p in out.iterdir()}
+    for need in ("results.md", "results.json", "main_table.csv", "table.md", "table.csv", "table1_offline.csv",
+                 "fig5_driving_performance.png", "fig6_interventions.png", "table1_offline_loss.png",
+                 "dagger_interventions.png", "fig4_frames_sparse_gt.png", "fig4_frames_sparse_noisy.png"):
+        assert need in names, need
+    maps = sorted(n for n in names if n.startswith("fig7_map_"))
+    assert len(maps) == 8                      # 6 held-out towns + 2 highway circuits
+    for p in out.glob("*.png"):
+        _png_ok(p)
+
+
+def test_tables_hold_every_model_scene_and_box_stream(study):
+    work, out = study
+    with open(out / "main_table.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    keys = {(r["scene"], r["boxes"], r["model"]) for r in rows}
+    for scene in paper.SCENES:
+        for boxes in paper.BOXES:
+            for model in paper.MODELS:
+                assert (scene, boxes, model) in keys
+        for ref in paper.REFERENCE:
+            assert (scene, "gt", ref) in keys
+    for r in rows:
+        lo, m, hi = (float(r[f"interventions_per_100m_{s}"]) for s in ("ci_low", "mean", "ci_high"))
+        assert lo <= m <= hi and np.isfinite(m)
+        assert int(r["rollouts"]) >= 1
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["scale"] == "tiny" and len(doc["claims"]) == 6
+    assert {c["verdict"].split(" (")[0] for c in doc["claims"]} <= {"holds", "does not hold", "inconclusive", "mixed"}
+    assert set(doc["offline"]["results"]) == set(paper.MODELS)
+    assert set(doc["dagger"]) == set(paper.DAGGER_MODELS)
+    for rows_ in doc["dagger"].values():
+        assert [r["round"] for r in rows_] == [0, 1]
+    md = (out / "results.md").read_text()
+    for title in ("Closed loop, town", "Closed loop, highway", "The paper's claims", "Offline (Table I shape)",
+                  "DAgger", "Where the time went"):
+        assert title in md, title
+    for model in paper.MODELS:
+        assert f"| {paper.LABELS[model]} |" in md
+    # the paper's Table I sits beside ours
+    assert "(1.80)" in md and "(2.10)" in md
+    assert all(doc["stage_wall_s"][s] > 0 for s in ("collect", "train", "evaluate", "offline", "dagger"))
+
+
+def test_rerun_skips_finished_tasks(study, capsys):
+    work, out = study
+    before = json.loads((work / "study.json").read_text())["tasks"]
+    rc = paper.main(["--scale", "tiny", "--work", str(work), "--out", str(out), "--only", "collect,train,evaluate"])
+    assert rc == 0
+    after = json.loads((work / "study.json").read_text())["tasks"]
+    assert {k: v for k, v in after.items() if k != "report"} == {k: v for k, v in before.items() if k != "report"}
+
+
+def test_study_with_other_settings_is_refused(study, capsys):
+    work, out = study
+    rc = paper.main(["--scale", "tiny", "--work", str(work), "--out", str(out), "--seed", "3"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("error:") and "other settings" in err[-1]
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--scale", "huge"], "invalid choice"),
+    (["--scale", "tiny", "--only", "train,dance"], "unknown stage"),
+    (["--scale", "tiny", "--workers", "0"], "--workers"),
+    (["--scale", "tiny", "--device", "tpu9"], "--device"),
+])
+def test_bad_input_is_one_line(args, needle, tmp_path, capsys):
+    work = tmp_path / "w"
+    with pytest.raises(SystemExit) if "huge" in args else _nullcontext():
+        rc = paper.main(args + ["--work", str(work), "--out", str(tmp_path / "o")])
+        assert rc == 2
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln]
+    assert needle in err[-1]
+    assert not work.exists()
+
+
+class _nullcontext:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _fake_eval(ipm: dict):
+    """Evaluations whose town/highway rates are given: {(model, boxes, scene): interventions per 100 m}."""
+    class E:
+        def __init__(self, rates):
+            self.metrics = {"per_scene": {}}
+            self.rollouts = []
+            for scene, r in rates.items():
+                st = {"mean": r, "ci_low": r * 0.9, "ci_high": r * 1.1}
+                self.metrics["per_scene"][scene] = {"interventions_per_100m": st}
+                # ten rollouts of 100 m, r interventions per 100 m on average
+                for k in range(10):
+                    n = int(round(r)) if k < 5 else int(round(r))
+                    self.rollouts.append({"scene": scene, "distance_m": 100.0,
+                                          "collisions": {"vehicle": 0, "pedestrian": 0, "static": 0},
+                                          "interventions": {"collision": n, "stuck": 0, "offroad": 0},
+                                          "distance_between_interventions_m": []})
+    ev = {}
+    for (model, boxes), rates in ipm.items():
+        ev[(model, boxes)] = E(rates)
+    return ev
+
+
+def test_claims_read_the_numbers():
+    # object-centric models clearly better in the town, sparse best, highway easy for all
+    rates = {}
+    for boxes in paper.BOXES:
+        for m in paper.MODELS:
+            town = {"baseline": 6, "pixel_attention": 5, "dense": 2, "sparse": 1, "sparse_concat": 2, "heuristic": 3}[m]
+            rates[(m, boxes)] = {"urban": float(town), "highway": 0.0}
+    out = claims(_fake_eval(rates), None)
+    verdicts = {c["claim"]: c["verdict"] for c in out}
+    assert verdicts["Object-centric models beat object-agnostic ones in the town"] == "holds"
+    assert verdicts["The sparse object model is the best (town, interventions/100 m)"] == "holds"
+    assert verdicts["A learned selector is at least as good as the size heuristic (town, interventions/100 m)"] == "holds"
+    assert verdicts["The highway is easier than the town, for every model"] == "holds"
+    # and the reverse world
+    for key in rates:
+        rates[key] = {"urban": 1.0 if key[0] in paper.OBJECT_AGNOSTIC else 5.0, "highway": 7.0}
+    verdicts = {c["claim"]: c["verdict"] for c in claims(_fake_eval(rates), None)}
+    assert verdicts["Object-centric models beat object-agnostic ones in the town"] == "does not hold"
+    assert verdicts["The highway is easier than the town, for every model"] == "does not hold"
