@@ -38,7 +38,7 @@ from ocdrive_env.errors import OCDriveError
 from ocdrive_env.locations import N_TEST
 
 from .dataset import (MANIFEST_NAME, TMP_SUFFIX, DatasetError, ShardWriter, check_shard, dataset_files,
-                      read_manifest, shard_name, write_manifest)
+                      lock_directory, read_manifest, shard_name, unlock_directory, write_manifest)
 from .episodes import DRIVERS, ENV_SCENES, EpisodeSpec, drive_episode, make_env
 from .expert import ExpertConfig
 from .noise import NoiseConfig
@@ -256,17 +256,7 @@ def _contents(out: Path) -> list[Path]:
 
 def _lock(out: Path):
     """Hold ``out/.collect.lock`` so two collections never write one directory. Returns the fd."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not POSIX
-        return None
-    fd = os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        os.close(fd)
-        raise DatasetError(f"another collection is writing to {out} right now; wait for it or stop it") from None
-    return fd
+    return lock_directory(out / LOCK_NAME, f"another collection is writing to {out} right now; wait for it or stop it")
 
 
 def _manifest(settings: Settings, plans: list[ShardPlan], out: Path, n_workers: int, complete: bool,
@@ -374,12 +364,7 @@ def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: 
         write_manifest(out, manifest)
         return manifest
     finally:
-        if lock_fd is not None:
-            try:
-                (out / LOCK_NAME).unlink()
-            except OSError:
-                pass
-            os.close(lock_fd)
+        unlock_directory(out / LOCK_NAME, lock_fd)
 
 
 # ------------------------------------------------------------------------------------ the CLI

@@ -77,14 +77,15 @@ import numpy as np
 
 import ocdrive_env
 from ocdrive_env.control import N_ACTIONS
-from ocdrive_env.envs import MAX_BOXES, OCDriveEnv
+from ocdrive_env.envs import OCDriveEnv
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.locations import parse_location
 
 from .collect import FPS, MIN_SHARDS, SHARD_TARGET_FRAMES, Settings, _image_size, _Parser, _positive_int, _seed
 from .dataset import (EXTRA_FIELDS, MANIFEST_NAME, SMALL_CHUNK_FRAMES, SMALL_COMPRESSION, TMP_SUFFIX, DatasetError,
-                      ShardWriter, check_shard, open_dataset, read_manifest, shard_name, write_manifest)
-from .episodes import ENV_SCENES, FRAME_FIELDS, FUTURE_FRAMES, Episode, future_speeds
+                      ShardWriter, check_shard, lock_directory, open_dataset, read_manifest, shard_name,
+                      unlock_directory, write_manifest)
+from .episodes import ENV_SCENES, FRAME_FIELDS, FUTURE_FRAMES, Episode, future_speeds, new_frames, record_frame
 from .evaluate import Protocol
 from .expert import ExpertConfig
 from .models import MODEL_NAMES, load_checkpoint, read_checkpoint_config
@@ -335,11 +336,9 @@ def drive_mixture_episode(spec: MixtureSpec, learner, env: OCDriveEnv | None = N
     learner.reset(env, seed=int(spec.seed))
     coin = np.random.default_rng([int(spec.seed), 0xDA66E4])
     T, H = int(spec.frames), FUTURE_FRAMES
-    h, w = env.camera_config.height_px, env.camera_config.width_px
     fields = dict(FRAME_FIELDS)
     fields.update({k: (v, ()) for k, v in DAGGER_FIELDS.items()})
-    out = {name: np.zeros((T,) + tuple({"H": h, "W": w, "K": MAX_BOXES}.get(d, d) for d in shape), dtype)
-           for name, (dtype, shape) in fields.items()}
+    out = new_frames(env, T, fields)
     poses = np.zeros((T + H, 3))
     learner_driving = False
     pending = 0
@@ -362,19 +361,10 @@ def drive_mixture_episode(spec: MixtureSpec, learner, env: OCDriveEnv | None = N
                 action, executed = -1, np.asarray(act, dtype=np.float64)
             learner_driving = True
         if t < T:
-            out["image"][t] = obs["image"]
-            for prefix, st in env.box_streams().items():
-                out[f"{prefix}_boxes"][t] = st["boxes"]
-                out[f"{prefix}_box_mask"][t] = st["box_mask"]
-                out[f"{prefix}_box_class"][t] = st["box_class"]
-                out[f"{prefix}_box_score"][t] = st["box_score"]
-            out["speed"][t] = e.speed
+            record_frame(out, t, env, obs, info, poses[t])
             out["label"][t] = label
             out["expert_command"][t] = command
             out["executed_command"][t] = executed
-            out["pose"][t] = poses[t]
-            out["time_s"][t] = world.time_s
-            out["collision"][t] = info["collision"] != "none"
             out["round"][t] = spec.round
             out["expert_acted"][t] = not learner_driving
             out["learner_action"][t] = action
@@ -637,27 +627,12 @@ def _write_json(path: Path, doc: dict) -> None:
 
 
 def _lock(out: Path):
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not POSIX
-        return None
-    fd = os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        os.close(fd)
-        raise DaggerError(f"another DAgger run is writing to {out} right now; wait for it or stop it") from None
-    return fd
+    return lock_directory(out / LOCK_NAME, f"another DAgger run is writing to {out} right now; wait for it or stop it",
+                          DaggerError)
 
 
 def _unlock(out: Path, fd) -> None:
-    if fd is None:
-        return
-    try:
-        (out / LOCK_NAME).unlink()
-    except OSError:
-        pass
-    os.close(fd)
+    unlock_directory(out / LOCK_NAME, fd)
 
 
 def _settings_doc(cfg: DaggerConfig, data: Path | None, round0_checkpoint: Path | None) -> dict:

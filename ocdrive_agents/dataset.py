@@ -280,6 +280,34 @@ def _fsync_dir(path: Path) -> None:
 
 
 # --------------------------------------------------------------------------------------- manifest
+def lock_directory(lock_path: Path, busy: str, error: type[Exception] = None):
+    """Hold an exclusive ``flock`` on ``lock_path`` (created) so that two writers never share a
+    directory; returns the file descriptor (``None`` off POSIX) for :func:`unlock_directory`.
+    Raises ``error(busy)`` (default :class:`DatasetError`) when another process holds it."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        return None
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise (error or DatasetError)(busy) from None
+    return fd
+
+
+def unlock_directory(lock_path: Path, fd) -> None:
+    """Release a lock from :func:`lock_directory` and remove its file."""
+    if fd is None:
+        return
+    try:
+        lock_path.unlink()
+    except OSError:
+        pass
+    os.close(fd)
+
+
 def write_manifest(directory: str | os.PathLike, manifest: Mapping) -> Path:
     """Write ``manifest.json`` into ``directory`` atomically (temporary file, then rename).
 

@@ -118,6 +118,29 @@ def future_speeds(pose: np.ndarray, dt: float, horizon: int = FUTURE_FRAMES) -> 
     return np.stack([dist / span, turn / span], axis=1).astype(np.float32)
 
 
+def new_frames(env: OCDriveEnv, T: int, fields: dict | None = None) -> dict[str, np.ndarray]:
+    """Zeroed arrays of ``T`` rows for every field of ``fields`` (default :data:`FRAME_FIELDS`)."""
+    h, w = env.camera_config.height_px, env.camera_config.width_px
+    return {name: np.zeros((T,) + tuple({"H": h, "W": w, "K": MAX_BOXES}.get(d, d) for d in shape), dtype)
+            for name, (dtype, shape) in (fields or FRAME_FIELDS).items()}
+
+
+def record_frame(out: dict, t: int, env: OCDriveEnv, obs: dict, info: dict, pose) -> None:
+    """Store what frame ``t`` shows: the image, both box streams, the speed, pose, time and
+    whether the ego is in a collision (the driver's fields are the caller's)."""
+    world = env.world
+    out["image"][t] = obs["image"]
+    for prefix, st in env.box_streams().items():
+        out[f"{prefix}_boxes"][t] = st["boxes"]
+        out[f"{prefix}_box_mask"][t] = st["box_mask"]
+        out[f"{prefix}_box_class"][t] = st["box_class"]
+        out[f"{prefix}_box_score"][t] = st["box_score"]
+    out["speed"][t] = world.ego.speed
+    out["pose"][t] = pose
+    out["time_s"][t] = world.time_s
+    out["collision"][t] = info["collision"] != "none"
+
+
 def drive_episode(spec: EpisodeSpec, progress=None, env: OCDriveEnv | None = None) -> Episode:
     """Drive and record one episode.
 
@@ -143,9 +166,7 @@ def drive_episode(spec: EpisodeSpec, progress=None, env: OCDriveEnv | None = Non
     expert.reset(env, seed=int(spec.seed))
     noise = NoiseInjector(spec.noise, dt=world.config.dt, seed=int(spec.seed) ^ 0x0015E)
     T, H = spec.frames, FUTURE_FRAMES
-    h, w = env.camera_config.height_px, env.camera_config.width_px
-    out = {name: np.zeros((T,) + tuple({"H": h, "W": w, "K": MAX_BOXES}.get(d, d) for d in shape), dtype)
-           for name, (dtype, shape) in FRAME_FIELDS.items()}
+    out = new_frames(env, T)
     poses = np.zeros((T + H, 3))
     pending = 0
     for t in range(T + H):
@@ -159,22 +180,12 @@ def drive_episode(spec: EpisodeSpec, progress=None, env: OCDriveEnv | None = Non
             base = np.asarray(command, dtype=np.float64)
         executed, noisy, after = noise.apply(base)
         if t < T:
-            streams = env.box_streams()
-            out["image"][t] = obs["image"]
-            for prefix, st in streams.items():
-                out[f"{prefix}_boxes"][t] = st["boxes"]
-                out[f"{prefix}_box_mask"][t] = st["box_mask"]
-                out[f"{prefix}_box_class"][t] = st["box_class"]
-                out[f"{prefix}_box_score"][t] = st["box_score"]
-            out["speed"][t] = e.speed
+            record_frame(out, t, env, obs, info, poses[t])
             out["label"][t] = label
             out["expert_command"][t] = command
             out["executed_command"][t] = executed
             out["noise"][t] = noisy
             out["after_noise"][t] = after
-            out["pose"][t] = poses[t]
-            out["time_s"][t] = world.time_s
-            out["collision"][t] = info["collision"] != "none"
             pending += 1
             if progress is not None and pending >= 48:
                 progress(pending)
