@@ -222,6 +222,12 @@ class Study:
                         print(f"error: {exc}", flush=True)
                         raise StudyError(f"{task.key} failed: {exc} (log: {log_path}); fix it and run the same "
                                          "command again to continue") from None
+                    except Exception as exc:                  # a bug: its traceback goes to the stage log
+                        import traceback
+
+                        traceback.print_exc(file=log)
+                        raise StudyError(f"{task.key} failed with {type(exc).__name__}: {exc} (traceback in "
+                                         f"{log_path}); finished tasks are kept") from None
                 wall = time.perf_counter() - t0
                 self.state["tasks"][task.key] = {"done": True, "stage": task.stage, "wall_s": round(wall, 2),
                                                  "estimate_s": round(task.cost, 1)}

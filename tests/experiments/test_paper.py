@@ -158,3 +158,20 @@ def test_claims_read_the_numbers():
     verdicts = {c["claim"]: c["verdict"] for c in claims(_fake_eval(rates), None)}
     assert verdicts["Object-centric models beat object-agnostic ones in the town"] == "does not hold"
     assert verdicts["The highway is easier than the town, for every model"] == "does not hold"
+
+
+def test_a_failing_task_is_one_line_and_keeps_what_finished(tmp_path, monkeypatch):
+    study = paper.Study(paper.SCALES["tiny"], tmp_path / "w", tmp_path / "o", workers=1, device="cpu")
+
+    def boom():
+        raise TypeError("unsupported operand")
+
+    tasks = [paper.Task("collect/a", "collect", 1.0, lambda: None), paper.Task("train/b", "train", 1.0, boom)]
+    monkeypatch.setattr(study, "tasks", lambda: tasks)
+    with pytest.raises(paper.StudyError) as err:
+        study.run()
+    msg = str(err.value)
+    assert "train/b failed with TypeError" in msg and "\n" not in msg
+    assert "Traceback" in (tmp_path / "w" / "logs" / "train.log").read_text()
+    state = json.loads((tmp_path / "w" / "study.json").read_text())
+    assert state["tasks"]["collect/a"]["done"] and "train/b" not in state["tasks"]
