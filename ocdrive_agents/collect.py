@@ -383,7 +383,7 @@ def _positive_int(text: str) -> int:
     return v
 
 
-def _seed(text: str) -> int:
+def _nonneg_int(text: str) -> int:
     try:
         v = int(text)
     except ValueError:
@@ -391,6 +391,9 @@ def _seed(text: str) -> int:
     if v < 0:
         raise argparse.ArgumentTypeError(f"{text!r} must be a non-negative whole number")
     return v
+
+
+_seed = _nonneg_int          # seeds are non-negative whole numbers
 
 
 def _seconds(low: float, high: float, allow_zero: bool = False):

@@ -81,7 +81,8 @@ from ocdrive_env.envs import OCDriveEnv
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.locations import parse_location
 
-from .collect import FPS, MIN_SHARDS, SHARD_TARGET_FRAMES, Settings, _image_size, _Parser, _positive_int, _seed
+from .collect import (FPS, MIN_SHARDS, SHARD_TARGET_FRAMES, Settings, _image_size, _nonneg_int, _Parser,
+                      _positive_int, _seed)
 from .dataset import (EXTRA_FIELDS, MANIFEST_NAME, SMALL_CHUNK_FRAMES, SMALL_COMPRESSION, TMP_SUFFIX, DatasetError,
                       ShardWriter, check_shard, lock_directory, open_dataset, read_manifest, shard_name,
                       unlock_directory, write_manifest)
@@ -1007,16 +1008,6 @@ def _minutes(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number of minutes") from None
     if not (math.isfinite(v) and 0 < v <= 24 * 60):
         raise argparse.ArgumentTypeError(f"{text!r} is out of range; give minutes in (0, 1440]")
-    return v
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a non-negative whole number")
     return v
 
 
