@@ -151,7 +151,7 @@ def bench_detector_on_env(frames: int) -> dict:
 
 
 def _quality_job(job):
-    from ocdrive_agents.quality import measure
+    from ocdrive_agents.evaluation.quality import measure
 
     scene, driver, minutes, seed = job
     return measure(scene, driver, minutes, seed=seed)
@@ -177,10 +177,10 @@ def bench_train(data: Path | None, epochs: int = 2) -> dict:
 
     import torch
 
-    from ocdrive_agents.collect import Settings, collect
-    from ocdrive_agents.dataset import open_dataset
-    from ocdrive_agents.models import MODEL_NAMES, build_model
-    from ocdrive_agents.train import InMemoryFrames, TrainConfig, _to_torch, select_frames, train
+    from ocdrive_agents.data.collect import Settings, collect
+    from ocdrive_agents.data.dataset import open_dataset
+    from ocdrive_agents.policies.models import MODEL_NAMES, build_model
+    from ocdrive_agents.training.train import InMemoryFrames, TrainConfig, _to_torch, select_frames, train
 
     tmp = Path(tempfile.mkdtemp(prefix="ocdrive-bench-"))
     if data is None:
@@ -228,10 +228,10 @@ def bench_rollout(minutes: float = 1.0, checkpoint: Path | None = None) -> dict:
     freshly initialised weights: the cost does not depend on them) and for the expert."""
     import torch
 
-    from ocdrive_agents.evaluate import Protocol, run_rollout
-    from ocdrive_agents.expert import Expert
-    from ocdrive_agents.models import build_model, load_checkpoint
-    from ocdrive_agents.rollout import PolicyDriver
+    from ocdrive_agents.evaluation.protocol import Protocol, run_rollout
+    from ocdrive_env.expert import Expert
+    from ocdrive_agents.policies.models import build_model, load_checkpoint
+    from ocdrive_agents.evaluation.rollout import PolicyDriver
 
     torch.set_num_threads(1)
     net = load_checkpoint(checkpoint)[0] if checkpoint else build_model("sparse")
@@ -305,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
         print("\nNoisy detector vs ground truth on env frames (urban + highway test-1, IoU 0.5)")
         print(r["table"])
     if "expert" in sections:
-        from ocdrive_agents.quality import format_quality
+        from ocdrive_agents.evaluation.quality import format_quality
 
         rows = bench_expert(args.minutes, args.workers)
         results["expert"] = [q.to_dict() for q in rows]

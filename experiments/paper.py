@@ -240,8 +240,8 @@ class Study:
 
     # ------------------------------------------------------------------ stage 1
     def _collect(self, scene: str, frames: int, locations: str) -> None:
-        from ocdrive_agents.collect import Settings, collect
-        from ocdrive_agents.dataset import MANIFEST_NAME, read_manifest
+        from ocdrive_agents.data.collect import Settings, collect
+        from ocdrive_agents.data.dataset import MANIFEST_NAME, read_manifest
 
         name = scene if locations == "train" else f"{scene}-test"
         out = self.data(name)
@@ -255,7 +255,7 @@ class Study:
 
     # ------------------------------------------------------------------ stage 2
     def _train(self, scene: str, model: str, boxes: str) -> None:
-        from ocdrive_agents.train import SUMMARY_FILE, TrainConfig, train
+        from ocdrive_agents.training.train import SUMMARY_FILE, TrainConfig, train
 
         out = self.run_dir(scene, model, boxes)
         if (out / SUMMARY_FILE).exists():
@@ -271,13 +271,13 @@ class Study:
 
     # ------------------------------------------------------------------ stage 3
     def _locations(self) -> list[tuple[str, str]]:
-        from ocdrive_agents.rollout import resolve_locations
+        from ocdrive_agents.evaluation.rollout import resolve_locations
 
         return resolve_locations("test", "all")
 
     def _evaluate(self, agent: str, boxes: str) -> None:
-        from ocdrive_agents.evaluate import Protocol
-        from ocdrive_agents.rollout import format_table, run_evaluation
+        from ocdrive_agents.evaluation.protocol import Protocol
+        from ocdrive_agents.evaluation.rollout import format_table, run_evaluation
 
         protocol = Protocol(rollouts=self.s.rollouts, minutes=self.s.minutes)
         ck = None if agent in REFERENCE else {sc: self.run_dir(sc, agent, boxes) for sc in SCENES}
@@ -312,7 +312,7 @@ class Study:
                     device=self.device)
 
     def _dagger(self, model: str) -> None:
-        from ocdrive_agents.dagger import DaggerConfig, run_dagger
+        from ocdrive_agents.dagger.rounds import DaggerConfig, run_dagger
 
         cfg = DaggerConfig(model=model, env_id=ENV_IDS["urban"], rounds=self.s.dagger_rounds,
                            frames_per_round=self.s.dagger_frames, seed=self.seed, boxes="gt",
@@ -334,8 +334,8 @@ class Study:
 
 def ship_checkpoints(study: Study) -> Path:
     """Copy every trained model's weights and config (no optimiser state, no logs) into the package."""
-    from ocdrive_agents.models import CONFIG_FILE, WEIGHTS_FILE
-    from ocdrive_agents.rollout import SHIPPED
+    from ocdrive_agents.policies.models import CONFIG_FILE, WEIGHTS_FILE
+    from ocdrive_agents.evaluation.rollout import SHIPPED
 
     SHIPPED.mkdir(parents=True, exist_ok=True)
     for scene in SCENES:

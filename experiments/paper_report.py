@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ocdrive_agents.evaluate import summarize
+from ocdrive_agents.evaluation.protocol import summarize
 
 from .paper import (BOXES, DAGGER_MODELS, LABELS, MODELS, OBJECT_AGNOSTIC, OBJECT_CENTRIC, PAPER_FRACTIONS,
                     PAPER_TABLE_I, REFERENCE, SCENES, STAGES, _git_commit)
@@ -199,7 +199,7 @@ def plot_dagger(rows: dict, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ocdrive_agents.report import MODEL_COLORS
+    from ocdrive_agents.evaluation.report import MODEL_COLORS
 
     fig, ax = plt.subplots(figsize=(6.0, 4.0), dpi=150)
     for i, (model, rs) in enumerate(rows.items()):
@@ -234,7 +234,7 @@ def slowest_tasks(state: dict, n: int = 5) -> list[tuple[str, float]]:
 
 # ------------------------------------------------------------------------------ the report
 def write(study) -> dict:
-    from ocdrive_agents.report import (load_evaluation, plot_frames, plot_interventions, plot_maps,
+    from ocdrive_agents.evaluation.report import (load_evaluation, plot_frames, plot_interventions, plot_maps,
                                        plot_performance, write_tables)
 
     out = study.out

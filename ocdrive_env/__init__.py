@@ -9,10 +9,13 @@ from gymnasium.envs.registration import register, registry
 from .control import ACTION_NAMES, N_ACTIONS, PIDController, action_index, split_action
 from .errors import OCDriveError
 from .locations import held_out_locations, parse_location
+from .spec import BOX_STREAMS, ENV_SCENES, FRAME_HZ, MAX_BOXES, SCENE_ENV_IDS, SCENES
 
 __version__ = "0.1.0"
 
-ENV_IDS = {"OCDrive-Urban-v0": "ocdrive_env.envs:UrbanEnv", "OCDrive-Highway-v0": "ocdrive_env.envs:HighwayEnv"}
+_ENTRY_POINTS = {"urban": "ocdrive_env.envs:UrbanEnv", "highway": "ocdrive_env.envs:HighwayEnv"}
+ENV_IDS = {env_id: _ENTRY_POINTS[scene] for env_id, scene in ENV_SCENES.items()}
+"""Registered id -> entry point."""
 
 
 def _register() -> None:
@@ -24,4 +27,5 @@ def _register() -> None:
 _register()
 
 __all__ = ["ACTION_NAMES", "N_ACTIONS", "PIDController", "action_index", "split_action", "OCDriveError",
-           "held_out_locations", "parse_location", "ENV_IDS"]
+           "held_out_locations", "parse_location", "ENV_IDS", "ENV_SCENES", "SCENE_ENV_IDS", "SCENES",
+           "BOX_STREAMS", "FRAME_HZ", "MAX_BOXES"]

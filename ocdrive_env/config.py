@@ -8,10 +8,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from .errors import OCDriveError, check_choice, check_range
+from .spec import FRAME_HZ, SCENES
 from .world.highway import HighwayLayout
 from .world.town import TownLayout
-
-SCENES = ("urban", "highway")
 
 
 @dataclass(frozen=True)
@@ -34,7 +33,7 @@ class WorldConfig:
     n_vehicles: int | None = None
     n_pedestrians: int | None = None
     speed_limit_kmh: float = 20.0
-    frame_hz: float = 12.0
+    frame_hz: float = FRAME_HZ
     physics_substeps: int = 3
     time_of_day_h: float | None = None
     midblock_crossing_prob: float = 0.15

@@ -16,10 +16,10 @@ from .detector import DetectorConfig, NoisyDetector
 from .errors import OCDriveError, check_choice
 from .locations import parse_location
 from .topdown import TopDownMap
+from .spec import BOX_STREAMS, FRAME_HZ, IMAGE_SIDE_PX, MAX_BOXES
 from .world.sim import World
 
-MAX_BOXES = 32
-BOX_STREAMS = ("gt", "noisy")
+RESET_OPTIONS = ("location", "episode_s")
 ACTION_MODES = ("discrete", "continuous")
 COLLISION_PENALTY = 10.0
 OFFROAD_PENALTY_PER_S = 1.0
@@ -107,7 +107,7 @@ class OCDriveEnv(gym.Env):
     * v0: initial release.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 12}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": FRAME_HZ}
 
     def __init__(self, scene: str = "urban", location: str | int | None = "train", boxes: str = "gt",
                  action_mode: str = "discrete", image_size: tuple[int, int] = (96, 160),
@@ -120,14 +120,14 @@ class OCDriveEnv(gym.Env):
         check_choice("action_mode", action_mode, ACTION_MODES)
         if render_mode is not None:
             check_choice("render_mode", render_mode, self.metadata["render_modes"])
+        lo, hi = IMAGE_SIDE_PX
         try:
             h, w = (int(v) for v in image_size)
         except (TypeError, ValueError):
-            raise OCDriveError(f"image_size={image_size!r} must be (height, width) in pixels, each 8..2048") from None
-        if not (8 <= h <= 2048 and 8 <= w <= 2048):
-            raise OCDriveError(f"image_size={image_size!r} is out of range; each side must be 8..2048 pixels")
-        if not (isinstance(episode_s, (int, float)) and 1.0 <= episode_s <= 24 * 3600):
-            raise OCDriveError(f"episode_s={episode_s!r} is out of range; expected seconds in [1, 86400]")
+            raise OCDriveError(f"image_size={image_size!r} must be (height, width) in pixels, each {lo}..{hi}") from None
+        if not (lo <= h <= hi and lo <= w <= hi):
+            raise OCDriveError(f"image_size={image_size!r} is out of range; each side must be {lo}..{hi} pixels")
+        _check_episode_s(episode_s)
         self.world_config = WorldConfig(scene=scene, n_vehicles=n_vehicles, n_pedestrians=n_pedestrians,
                                         speed_limit_kmh=speed_limit_kmh, time_of_day_h=time_of_day_h)
         self.location_spec = parse_location(scene, location)
@@ -168,6 +168,11 @@ class OCDriveEnv(gym.Env):
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start an episode. ``options`` (highway-env's pattern) may hold ``"location"`` (as the
+        constructor's argument) and ``"episode_s"``; both stay in force for later resets, so one
+        env (and its camera caches) can drive a sequence of locations. Unknown keys are refused."""
+        if options:
+            self._apply_options(options)
         super().reset(seed=seed)
         episode_seed = int(self.np_random.integers(2 ** 31 - 1))
         self.world.reset(episode_seed)
@@ -202,7 +207,33 @@ class OCDriveEnv(gym.Env):
             return None
         return self.debug_view()
 
+    def separate_collision(self, observe: bool = True):
+        """Separate the bodies in contact with the ego (and put an ego that is off the road or
+        against a wall back on its lane), as the expert does before it drives on.
+
+        With ``observe=True`` returns the new ``(obs, info)`` of the state driven on (the camera
+        renders again; ``info`` keeps this frame's events). With ``observe=False`` returns ``None``
+        and the last observation stays the one ``step`` gave.
+        """
+        self.world.clear_collision()
+        if not observe:
+            return None
+        return self._observe(), self._info()
+
     # ------------------------------------------------------------------ helpers
+    def _apply_options(self, options: dict[str, Any]) -> None:
+        if not isinstance(options, dict):
+            raise OCDriveError(f"options={options!r} must be a dict with keys among {list(RESET_OPTIONS)}")
+        unknown = sorted(set(options) - set(RESET_OPTIONS))
+        if unknown:
+            raise OCDriveError(f"reset options {unknown} are not known; give only {list(RESET_OPTIONS)}")
+        if "episode_s" in options:
+            _check_episode_s(options["episode_s"])
+            self.episode_s = float(options["episode_s"])
+        if "location" in options:
+            self.location_spec = self.world.location_spec = parse_location(self.world_config.scene,
+                                                                           options["location"])
+
     def _to_command(self, action) -> tuple[float, float, float]:
         if self.action_mode == "discrete":
             a = np.asarray(action)
@@ -305,6 +336,11 @@ class OCDriveEnv(gym.Env):
         txt = f"{self.world.location.name}  {e.speed * 3.6:4.1f} km/h  {self.world.time_of_day_h:4.1f} h"
         cv2.putText(img, txt, (4, H - 6), cv2.FONT_HERSHEY_PLAIN, 0.9, (255, 255, 255), 1)
         return np.concatenate([img, top], axis=1)
+
+
+def _check_episode_s(episode_s) -> None:
+    if isinstance(episode_s, bool) or not (isinstance(episode_s, (int, float)) and 1.0 <= episode_s <= 24 * 3600):
+        raise OCDriveError(f"episode_s={episode_s!r} is out of range; expected seconds in [1, 86400]")
 
 
 class UrbanEnv(OCDriveEnv):

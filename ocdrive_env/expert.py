@@ -1,8 +1,7 @@
 """The privileged expert: drives from the simulator state, like GTA V's navigation AI in the paper.
 
 It lives in ``ocdrive_env`` because it is part of the world's privileged machinery (the env's
-``expert_labels=True`` asks it for the action of every frame); ``ocdrive_agents.expert``
-re-exports it for the agents' side.
+``expert_labels=True`` asks it for the action of every frame).
 
 It is the demonstrator of every dataset, the reference row of every results table, the driver
 that takes over during interventions and the labeller of DAgger, so it must be near-perfect and
@@ -33,33 +32,21 @@ The output is the continuous command ``(throttle, steer, brake)``; :func:`discre
 one of the 9 actions of :mod:`ocdrive_env.control` with the documented thresholds of
 :class:`ExpertConfig`.
 
-Every driver, learned or not, meets the same protocol (:class:`Driver`): ``reset(env, seed)``
-then ``act(obs, env)`` per frame, returning an action for the env's PID (an ``int``) or a
-continuous command (an array of 3).
+The expert meets the drivers' protocol of ``ocdrive_agents.drivers``: ``reset(env, seed)`` then
+``act(obs, env)`` per frame (here a continuous command, an array of 3).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from .control import FAST, LEFT, RIGHT, SLOW, STOP, STRAIGHT, action_index
+from .world.ego import EgoParams
 from .world.pedestrians import CROSS, CROSS_MID
 
-@runtime_checkable
-class Driver(Protocol):
-    """What every driver (expert, learned policy, baseline) implements.
-
-    ``act`` returns either an ``int`` (one of the 9 discrete actions, executed through the shared
-    PID controller) or a float array ``(throttle, steer, brake)``.
-    """
-
-    def reset(self, env, seed: int | None = None) -> None: ...
-
-    def act(self, obs: dict, env): ...
-
+EGO = EgoParams()
 
 @dataclass(frozen=True)
 class ExpertConfig:
@@ -120,32 +107,33 @@ class ExpertState:
 
 
 # --------------------------------------------------------------------------- discretisation
-def command_curvature(steer: float, wheelbase_m: float = 2.7, max_steer_deg: float = 35.0) -> float:
+def command_curvature(steer: float, ego: EgoParams = EGO) -> float:
     """Path curvature (1/m, positive = left) a steering command ``steer`` (positive right) asks for."""
-    return float(np.tan(-float(steer) * np.radians(max_steer_deg)) / wheelbase_m)
+    return float(np.tan(-float(steer) * np.radians(ego.max_steer_deg)) / ego.wheelbase_m)
 
 
 def discretise(command, speed: float, speed_limit: float, config: ExpertConfig = ExpertConfig(),
-               max_accel: float = 3.0, max_brake: float = 8.0, drag: float = 0.05) -> int:
+               ego: EgoParams = EGO) -> int:
     """The discrete action (0..8) closest in intent to a continuous ``(throttle, steer, brake)``.
 
-    Lateral: the curvature the steering asks for, ``tan(-steer * 35 deg) / 2.7 m``: left above
+    Lateral: the curvature the steering asks for, ``tan(-steer * max_steer_deg) / wheelbase_m``
+    (the ego's :class:`~ocdrive_env.world.ego.EgoParams`: 35 deg, 2.7 m): left above
     ``+curvature_threshold``, right below ``-curvature_threshold``, else straight.
 
     Longitudinal: the speed the car would reach in ``label_horizon_s`` at the commanded
-    acceleration (``3 throttle - 8 brake - 0.05 speed`` m/s^2, the ego's actuator model), as a
-    fraction of the speed limit: fast at or above ``fast_fraction``, stop below
-    ``stop_fraction``, slow in between.
+    acceleration (``max_accel * throttle - max_brake * brake - drag * speed``, the ego's actuator
+    model: 3, 8 m/s^2 and 0.05 /s), as a fraction of the speed limit: fast at or above
+    ``fast_fraction``, stop below ``stop_fraction``, slow in between.
     """
     throttle, steer, brake = (float(c) for c in command)
-    kappa = command_curvature(steer)
+    kappa = command_curvature(steer, ego)
     if kappa > config.curvature_threshold:
         lat = LEFT
     elif kappa < -config.curvature_threshold:
         lat = RIGHT
     else:
         lat = STRAIGHT
-    acc = throttle * max_accel - brake * max_brake - drag * speed
+    acc = throttle * ego.max_accel - brake * ego.max_brake - ego.drag * speed
     v_next = max(0.0, speed + acc * config.label_horizon_s)
     frac = v_next / max(speed_limit, 1e-6)
     lon = FAST if frac >= config.fast_fraction else (STOP if frac < config.stop_fraction else SLOW)
@@ -645,34 +633,3 @@ class Expert:
             elif ds < 0 and g < behind:
                 behind, v_b = g, tr.v[k]
         return ahead, v_a, behind, v_b
-
-
-class ExpertPID:
-    """The expert's discretised action, for the shared PID controller: the upper bound of every
-    learned policy (same interface as a learned discrete policy)."""
-
-    action_mode = "discrete"
-
-    def __init__(self, config: ExpertConfig = ExpertConfig()) -> None:
-        self.expert = Expert(config)
-
-    def reset(self, env, seed: int | None = None) -> None:
-        self.expert.reset(env, seed)
-
-    def act(self, obs, env) -> int:
-        return self.expert.label(env)
-
-
-class ConstantDriver:
-    """Always the same discrete action (default 3, straight-fast): the floor of every table."""
-
-    action_mode = "discrete"
-
-    def __init__(self, action: int = action_index(STRAIGHT, FAST)) -> None:
-        self.action = int(action)
-
-    def reset(self, env, seed: int | None = None) -> None:
-        pass
-
-    def act(self, obs, env) -> int:
-        return self.action

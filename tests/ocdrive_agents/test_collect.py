@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ocdrive_agents.collect import episode_seed, main
-from ocdrive_agents.dataset import open_dataset, shard_name
+from ocdrive_agents.data.collect import episode_seed, main
+from ocdrive_agents.data.dataset import open_dataset, shard_name
 
 TINY = ["--frames", "290", "--episode-s", "5", "--image-size", "48x80", "--seed", "3"]   # 5 episodes, last 50 frames
 REPO = Path(__file__).resolve().parents[2]
@@ -187,8 +187,8 @@ def test_module_runs_as_a_script():
 
 
 def test_test_locations_collect_held_out_towns_in_turn(tmp_path):
-    from ocdrive_agents.collect import Settings, collect
-    from ocdrive_agents.dataset import open_dataset
+    from ocdrive_agents.data.collect import Settings, collect
+    from ocdrive_agents.data.dataset import open_dataset
 
     collect(Settings(env_id="OCDrive-Urban-v0", frames=96, seed=1, episode_s=1.0, image_size=(32, 48),
                      locations="test"), tmp_path / "t", n_workers=1, quiet=True)

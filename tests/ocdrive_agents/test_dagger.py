@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from ocdrive_agents import dagger
-from ocdrive_agents.collect import Settings, collect
-from ocdrive_agents.dagger import (DAGGER_FIELDS, DaggerConfig, DaggerError, MixtureSpec, after_collision, beta_schedule,
+from ocdrive_agents.dagger import rounds as dagger
+from ocdrive_agents.data.collect import Settings, collect
+from ocdrive_agents.dagger.rounds import (DAGGER_FIELDS, DaggerConfig, DaggerError, MixtureSpec, after_collision, beta_schedule,
                                    drive_mixture_episode, main, make_mixture_env, run_dagger)
-from ocdrive_agents.dataset import open_dataset
-from ocdrive_agents.episodes import FRAME_FIELDS
-from ocdrive_agents.models import load_checkpoint
-from ocdrive_agents.rollout import PolicyDriver
-from ocdrive_agents.train import TrainConfig, train
+from ocdrive_agents.data.dataset import open_dataset
+from ocdrive_agents.data.episodes import FRAME_FIELDS
+from ocdrive_agents.policies.models import load_checkpoint
+from ocdrive_agents.evaluation.rollout import PolicyDriver
+from ocdrive_agents.training.train import TrainConfig, train
 from ocdrive_env.control import PIDController
 
 SIZE = (48, 80)
@@ -257,7 +257,7 @@ def test_round0_checkpoint_is_used_instead_of_training(round0, bc, tmp_path):
 
 
 def test_train_init_from_must_be_the_same_model(round0, bc, tmp_path):
-    from ocdrive_agents.train import TrainError
+    from ocdrive_agents.training.train import TrainError
 
     with pytest.raises(TrainError, match="holds a 'sparse' model"):
         train(TrainConfig(model="dense", epochs=1), round0, tmp_path / "d", init_from=bc, **QUIET)

@@ -9,10 +9,10 @@ import h5py
 import numpy as np
 import pytest
 
-from ocdrive_agents.dataset import (EXTRA_FIELDS, SCHEMA_VERSION, DatasetError, ShardWriter, open_dataset,
+from ocdrive_agents.data.dataset import (EXTRA_FIELDS, SCHEMA_VERSION, DatasetError, ShardWriter, open_dataset,
                                     read_manifest, shard_name, write_manifest)
-from ocdrive_agents.episodes import FRAME_FIELDS, EpisodeSpec, drive_episode, make_env
-from ocdrive_agents.noise import NoiseConfig
+from ocdrive_agents.data.episodes import FRAME_FIELDS, EpisodeSpec, drive_episode, make_env
+from ocdrive_agents.data.noise import NoiseConfig
 from ocdrive_env.errors import OCDriveError
 
 SIZE = (48, 80)

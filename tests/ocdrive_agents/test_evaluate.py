@@ -6,8 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from ocdrive_agents.evaluate import Protocol, aggregate, run_rollout, summarize
-from ocdrive_agents.rollout import main as rollout_main
+from ocdrive_agents.evaluation.protocol import Protocol, aggregate, run_rollout, summarize
+from ocdrive_agents.evaluation.rollout import main as rollout_main
+from ocdrive_env.expert import Expert
 
 P = Protocol(rollouts=1, minutes=1.0)
 FRAMES_15S = 15 * 12
@@ -79,8 +80,8 @@ def test_no_distance_while_intervened():
 
 
 def test_expert_has_no_incident_and_runs_repeat():
-    r1 = run_rollout(__import__("ocdrive_agents.expert", fromlist=["Expert"]).Expert(), "urban", "test-2", "noisy", 5, P)
-    r2 = run_rollout(__import__("ocdrive_agents.expert", fromlist=["Expert"]).Expert(), "urban", "test-2", "noisy", 5, P)
+    r1 = run_rollout(Expert(), "urban", "test-2", "noisy", 5, P)
+    r2 = run_rollout(Expert(), "urban", "test-2", "noisy", 5, P)
     assert r1 == r2
     assert r1["incidents"] == [] and r1["distance_m"] > 100
 
@@ -168,7 +169,7 @@ def test_rollout_cli_bad_input_is_one_line(args, needle, capsys, tmp_path):
 
 
 def test_checkpoint_of_another_model_is_refused(tmp_path, capsys):
-    from ocdrive_agents.models import build_model, save_checkpoint
+    from ocdrive_agents.policies.models import build_model, save_checkpoint
 
     save_checkpoint(tmp_path / "ck", build_model("baseline", image_size=(96, 160)))
     rc = rollout_main(["--model", "sparse", "--checkpoint", str(tmp_path / "ck"), "--out", str(tmp_path / "x")])

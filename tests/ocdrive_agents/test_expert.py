@@ -4,10 +4,11 @@ schedule; labels and future-speed targets of recorded episodes."""
 import numpy as np
 import pytest
 
-from ocdrive_agents.episodes import EpisodeSpec, drive_episode, future_speeds
-from ocdrive_agents.expert import (ConstantDriver, Driver, Expert, ExpertConfig, ExpertPID, command_curvature,
+from ocdrive_agents.data.episodes import EpisodeSpec, drive_episode, future_speeds
+from ocdrive_agents.drivers import ConstantDriver, Driver, ExpertPID
+from ocdrive_env.expert import (Expert, ExpertConfig, command_curvature,
                                    discretise)
-from ocdrive_agents.noise import NoiseConfig, NoiseInjector
+from ocdrive_agents.data.noise import NoiseConfig, NoiseInjector
 from ocdrive_env.config import WorldConfig
 from ocdrive_env.control import (FAST, LEFT, RIGHT, SLOW, STOP, STRAIGHT, PIDController, action_index,
                                  split_action)

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torchvision.ops import roi_align
 
-from ocdrive_agents.models import (MODEL_NAMES, OBJECT_MODELS, SELECTOR_MODELS, CheckpointError, ModelConfig,
+from ocdrive_agents.policies.models import (MODEL_NAMES, OBJECT_MODELS, SELECTOR_MODELS, CheckpointError, ModelConfig,
                                    ModelError, OCDrivePolicy, benchmark, build_model, fast_roi_align, load_checkpoint,
                                    masked_softmax, save_checkpoint, synthetic_batch)
 from ocdrive_env.errors import OCDriveError

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from ocdrive_agents.collect import Settings, collect
-from ocdrive_agents.dataset import open_dataset
-from ocdrive_agents.models import build_model
-from ocdrive_agents.offline import main
-from ocdrive_agents.speedbins import SpeedBins
-from ocdrive_agents.train import InMemoryFrames, evaluate
+from ocdrive_agents.data.collect import Settings, collect
+from ocdrive_agents.data.dataset import open_dataset
+from ocdrive_agents.policies.models import build_model
+from ocdrive_agents.training.offline import main
+from ocdrive_agents.training.speedbins import SpeedBins
+from ocdrive_agents.training.train import InMemoryFrames, evaluate
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import ocdrive_env  # noqa: F401  (registers the environments)
-from ocdrive_agents.report import (ReportError, draw_attention_frame, load_evaluation, load_frame, main,
+from ocdrive_agents.evaluation.report import (ReportError, draw_attention_frame, load_evaluation, load_frame, main,
                                    weight_colors)
 from ocdrive_env.config import WorldConfig
 from ocdrive_env.errors import OCDriveError

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from ocdrive_agents.models import MODEL_NAMES, load_checkpoint
-from ocdrive_agents.rollout import SHIPPED, default_checkpoint, main as rollout_main
+from ocdrive_agents.policies.models import MODEL_NAMES, load_checkpoint
+from ocdrive_agents.evaluation.rollout import SHIPPED, default_checkpoint, main as rollout_main
 
 
 @pytest.mark.parametrize("scene", ["urban", "highway"])

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from ocdrive_agents.collect import Settings, collect
-from ocdrive_agents.dataset import open_dataset
-from ocdrive_agents.models import MODEL_NAMES, load_checkpoint
-from ocdrive_agents.train import InMemoryFrames, TrainConfig, TrainError, evaluate, main, select_frames, train
+from ocdrive_agents.data.collect import Settings, collect
+from ocdrive_agents.data.dataset import open_dataset
+from ocdrive_agents.policies.models import MODEL_NAMES, load_checkpoint
+from ocdrive_agents.training.train import InMemoryFrames, TrainConfig, TrainError, evaluate, main, select_frames, train
 
 
 @pytest.fixture(scope="module")

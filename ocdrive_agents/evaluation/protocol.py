@@ -34,7 +34,7 @@ import numpy as np
 from ocdrive_env.envs import OCDriveEnv
 from ocdrive_env.errors import OCDriveError, check_range
 
-from .expert import Expert, world_of
+from ocdrive_env.expert import Expert, world_of
 
 SCHEMA_VERSION = 1
 CAUSES = ("collision", "stuck", "offroad")
@@ -101,7 +101,7 @@ def _command(env: OCDriveEnv, action) -> np.ndarray:
 
 def run_rollout(agent, scene: str, location: str, boxes: str, seed: int, protocol: Protocol,
                 on_frame=None, image_size: tuple[int, int] = (96, 160)) -> dict:
-    """Drive ``agent`` (any :class:`~ocdrive_agents.expert.Driver`) for one rollout; returns its record.
+    """Drive ``agent`` (any :class:`~ocdrive_agents.drivers.Driver`) for one rollout; returns its record.
 
     ``on_frame(env, obs, action, intervened)`` is called every frame (for videos).
     """

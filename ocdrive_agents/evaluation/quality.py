@@ -22,7 +22,8 @@ from ocdrive_env.control import PIDController
 from ocdrive_env.locations import parse_location
 from ocdrive_env.world.sim import World
 
-from .expert import ConstantDriver, Expert, ExpertPID
+from ocdrive_agents.drivers import ConstantDriver, ExpertPID
+from ocdrive_env.expert import Expert
 
 DRIVERS = {"expert": Expert, "expert-pid": ExpertPID, "straight-fast": ConstantDriver}
 

@@ -4,7 +4,7 @@
 
     import gymnasium, ocdrive_env
     from stable_baselines3 import PPO
-    from ocdrive_agents.sb3 import OCDriveExtractor, load_bc_weights
+    from ocdrive_agents.policies.sb3 import OCDriveExtractor, load_bc_weights
 
     env = gymnasium.make("OCDrive-Urban-v0")
     ppo = PPO("MultiInputPolicy", env, policy_kwargs=dict(
@@ -44,7 +44,7 @@ import gymnasium as gym
 import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
-from .models import CheckpointError, ModelConfig, ModelError, OCDrivePolicy, load_checkpoint
+from ocdrive_agents.policies.models import CheckpointError, ModelConfig, ModelError, OCDrivePolicy, load_checkpoint
 
 #: config fields that may differ between a checkpoint and the extractor it is loaded into
 _FREE_FIELDS = ("image_size", "backbone_weights", "dropout")

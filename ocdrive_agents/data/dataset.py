@@ -41,10 +41,12 @@ import numpy as np
 import ocdrive_env
 from ocdrive_env.errors import OCDriveError
 
+from ocdrive_agents import files
+from ocdrive_agents.files import TMP_SUFFIX, unlock_directory  # noqa: F401 (re-exported for the writers)
+
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 SHARD_PATTERN = re.compile(r"^shard-\d{5}\.h5$")
-TMP_SUFFIX = ".tmp"
 
 #: per-frame columns the writer adds to the episode's own fields
 EXTRA_FIELDS: dict[str, str] = {
@@ -235,9 +237,9 @@ class ShardWriter:
         f.attrs["complete"] = True
         f.close()
         self._closed = True
-        _fsync(self.tmp_path)
+        files.fsync_path(self.tmp_path)
         os.replace(self.tmp_path, self.path)
-        _fsync_dir(self.path.parent)
+        files.fsync_dir(self.path.parent)
         return self.path
 
     def abort(self, remove: bool = False) -> None:
@@ -261,51 +263,10 @@ class ShardWriter:
             self.abort()
 
 
-def _fsync(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _fsync_dir(path: Path) -> None:
-    if os.name == "posix":
-        _fsync(path)
-
-
 # --------------------------------------------------------------------------------------- manifest
-def lock_directory(lock_path: Path, busy: str, error: type[Exception] = None):
-    """Hold an exclusive ``flock`` on ``lock_path`` (created) so that two writers never share a
-    directory; returns the file descriptor (``None`` off POSIX) for :func:`unlock_directory`.
-    Raises ``error(busy)`` (default :class:`DatasetError`) when another process holds it."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not POSIX
-        return None
-    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        os.close(fd)
-        raise (error or DatasetError)(busy) from None
-    return fd
-
-
-def unlock_directory(lock_path: Path, fd) -> None:
-    """Release a lock from :func:`lock_directory` and remove its file."""
-    if fd is None:
-        return
-    try:
-        lock_path.unlink()
-    except OSError:
-        pass
-    os.close(fd)
+def lock_directory(lock_path: Path, busy: str, error: type[Exception] | None = None):
+    """:func:`ocdrive_agents.files.lock_directory` raising :class:`DatasetError` by default."""
+    return files.lock_directory(lock_path, busy, error or DatasetError)
 
 
 def write_manifest(directory: str | os.PathLike, manifest: Mapping) -> Path:
@@ -330,7 +291,7 @@ def write_manifest(directory: str | os.PathLike, manifest: Mapping) -> Path:
         os.replace(tmp, path)
     except OSError as exc:
         raise DatasetError(f"cannot write {path}: {exc}; check the directory is writable") from None
-    _fsync_dir(directory)
+    files.fsync_dir(directory)
     return path
 
 

@@ -1,7 +1,7 @@
 """Drive one demonstration episode and return it as arrays: the unit of dataset collection.
 
 An episode starts at a random training location (``location="train"``), is driven by the
-privileged expert (:mod:`ocdrive_agents.expert`) with periodic noise injection
+privileged expert (:mod:`ocdrive_env.expert`) with periodic noise injection
 (:mod:`ocdrive_agents.noise`), and records per frame everything DESIGN.md section 2 lists. The
 expert's *clean* command is what is labelled; the executed command carries the noise.
 
@@ -19,8 +19,8 @@ from ocdrive_env.control import N_ACTIONS
 from ocdrive_env.envs import MAX_BOXES, OCDriveEnv
 from ocdrive_env.locations import parse_location
 
-from .expert import Expert, ExpertConfig, discretise
-from .noise import NoiseConfig, NoiseInjector
+from ocdrive_env.expert import Expert, ExpertConfig, discretise
+from ocdrive_agents.data.noise import NoiseConfig, NoiseInjector
 
 ENV_SCENES = {"OCDrive-Urban-v0": "urban", "OCDrive-Highway-v0": "highway"}
 FUTURE_FRAMES = 4            # 1/3 s at 12 Hz: the horizon of the future-speed targets

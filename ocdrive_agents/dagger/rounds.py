@@ -81,17 +81,17 @@ from ocdrive_env.envs import OCDriveEnv
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.locations import parse_location
 
-from .collect import (FPS, MIN_SHARDS, SHARD_TARGET_FRAMES, Settings, _image_size, _nonneg_int, _Parser,
+from ocdrive_agents.data.collect import (FPS, MIN_SHARDS, SHARD_TARGET_FRAMES, Settings, _image_size, _nonneg_int, _Parser,
                       _positive_int, _seed)
-from .dataset import (EXTRA_FIELDS, MANIFEST_NAME, SMALL_CHUNK_FRAMES, SMALL_COMPRESSION, TMP_SUFFIX, DatasetError,
+from ocdrive_agents.data.dataset import (EXTRA_FIELDS, MANIFEST_NAME, SMALL_CHUNK_FRAMES, SMALL_COMPRESSION, TMP_SUFFIX, DatasetError,
                       ShardWriter, check_shard, lock_directory, open_dataset, read_manifest, shard_name,
                       unlock_directory, write_manifest)
-from .episodes import ENV_SCENES, FRAME_FIELDS, FUTURE_FRAMES, Episode, future_speeds, new_frames, record_frame
-from .evaluate import Protocol
-from .expert import ExpertConfig
-from .models import MODEL_NAMES, load_checkpoint, read_checkpoint_config
-from .rollout import PolicyDriver, resolve_locations, run_evaluation
-from .train import RESUME_DIR, STATE_FILE, SUMMARY_FILE, TrainConfig, train
+from ocdrive_agents.data.episodes import ENV_SCENES, FRAME_FIELDS, FUTURE_FRAMES, Episode, future_speeds, new_frames, record_frame
+from ocdrive_agents.evaluation.protocol import Protocol
+from ocdrive_env.expert import ExpertConfig
+from ocdrive_agents.policies.models import MODEL_NAMES, load_checkpoint, read_checkpoint_config
+from ocdrive_agents.evaluation.rollout import PolicyDriver, resolve_locations, run_evaluation
+from ocdrive_agents.training.train import RESUME_DIR, STATE_FILE, SUMMARY_FILE, TrainConfig, train
 
 SCHEMA_VERSION = 1
 SUMMARY_NAME = "dagger.json"
@@ -305,7 +305,7 @@ def after_collision(env: OCDriveEnv, info: dict) -> dict:
 
 def drive_mixture_episode(spec: MixtureSpec, learner, env: OCDriveEnv | None = None, progress=None) -> Episode:
     """Drive and record one DAgger episode: per frame the expert acts with probability ``beta``
-    (its continuous command), else ``learner`` (any :class:`~ocdrive_agents.expert.Driver`,
+    (its continuous command), else ``learner`` (any :class:`~ocdrive_agents.drivers.Driver`,
     usually :class:`ocdrive_agents.rollout.PolicyDriver`; a discrete action goes through the env's
     PID, which is reset at every hand-over from the expert to the learner).
 
@@ -948,7 +948,7 @@ def _round0_data(cfg: DaggerConfig, out: Path, data_dir: Path, data: Path | None
                  progress: bool, echo) -> tuple[list[dict], dict, dict]:
     """Round 0's expert shards copied into ``data_dir`` with the DAgger columns; returns
     ``(entries, source record, stats)``."""
-    from .collect import collect
+    from ocdrive_agents.data.collect import collect
 
     t0 = time.perf_counter()
     if data is None:
@@ -1117,7 +1117,3 @@ def main(argv: list[str] | None = None) -> int:
 
 __all__ = ["DaggerConfig", "DaggerError", "MixtureSpec", "beta_schedule", "drive_mixture_episode", "make_mixture_env",
            "plan_round", "run_dagger", "main", "DAGGER_FIELDS"]
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,239 @@
+"""What every ``python -m ocdrive_agents.<command>`` shares: argument types, range validators,
+one-line errors with fixed exit codes, Ctrl-C / SIGTERM handling, and command lines rebuilt from
+a config dataclass.
+
+Exit codes: 0 done, 1 an error while running (bad data, a missing checkpoint, an unwritable
+folder), 2 a usage error (bad flags or values; nothing was written), 130 interrupted (what was
+finished is kept; the message says how to go on).
+
+A command is ``main(argv) -> int`` built as::
+
+    def main(argv=None):
+        return run_main(build_parser(), argv, run, interrupted=hint)
+
+where ``run(args) -> int`` does the work and raises :class:`UsageError` for a bad combination of
+flags, any other :class:`~ocdrive_env.errors.OCDriveError` for a failure while running.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import re
+import shlex
+import signal
+import sys
+from typing import Any, Callable, Mapping
+
+from ocdrive_env.errors import OCDriveError
+from ocdrive_env.spec import IMAGE_SIDE_PX
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+SEED_MAX = 2 ** 32 - 1
+"""Seeds are whole numbers in ``[0, SEED_MAX]`` (what numpy's ``SeedSequence`` takes as one word)."""
+
+
+class UsageError(OCDriveError):
+    """A bad flag value or combination: reported in one line with exit code 2, nothing written."""
+
+
+class Parser(argparse.ArgumentParser):
+    """``argparse`` whose usage errors are one line (exit 2) instead of the usage block."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"error: {message} (see --help)\n")
+
+
+# ------------------------------------------------------------------------------ validators
+def check_whole(name: str, value: Any, low: int, high: int, error: type[Exception] = OCDriveError) -> int:
+    """``value`` as an ``int`` if it is a whole number (not a bool) in ``[low, high]``, else ``error``."""
+    if isinstance(value, bool) or not isinstance(value, int) and not (hasattr(value, "__index__")
+                                                                       and not isinstance(value, float)):
+        raise error(f"{name}={value!r} must be a whole number in [{low}, {high}]")
+    v = int(value)
+    if not low <= v <= high:
+        raise error(f"{name}={value!r} must be a whole number in [{low}, {high}]")
+    return v
+
+
+def check_number(name: str, value: Any, low: float, high: float, *, low_open: bool = False,
+                 error: type[Exception] = OCDriveError) -> float:
+    """``value`` as a ``float`` if it is a finite number (not a bool) in the range, else ``error``."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if ok:
+        ok = (value > low if low_open else value >= low) and value <= high
+    if not ok:
+        bracket = "(" if low_open else "["
+        raise error(f"{name}={value!r} is out of range; give a number in {bracket}{low:g}, {high:g}]")
+    return float(value)
+
+
+def check_image_size(name: str, value: Any, error: type[Exception] = OCDriveError) -> tuple[int, int]:
+    """``(height, width)`` as ints, each side within :data:`~ocdrive_env.spec.IMAGE_SIDE_PX`."""
+    lo, hi = IMAGE_SIDE_PX
+    try:
+        size = tuple(value)
+    except TypeError:
+        size = ()
+    if len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi for v in size):
+        raise error(f"{name}={value!r} must be (height, width) in whole pixels, each {lo}..{hi}")
+    return int(size[0]), int(size[1])
+
+
+# ------------------------------------------------------------------------------ argument types
+def _whole(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+
+
+def positive_int(text: str) -> int:
+    """A whole number >= 1."""
+    v = _whole(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a positive whole number")
+    return v
+
+
+def nonneg_int(text: str) -> int:
+    """A whole number >= 0."""
+    v = _whole(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a non-negative whole number")
+    return v
+
+
+def bounded_int(low: int, high: int) -> Callable[[str], int]:
+    """A whole number in ``[low, high]`` (a documented maximum keeps requests bounded)."""
+    def parse(text: str) -> int:
+        v = _whole(text)
+        if not low <= v <= high:
+            raise argparse.ArgumentTypeError(f"{text!r} is out of range; give a whole number in [{low}, {high}]")
+        return v
+    return parse
+
+
+def seed(text: str) -> int:
+    """A seed: a whole number in ``[0, 2**32 - 1]``."""
+    v = _whole(text)
+    if not 0 <= v <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a valid seed; give a whole number in [0, {SEED_MAX}]")
+    return v
+
+
+def number(low: float, high: float, unit: str = "a number", *, low_open: bool = False,
+           allow_zero: bool = False) -> Callable[[str], float]:
+    """A finite number in ``[low, high]`` (``(low, high]`` with ``low_open``; 0 also with ``allow_zero``)."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {unit}") from None
+        inside = (v > low if low_open else v >= low) and v <= high
+        if not (math.isfinite(v) and (inside or (allow_zero and v == 0))):
+            zero = "0 or " if allow_zero else ""
+            bracket = "(" if low_open else "["
+            raise argparse.ArgumentTypeError(f"{text!r} is out of range; give {zero}{unit} in "
+                                             f"{bracket}{low:g}, {high:g}]")
+        return v
+    return parse
+
+
+def seconds(low: float, high: float, allow_zero: bool = False) -> Callable[[str], float]:
+    """Seconds in ``[low, high]`` (or 0 with ``allow_zero``)."""
+    return number(low, high, "seconds", allow_zero=allow_zero)
+
+
+def fraction(text: str) -> float:
+    """A fraction in ``(0, 1]``."""
+    return number(0.0, 1.0, "a fraction", low_open=True)(text)
+
+
+def fractions(text: str) -> tuple[float, ...]:
+    """A comma-separated list of fractions in ``(0, 1]``, e.g. ``0.05,0.1,1``."""
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError(f"{text!r} holds no fractions; give e.g. 0.05,0.1,0.25,0.5,1")
+    return tuple(fraction(t) for t in items)
+
+
+def image_size(text: str) -> tuple[int, int]:
+    """``HxW`` in pixels, e.g. ``96x160``; each side within the env's accepted range."""
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"{text!r} is not HxW, e.g. 96x160")
+    h, w = int(m.group(1)), int(m.group(2))
+    lo, hi = IMAGE_SIDE_PX
+    if not (lo <= h <= hi and lo <= w <= hi):
+        raise argparse.ArgumentTypeError(f"{text!r} is out of range; each side must be {lo}..{hi} pixels")
+    return h, w
+
+
+# ------------------------------------------------------------------------------ running a command
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def run_main(parser: argparse.ArgumentParser, argv: list[str] | None, run: Callable[[argparse.Namespace], int | None],
+             interrupted: Callable[[argparse.Namespace], str] | None = None) -> int:
+    """Parse ``argv`` and call ``run(args)``, turning every expected failure into one line on
+    stderr and an exit code (see the module docstring). SIGTERM is handled like Ctrl-C;
+    ``interrupted(args)`` says what was kept and how to go on."""
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:            # --help (0) or a usage error (2, already printed)
+        return int(exc.code or 0)
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        return int(run(args) or 0)
+    except KeyboardInterrupt:
+        print(interrupted(args) if interrupted else "interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except UsageError as exc:
+        print(f"error: {exc} (see --help)", file=sys.stderr)
+        return EXIT_USAGE
+    except OCDriveError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except OSError as exc:               # an unwritable or vanished folder, a full disk
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        print(f"error: {exc.strerror or exc}{where}; check the path and its permissions", file=sys.stderr)
+        return EXIT_ERROR
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+# ------------------------------------------------------------------------------ command lines
+def _format(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, tuple) and len(value) == 2 and all(isinstance(v, int) for v in value):
+        return f"{value[0]}x{value[1]}"          # an image size
+    return shlex.quote(str(value))
+
+
+def command_line(prog: str, config: Any, flags: Mapping[str, str], extra: Mapping[str, Any] | None = None) -> str:
+    """``python -m <prog>`` with one flag per field of the dataclass ``config`` named in ``flags``
+    (field name -> flag; fields left out of ``flags`` are not flags), then ``extra`` flags.
+    Fields that are None are left out. Every flag in ``flags`` must be a field of ``config``."""
+    names = {f.name for f in dataclasses.fields(config)}
+    unknown = sorted(set(flags) - names)
+    if unknown:
+        raise ValueError(f"flags for fields {unknown} that {type(config).__name__} does not have")
+    parts = [f"python -m {prog}"]
+    for name, flag in flags.items():
+        value = getattr(config, name)
+        if value is None or value is False:
+            continue
+        parts.append(flag if value is True else f"{flag} {_format(value)}")
+    for flag, value in (extra or {}).items():
+        if value is None or value is False:
+            continue
+        parts.append(flag if value is True else f"{flag} {_format(value)}")
+    return " ".join(parts)

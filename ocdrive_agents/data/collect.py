@@ -1,0 +1,501 @@
+"""Collect a demonstration dataset: ``python -m ocdrive_agents.collect --frames N --out DIR``.
+
+The job is a deterministic list of episodes: ``--frames`` is cut into episodes of
+``--episode-s`` seconds (12 frames a second; the last one shorter), episode ``i`` is driven from
+the seed ``SeedSequence([--seed, i])`` at a random training location, and consecutive episodes
+are grouped into shards of a fixed size (:func:`plan_shards`). Worker processes take shards
+from a queue, each reusing one environment, and write them through :class:`ShardWriter` (a
+``.tmp`` file renamed when complete). What is collected depends only on the settings, never on
+``--workers``.
+
+``manifest.json`` is written at the start with ``complete: false`` and rewritten at the end with
+the counts and ``complete: true``. An interrupted run (Ctrl-C, a kill, a crash) keeps its
+complete shards; the same command with ``--resume`` checks the settings match, deletes the
+stray ``.tmp`` files and collects only what is missing or damaged.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import queue
+import re
+import shlex
+import signal
+import sys
+import time
+import traceback
+from dataclasses import asdict, dataclass, field, is_dataclass
+from pathlib import Path
+
+import numpy as np
+
+import ocdrive_env
+from ocdrive_env.errors import OCDriveError
+from ocdrive_env.locations import N_TEST
+
+from ocdrive_agents.data.dataset import (MANIFEST_NAME, TMP_SUFFIX, DatasetError, ShardWriter, check_shard, dataset_files,
+                      lock_directory, read_manifest, shard_name, unlock_directory, write_manifest)
+from ocdrive_agents.data.episodes import DRIVERS, ENV_SCENES, EpisodeSpec, drive_episode, make_env
+from ocdrive_env.expert import ExpertConfig
+from ocdrive_agents.data.noise import NoiseConfig
+
+FPS = 12                      # frames per simulated second
+SHARD_TARGET_FRAMES = 3600    # a shard holds about this many frames (5 min of driving) ...
+MIN_SHARDS = 16               # ... but a job is cut into at least this many shards when it can be
+LOCK_NAME = ".collect.lock"
+EXIT_USAGE = 2
+EXIT_ERROR = 1
+EXIT_INTERRUPTED = 130
+
+
+# ------------------------------------------------------------------------------------ the plan
+@dataclass(frozen=True)
+class Settings:
+    """What determines the dataset's contents (``--workers`` does not)."""
+
+    env_id: str
+    frames: int
+    seed: int = 0
+    episode_s: float = 60.0
+    image_size: tuple[int, int] = (96, 160)
+    driver: str = "expert"
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+    locations: str = "train"
+
+    def __post_init__(self) -> None:
+        if self.locations not in ("train", "test"):
+            raise OCDriveError(f"locations={self.locations!r} is not valid; choose train or test")
+
+    @property
+    def episode_frames(self) -> int:
+        return max(1, int(round(self.episode_s * FPS)))
+
+    def record(self) -> dict:
+        """The settings as stored in (and compared against) the manifest."""
+        return _jsonable({"env_id": self.env_id, "scene": ENV_SCENES[self.env_id], "frames_requested": self.frames,
+                          "seed": self.seed, "episode_s": self.episode_s, "episode_frames": self.episode_frames,
+                          "locations": self.locations,
+                          "image_size": list(self.image_size), "driver": self.driver,
+                          "noise": _config_dict(self.noise), "expert": _config_dict(self.expert)})
+
+    def command(self, out: Path) -> str:
+        h, w = self.image_size
+        return (f"python -m ocdrive_agents.collect --env {self.env_id} --frames {self.frames} "
+                f"--out {shlex.quote(str(out))} --seed {self.seed} --noise-every {self.noise.every_s:g} "
+                f"--episode-s {self.episode_s:g} --image-size {h}x{w} --driver {self.driver}")
+
+
+@dataclass(frozen=True)
+class ShardPlan:
+    index: int
+    file: str
+    episodes: tuple[EpisodeSpec, ...]
+
+    @property
+    def frames(self) -> int:
+        return sum(e.frames for e in self.episodes)
+
+    def entry(self) -> dict:
+        return {"file": self.file, "frames": self.frames, "episodes": len(self.episodes),
+                "first_episode": self.episodes[0].index}
+
+
+def _config_dict(cfg) -> dict:
+    return asdict(cfg) if is_dataclass(cfg) else dict(vars(cfg))
+
+
+def _jsonable(obj):
+    return json.loads(json.dumps(obj))
+
+
+def episode_seed(seed: int, index: int) -> int:
+    """The seed of episode ``index`` of a job with ``seed``."""
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1, np.uint32)[0])
+
+
+def plan_episodes(settings: Settings) -> list[EpisodeSpec]:
+    """The job's episodes, in order: ``frames`` cut into ``episode_frames`` pieces, last one shorter."""
+    per = settings.episode_frames
+    n = math.ceil(settings.frames / per)
+    n_test = N_TEST[ENV_SCENES[settings.env_id]]
+    specs = []
+    for i in range(n):
+        frames = per if i < n - 1 else settings.frames - per * (n - 1)
+        specs.append(EpisodeSpec(env_id=settings.env_id, index=i, seed=episode_seed(settings.seed, i), frames=frames,
+                                 image_size=tuple(settings.image_size), driver=settings.driver,
+                                 noise=settings.noise, expert=settings.expert,
+                                 location="train" if settings.locations == "train" else f"test-{i % n_test}"))
+    return specs
+
+
+def plan_shards(settings: Settings) -> list[ShardPlan]:
+    """Group the episodes into shards of ``E`` consecutive episodes, ``E`` = the number that makes
+    about :data:`SHARD_TARGET_FRAMES` frames, lowered so a job has at least :data:`MIN_SHARDS`
+    shards when it has that many episodes (so small jobs still spread over the workers)."""
+    specs = plan_episodes(settings)
+    per_shard = max(1, round(SHARD_TARGET_FRAMES / settings.episode_frames))
+    per_shard = max(1, min(per_shard, math.ceil(len(specs) / MIN_SHARDS)))
+    return [ShardPlan(k, shard_name(k), tuple(specs[a:a + per_shard]))
+            for k, a in enumerate(range(0, len(specs), per_shard))]
+
+
+# ------------------------------------------------------------------------------------ workers
+def _worker(tasks, results, parent_pid: int, lock_fd: int | None) -> None:
+    """Worker process: take shards from ``tasks`` until ``None``, write them, report to ``results``."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)      # the main process handles Ctrl-C
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)     # and stops workers with SIGTERM: die quietly
+    if lock_fd is not None:
+        try:
+            os.close(lock_fd)                            # the lock belongs to the main process
+        except OSError:
+            pass
+
+    def report(n: int) -> None:
+        if os.getppid() != parent_pid:                   # the main process is gone: stop at once
+            os._exit(3)
+        results.put(("progress", int(n)))
+
+    env = None
+    while True:
+        task = tasks.get()
+        if task is None:
+            return
+        plan, path, attrs = task
+        try:
+            with ShardWriter(path, attrs=attrs) as writer:
+                for spec in plan.episodes:
+                    if env is None:
+                        env = make_env(spec)
+                    writer.write(drive_episode(spec, progress=report, env=env))
+            results.put(("done", plan.index, writer.n_frames, writer.n_episodes))
+        except BaseException as exc:  # noqa: BLE001 - everything goes back to the main process
+            results.put(("error", plan.index, f"{type(exc).__name__}: {exc}", traceback.format_exc(),
+                         isinstance(exc, OCDriveError)))
+            return
+
+
+def _mp_context():
+    # fork is cheap (no re-import per worker) and safe here: the main process starts its workers
+    # before it has any thread or open HDF5 file. Elsewhere, spawn.
+    if sys.platform.startswith("linux"):
+        return mp.get_context("fork")
+    return mp.get_context("spawn")
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def _run_workers(todo: list[ShardPlan], out: Path, settings: Settings, n_workers: int, total_frames: int,
+                 done_frames: int, lock_fd: int | None, quiet: bool = False) -> None:
+    from tqdm import tqdm
+
+    ctx = _mp_context()
+    tasks, results = ctx.Queue(), ctx.Queue()
+    attrs = {"env_id": settings.env_id, "image_size": list(settings.image_size), "driver": settings.driver}
+    n_workers = max(1, min(n_workers, len(todo)))
+    procs = [ctx.Process(target=_worker, args=(tasks, results, os.getpid(), lock_fd), daemon=True,
+                         name=f"collect-worker-{w}") for w in range(n_workers)]
+    for p in procs:          # before the first put: no queue feeder thread exists at fork time
+        p.start()
+    for plan in todo:
+        tasks.put((plan, str(out / plan.file), {**attrs, "shard": plan.index, "first_episode": plan.episodes[0].index}))
+    for _ in range(n_workers):
+        tasks.put(None)
+    remaining = {plan.index for plan in todo}
+    bar = tqdm(total=total_frames, initial=done_frames, unit="frame", desc=f"collect {ENV_SCENES[settings.env_id]}",
+               dynamic_ncols=True, smoothing=0.05, mininterval=0.5, file=sys.stderr, disable=quiet)
+    try:
+        while remaining:
+            try:
+                msg = results.get(timeout=0.5)
+            except queue.Empty:
+                for p in procs:
+                    if p.exitcode not in (None, 0):
+                        raise DatasetError(f"a collection worker died (exit code {p.exitcode}, out of memory?); "
+                                           f"complete shards are kept, rerun with --resume")
+                if all(p.exitcode is not None for p in procs) and results.empty():
+                    raise DatasetError(f"the collection workers stopped with {len(remaining)} shards left; "
+                                       "rerun with --resume")
+                continue
+            kind = msg[0]
+            if kind == "progress":
+                bar.update(msg[1])
+            elif kind == "done":
+                remaining.discard(msg[1])
+                bar.set_postfix_str(f"{len(todo) - len(remaining)}/{len(todo)} shards", refresh=False)
+            elif kind == "error":
+                _, k, line, tb, user_error = msg
+                if not user_error:
+                    sys.stderr.write(tb)
+                raise DatasetError(f"collecting shard {k} failed: {line}; complete shards are kept, "
+                                   "fix the cause and rerun with --resume")
+    finally:
+        bar.close()
+        for p in procs:
+            if p.is_alive() and remaining:
+                p.terminate()
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.kill()
+                p.join()
+        tasks.cancel_join_thread()
+        results.cancel_join_thread()
+
+
+# ------------------------------------------------------------------------------ the directory
+def _contents(out: Path) -> list[Path]:
+    return [p for p in out.iterdir() if p.name != LOCK_NAME] if out.is_dir() else []
+
+
+def _lock(out: Path):
+    """Hold ``out/.collect.lock`` so two collections never write one directory. Returns the fd."""
+    return lock_directory(out / LOCK_NAME, f"another collection is writing to {out} right now; wait for it or stop it")
+
+
+def _manifest(settings: Settings, plans: list[ShardPlan], out: Path, n_workers: int, complete: bool,
+              done: set[int], extra: dict | None = None) -> dict:
+    data = {"package_version": ocdrive_env.__version__, **settings.record(), "n_workers": n_workers,
+            "n_frames": sum(p.frames for p in plans if p.index in done),
+            "n_episodes": sum(len(p.episodes) for p in plans if p.index in done),
+            "n_shards": len(plans), "shards": [p.entry() for p in plans], "complete": complete,
+            "command": settings.command(out)}
+    data.update(extra or {})
+    return data
+
+
+def _compare(old: dict, settings: Settings, plans: list[ShardPlan], out: Path) -> None:
+    new = settings.record()
+    flags = {"env_id": "--env", "frames_requested": "--frames", "seed": "--seed", "episode_s": "--episode-s",
+             "image_size": "--image-size", "driver": "--driver", "noise": "--noise-every / noise config",
+             "expert": "expert config", "episode_frames": "--episode-s", "scene": "--env"}
+    diffs = []
+    for k, v in new.items():
+        was = old.get(k)
+        if was == v:
+            continue
+        if isinstance(v, dict) and isinstance(was, dict):
+            label = "noise config" if k == "noise" else flags.get(k, k)
+            diffs += [f"{label} {key} {was.get(key)!r} there, {v.get(key)!r} here"
+                      for key in sorted(set(v) | set(was)) if was.get(key) != v.get(key)]
+        else:
+            diffs.append(f"{flags.get(k, k)} {was!r} there, {v!r} here")
+    if diffs:
+        raise DatasetError(f"cannot --resume {out}: it was collected with other settings ({'; '.join(diffs[:3])}); "
+                           f"rerun with its settings ({old.get('command', 'see its manifest.json')}) or pass --overwrite")
+    if _jsonable([p.entry() for p in plans]) != old.get("shards"):
+        raise DatasetError(f"cannot --resume {out}: its shard layout differs from what this ocdrive plans "
+                           f"(written by ocdrive {old.get('package_version')}); pass --overwrite to collect it again")
+
+
+def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: bool = False,
+            overwrite: bool = False, quiet: bool = False) -> dict:
+    """Collect (or finish) the dataset ``settings`` describes into ``out``; returns its manifest.
+
+    Raises :class:`DatasetError` for a directory that is in the way (existing data without
+    ``resume``/``overwrite``, other settings on resume, a collection already running there) and
+    :class:`KeyboardInterrupt` when interrupted (complete shards are kept).
+    """
+    out = Path(out)
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr))
+    plans = plan_shards(settings)
+    total = sum(p.frames for p in plans)
+    if out.exists() and not out.is_dir():
+        raise DatasetError(f"--out {out} exists and is not a directory; choose a directory path")
+    existing = _contents(out)
+    has_manifest = (out / MANIFEST_NAME).is_file()
+    if existing and not (resume or overwrite):
+        what = "a dataset" if has_manifest else f"{len(existing)} files"
+        raise DatasetError(f"--out {out} already holds {what}; pass --resume to continue it, --overwrite to "
+                           "replace it, or choose another --out")
+    foreign = [p for p in existing if p not in set(dataset_files(out))]
+    if existing and overwrite and not has_manifest and foreign:
+        raise DatasetError(f"--overwrite: {out} holds files that are not an OCDrive dataset (e.g. {foreign[0].name}); "
+                           "refusing to delete them, choose another --out")
+    if existing and resume and not has_manifest:
+        raise DatasetError(f"cannot --resume {out}: it has no {MANIFEST_NAME}; pass --overwrite to start again "
+                           "or choose another --out")
+    old = read_manifest(out) if (existing and resume) else None
+    if old is not None:
+        _compare(old, settings, plans, out)
+
+    out.mkdir(parents=True, exist_ok=True)
+    lock_fd = _lock(out)
+    try:
+        if overwrite and existing:
+            for p in dataset_files(out):
+                p.unlink()
+            say(f"--overwrite: removed the old dataset in {out}")
+        done: set[int] = set()
+        for p in out.iterdir():
+            if p.name.endswith(TMP_SUFFIX):
+                p.unlink()                                  # a shard (or manifest) cut off mid-write
+        if old is not None:
+            for plan in plans:
+                path = out / plan.file
+                if not path.exists():
+                    continue
+                try:
+                    check_shard(path, plan.frames, len(plan.episodes))
+                    done.add(plan.index)
+                except DatasetError as exc:
+                    say(f"--resume: {exc}; collecting it again")
+                    path.unlink()
+        todo = [p for p in plans if p.index not in done]
+        if old is not None:
+            say(f"--resume: {len(done)} of {len(plans)} shards complete, {len(todo)} to collect")
+        write_manifest(out, _manifest(settings, plans, out, n_workers, False, done))
+        t0 = time.perf_counter()
+        done_frames = sum(p.frames for p in plans if p.index in done)
+        if todo:
+            _run_workers(todo, out, settings, n_workers, total, done_frames, lock_fd, quiet)
+        elapsed = time.perf_counter() - t0
+        collected = total - done_frames
+        stats = {"last_run": {"n_workers": min(n_workers, max(len(todo), 1)), "frames": collected,
+                              "elapsed_s": round(elapsed, 3),
+                              "frames_per_s": round(collected / elapsed, 2) if collected and elapsed > 0 else None}}
+        manifest = _manifest(settings, plans, out, n_workers, True, {p.index for p in plans}, stats)
+        write_manifest(out, manifest)
+        return manifest
+    finally:
+        unlock_directory(out / LOCK_NAME, lock_fd)
+
+
+# ------------------------------------------------------------------------------------ the CLI
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2, nothing written
+        self.exit(EXIT_USAGE, f"error: {message} (see --help)\n")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a positive whole number")
+    return v
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a non-negative whole number")
+    return v
+
+
+_seed = _nonneg_int          # seeds are non-negative whole numbers
+
+
+def _seconds(low: float, high: float, allow_zero: bool = False):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+        if not (math.isfinite(v) and (low <= v <= high or (allow_zero and v == 0))):
+            zero = "0 or " if allow_zero else ""
+            raise argparse.ArgumentTypeError(f"{text!r} is out of range; give {zero}seconds in [{low:g}, {high:g}]")
+        return v
+    return parse
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"{text!r} is not HxW, e.g. 96x160")
+    h, w = int(m.group(1)), int(m.group(2))
+    if not (8 <= h <= 2048 and 8 <= w <= 2048):
+        raise argparse.ArgumentTypeError(f"{text!r} is out of range; each side must be 8..2048 pixels")
+    return h, w
+
+
+def build_parser() -> argparse.ArgumentParser:
+    cores = os.cpu_count() or 1
+    p = _Parser(prog="python -m ocdrive_agents.collect",
+                description="Collect a demonstration dataset: the privileged expert drives random routes through "
+                            "training locations, with periodic noise injection, and every frame is written to "
+                            "HDF5 shards in --out (plus manifest.json). The result depends only on the settings, "
+                            "not on --workers.",
+                epilog="Exit codes: 0 done, 1 error (message on stderr), 2 bad arguments (nothing written), "
+                       "130 interrupted (complete shards kept; rerun the same command with --resume).")
+    p.add_argument("--env", choices=sorted(ENV_SCENES), default="OCDrive-Urban-v0",
+                   help="environment to drive in: the urban town or the highway circuit (default: OCDrive-Urban-v0)")
+    p.add_argument("--frames", type=_positive_int, required=True, metavar="N",
+                   help="total frames to collect, a positive number (12 frames per simulated second; required)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="dataset directory to write, created if missing; must be empty unless --resume or "
+                        "--overwrite (required)")
+    p.add_argument("--workers", type=_positive_int, default=cores, metavar="N",
+                   help=f"worker processes; does not change the data (default: the number of CPU cores, {cores} here)")
+    p.add_argument("--seed", type=_seed, default=0, metavar="N",
+                   help="job seed, >= 0; episode i is seeded by numpy SeedSequence([seed, i]) (default: 0)")
+    shortest = NoiseConfig().duration_max_s      # a period must fit the longest impulse
+    p.add_argument("--noise-every", type=_seconds(shortest, 3600.0, allow_zero=True), default=30.0, metavar="S",
+                   help=f"seconds of driving between two injected steering impulses, {shortest:g}..3600, or 0 to "
+                        "disable noise (default: 30 s)")
+    p.add_argument("--episode-s", type=_seconds(1.0, 3600.0), default=60.0, metavar="S",
+                   help="seconds per episode, 1..3600; each episode has a new training location, traffic and "
+                        "route, and the last one is shorter when --frames does not divide evenly (default: 60 s)")
+    p.add_argument("--image-size", type=_image_size, default=(96, 160), metavar="HxW",
+                   help="camera image height x width in pixels, each 8..2048 (default: 96x160)")
+    p.add_argument("--driver", choices=DRIVERS, default="expert",
+                   help="expert: its continuous command is executed; expert-pid: its discretised label is "
+                        "executed by the shared PID controller (default: expert)")
+    p.add_argument("--locations", choices=("train", "test"), default="train",
+                   help="train: a random training location per episode (default); test: the held-out locations in "
+                        "turn, for evaluation data (the offline study's test set; never train on it)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--resume", action="store_true",
+                      help="continue an interrupted collection in --out (same settings required): keep its complete "
+                           "shards, delete stray .tmp files, collect the missing or damaged shards")
+    mode.add_argument("--overwrite", action="store_true",
+                      help="delete the dataset already in --out (its manifest and shards) and collect from scratch")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:          # --help (0) or a usage error (2, already printed)
+        return int(exc.code or 0)
+    try:
+        settings = Settings(env_id=args.env, frames=args.frames, seed=args.seed, episode_s=args.episode_s,
+                            image_size=tuple(args.image_size), driver=args.driver,
+                            noise=NoiseConfig(every_s=float(args.noise_every)), locations=args.locations)
+    except OCDriveError as exc:
+        print(f"error: {exc} (see --help)", file=sys.stderr)
+        return EXIT_USAGE
+
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+    previous = signal.signal(signal.SIGTERM, on_term)
+    t0 = time.perf_counter()
+    try:
+        manifest = collect(settings, args.out, args.workers, resume=args.resume, overwrite=args.overwrite)
+    except KeyboardInterrupt:
+        kept = sum(1 for p in Path(args.out).glob("shard-*.h5")) if Path(args.out).is_dir() else 0
+        print(f"interrupted: {kept} complete shards kept in {args.out}; run the same command with --resume "
+              "to finish", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except OCDriveError as exc:        # DatasetError included
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    elapsed = time.perf_counter() - t0
+    run = manifest.get("last_run", {})
+    rate = f", {run['frames_per_s']:.0f} frames/s with {run['n_workers']} worker{'s' if run['n_workers'] != 1 else ''}" if run.get("frames_per_s") else ""
+    print(f"wrote {manifest['n_frames']} frames ({manifest['n_episodes']} episodes, {manifest['n_shards']} shards) "
+          f"to {args.out} in {elapsed:.1f} s{rate}")
+    return 0

@@ -1,0 +1,132 @@
+"""Drivers: everything that can drive an OCDrive env, behind one small protocol.
+
+A driver is ``reset(env, seed)`` once per episode, then ``act(obs, env)`` every frame, returning
+either an ``int`` (one of the 9 discrete actions, executed through the env's shared PID
+controller) or a float array ``(throttle, steer, brake)``. The privileged
+:class:`~ocdrive_env.expert.Expert` (continuous) is one; so are the expert's discretised action
+through the PID (:class:`ExpertPID`, the bound of every learned policy), a constant action
+(:class:`ConstantDriver`, the floor) and a trained policy (:class:`PolicyDriver`).
+
+:func:`load_agent` is the one place that turns a name (``expert``, ``expert-pid``,
+``straight-fast`` or a model name) and a checkpoint into a driver; rollout, DAgger, the quality
+benchmark and the study all use it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from ocdrive_env.control import FAST, STRAIGHT, action_index
+from ocdrive_env.errors import OCDriveError
+from ocdrive_env.expert import Expert, ExpertConfig
+
+
+@runtime_checkable
+class Driver(Protocol):
+    """What every driver (expert, learned policy, baseline) implements.
+
+    ``act`` returns either an ``int`` (one of the 9 discrete actions, executed through the shared
+    PID controller) or a float array ``(throttle, steer, brake)``.
+    """
+
+    def reset(self, env, seed: int | None = None) -> None: ...
+
+    def act(self, obs: dict, env): ...
+
+
+class ExpertPID:
+    """The expert's discretised action, for the shared PID controller: the upper bound of every
+    learned policy (same interface as a learned discrete policy)."""
+
+    action_mode = "discrete"
+
+    def __init__(self, config: ExpertConfig = ExpertConfig()) -> None:
+        self.expert = Expert(config)
+
+    def reset(self, env, seed: int | None = None) -> None:
+        self.expert.reset(env, seed)
+
+    def act(self, obs, env) -> int:
+        return self.expert.label(env)
+
+
+class ConstantDriver:
+    """Always the same discrete action (default 3, straight-fast): the floor of every table."""
+
+    action_mode = "discrete"
+
+    def __init__(self, action: int = action_index(STRAIGHT, FAST)) -> None:
+        self.action = int(action)
+
+    def reset(self, env, seed: int | None = None) -> None:
+        pass
+
+    def act(self, obs, env) -> int:
+        return self.action
+
+
+class PolicyDriver:
+    """A trained policy as a :class:`Driver`: greedy action on the env's
+    observation. ``last`` holds the model's output of the last frame (weights, attention)."""
+
+    action_mode = "discrete"
+
+    def __init__(self, model) -> None:
+        import torch
+
+        self.model = model.eval()
+        self.torch = torch
+        self.last = None
+
+    def reset(self, env, seed: int | None = None) -> None:
+        self.last = None
+
+    def act(self, obs, env) -> int:
+        t = self.torch
+        with t.no_grad():
+            out = self.model(t.from_numpy(obs["image"][None]), t.from_numpy(obs["boxes"][None]),
+                             t.from_numpy(obs["box_mask"][None].astype(np.bool_)),
+                             speed=t.from_numpy(obs["speed"][None]))
+        self.last = out
+        return int(out.logits[0].argmax())
+
+
+SHIPPED = Path(__file__).resolve().parent / "checkpoints"
+"""The package's own trained models (the small study's), used when there is no run of your own."""
+
+
+def shipped_checkpoint(scene: str, model: str, boxes: str = "gt") -> Path:
+    """Where the package's own trained model of ``scene``/``model``/``boxes`` is (it may not exist)."""
+    return SHIPPED / f"{scene}-{model}-{boxes}"
+
+
+def default_checkpoint(scene: str, model: str, boxes: str = "gt") -> Path:
+    """``runs/<scene>-<model>`` (your own training run) if it exists, else the shipped model."""
+    own = Path("runs") / f"{scene}-{model}"
+    if own.exists():
+        return own
+    shipped = shipped_checkpoint(scene, model, boxes)
+    return shipped if shipped.exists() else own
+
+
+def load_agent(model: str, checkpoint: str | None, scene: str, boxes: str = "gt"):
+    if model == "expert":
+        return Expert()
+    if model == "expert-pid":
+        return ExpertPID()
+    if model == "straight-fast":
+        return ConstantDriver()
+    from ocdrive_agents.policies.models import load_checkpoint
+
+    path = Path(checkpoint) if checkpoint else default_checkpoint(scene, model, boxes)
+    if not path.exists():
+        raise OCDriveError(f"no checkpoint at {path}; train one with: python -m ocdrive_agents.train --model {model} "
+                           f"--data data/{scene} --out {path}   (or pass --checkpoint DIR)")
+    net, _ = load_checkpoint(path)
+    if net.config.name != model:
+        raise OCDriveError(f"checkpoint {path} holds a {net.config.name!r} model, not {model!r}; pass "
+                           f"--model {net.config.name} or another --checkpoint")
+    return PolicyDriver(net)

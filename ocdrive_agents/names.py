@@ -1,0 +1,54 @@
+"""The agents' side's fixed names, each defined here once and imported everywhere else.
+
+The model family of the paper and how tables label it, the reference drivers, the incident
+causes of closed-loop evaluation, and the checkpoint naming scheme. The world's facts (env ids,
+scenes, box streams, frame rate, collision kinds) are in :mod:`ocdrive_env.spec` and re-exported
+here for convenience.
+"""
+
+from __future__ import annotations
+
+from ocdrive_env.spec import BOX_STREAMS, COLLISION_KINDS, ENV_SCENES, FRAME_HZ, SCENE_ENV_IDS, SCENES
+
+MODEL_NAMES: tuple[str, ...] = ("baseline", "pixel_attention", "dense", "sparse", "sparse_concat", "heuristic")
+"""The paper's six policies, in its order."""
+
+OBJECT_MODELS: tuple[str, ...] = ("dense", "sparse", "sparse_concat", "heuristic")
+"""The object-centric models: their heads read boxes."""
+
+OBJECT_AGNOSTIC: tuple[str, ...] = ("baseline", "pixel_attention")
+"""The models that see only pixels."""
+
+SELECTOR_MODELS: tuple[str, ...] = ("dense", "sparse", "sparse_concat")
+"""The heads with a learned per-box selector."""
+
+TOPK_MODELS: tuple[str, ...] = ("sparse", "sparse_concat", "heuristic")
+"""The heads that keep only the top k boxes."""
+
+REFERENCE_DRIVERS: tuple[str, ...] = ("expert", "expert-pid", "straight-fast")
+"""Drivers that need no checkpoint: the privileged expert, its discretised action through the
+shared PID (the bound of every learned policy) and a constant straight-fast action (the floor)."""
+
+LABELS: dict[str, str] = {
+    "baseline": "baseline", "pixel_attention": "pixel attention", "dense": "dense object",
+    "sparse": "sparse object", "sparse_concat": "sparse object concat", "heuristic": "heuristic selector",
+    "expert": "expert", "expert-pid": "expert through PID", "straight-fast": "straight, fast",
+}
+"""How tables and figures name each model and driver."""
+
+INCIDENT_CAUSES: tuple[str, ...] = ("collision", "stuck", "offroad")
+"""What starts an intervention in closed-loop evaluation."""
+
+CAUSE_LABELS: dict[str, str] = {"collision": "collision", "stuck": "stuck", "offroad": "off-road"}
+"""How tables and figures name each incident cause."""
+
+
+def run_name(scene: str, model: str, boxes: str) -> str:
+    """The one naming scheme of training runs and shipped checkpoints: ``<scene>-<model>-<boxes>``
+    (``urban-sparse-gt``); the standard place of your own is ``runs/<run_name>``."""
+    return f"{scene}-{model}-{boxes}"
+
+
+__all__ = ["BOX_STREAMS", "COLLISION_KINDS", "ENV_SCENES", "FRAME_HZ", "SCENE_ENV_IDS", "SCENES", "MODEL_NAMES",
+           "OBJECT_MODELS", "OBJECT_AGNOSTIC", "SELECTOR_MODELS", "TOPK_MODELS", "REFERENCE_DRIVERS", "LABELS",
+           "INCIDENT_CAUSES", "CAUSE_LABELS", "run_name"]

@@ -1,0 +1,201 @@
+"""The offline study (the paper's Table I): ``python -m ocdrive_agents.offline --model all --data data/urban``.
+
+Each model is trained (the BC recipe of :mod:`ocdrive_agents.train`, 3 epochs) to predict the
+expert's future linear and angular speed over the next 1/3 s as one of 900 joint bins
+(:mod:`ocdrive_agents.speedbins`), on 5, 10, 25, 50 and 100% of the training episodes, and scored
+by the softmax cross-entropy (the paper's "perplexity") on held-out data:
+
+* ``--test-data DIR``: a dataset collected on the *held-out locations*
+  (``python -m ocdrive_agents.collect --locations test ...``), the paper's protocol;
+* otherwise the validation episodes of ``--data`` (other episodes, but training towns); the
+  table says which.
+
+The bin edges are fixed once from the training data's range (all of ``--data``'s training
+episodes) and used for every model and fraction. Writes ``offline.json``, ``table.md``,
+``table.csv`` and ``offline_loss.png`` (loss against fraction, one line per model) to ``--out``;
+each trained model stays in ``--out/<model>-<fraction>/`` (an existing one is reused, so an
+interrupted study resumes).
+
+Bring your own data: any directory in the dataset format of :mod:`ocdrive_agents.dataset` with
+``image``, ``<boxes>_boxes``, ``<boxes>_box_mask``, ``speed`` and ``future_speed`` per frame works
+(for dash-cam footage: frames at 12 Hz, the speed from the car, the future speeds from the
+logged speed and course; boxes from any detector, mask 0 for empty slots).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ocdrive_env.errors import OCDriveError
+
+from ocdrive_agents.data.dataset import DatasetError, open_dataset
+from ocdrive_agents.policies.models import MODEL_NAMES, load_checkpoint
+from ocdrive_agents.training.speedbins import SpeedBins
+from ocdrive_agents.training.train import InMemoryFrames, TrainConfig, TrainError, evaluate, select_frames, train
+
+FRACTIONS = (0.05, 0.1, 0.25, 0.5, 1.0)
+LABELS = {"baseline": "baseline", "pixel_attention": "pixel attention", "dense": "dense object",
+          "heuristic": "heuristic selector", "sparse": "sparse object", "sparse_concat": "sparse object concat"}
+
+
+def parse_fractions(text: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise OCDriveError(f"--fractions {text!r} must be comma-separated numbers in (0, 1]") from None
+    if not vals or any(not (0 < v <= 1) for v in vals):
+        raise OCDriveError(f"--fractions {text!r}: every fraction must be in (0, 1]")
+    return tuple(sorted(set(vals)))
+
+
+def parse_models(text: str) -> tuple[str, ...]:
+    names = MODEL_NAMES if text == "all" else tuple(x.strip() for x in text.split(",") if x.strip())
+    bad = [n for n in names if n not in MODEL_NAMES]
+    if bad or not names:
+        raise OCDriveError(f"unknown model {bad[0] if bad else text!r}; choose all or some of {', '.join(MODEL_NAMES)}")
+    return names
+
+
+def _check_targets(ds, what: str) -> None:
+    if "future_speed" not in ds.fields:
+        raise OCDriveError(f"{what} {ds.directory} has no future_speed targets; collect it with "
+                           "python -m ocdrive_agents.collect (or add the field, see --help)")
+
+
+def run(models, data: Path, out: Path, fractions=FRACTIONS, test_data: Path | None = None, boxes: str = "gt",
+        epochs: int = 3, seed: int = 0, progress: bool = True, device: str = "cpu") -> dict:
+    ds = open_dataset(data)
+    _check_targets(ds, "dataset")
+    base = TrainConfig(model=models[0], boxes=boxes, epochs=epochs, seed=seed, target="future", bins=(1.0, 1.0))
+    train_idx, val_idx, _ = select_frames(ds, base)
+    bins = SpeedBins.from_data(ds.get(train_idx, fields=("future_speed",))["future_speed"])
+    if test_data is not None:
+        tds = open_dataset(test_data)
+        _check_targets(tds, "test dataset")
+        test_store = InMemoryFrames(tds, tds.indices(drop_flagged=True), boxes, target="future")
+        test_name = f"held-out locations ({test_data})"
+    else:
+        test_store = InMemoryFrames(ds, val_idx, boxes, target="future")
+        test_name = f"validation episodes of {data} (training towns)"
+    if test_store.n == 0:
+        raise OCDriveError("the test set has no frames")
+    out.mkdir(parents=True, exist_ok=True)
+    results: dict = {}
+    for name in models:
+        for frac in fractions:
+            run_dir = out / f"{name}-{frac:g}"
+            cfg = TrainConfig(model=name, boxes=boxes, epochs=epochs, seed=seed, data_fraction=frac,
+                              target="future", bins=(bins.v_max, bins.w_max))
+            if not (run_dir / "train.json").exists():
+                train(cfg, data, run_dir, overwrite=True, progress=False, echo=lambda *a: None, device=device)
+            model, _ = load_checkpoint(run_dir)
+            r = evaluate(model, test_store, bins=bins)
+            summary = json.loads((run_dir / "train.json").read_text())
+            results.setdefault(name, {})[f"{frac:g}"] = {"test_loss": r["loss"], "test_accuracy": r["accuracy"],
+                                                          "train_frames": summary["split"]["train_frames"]}
+            if progress:
+                print(f"{name:<15} {frac:>5.0%}  test cross-entropy {r['loss']:.3f}", file=sys.stderr)
+    prior = np.bincount(bins.encode(ds.get(train_idx, fields=("future_speed",))["future_speed"]),
+                        minlength=bins.n_classes).astype(float) + 1.0
+    prior /= prior.sum()
+    test_labels = bins.encode(test_store.arrays["future_speed"])
+    doc = {"test_set": test_name, "test_frames": int(test_store.n), "bins": bins.to_dict(), "fractions": list(fractions),
+           "epochs": epochs, "boxes": boxes, "seed": seed, "uniform_loss": math.log(bins.n_classes),
+           "prior_loss": float(-np.log(prior[test_labels]).mean()), "results": results}
+    (out / "offline.json").write_text(json.dumps(doc, indent=1))
+    _tables(doc, out)
+    _plot(doc, out)
+    return doc
+
+
+def format_table(doc: dict) -> str:
+    fr = doc["fractions"]
+    head = "| % data trained on | " + " | ".join(f"{f:.0%}" for f in fr) + " |"
+    lines = [head, "|---|" + "---:|" * len(fr)]
+    best = {f"{f:g}": min(v[f"{f:g}"]["test_loss"] for v in doc["results"].values()) for f in fr}
+    for name, row in doc["results"].items():
+        cells = []
+        for f in fr:
+            x = row[f"{f:g}"]["test_loss"]
+            cells.append(f"**{x:.2f}**" if x == best[f"{f:g}"] else f"{x:.2f}")
+        lines.append(f"| {LABELS.get(name, name)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _tables(doc: dict, out: Path) -> None:
+    text = (f"Test cross-entropy of the 900-way future-speed prediction (lower is better) on {doc['test_set']}, "
+            f"{doc['test_frames']} frames; uniform guessing {doc['uniform_loss']:.2f}, the training bin frequencies "
+            f"{doc['prior_loss']:.2f}. Bins: 30 x 30 over [0, {doc['bins']['v_max']}] m/s x "
+            f"[-{doc['bins']['w_max']}, {doc['bins']['w_max']}] rad/s.\n\n" + format_table(doc) + "\n")
+    (out / "table.md").write_text(text)
+    with open(out / "table.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["model", "fraction", "test_loss", "test_accuracy", "train_frames"])
+        for name, row in doc["results"].items():
+            for f, v in row.items():
+                w.writerow([name, f, f"{v['test_loss']:.5f}", f"{v['test_accuracy']:.5f}", v["train_frames"]])
+
+
+def _plot(doc: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=150)
+    fr = doc["fractions"]
+    for name, row in doc["results"].items():
+        ax.plot([100 * f for f in fr], [row[f"{f:g}"]["test_loss"] for f in fr], marker="o", label=LABELS.get(name, name))
+    ax.axhline(doc["prior_loss"], color="grey", ls="--", lw=1, label="training bin frequencies")
+    ax.set_xscale("log")
+    ax.set_xticks([100 * f for f in fr])
+    ax.set_xticklabels([f"{f:.0%}" for f in fr])
+    ax.set_xlabel("training data used (share of episodes)")
+    ax.set_ylabel("test cross-entropy (900 bins)")
+    ax.set_title("Offline future-speed prediction (paper Table I)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "offline_loss.png")
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m ocdrive_agents.offline", description=__doc__.split("\n\n")[0].replace("``", ""),
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog="Exit codes: 0 done, 1 error (one line), 2 bad arguments.")
+    ap.add_argument("--model", default="all", help="a model, a comma-separated list, or all (default: all)")
+    ap.add_argument("--data", required=True, type=Path, help="training dataset (ocdrive_agents.collect)")
+    ap.add_argument("--test-data", type=Path, default=None,
+                    help="held-out dataset (collect --locations test); default: the validation episodes of --data")
+    ap.add_argument("--fractions", default="0.05,0.1,0.25,0.5,1",
+                    help="shares of the training episodes, each in (0, 1] (default: 0.05,0.1,0.25,0.5,1)")
+    ap.add_argument("--boxes", default="gt", choices=("gt", "noisy"), help="box stream (default: gt)")
+    ap.add_argument("--epochs", type=int, default=3, help="epochs per training (default: 3, the paper's)")
+    ap.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
+    ap.add_argument("--out", type=Path, default=Path("runs/offline"), help="output directory (default: runs/offline)")
+    ap.add_argument("--quiet", action="store_true", help="no progress output")
+    args = ap.parse_args(argv)
+    try:
+        models = parse_models(args.model)
+        fractions = parse_fractions(args.fractions)
+        if args.epochs < 1:
+            raise OCDriveError(f"--epochs {args.epochs} must be at least 1")
+    except OCDriveError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        doc = run(models, args.data, args.out, fractions, args.test_data, args.boxes, args.epochs, args.seed,
+                  progress=not args.quiet)
+    except (OCDriveError, DatasetError, TrainError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print((args.out / "table.md").read_text())
+    return 0
