@@ -22,8 +22,6 @@ import math
 import multiprocessing as mp
 import os
 import queue
-import re
-import shlex
 import signal
 import sys
 import time
@@ -35,21 +33,26 @@ import numpy as np
 
 import ocdrive_env
 from ocdrive_env.errors import OCDriveError
-from ocdrive_env.locations import N_TEST
-
-from ocdrive_agents.data.dataset import (MANIFEST_NAME, TMP_SUFFIX, DatasetError, ShardWriter, check_shard, dataset_files,
-                      lock_directory, read_manifest, shard_name, unlock_directory, write_manifest)
-from ocdrive_agents.data.episodes import DRIVERS, ENV_SCENES, EpisodeSpec, drive_episode, make_env
 from ocdrive_env.expert import ExpertConfig
+from ocdrive_env.locations import N_TEST
+from ocdrive_env.spec import ENV_SCENES, FRAME_HZ, frames_for
+
+from ocdrive_agents import cli
+from ocdrive_agents.data.dataset import (MANIFEST_NAME, TMP_SUFFIX, DatasetError, ShardWriter, check_shard, dataset_files,
+                                         lock_directory, read_manifest, shard_name, unlock_directory, write_manifest)
+from ocdrive_agents.data.episodes import DRIVERS, EpisodeSpec, drive_episode, make_env
 from ocdrive_agents.data.noise import NoiseConfig
 
-FPS = 12                      # frames per simulated second
 SHARD_TARGET_FRAMES = 3600    # a shard holds about this many frames (5 min of driving) ...
 MIN_SHARDS = 16               # ... but a job is cut into at least this many shards when it can be
 LOCK_NAME = ".collect.lock"
-EXIT_USAGE = 2
-EXIT_ERROR = 1
-EXIT_INTERRUPTED = 130
+LOCATIONS = ("train", "test")
+MAX_FRAMES = 100_000_000      # 1e8 frames (about 3.2 simulated months; 530 GB of shards): the largest job accepted
+PROG = "ocdrive_agents.collect"
+
+#: Settings field -> its command-line flag (the command line is rebuilt from these)
+FLAGS = {"env_id": "--env", "frames": "--frames", "seed": "--seed", "episode_s": "--episode-s",
+         "image_size": "--image-size", "driver": "--driver", "locations": "--locations"}
 
 
 # ------------------------------------------------------------------------------------ the plan
@@ -68,12 +71,20 @@ class Settings:
     locations: str = "train"
 
     def __post_init__(self) -> None:
-        if self.locations not in ("train", "test"):
-            raise OCDriveError(f"locations={self.locations!r} is not valid; choose train or test")
+        if self.env_id not in ENV_SCENES:
+            raise OCDriveError(f"env_id={self.env_id!r} is not valid; choose one of {', '.join(sorted(ENV_SCENES))}")
+        cli.check_whole("frames", self.frames, 1, MAX_FRAMES)
+        cli.check_whole("seed", self.seed, 0, cli.SEED_MAX)
+        cli.check_number("episode_s", self.episode_s, 1.0, 3600.0)
+        object.__setattr__(self, "image_size", cli.check_image_size("image_size", self.image_size))
+        if self.driver not in DRIVERS:
+            raise OCDriveError(f"driver={self.driver!r} is not valid; choose one of {', '.join(DRIVERS)}")
+        if self.locations not in LOCATIONS:
+            raise OCDriveError(f"locations={self.locations!r} is not valid; choose one of {', '.join(LOCATIONS)}")
 
     @property
     def episode_frames(self) -> int:
-        return max(1, int(round(self.episode_s * FPS)))
+        return max(1, frames_for(self.episode_s))
 
     def record(self) -> dict:
         """The settings as stored in (and compared against) the manifest."""
@@ -84,10 +95,9 @@ class Settings:
                           "noise": _config_dict(self.noise), "expert": _config_dict(self.expert)})
 
     def command(self, out: Path) -> str:
-        h, w = self.image_size
-        return (f"python -m ocdrive_agents.collect --env {self.env_id} --frames {self.frames} "
-                f"--out {shlex.quote(str(out))} --seed {self.seed} --noise-every {self.noise.every_s:g} "
-                f"--episode-s {self.episode_s:g} --image-size {h}x{w} --driver {self.driver}")
+        """The command line that collects exactly this dataset into ``out``."""
+        return cli.command_line(PROG, self, FLAGS, extra={"--noise-every": float(self.noise.every_s),
+                                                          "--out": str(out)})
 
 
 @dataclass(frozen=True)
@@ -272,8 +282,7 @@ def _manifest(settings: Settings, plans: list[ShardPlan], out: Path, n_workers: 
 
 def _compare(old: dict, settings: Settings, plans: list[ShardPlan], out: Path) -> None:
     new = settings.record()
-    flags = {"env_id": "--env", "frames_requested": "--frames", "seed": "--seed", "episode_s": "--episode-s",
-             "image_size": "--image-size", "driver": "--driver", "noise": "--noise-every / noise config",
+    flags = {**FLAGS, "frames_requested": "--frames", "noise": "--noise-every / noise config",
              "expert": "expert config", "episode_frames": "--episode-s", "scene": "--env"}
     diffs = []
     for k, v in new.items():
@@ -350,6 +359,10 @@ def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: 
         todo = [p for p in plans if p.index not in done]
         if old is not None:
             say(f"--resume: {len(done)} of {len(plans)} shards complete, {len(todo)} to collect")
+        if todo:
+            say(f"collect: {sum(p.frames for p in todo)} frames of {settings.env_id} in "
+                f"{sum(len(p.episodes) for p in todo)} episodes, {len(todo)} shards, "
+                f"{max(1, min(n_workers, len(todo)))} worker(s) -> {out}")
         write_manifest(out, _manifest(settings, plans, out, n_workers, False, done))
         t0 = time.perf_counter()
         done_frames = sum(p.frames for p in plans if p.index in done)
@@ -368,60 +381,9 @@ def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: 
 
 
 # ------------------------------------------------------------------------------------ the CLI
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, exit 2, nothing written
-        self.exit(EXIT_USAGE, f"error: {message} (see --help)\n")
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a positive whole number")
-    return v
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a non-negative whole number")
-    return v
-
-
-_seed = _nonneg_int          # seeds are non-negative whole numbers
-
-
-def _seconds(low: float, high: float, allow_zero: bool = False):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-        if not (math.isfinite(v) and (low <= v <= high or (allow_zero and v == 0))):
-            zero = "0 or " if allow_zero else ""
-            raise argparse.ArgumentTypeError(f"{text!r} is out of range; give {zero}seconds in [{low:g}, {high:g}]")
-        return v
-    return parse
-
-
-def _image_size(text: str) -> tuple[int, int]:
-    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
-    if not m:
-        raise argparse.ArgumentTypeError(f"{text!r} is not HxW, e.g. 96x160")
-    h, w = int(m.group(1)), int(m.group(2))
-    if not (8 <= h <= 2048 and 8 <= w <= 2048):
-        raise argparse.ArgumentTypeError(f"{text!r} is out of range; each side must be 8..2048 pixels")
-    return h, w
-
-
 def build_parser() -> argparse.ArgumentParser:
     cores = os.cpu_count() or 1
-    p = _Parser(prog="python -m ocdrive_agents.collect",
+    p = cli.Parser(prog="python -m ocdrive_agents.collect",
                 description="Collect a demonstration dataset: the privileged expert drives random routes through "
                             "training locations, with periodic noise injection, and every frame is written to "
                             "HDF5 shards in --out (plus manifest.json). The result depends only on the settings, "
@@ -430,30 +392,31 @@ def build_parser() -> argparse.ArgumentParser:
                        "130 interrupted (complete shards kept; rerun the same command with --resume).")
     p.add_argument("--env", choices=sorted(ENV_SCENES), default="OCDrive-Urban-v0",
                    help="environment to drive in: the urban town or the highway circuit (default: OCDrive-Urban-v0)")
-    p.add_argument("--frames", type=_positive_int, required=True, metavar="N",
-                   help="total frames to collect, a positive number (12 frames per simulated second; required)")
+    p.add_argument("--frames", type=cli.bounded_int(1, MAX_FRAMES), required=True, metavar="N",
+                   help=f"total frames to collect, 1..{MAX_FRAMES:.0e} ({FRAME_HZ:g} frames per simulated second; required)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
                    help="dataset directory to write, created if missing; must be empty unless --resume or "
                         "--overwrite (required)")
-    p.add_argument("--workers", type=_positive_int, default=cores, metavar="N",
+    p.add_argument("--workers", type=cli.positive_int, default=cores, metavar="N",
                    help=f"worker processes; does not change the data (default: the number of CPU cores, {cores} here)")
-    p.add_argument("--seed", type=_seed, default=0, metavar="N",
-                   help="job seed, >= 0; episode i is seeded by numpy SeedSequence([seed, i]) (default: 0)")
+    p.add_argument("--seed", type=cli.seed, default=0, metavar="N",
+                   help="job seed, 0..2**32-1; episode i is seeded by numpy SeedSequence([seed, i]) (default: 0)")
     shortest = NoiseConfig().duration_max_s      # a period must fit the longest impulse
-    p.add_argument("--noise-every", type=_seconds(shortest, 3600.0, allow_zero=True), default=30.0, metavar="S",
+    p.add_argument("--noise-every", type=cli.seconds(shortest, 3600.0, allow_zero=True), default=30.0, metavar="S",
                    help=f"seconds of driving between two injected steering impulses, {shortest:g}..3600, or 0 to "
                         "disable noise (default: 30 s)")
-    p.add_argument("--episode-s", type=_seconds(1.0, 3600.0), default=60.0, metavar="S",
+    p.add_argument("--episode-s", type=cli.seconds(1.0, 3600.0), default=60.0, metavar="S",
                    help="seconds per episode, 1..3600; each episode has a new training location, traffic and "
                         "route, and the last one is shorter when --frames does not divide evenly (default: 60 s)")
-    p.add_argument("--image-size", type=_image_size, default=(96, 160), metavar="HxW",
+    p.add_argument("--image-size", type=cli.image_size, default=(96, 160), metavar="HxW",
                    help="camera image height x width in pixels, each 8..2048 (default: 96x160)")
     p.add_argument("--driver", choices=DRIVERS, default="expert",
                    help="expert: its continuous command is executed; expert-pid: its discretised label is "
                         "executed by the shared PID controller (default: expert)")
-    p.add_argument("--locations", choices=("train", "test"), default="train",
+    p.add_argument("--locations", choices=LOCATIONS, default="train",
                    help="train: a random training location per episode (default); test: the held-out locations in "
                         "turn, for evaluation data (the offline study's test set; never train on it)")
+    p.add_argument("--quiet", action="store_true", help="print only the final line: no plan, no progress bar")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true",
                       help="continue an interrupted collection in --out (same settings required): keep its complete "
@@ -463,39 +426,38 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:          # --help (0) or a usage error (2, already printed)
-        return int(exc.code or 0)
+def _interrupted(args: argparse.Namespace) -> str:
+    kept = sum(1 for _ in Path(args.out).glob("shard-*.h5")) if Path(args.out).is_dir() else 0
+    return (f"interrupted: {kept} complete shards kept in {args.out}; run the same command with --resume "
+            "to finish")
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         settings = Settings(env_id=args.env, frames=args.frames, seed=args.seed, episode_s=args.episode_s,
                             image_size=tuple(args.image_size), driver=args.driver,
                             noise=NoiseConfig(every_s=float(args.noise_every)), locations=args.locations)
     except OCDriveError as exc:
-        print(f"error: {exc} (see --help)", file=sys.stderr)
-        return EXIT_USAGE
-
-    def on_term(signum, frame):
-        raise KeyboardInterrupt
-    previous = signal.signal(signal.SIGTERM, on_term)
+        raise cli.UsageError(str(exc)) from None
     t0 = time.perf_counter()
-    try:
-        manifest = collect(settings, args.out, args.workers, resume=args.resume, overwrite=args.overwrite)
-    except KeyboardInterrupt:
-        kept = sum(1 for p in Path(args.out).glob("shard-*.h5")) if Path(args.out).is_dir() else 0
-        print(f"interrupted: {kept} complete shards kept in {args.out}; run the same command with --resume "
-              "to finish", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except OCDriveError as exc:        # DatasetError included
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_ERROR
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    manifest = collect(settings, args.out, args.workers, resume=args.resume, overwrite=args.overwrite,
+                       quiet=args.quiet)
     elapsed = time.perf_counter() - t0
     run = manifest.get("last_run", {})
-    rate = f", {run['frames_per_s']:.0f} frames/s with {run['n_workers']} worker{'s' if run['n_workers'] != 1 else ''}" if run.get("frames_per_s") else ""
+    rate = ""
+    if run.get("frames_per_s"):
+        rate = f", {run['frames_per_s']:.0f} frames/s with {run['n_workers']} worker{'s' if run['n_workers'] != 1 else ''}"
     print(f"wrote {manifest['n_frames']} frames ({manifest['n_episodes']} episodes, {manifest['n_shards']} shards) "
           f"to {args.out} in {elapsed:.1f} s{rate}")
-    return 0
+    return cli.EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m ocdrive_agents.collect``; returns the exit code."""
+    return cli.run_main(build_parser(), argv, _run, interrupted=_interrupted)
+
+
+# the argument types dagger still imports from here (until it moves to ocdrive_agents.cli)
+_Parser, _positive_int, _nonneg_int, _seed, _seconds, _image_size = (cli.Parser, cli.positive_int, cli.nonneg_int,
+                                                                     cli.seed, cli.seconds, cli.image_size)
+FPS = FRAME_HZ

@@ -195,3 +195,32 @@ def test_test_locations_collect_held_out_towns_in_turn(tmp_path):
     ds = open_dataset(tmp_path / "t")
     assert list(ds.episodes["location"]) == [f"urban/test-{k % 6}" for k in range(8)]
     assert ds.manifest["locations"] == "test"
+
+
+@pytest.mark.parametrize("locations", ["train", "test"])
+def test_the_manifests_command_line_rebuilds_the_same_settings(locations, tmp_path):
+    """The resume hint is the command line of the dataset: parsed again, it gives the same settings
+    (held-out collections included: their --locations used to be dropped)."""
+    import shlex
+
+    from ocdrive_agents.data.collect import Settings, build_parser
+    from ocdrive_agents.data.noise import NoiseConfig
+
+    settings = Settings(env_id="OCDrive-Highway-v0", frames=123, seed=9, episode_s=7.5, image_size=(48, 80),
+                        driver="expert-pid", noise=NoiseConfig(every_s=12.0), locations=locations)
+    argv = shlex.split(settings.command(tmp_path / "a dir"))
+    assert argv[:3] == ["python", "-m", "ocdrive_agents.collect"]
+    args = build_parser().parse_args(argv[3:])
+    again = Settings(env_id=args.env, frames=args.frames, seed=args.seed, episode_s=args.episode_s,
+                     image_size=args.image_size, driver=args.driver, noise=NoiseConfig(every_s=args.noise_every),
+                     locations=args.locations)
+    assert again == settings and args.out == tmp_path / "a dir"
+
+
+def test_requests_beyond_the_documented_maximum_are_refused_before_anything_is_written(tmp_path, capsys):
+    from ocdrive_agents.data.collect import MAX_FRAMES
+
+    out = tmp_path / "big"
+    code, _, err = run(["--frames", MAX_FRAMES + 1, "--out", out], capsys)
+    assert code == 2 and err.count("\n") == 1 and "out of range" in err
+    assert not out.exists()
