@@ -22,7 +22,7 @@ key of the Dict to ``(3, H, W)``; the policy's ``preprocess_obs`` then divides i
 (``normalize_images=True``, the default) and turns every other key into float (``box_mask``, a
 ``MultiBinary``, arrives as 0.0/1.0). So :meth:`OCDriveExtractor.forward` gets ``image`` as float
 ``[B, 3, H, W]`` in [0, 1], ``boxes [B, 32, 4]`` float pixels, ``box_mask [B, 32]`` float and
-``speed [B, 1]``; :class:`~ocdrive_agents.models.OCDrivePolicy` accepts exactly that. With
+``speed [B, 1]``; :class:`~ocdrive_agents.policies.OCDrivePolicy` accepts exactly that. With
 ``normalize_images=False`` in ``policy_kwargs`` the image arrives as float 0..255: pass
 ``normalized_images=False`` to the extractor too (it then divides by 255 itself). If the image
 space is left channels-last (a user's own VecEnv without the transpose), the extractor reads
@@ -44,22 +44,22 @@ import gymnasium as gym
 import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
-from ocdrive_agents.policies.models import CheckpointError, ModelConfig, ModelError, OCDrivePolicy, load_checkpoint
+from ocdrive_agents.policies import CheckpointError, ModelConfig, ModelError, OCDrivePolicy, load_checkpoint
 
 #: config fields that may differ between a checkpoint and the extractor it is loaded into
 _FREE_FIELDS = ("image_size", "backbone_weights", "dropout")
 
 
 class OCDriveExtractor(BaseFeaturesExtractor):
-    """An :class:`~ocdrive_agents.models.OCDrivePolicy` (without its action layer) over the env's
+    """An :class:`~ocdrive_agents.policies.OCDrivePolicy` (without its action layer) over the env's
     Dict observation.
 
     :param observation_space: the (possibly ``VecTransposeImage``-d) Dict space with keys
         ``image``, ``boxes``, ``box_mask`` (and ``speed`` if the model uses it); other keys
         (``box_class``, ``box_score``) are ignored.
-    :param model: a model name (:data:`~ocdrive_agents.models.MODEL_NAMES`) or a
-        :class:`~ocdrive_agents.models.ModelConfig`; default ``"sparse"``, or the checkpoint's.
-    :param checkpoint: a :func:`~ocdrive_agents.models.save_checkpoint` directory to start from.
+    :param model: a model name (:data:`~ocdrive_agents.policies.MODEL_NAMES`) or a
+        :class:`~ocdrive_agents.policies.ModelConfig`; default ``"sparse"``, or the checkpoint's.
+    :param checkpoint: a :func:`~ocdrive_agents.policies.save_checkpoint` directory to start from.
         Its model must be the one ``model`` names (if given). The weights survive SB3's
         orthogonal re-initialisation of the extractor (``ortho_init=True``, PPO's default).
     :param normalized_images: whether SB3 divides images by 255 (its ``normalize_images``).
@@ -164,7 +164,7 @@ def load_bc_weights(ppo_model: Any, checkpoint_dir: str | os.PathLike, action_he
     policy's softmax. The value head stays fresh.
 
     Returns what was copied: ``{"model", "extractors", "action_head"}``. Raises
-    :class:`~ocdrive_agents.models.CheckpointError` if the checkpoint holds another model or
+    :class:`~ocdrive_agents.policies.CheckpointError` if the checkpoint holds another model or
     another configuration of it than the extractor's.
     """
     policy = getattr(ppo_model, "policy", ppo_model)

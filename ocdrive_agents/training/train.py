@@ -1,7 +1,7 @@
 """Behavioural cloning: ``python -m ocdrive_agents.train --model sparse --data data/urban --out runs/urban-sparse``.
 
-Trains one policy of :mod:`ocdrive_agents.models` on a demonstration dataset
-(:mod:`ocdrive_agents.dataset`) to predict the expert's discrete action, as the paper does: Adam,
+Trains one policy of :mod:`ocdrive_agents.policies` on a demonstration dataset
+(:mod:`ocdrive_agents.data.dataset`) to predict the expert's discrete action, as the paper does: Adam,
 learning rate 1e-3, weight decay 1e-4, batch 128, 3 epochs, softmax cross-entropy.
 
 * Frames under injected noise and the 7 after it are dropped (``--keep-flagged`` keeps them).
@@ -10,405 +10,94 @@ learning rate 1e-3, weight decay 1e-4, batch 128, 3 epochs, softmax cross-entrop
 * Logged per epoch and every ``--log-every`` steps to ``metrics.csv`` and TensorBoard
   (``<out>/tb``): loss, accuracy, and accuracy per action (the recall of each of the 9 actions).
 * ``<out>`` is always a loadable checkpoint of the last finished epoch (``model.safetensors`` +
-  ``config.json``, read back with :func:`ocdrive_agents.models.load_checkpoint`, no pickle).
+  ``config.json``, read back with :func:`ocdrive_agents.policies.load_checkpoint`, no pickle).
   ``<out>/resume/`` holds the model, optimizer and position every ``--save-every`` steps, so
   ``--resume`` continues an interrupted run where it stopped, with the same batches.
 * The frames are read into memory once when they fit in ``--cache-gb``; otherwise they are
   streamed in shuffled blocks of consecutive frames, read ahead by a background thread.
+
+The parts: :mod:`~ocdrive_agents.training.config` (:class:`TrainConfig`),
+:mod:`~ocdrive_agents.training.frames` (which frames, held how),
+:mod:`~ocdrive_agents.training.resume` (``<out>/resume/``), :mod:`~ocdrive_agents.training.log`
+(``metrics.csv`` and TensorBoard); this module runs the loop and the command.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import os
-import queue
-import sys
-import threading
+import shutil
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from ocdrive_env.control import ACTION_NAMES, N_ACTIONS
-from ocdrive_env.errors import OCDriveError
 
-from ocdrive_agents.data.dataset import DatasetError, open_dataset
-from ocdrive_agents.training.speedbins import N_BINS, SpeedBins
-from ocdrive_agents.policies.models import MODEL_NAMES, ModelConfig, ModelError, build_model, load_checkpoint, save_checkpoint
+from ocdrive_agents.cli import (EXIT_OK, Parser, UsageError, fraction, nonneg_int, number, positive_int, run_main,
+                                seed)
+from ocdrive_agents.data.dataset import open_dataset
+from ocdrive_agents.files import write_json
+from ocdrive_agents.names import BOX_STREAMS, MODEL_NAMES
+from ocdrive_agents.policies import (CheckpointError, OCDrivePolicy, PolicyOutput, build_model, load_weights_into,
+                                     read_checkpoint_config, read_checkpoint_weights, save_checkpoint)
+from ocdrive_agents.training.config import TrainConfig, TrainError
+from ocdrive_agents.training.frames import (InMemoryFrames, StreamedFrames, epoch_order, open_stores, select_frames,
+                                           to_tensors)
+from ocdrive_agents.training.log import METRICS_FILE, TrainLog
+from ocdrive_agents.training.resume import (OPTIMIZER_FILE, RESUME_DIR, STATE_FILE, load_resume, restore_optimizer,
+                                            save_resume, settings_differences)
+from ocdrive_agents.training.speedbins import SpeedBins
 
-RESUME_DIR = "resume"
-STATE_FILE = "state.json"
-OPTIMIZER_FILE = "optimizer.safetensors"
 SUMMARY_FILE = "train.json"
-METRICS_FILE = "metrics.csv"
-
-
-class TrainError(OCDriveError):
-    """A training run that cannot start or go on; the message says what to do."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything that decides a training run (stored in ``train.json`` and checked on ``--resume``)."""
-
-    model: str = "sparse"
-    boxes: str = "gt"
-    epochs: int = 3
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    batch_size: int = 128
-    data_fraction: float = 1.0
-    val_fraction: float = 0.1
-    seed: int = 0
-    keep_flagged: bool = False
-    k: int = 5
-    use_speed: bool = False
-    target: str = "action"                 # "action" (9 classes) or "future" (900 joint speed bins)
-    bins: tuple[float, float] | None = None   # future target: (v_max, w_max) of the speed bins
-
-    def __post_init__(self) -> None:
-        if self.target not in ("action", "future"):
-            raise TrainError(f"target={self.target!r} is not valid; choose action or future")
-        if self.target == "future" and self.bins is None:
-            raise TrainError("the future target needs its speed bins (v_max, w_max); see ocdrive_agents.speedbins")
-        if self.model not in MODEL_NAMES:
-            raise TrainError(f"unknown model {self.model!r}; choose one of {', '.join(MODEL_NAMES)}")
-        if self.boxes not in ("gt", "noisy"):
-            raise TrainError(f"boxes={self.boxes!r} is not valid; choose gt or noisy")
-        if not (isinstance(self.epochs, int) and 1 <= self.epochs <= 10_000):
-            raise TrainError(f"epochs={self.epochs!r} must be an integer in [1, 10000]")
-        if not (isinstance(self.batch_size, int) and 1 <= self.batch_size <= 65536):
-            raise TrainError(f"batch_size={self.batch_size!r} must be an integer in [1, 65536]")
-        if not (0.0 < self.data_fraction <= 1.0):
-            raise TrainError(f"data_fraction={self.data_fraction!r} is out of range; give a fraction in (0, 1]")
-        if not (0.0 <= self.val_fraction < 1.0):
-            raise TrainError(f"val_fraction={self.val_fraction!r} is out of range; give a fraction in [0, 1)")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise TrainError(f"lr={self.lr!r} must be a positive number")
-        if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
-            raise TrainError(f"weight_decay={self.weight_decay!r} must be a non-negative number")
-
-    def model_config(self, image_size) -> ModelConfig:
-        return ModelConfig(name=self.model, k=self.k, image_size=tuple(image_size), use_speed=self.use_speed,
-                           offline_bins=N_BINS if self.target == "future" else 0)
-
-    def speed_bins(self):
-        return SpeedBins(*self.bins) if self.target == "future" else None
-
-
-# --------------------------------------------------------------------------- data
-def _fields(boxes: str, target: str = "action") -> tuple[str, ...]:
-    return ("image", f"{boxes}_boxes", f"{boxes}_box_mask", "speed", "label" if target == "action" else "future_speed")
-
-
-def select_frames(ds, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Training and validation row indices: validation by whole episodes, then ``data_fraction`` of
-    the training episodes; flagged frames dropped unless ``keep_flagged``."""
-    train, val = ds.split(val_fraction=cfg.val_fraction, seed=cfg.seed, drop_flagged=not cfg.keep_flagged)
-    row_ep = np.repeat(np.arange(len(ds.episodes)), ds.episodes["length"])
-    train_eps = np.unique(row_ep[train])
-    info = {"train_episodes_total": int(len(train_eps))}
-    if cfg.data_fraction < 1.0 and len(train_eps):
-        n = max(1, int(math.ceil(cfg.data_fraction * len(train_eps))))
-        keep = np.random.default_rng([cfg.seed, 0xF4AC]).permutation(train_eps)[:n]
-        train = train[np.isin(row_ep[train], keep)]
-        train_eps = np.sort(keep)
-    info.update(train_episodes=int(len(train_eps)), train_frames=int(len(train)), val_frames=int(len(val)),
-                val_episodes=int(len(np.unique(row_ep[val]))))
-    if len(train) == 0:
-        raise TrainError(f"{ds.directory} has no usable training frames (after dropping the noise-flagged ones and "
-                         "the validation episodes); collect more frames or pass --keep-flagged")
-    return train, val, info
-
-
-class InMemoryFrames:
-    """All selected frames read once into arrays; batches by a seeded permutation per epoch.
-
-    The images (most of the bytes, and gzip to inflate) are read by ``readers`` forked
-    processes into one shared anonymous mapping, each a contiguous part of the rows, while
-    this process reads the small fields; on 2 cores that halves the one-off read.
-    """
-
-    def __init__(self, ds, indices: np.ndarray, boxes: str, progress: bool = False, readers: int | None = None,
-                 min_parallel_rows: int = 4096, target: str = "action") -> None:
-        import mmap
-
-        self.n = len(indices)
-        self.boxes = boxes
-        names = _fields(boxes, target)
-        indices = np.asarray(indices, dtype=np.int64)
-        small = [k for k in names if k != "image"]
-        self.arrays = ds.get(indices, fields=small) if self.n else {k: np.zeros((0,) + ds.field_info[k][1],
-                                                                                   ds.field_info[k][0]) for k in small}
-        dtype, shape = ds.field_info["image"]
-        nbytes = max(1, self.n * int(np.prod(shape)) * np.dtype(dtype).itemsize)
-        readers = readers or min(os.cpu_count() or 1, 4)
-        if self.n < min_parallel_rows or readers < 2 or not hasattr(os, "fork"):
-            image = np.empty((self.n,) + tuple(shape), dtype)
-            for a in range(0, self.n, 2048):
-                image[a:a + 2048] = ds.get(indices[a:a + 2048], fields=("image",))["image"]
-        else:
-            buf = mmap.mmap(-1, nbytes)
-            image = np.frombuffer(buf, dtype=dtype, count=self.n * int(np.prod(shape))).reshape((self.n,) + tuple(shape))
-            bounds = np.linspace(0, self.n, readers + 1).astype(int)
-            pids = []
-            for r in range(readers):
-                pid = os.fork()
-                if pid == 0:   # child: read its rows into the shared mapping, then leave at once
-                    code = 0
-                    try:
-                        lo, hi = bounds[r], bounds[r + 1]
-                        for a in range(lo, hi, 1024):
-                            b = min(a + 1024, hi)
-                            image[a:b] = ds.get(indices[a:b], fields=("image",))["image"]
-                    except BaseException:
-                        code = 1
-                    os._exit(code)
-                pids.append(pid)
-            failed = [pid for pid in pids if os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) != 0]
-            if failed:
-                # a reader failed: read again here, where the error (a damaged shard, say) surfaces
-                for a in range(0, self.n, 2048):
-                    image[a:a + 2048] = ds.get(indices[a:a + 2048], fields=("image",))["image"]
-        self.arrays["image"] = image
-
-    def batches(self, order: np.ndarray, batch_size: int, start: int = 0):
-        """Yield batches of positions ``order[start*bs:]`` (positions into this store)."""
-        for b in range(start, int(math.ceil(len(order) / batch_size))):
-            sel = np.sort(order[b * batch_size:(b + 1) * batch_size])
-            yield {k: v[sel] for k, v in self.arrays.items()}
-
-
-class StreamedFrames:
-    """Frames read from disk as needed: the epoch's order is a shuffle of blocks of consecutive
-    rows (fast to read), shuffled again inside a buffer of blocks; a thread reads ahead."""
-
-    def __init__(self, ds, indices: np.ndarray, boxes: str, block: int = 256, buffer_blocks: int = 16,
-                 target: str = "action") -> None:
-        self.ds, self.indices, self.boxes, self.target = ds, indices, boxes, target
-        self.n = len(indices)
-        self.block, self.buffer_blocks = block, buffer_blocks
-
-    def epoch_order(self, rng: np.random.Generator) -> np.ndarray:
-        nb = int(math.ceil(self.n / self.block))
-        blocks = rng.permutation(nb)
-        order = []
-        for g in range(0, nb, self.buffer_blocks):
-            pos = np.concatenate([np.arange(b * self.block, min((b + 1) * self.block, self.n))
-                                  for b in blocks[g:g + self.buffer_blocks]])
-            order.append(rng.permutation(pos))
-        return np.concatenate(order) if order else np.zeros(0, np.int64)
-
-    def batches(self, order: np.ndarray, batch_size: int, start: int = 0):
-        names = _fields(self.boxes, self.target)
-        nb = int(math.ceil(len(order) / batch_size))
-        q: queue.Queue = queue.Queue(maxsize=4)
-        stop = threading.Event()
-
-        def reader():
-            try:
-                for b in range(start, nb):
-                    if stop.is_set():
-                        return
-                    pos = order[b * batch_size:(b + 1) * batch_size]
-                    q.put(self.ds.get(self.indices[pos], fields=names))
-                q.put(None)
-            except BaseException as exc:  # hand the error to the consumer
-                q.put(exc)
-
-        t = threading.Thread(target=reader, daemon=True)
-        t.start()
-        try:
-            while True:
-                item = q.get()
-                if item is None:
-                    return
-                if isinstance(item, BaseException):
-                    raise item
-                yield item
-        finally:
-            stop.set()
-
-
-def _to_torch(batch: dict, boxes: str, bins=None) -> tuple[torch.Tensor, ...]:
-    image = torch.from_numpy(np.ascontiguousarray(batch["image"]))
-    b = torch.from_numpy(np.ascontiguousarray(batch[f"{boxes}_boxes"], dtype=np.float32))
-    m = torch.from_numpy(np.ascontiguousarray(batch[f"{boxes}_box_mask"])).bool()
-    speed = torch.from_numpy(np.ascontiguousarray(batch["speed"], dtype=np.float32)).reshape(-1, 1)
-    if bins is None:
-        label = torch.from_numpy(np.ascontiguousarray(batch["label"]).astype(np.int64))
-    else:
-        label = torch.from_numpy(bins.encode(batch["future_speed"]))
-    return image, b, m, speed, label
-
-
-def _logits(out, bins):
-    return out.logits if bins is None else out.offline_logits
 
 
 # --------------------------------------------------------------------------- evaluation
+def target_logits(out: PolicyOutput, bins: SpeedBins | None) -> torch.Tensor:
+    """The logits a run learns: the actions', or the future-speed head's with ``bins``."""
+    return out.logits if bins is None else out.offline_logits
+
+
 @torch.no_grad()
-def evaluate(model, store, batch_size: int = 256, bins=None) -> dict:
+def evaluate(model: OCDrivePolicy, store, batch_size: int = 256, bins: SpeedBins | None = None) -> dict:
     """Loss, accuracy and per-action accuracy (recall) of ``model`` on every frame of ``store``;
-    with ``bins`` (:class:`~ocdrive_agents.speedbins.SpeedBins`) the 900-way future-speed head instead."""
+    with ``bins`` (:class:`~ocdrive_agents.training.speedbins.SpeedBins`) the 900-way future-speed
+    head instead (and no per-action figures)."""
     model.eval()
     dev = next(model.parameters()).device
-    if bins is not None:
-        total, loss_sum, hit = 0, 0.0, 0
-        for batch in store.batches(np.arange(store.n), batch_size):
-            image, boxes, mask, speed, label = (t.to(dev) for t in _to_torch(batch, store.boxes, bins))
-            logits = model(image, boxes, mask, speed=speed).offline_logits
-            loss_sum += float(F.cross_entropy(logits, label, reduction="sum"))
-            hit += int((logits.argmax(1) == label).sum())
-            total += len(label)
-        model.train()
-        return {"loss": loss_sum / max(total, 1), "accuracy": hit / max(total, 1), "per_action": {}, "frames": int(total)}
-    total, loss_sum = 0, 0.0
-    correct = np.zeros(N_ACTIONS)
-    count = np.zeros(N_ACTIONS)
-    order = np.arange(store.n)
-    for batch in store.batches(order, batch_size):
-        image, boxes, mask, speed, label = (t.to(dev) for t in _to_torch(batch, store.boxes))
-        out = model(image, boxes, mask, speed=speed)
-        loss_sum += float(F.cross_entropy(out.logits, label, reduction="sum"))
-        pred = out.logits.argmax(1).cpu()
-        label = label.cpu()
+    total, loss_sum, hits = 0, 0.0, 0
+    correct, count = np.zeros(N_ACTIONS), np.zeros(N_ACTIONS)
+    for batch in store.batches(np.arange(store.n), batch_size):
+        image, boxes, mask, speed, label = (t.to(dev) for t in to_tensors(batch, store.boxes, bins))
+        logits = target_logits(model(image, boxes, mask, speed=speed), bins)
+        loss_sum += float(F.cross_entropy(logits, label, reduction="sum"))
+        right = logits.argmax(1) == label
+        hits += int(right.sum())
         total += len(label)
-        np.add.at(count, label.numpy(), 1)
-        np.add.at(correct, label.numpy(), (pred == label).numpy().astype(float))
+        if bins is None:
+            np.add.at(count, label.cpu().numpy(), 1)
+            np.add.at(correct, label.cpu().numpy(), right.cpu().numpy().astype(float))
     model.train()
-    with np.errstate(invalid="ignore", divide="ignore"):
-        per = correct / count
-    return {"loss": loss_sum / max(total, 1), "accuracy": float(correct.sum() / max(total, 1)),
-            "per_action": {ACTION_NAMES[a]: (None if count[a] == 0 else float(per[a])) for a in range(N_ACTIONS)},
+    per_action = {}
+    if bins is None:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            per = correct / count
+        per_action = {ACTION_NAMES[a]: (None if count[a] == 0 else float(per[a])) for a in range(N_ACTIONS)}
+    return {"loss": loss_sum / max(total, 1), "accuracy": hits / max(total, 1), "per_action": per_action,
             "frames": int(total)}
 
 
-# --------------------------------------------------------------------------- checkpoints and resume
-def _save_resume(out: Path, model, opt, state: dict) -> None:
-    from safetensors.torch import save_file
-
-    d = out / RESUME_DIR
-    save_checkpoint(d, model, extra={"resume": True})
-    flat, groups = {}, []
-    sd = opt.state_dict()
-    for pid, st in sd["state"].items():
-        for k, v in st.items():
-            t = v if torch.is_tensor(v) else torch.tensor(v)
-            flat[f"state.{pid}.{k}"] = t.detach().cpu().contiguous()
-    for g in sd["param_groups"]:
-        groups.append({k: v for k, v in g.items()})
-    flat["torch_rng"] = torch.get_rng_state()
-    tmp = d / (OPTIMIZER_FILE + ".tmp")
-    save_file(flat, str(tmp))
-    os.replace(tmp, d / OPTIMIZER_FILE)
-    doc = dict(state, param_groups=groups)
-    tmp = d / (STATE_FILE + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=2))
-    os.replace(tmp, d / STATE_FILE)
-
-
-def _load_resume(out: Path, opt) -> tuple[object, dict]:
-    from safetensors import safe_open
-
-    d = out / RESUME_DIR
-    try:
-        model, _ = load_checkpoint(d)
-        doc = json.loads((d / STATE_FILE).read_text())
-        with safe_open(str(d / OPTIMIZER_FILE), framework="pt", device="cpu") as fh:
-            flat = {k: fh.get_tensor(k) for k in fh.keys()}
-    except (OSError, ValueError, json.JSONDecodeError, OCDriveError) as exc:
-        raise TrainError(f"cannot resume from {d}: {str(exc).splitlines()[0]}; start again with --overwrite") from None
-    return model, {"doc": doc, "flat": flat}
-
-
-def _restore_optimizer(opt, saved: dict) -> None:
-    flat, doc = saved["flat"], saved["doc"]
-    state: dict = {}
-    for key, t in flat.items():
-        if not key.startswith("state."):
-            continue
-        _, pid, name = key.split(".", 2)
-        state.setdefault(int(pid), {})[name] = t
-    opt.load_state_dict({"state": state, "param_groups": doc["param_groups"]})
-    if "torch_rng" in flat:
-        torch.set_rng_state(flat["torch_rng"])
-
-
-# --------------------------------------------------------------------------- the loop
-class _Log:
-    def __init__(self, out: Path, tensorboard: bool = True) -> None:
-        self.path = out / METRICS_FILE
-        self.cols = ["epoch", "step", "split", "loss", "accuracy"] + [f"acc_{n}" for n in ACTION_NAMES] + \
-            ["frames_per_s", "elapsed_s"]
-        new = not self.path.exists()
-        self.fh = open(self.path, "a", newline="")
-        self.w = csv.writer(self.fh)
-        if new:
-            self.w.writerow(self.cols)
-        self.tb = None
-        if tensorboard:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-                self.tb = SummaryWriter(str(out / "tb"))
-            except ImportError:  # pragma: no cover - tensorboard is a dependency
-                self.tb = None
-
-    def row(self, epoch, step, split, metrics: dict, fps=float("nan"), elapsed=float("nan")) -> None:
-        per = metrics.get("per_action", {})
-        self.w.writerow([epoch, step, split, f"{metrics['loss']:.6f}", f"{metrics['accuracy']:.6f}"] +
-                        ["" if per.get(n) is None else f"{per[n]:.4f}" for n in ACTION_NAMES] +
-                        [f"{fps:.1f}", f"{elapsed:.1f}"])
-        self.fh.flush()
-        if self.tb is not None:
-            self.tb.add_scalar(f"{split}/loss", metrics["loss"], step)
-            self.tb.add_scalar(f"{split}/accuracy", metrics["accuracy"], step)
-            for n, v in per.items():
-                if v is not None:
-                    self.tb.add_scalar(f"{split}/accuracy_{n}", v, step)
-            self.tb.flush()
-
-    def close(self) -> None:
-        self.fh.close()
-        if self.tb is not None:
-            self.tb.close()
-
-
-def _same_settings(a: dict, b: dict) -> list[str]:
-    return [f"{k} {a.get(k)!r} there, {b.get(k)!r} here" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
-
-
-def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
-          overwrite: bool = False, log_every: int = 50, save_every: int = 200, cache_gb: float = 8.0,
-          progress: bool = True, echo=print, stop_after_steps: int | None = None,
-          init_from: str | os.PathLike | None = None, device: str = "cpu") -> dict:
-    """Train and return the summary written to ``<out>/train.json``.
-
-    ``stop_after_steps`` interrupts the run (``KeyboardInterrupt``) after that many steps in this
-    call, as Ctrl-C would: for tests of ``resume``.
-
-    ``device``: the torch device to train on (``"cuda"`` on a GPU machine); it does not change
-    what is trained, so it is not part of the settings a ``resume`` compares.
-
-    ``init_from``: a checkpoint directory (:func:`~ocdrive_agents.models.load_checkpoint`) whose
-    weights the model starts from instead of a fresh initialisation (DAgger's "continue" rounds);
-    its model must have the same architecture. It is recorded in ``train.json`` settings (so a
-    ``resume`` with another one is refused); the optimizer starts fresh.
-    """
-    out = Path(out)
-    data = Path(data)
-    ds = open_dataset(data)
-    manifest = ds.manifest
-    image_size = tuple(manifest.get("image_size") or manifest.get("settings", {}).get("image_size") or (96, 160))
+# --------------------------------------------------------------------------- setting a run up
+def _prepare_out(out: Path, resume: bool, overwrite: bool) -> None:
+    """Make ``out`` ready: empty (or replaced with ``overwrite``), or holding the run to resume."""
     if out.exists() and any(out.iterdir()):
         if overwrite:
-            import shutil
             shutil.rmtree(out)
         elif not resume:
             raise TrainError(f"--out {out} already holds a run; pass --resume to continue it, --overwrite to "
@@ -416,11 +105,18 @@ def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, res
     elif resume:
         raise TrainError(f"nothing to resume in {out}; run without --resume to start")
     out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed)
-    train_idx, val_idx, split_info = select_frames(ds, cfg)
-    settings = {"config": json.loads(json.dumps(asdict(cfg))), "data": str(data.resolve()), "dataset_frames": len(ds),
-                "dataset_env": manifest.get("env_id"),
-                "init_from": None if init_from is None else str(Path(init_from).resolve())}
+
+
+def _settings(cfg: TrainConfig, ds, data: Path, init_from: str | os.PathLike | None) -> dict[str, Any]:
+    """What ``--resume`` compares: the config, the data and the starting weights."""
+    return {"config": json.loads(json.dumps(asdict(cfg))), "data": str(data.resolve()), "dataset_frames": len(ds),
+            "dataset_env": ds.manifest.get("env_id"),
+            "init_from": None if init_from is None else str(Path(init_from).resolve())}
+
+
+def _build_model(cfg: TrainConfig, image_size: tuple[int, int] | None, init_from: str | os.PathLike | None,
+                 device: str) -> tuple[OCDrivePolicy, torch.device]:
+    """A fresh model (from ``init_from``'s weights if given) on ``device``."""
     model = build_model(cfg.model_config(image_size))
     if init_from is not None:
         _init_weights(model, Path(init_from))
@@ -429,117 +125,11 @@ def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, res
         model.to(dev)
     except (RuntimeError, AssertionError) as exc:
         raise TrainError(f"device {device!r} is not usable here ({str(exc).splitlines()[0]}); use cpu") from None
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    start_epoch, start_batch, step = 0, 0, 0
-    history: list[dict] = []
-    if resume and (out / RESUME_DIR / STATE_FILE).exists():
-        loaded, saved = _load_resume(out, opt)
-        diff = _same_settings(saved["doc"].get("settings", {}), settings)
-        if diff:
-            raise TrainError(f"--resume with other settings than {out} was started with ({'; '.join(diff)}); "
-                             "use the same flags or --overwrite")
-        model.load_state_dict(loaded.state_dict())
-        _restore_optimizer(opt, saved)
-        start_epoch, start_batch, step = saved["doc"]["epoch"], saved["doc"]["batch"], saved["doc"]["step"]
-        history = saved["doc"].get("history", [])
-        echo(f"resuming {out} at epoch {start_epoch + 1}, batch {start_batch} (step {step})")
-    elif resume:
-        raise TrainError(f"{out} has no {RESUME_DIR}/{STATE_FILE} to resume from; start again with --overwrite")
-
-    bytes_per = int(np.prod(image_size)) * 3 + 32 * 4 * 4 + 64
-    fits = (len(train_idx) + len(val_idx)) * bytes_per < cache_gb * 2 ** 30
-    if fits:
-        t0 = time.perf_counter()
-        store = InMemoryFrames(ds, train_idx, cfg.boxes, progress=progress, target=cfg.target)
-        val_store = InMemoryFrames(ds, val_idx, cfg.boxes, progress=False, target=cfg.target) if len(val_idx) else None
-        load_s = time.perf_counter() - t0
-    else:
-        store = StreamedFrames(ds, train_idx, cfg.boxes, target=cfg.target)
-        val_store = StreamedFrames(ds, val_idx, cfg.boxes, target=cfg.target) if len(val_idx) else None
-        load_s = 0.0
-    nb = int(math.ceil(store.n / cfg.batch_size))
-    bins = cfg.speed_bins()
-    log = _Log(out)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=cfg.epochs * nb, initial=start_epoch * nb + start_batch, desc=f"train {cfg.model}",
-                   unit="batch", dynamic_ncols=True)
-    model.train()
-    t_start = time.perf_counter()
-    frames_done = steps_here = 0
-    loop_s = 0.0
-    try:
-        for epoch in range(start_epoch, cfg.epochs):
-            rng = np.random.default_rng([cfg.seed, epoch])
-            order = store.epoch_order(rng) if isinstance(store, StreamedFrames) else rng.permutation(store.n)
-            first = start_batch if epoch == start_epoch else 0
-            run_loss, run_correct, run_n, t_window = 0.0, 0, 0, time.perf_counter()
-            t_epoch = time.perf_counter()
-            for b, batch in enumerate(store.batches(order, cfg.batch_size, start=first), start=first):
-                image, boxes, mask, speed, label = (t.to(dev, non_blocking=True) for t in _to_torch(batch, cfg.boxes, bins))
-                out_ = model(image, boxes, mask, speed=speed)
-                logits = _logits(out_, bins)
-                loss = F.cross_entropy(logits, label)
-                if not torch.isfinite(loss):
-                    raise TrainError(f"the loss became {float(loss)} at epoch {epoch + 1}, batch {b}: training "
-                                     f"diverged; lower --lr (now {cfg.lr:g}) or check the dataset; the last good "
-                                     f"checkpoint is in {out / RESUME_DIR}")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                step += 1
-                frames_done += len(label)
-                steps_here += 1
-                if stop_after_steps is not None and steps_here >= stop_after_steps:
-                    raise KeyboardInterrupt
-                run_loss += loss.item() * len(label)
-                run_correct += int((logits.argmax(1) == label).sum())
-                run_n += len(label)
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(epoch=epoch + 1, loss=f"{run_loss / run_n:.3f}", acc=f"{run_correct / run_n:.3f}")
-                if step % log_every == 0:
-                    el = time.perf_counter() - t_window
-                    log.row(epoch + 1, step, "train", {"loss": run_loss / run_n, "accuracy": run_correct / run_n},
-                            fps=run_n / max(el, 1e-9), elapsed=time.perf_counter() - t_start)
-                    run_loss, run_correct, run_n, t_window = 0.0, 0, 0, time.perf_counter()
-                if step % save_every == 0 and b + 1 < nb:
-                    _save_resume(out, model, opt, {"epoch": epoch, "batch": b + 1, "step": step,
-                                                   "settings": settings, "history": history})
-            loop_s += time.perf_counter() - t_epoch
-            metrics = {"epoch": epoch + 1, "step": step}
-            if val_store is not None:
-                v = evaluate(model, val_store, bins=bins)
-                metrics["val"] = v
-                log.row(epoch + 1, step, "val", v, elapsed=time.perf_counter() - t_start)
-            history.append(metrics)
-            save_checkpoint(out, model, extra={"epoch": epoch + 1, "step": step, "train": asdict(cfg),
-                                               "data": str(data), "val": metrics.get("val")})
-            _save_resume(out, model, opt, {"epoch": epoch + 1, "batch": 0, "step": step, "settings": settings,
-                                           "history": history})
-            if bar is not None and "val" in metrics:
-                bar.write(f"epoch {epoch + 1}: val loss {metrics['val']['loss']:.4f}, "
-                          f"accuracy {metrics['val']['accuracy']:.3f}")
-    finally:
-        if bar is not None:
-            bar.close()
-        log.close()
-    elapsed = time.perf_counter() - t_start
-    summary = {"settings": settings, "split": split_info, "history": history, "train_seconds": elapsed,
-               "load_seconds": load_s, "frames_per_s": frames_done / max(elapsed, 1e-9),
-               "step_frames_per_s": frames_done / max(loop_s, 1e-9),
-               "chance_loss": _chance_loss(ds, train_idx, val_idx, bins), "in_memory": bool(fits)}
-    tmp = out / (SUMMARY_FILE + ".tmp")
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, out / SUMMARY_FILE)
-    return summary
+    return model, dev
 
 
-def _init_weights(model, path: Path) -> None:
+def _init_weights(model: OCDrivePolicy, path: Path) -> None:
     """Copy the weights of the checkpoint ``path`` into ``model`` (same architecture required)."""
-    from ocdrive_agents.policies.models import CheckpointError, load_weights_into, read_checkpoint_config, read_checkpoint_weights
-
     try:
         config, _ = read_checkpoint_config(path)
         if config.name != model.config.name:
@@ -551,7 +141,143 @@ def _init_weights(model, path: Path) -> None:
         raise TrainError(str(exc)) from None
 
 
-def _chance_loss(ds, train_idx, val_idx, bins=None) -> dict:
+class _Start(NamedTuple):
+    """Where a run starts: epoch, batch within it, steps done and the epochs' history."""
+
+    epoch: int
+    batch: int
+    step: int
+    history: list
+
+
+def _start(out: Path, model: OCDrivePolicy, opt: torch.optim.Optimizer, settings: dict[str, Any], resume: bool,
+           echo: Callable[[str], Any]) -> _Start:
+    """The beginning, or with ``resume`` the saved position (model, optimizer and RNG restored)."""
+    if not resume:
+        return _Start(0, 0, 0, [])
+    if not (out / RESUME_DIR / STATE_FILE).exists():
+        raise TrainError(f"{out} has no {RESUME_DIR}/{STATE_FILE} to resume from; start again with --overwrite")
+    loaded, saved = load_resume(out)
+    diff = settings_differences(saved["doc"].get("settings", {}), settings)
+    if diff:
+        raise TrainError(f"--resume with other settings than {out} was started with ({'; '.join(diff)}); "
+                         "use the same flags or --overwrite")
+    model.load_state_dict(loaded.state_dict())
+    restore_optimizer(opt, saved)
+    doc = saved["doc"]
+    start = _Start(doc["epoch"], doc["batch"], doc["step"], doc.get("history", []))
+    echo(f"resuming {out} at epoch {start.epoch + 1}, batch {start.batch} (step {start.step})")
+    return start
+
+
+# --------------------------------------------------------------------------- the loop
+@dataclass
+class _Run:
+    """A run in progress: what the loop reads, and the counters it advances."""
+
+    cfg: TrainConfig
+    out: Path
+    data: Path
+    settings: dict[str, Any]
+    model: OCDrivePolicy
+    opt: torch.optim.Optimizer
+    device: torch.device
+    bins: SpeedBins | None
+    log: TrainLog
+    bar: Any                         # a tqdm bar, or None
+    log_every: int
+    save_every: int
+    stop_after_steps: int | None
+    step: int
+    history: list
+    frames_done: int = 0             # frames trained in this call
+    steps_here: int = 0              # steps taken in this call
+    loop_s: float = 0.0              # seconds in the epochs' batch loops
+    t_start: float = field(default_factory=time.perf_counter)
+
+    def position(self, epoch: int, batch: int) -> dict[str, Any]:
+        """The resume state of the run at ``batch`` of ``epoch`` (both 0-based)."""
+        return {"epoch": epoch, "batch": batch, "step": self.step, "settings": self.settings,
+                "history": self.history}
+
+
+class _Window:
+    """The training loss and accuracy since the last log row."""
+
+    def __init__(self) -> None:
+        self.loss, self.correct, self.n, self.t = 0.0, 0, 0, time.perf_counter()
+
+    def add(self, loss: torch.Tensor, logits: torch.Tensor, label: torch.Tensor) -> None:
+        self.loss += loss.item() * len(label)
+        self.correct += int((logits.argmax(1) == label).sum())
+        self.n += len(label)
+
+    def metrics(self) -> dict[str, float]:
+        return {"loss": self.loss / self.n, "accuracy": self.correct / self.n}
+
+
+def _step(run: _Run, batch: dict, epoch: int, b: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One optimiser step on ``batch``: ``(loss, logits, label)``. Raises ``KeyboardInterrupt``
+    after ``stop_after_steps`` steps of this call, as Ctrl-C would."""
+    cfg = run.cfg
+    image, boxes, mask, speed, label = (t.to(run.device, non_blocking=True)
+                                        for t in to_tensors(batch, cfg.boxes, run.bins))
+    logits = target_logits(run.model(image, boxes, mask, speed=speed), run.bins)
+    loss = F.cross_entropy(logits, label)
+    if not torch.isfinite(loss):
+        raise TrainError(f"the loss became {float(loss)} at epoch {epoch + 1}, batch {b}: training "
+                         f"diverged; lower --lr (now {cfg.lr:g}) or check the dataset; the last good "
+                         f"checkpoint is in {run.out / RESUME_DIR}")
+    run.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    run.opt.step()
+    run.step += 1
+    run.frames_done += len(label)
+    run.steps_here += 1
+    if run.stop_after_steps is not None and run.steps_here >= run.stop_after_steps:
+        raise KeyboardInterrupt
+    return loss, logits, label
+
+
+def _train_epoch(run: _Run, store, epoch: int, first: int, n_batches: int) -> None:
+    """The batches ``first..`` of ``epoch``: steps, log rows and resume saves."""
+    cfg = run.cfg
+    order = epoch_order(store, np.random.default_rng([cfg.seed, epoch]))
+    window = _Window()
+    t_epoch = time.perf_counter()
+    for b, batch in enumerate(store.batches(order, cfg.batch_size, start=first), start=first):
+        window.add(*_step(run, batch, epoch, b))
+        if run.bar is not None:
+            run.bar.update(1)
+            m = window.metrics()
+            run.bar.set_postfix(epoch=epoch + 1, loss=f"{m['loss']:.3f}", acc=f"{m['accuracy']:.3f}")
+        if run.step % run.log_every == 0:
+            run.log.row(epoch + 1, run.step, "train", window.metrics(),
+                        fps=window.n / max(time.perf_counter() - window.t, 1e-9),
+                        elapsed=time.perf_counter() - run.t_start)
+            window = _Window()
+        if run.step % run.save_every == 0 and b + 1 < n_batches:
+            save_resume(run.out, run.model, run.opt, run.position(epoch, b + 1))
+    run.loop_s += time.perf_counter() - t_epoch
+
+
+def _end_epoch(run: _Run, epoch: int, val_store) -> None:
+    """Validate, log, and save the checkpoint and the resume state of a finished ``epoch``."""
+    metrics: dict[str, Any] = {"epoch": epoch + 1, "step": run.step}
+    if val_store is not None:
+        v = evaluate(run.model, val_store, bins=run.bins)
+        metrics["val"] = v
+        run.log.row(epoch + 1, run.step, "val", v, elapsed=time.perf_counter() - run.t_start)
+    run.history.append(metrics)
+    save_checkpoint(run.out, run.model, extra={"epoch": epoch + 1, "step": run.step, "train": asdict(run.cfg),
+                                               "data": str(run.data), "val": metrics.get("val")})
+    save_resume(run.out, run.model, run.opt, run.position(epoch + 1, 0))
+    if run.bar is not None and "val" in metrics:
+        run.bar.write(f"epoch {epoch + 1}: val loss {metrics['val']['loss']:.4f}, "
+                      f"accuracy {metrics['val']['accuracy']:.3f}")
+
+
+def _chance_loss(ds, train_idx: np.ndarray, val_idx: np.ndarray, bins: SpeedBins | None = None) -> dict[str, float]:
     """Cross-entropy of uniform guessing and of the training label frequencies on validation."""
     n = N_ACTIONS if bins is None else bins.n_classes
     labels = ds.column("label") if bins is None else bins.encode(ds.column("future_speed"))
@@ -561,37 +287,98 @@ def _chance_loss(ds, train_idx, val_idx, bins=None) -> dict:
     return {"uniform": float(np.log(n)), "label_prior": float(-np.log(p[v]).mean())}
 
 
+def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
+          overwrite: bool = False, log_every: int = 50, save_every: int = 200, cache_gb: float = 8.0,
+          progress: bool = True, echo: Callable[[str], Any] = print, stop_after_steps: int | None = None,
+          init_from: str | os.PathLike | None = None, device: str = "cpu") -> dict:
+    """Train and return the summary written to ``<out>/train.json``.
+
+    ``stop_after_steps`` interrupts the run (``KeyboardInterrupt``) after that many steps in this
+    call, as Ctrl-C would: for tests of ``resume``.
+
+    ``device``: the torch device to train on (``"cuda"`` on a GPU machine); it does not change
+    what is trained, so it is not part of the settings a ``resume`` compares.
+
+    ``init_from``: a checkpoint directory (:func:`~ocdrive_agents.policies.load_checkpoint`) whose
+    weights the model starts from instead of a fresh initialisation (DAgger's "continue" rounds);
+    its model must have the same architecture. It is recorded in ``train.json`` settings (so a
+    ``resume`` with another one is refused); the optimizer starts fresh.
+    """
+    out, data = Path(out), Path(data)
+    ds = open_dataset(data)
+    manifest = ds.manifest
+    image_size = manifest.get("image_size") or manifest.get("settings", {}).get("image_size")  # None: the default
+    _prepare_out(out, resume, overwrite)
+    torch.manual_seed(cfg.seed)
+    train_idx, val_idx, split_info = select_frames(ds, cfg)
+    settings = _settings(cfg, ds, data, init_from)
+    model, dev = _build_model(cfg, image_size, init_from, device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start = _start(out, model, opt, settings, resume, echo)
+    stores = open_stores(ds, train_idx, val_idx, cfg, model.config.image_size, cache_gb, progress)
+    n_batches = int(math.ceil(stores.train.n / cfg.batch_size))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=cfg.epochs * n_batches, initial=start.epoch * n_batches + start.batch,
+                   desc=f"train {cfg.model}", unit="batch", dynamic_ncols=True)
+    run = _Run(cfg=cfg, out=out, data=data, settings=settings, model=model, opt=opt, device=dev, bins=cfg.speed_bins(),
+               log=TrainLog(out), bar=bar, log_every=log_every, save_every=save_every,
+               stop_after_steps=stop_after_steps, step=start.step, history=start.history)
+    model.train()
+    try:
+        for epoch in range(start.epoch, cfg.epochs):
+            _train_epoch(run, stores.train, epoch, start.batch if epoch == start.epoch else 0, n_batches)
+            _end_epoch(run, epoch, stores.val)
+    finally:
+        if bar is not None:
+            bar.close()
+        run.log.close()
+    elapsed = time.perf_counter() - run.t_start
+    summary = {"settings": settings, "split": split_info, "history": run.history, "train_seconds": elapsed,
+               "load_seconds": stores.load_seconds, "frames_per_s": run.frames_done / max(elapsed, 1e-9),
+               "step_frames_per_s": run.frames_done / max(run.loop_s, 1e-9),
+               "chance_loss": _chance_loss(ds, train_idx, val_idx, run.bins), "in_memory": stores.in_memory}
+    write_json(out / SUMMARY_FILE, summary)
+    return summary
+
+
 # --------------------------------------------------------------------------- CLI
-def _parser() -> argparse.ArgumentParser:
+def build_parser() -> Parser:
+    """The flags of ``python -m ocdrive_agents.train``."""
     d = TrainConfig()
-    ap = argparse.ArgumentParser(prog="python -m ocdrive_agents.train", description=__doc__.split("\n\n")[0].replace("``", ""),
-                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog="Exit codes: 0 done, 1 error (one line on stderr), 2 bad arguments, "
-                                        "130 interrupted (rerun with --resume).")
+    ap = Parser(prog="python -m ocdrive_agents.train", description=__doc__.split("\n\n")[0].replace("``", ""),
+                formatter_class=argparse.RawDescriptionHelpFormatter,
+                epilog="Exit codes: 0 done, 1 error (one line on stderr), 2 bad arguments, "
+                       "130 interrupted (rerun with --resume).")
     ap.add_argument("--model", required=True, help=f"policy to train: one of {', '.join(MODEL_NAMES)}")
     ap.add_argument("--data", required=True, type=Path, help="dataset directory written by ocdrive_agents.collect")
     ap.add_argument("--out", required=True, type=Path, help="run directory (checkpoint, metrics.csv, tb/, train.json)")
-    ap.add_argument("--boxes", default=d.boxes, choices=("gt", "noisy"),
+    ap.add_argument("--boxes", default=d.boxes, choices=BOX_STREAMS,
                     help=f"box stream the object models see (default: {d.boxes})")
-    ap.add_argument("--epochs", type=int, default=d.epochs, help=f"passes over the training frames (default: {d.epochs})")
-    ap.add_argument("--lr", type=float, default=d.lr, help=f"Adam learning rate (default: {d.lr:g})")
-    ap.add_argument("--weight-decay", type=float, default=d.weight_decay,
+    ap.add_argument("--epochs", type=positive_int, default=d.epochs,
+                    help=f"passes over the training frames (default: {d.epochs})")
+    ap.add_argument("--lr", type=number(0.0, math.inf, "a learning rate", low_open=True), default=d.lr,
+                    help=f"Adam learning rate (default: {d.lr:g})")
+    ap.add_argument("--weight-decay", type=number(0.0, math.inf, "a weight decay"), default=d.weight_decay,
                     help=f"Adam weight decay (default: {d.weight_decay:g})")
-    ap.add_argument("--batch-size", type=int, default=d.batch_size, help=f"frames per step (default: {d.batch_size})")
-    ap.add_argument("--data-fraction", type=float, default=d.data_fraction,
+    ap.add_argument("--batch-size", type=positive_int, default=d.batch_size,
+                    help=f"frames per step (default: {d.batch_size})")
+    ap.add_argument("--data-fraction", type=fraction, default=d.data_fraction,
                     help="fraction of the training episodes to use, in (0, 1] (default: 1)")
-    ap.add_argument("--val-fraction", type=float, default=d.val_fraction,
+    ap.add_argument("--val-fraction", type=number(0.0, 1.0, "a fraction"), default=d.val_fraction,
                     help=f"fraction of the episodes held out for validation, in [0, 1) (default: {d.val_fraction:g})")
-    ap.add_argument("--k", type=int, default=d.k, help=f"objects kept by the sparse heads (default: {d.k})")
+    ap.add_argument("--k", type=positive_int, default=d.k, help=f"objects kept by the sparse heads (default: {d.k})")
     ap.add_argument("--use-speed", action="store_true", help="also feed the ego speed to the final layer")
     ap.add_argument("--keep-flagged", action="store_true",
                     help="train on the frames under injected noise and the 7 after it too (default: dropped)")
-    ap.add_argument("--seed", type=int, default=d.seed, help="seed of the split, the batches and the weights (default: 0)")
-    ap.add_argument("--log-every", type=int, default=50, help="steps between training log rows (default: 50)")
-    ap.add_argument("--save-every", type=int, default=200, help="steps between resume checkpoints (default: 200)")
-    ap.add_argument("--cache-gb", type=float, default=8.0,
+    ap.add_argument("--seed", type=seed, default=d.seed, help="seed of the split, the batches and the weights (default: 0)")
+    ap.add_argument("--log-every", type=positive_int, default=50, help="steps between training log rows (default: 50)")
+    ap.add_argument("--save-every", type=positive_int, default=200,
+                    help="steps between resume checkpoints (default: 200)")
+    ap.add_argument("--cache-gb", type=number(0.0, math.inf, "GiB"), default=8.0,
                     help="read the frames into memory when they fit in this many GiB, else stream them (default: 8)")
-    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: 0 = torch's choice)")
+    ap.add_argument("--threads", type=nonneg_int, default=0, help="torch CPU threads (default: 0 = torch's choice)")
     ap.add_argument("--device", default="cpu", help="torch device, e.g. cuda (default: cpu)")
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true", help="continue the interrupted run in --out (same flags)")
@@ -600,32 +387,23 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = _parser()
-    args = ap.parse_args(argv)
+def _config(args: argparse.Namespace) -> TrainConfig:
     try:
-        cfg = TrainConfig(model=args.model, boxes=args.boxes, epochs=args.epochs, lr=args.lr,
-                          weight_decay=args.weight_decay, batch_size=args.batch_size, data_fraction=args.data_fraction,
-                          val_fraction=args.val_fraction, seed=args.seed, keep_flagged=args.keep_flagged, k=args.k,
-                          use_speed=args.use_speed)
-        if args.log_every <= 0 or args.save_every <= 0 or args.cache_gb < 0 or args.threads < 0:
-            raise TrainError("--log-every and --save-every must be positive, --cache-gb and --threads non-negative")
-    except (TrainError, ModelError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return TrainConfig(model=args.model, boxes=args.boxes, epochs=args.epochs, lr=args.lr,
+                           weight_decay=args.weight_decay, batch_size=args.batch_size, data_fraction=args.data_fraction,
+                           val_fraction=args.val_fraction, seed=args.seed, keep_flagged=args.keep_flagged, k=args.k,
+                           use_speed=args.use_speed)
+    except TrainError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _run(args: argparse.Namespace) -> int:
+    cfg = _config(args)
     if args.threads:
         torch.set_num_threads(args.threads)
-    try:
-        summary = train(cfg, args.data, args.out, resume=args.resume, overwrite=args.overwrite,
-                        log_every=args.log_every, save_every=args.save_every, cache_gb=args.cache_gb,
-                        progress=not args.quiet, device=args.device)
-    except KeyboardInterrupt:
-        print(f"\ninterrupted; run the same command with --resume to continue from the last checkpoint in "
-              f"{args.out}", file=sys.stderr)
-        return 130
-    except (OCDriveError, DatasetError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    summary = train(cfg, args.data, args.out, resume=args.resume, overwrite=args.overwrite,
+                    log_every=args.log_every, save_every=args.save_every, cache_gb=args.cache_gb,
+                    progress=not args.quiet, device=args.device)
     last = summary["history"][-1] if summary["history"] else {}
     val = last.get("val")
     msg = f"trained {cfg.model} for {cfg.epochs} epochs in {summary['train_seconds']:.0f} s " \
@@ -634,4 +412,19 @@ def main(argv: list[str] | None = None) -> int:
         msg += f"; validation loss {val['loss']:.3f} (chance {summary['chance_loss']['label_prior']:.3f}), " \
                f"accuracy {val['accuracy']:.3f}"
     print(msg)
-    return 0
+    return EXIT_OK
+
+
+def _interrupted(args: argparse.Namespace) -> str:
+    return (f"\ninterrupted; run the same command with --resume to continue from the last checkpoint in "
+            f"{args.out}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m ocdrive_agents.train``: exit code 0, 1 (an error), 2 (bad flags) or 130 (interrupted)."""
+    return run_main(build_parser(), argv, _run, interrupted=_interrupted)
+
+
+__all__ = ["TrainConfig", "TrainError", "InMemoryFrames", "StreamedFrames", "select_frames", "to_tensors", "evaluate",
+           "target_logits", "train", "build_parser", "main", "SUMMARY_FILE", "METRICS_FILE", "RESUME_DIR",
+           "STATE_FILE", "OPTIMIZER_FILE"]

@@ -10,9 +10,10 @@ import torch
 import torch.nn.functional as F
 from torchvision.ops import roi_align
 
-from ocdrive_agents.policies.models import (MODEL_NAMES, OBJECT_MODELS, SELECTOR_MODELS, CheckpointError, ModelConfig,
-                                   ModelError, OCDrivePolicy, benchmark, build_model, fast_roi_align, load_checkpoint,
-                                   masked_softmax, save_checkpoint, synthetic_batch)
+from ocdrive_agents.policies import (HEADS, MODEL_NAMES, OBJECT_MODELS, SELECTOR_MODELS, TOPK_MODELS, CheckpointError,
+                                    ModelConfig, ModelError, OCDrivePolicy, benchmark, build_model, fast_roi_align,
+                                    load_checkpoint, masked_softmax, save_checkpoint, synthetic_batch)
+from ocdrive_agents.policies.heads import ObjectHead, SelectorHead
 from ocdrive_env.errors import OCDriveError
 
 H, W = 96, 160
@@ -45,7 +46,7 @@ def _object_part(model: OCDrivePolicy, features: torch.Tensor) -> torch.Tensor:
 def _box_feats(model: OCDrivePolicy, image, boxes, mask) -> torch.Tensor:
     """f_i recomputed outside the head: [B, K, D], zeros on padding."""
     x = model.normalize_image(image)
-    return model.box_features(model.backbone(x), boxes, mask.bool(), x.shape[2:])
+    return model.head.box_features(model.backbone(x), boxes, mask.bool(), x.shape[2:])
 
 
 def _boxes(rows: list[list[float]], K: int = 8) -> tuple[torch.Tensor, torch.Tensor]:
@@ -137,6 +138,25 @@ def test_image_layouts_agree():
     assert torch.equal(chw, before), "the caller's image tensor must not be modified"
     with pytest.raises(ModelError, match="3 colour channels"):
         model(torch.zeros(1, 96, 160, 4, dtype=torch.uint8))
+
+
+def test_one_head_class_per_model_and_the_checkpoint_key_names():
+    """The head classes follow the model groups of ocdrive_agents.names; a head's layers are the
+    policy's own submodules, under the names every saved checkpoint uses."""
+    assert tuple(HEADS) == MODEL_NAMES
+    for name, cls in HEADS.items():
+        assert cls.name == name
+        assert issubclass(cls, ObjectHead) == (name in OBJECT_MODELS)
+        assert issubclass(cls, SelectorHead) == (name in SELECTOR_MODELS)
+    head_keys = {"baseline": set(), "pixel_attention": {"attention.weight", "attention.bias"}}
+    for name in MODEL_NAMES:
+        model = _model(name, offline_bins=2)
+        own = {k for k in model.state_dict() if not k.startswith("backbone.")}
+        expect = head_keys.get(name, {"roi_proj.weight", "roi_proj.bias"} | (
+            {"selector.weight", "selector.bias"} if name in SELECTOR_MODELS else set()))
+        assert own == expect | {"action_head.weight", "action_head.bias", "offline_head.weight", "offline_head.bias"}
+        assert [k for k, _ in model.named_parameters()] == list(model.state_dict())
+        assert (name in TOPK_MODELS) == (model(*_frame_with_boxes(3)).kept is not None)
 
 
 # --------------------------------------------------------------------------------------------

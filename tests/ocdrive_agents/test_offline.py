@@ -11,7 +11,7 @@ import torch
 
 from ocdrive_agents.data.collect import Settings, collect
 from ocdrive_agents.data.dataset import open_dataset
-from ocdrive_agents.policies.models import build_model
+from ocdrive_agents.policies import build_model
 from ocdrive_agents.training.offline import main
 from ocdrive_agents.training.speedbins import SpeedBins
 from ocdrive_agents.training.train import InMemoryFrames, evaluate

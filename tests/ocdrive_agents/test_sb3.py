@@ -10,7 +10,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecTransposeImage
 
 import ocdrive_env  # noqa: F401  (registers the envs)
-from ocdrive_agents.policies.models import CheckpointError, ModelError, build_model, save_checkpoint
+from ocdrive_agents.policies import CheckpointError, ModelError, build_model, save_checkpoint
 from ocdrive_agents.policies.sb3 import OCDriveExtractor, load_bc_weights
 
 

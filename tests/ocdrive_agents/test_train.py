@@ -9,7 +9,7 @@ import torch
 
 from ocdrive_agents.data.collect import Settings, collect
 from ocdrive_agents.data.dataset import open_dataset
-from ocdrive_agents.policies.models import MODEL_NAMES, load_checkpoint
+from ocdrive_agents.policies import MODEL_NAMES, load_checkpoint
 from ocdrive_agents.training.train import InMemoryFrames, TrainConfig, TrainError, evaluate, main, select_frames, train
 
 
@@ -97,6 +97,15 @@ def test_parallel_read_gives_the_same_frames(data):
     assert np.array_equal(b.arrays["image"], ref["image"]) and np.array_equal(b.arrays["label"], ref["label"])
 
 
+def test_config_refuses_bad_values_in_one_line():
+    for bad in (dict(epochs=0), dict(epochs=True), dict(batch_size=2.5), dict(lr=float("nan")), dict(lr=0.0),
+                dict(weight_decay=-1.0), dict(val_fraction=1.0), dict(data_fraction=0.0), dict(boxes="both"),
+                dict(k=0), dict(target="future")):
+        with pytest.raises(TrainError) as info:
+            TrainConfig(model="sparse", **bad)
+        assert "\n" not in str(info.value)
+
+
 def test_data_fraction_uses_whole_episodes_and_keeps_validation(data):
     ds = open_dataset(data)
     tr, va, info = select_frames(ds, TrainConfig(model="baseline"))
@@ -119,7 +128,11 @@ def test_cli_bad_input_is_one_line(data, tmp_path, capsys):
     rc, err = run("--model", "transformer", "--data", str(data), "--out", str(tmp_path / "x"))
     assert rc == 2 and len(err) == 1 and "unknown model 'transformer'" in err[0] and "sparse" in err[0]
     rc, err = run("--model", "sparse", "--data", str(data), "--out", str(tmp_path / "x"), "--data-fraction", "0")
-    assert rc == 2 and len(err) == 1 and "data_fraction" in err[0]
+    assert rc == 2 and len(err) == 1 and "--data-fraction" in err[0] and "(0, 1]" in err[0]
+    for flags, needle in ((["--val-fraction", "1"], "val_fraction"), (["--k", "40"], "k=40"),
+                          (["--seed", "-1"], "--seed"), (["--epochs", "0"], "--epochs"), (["--lr", "0"], "--lr")):
+        rc, err = run("--model", "sparse", "--data", str(data), "--out", str(tmp_path / "x"), *flags)
+        assert rc == 2 and len(err) == 1 and needle in err[0], (flags, err)
     rc, err = run("--model", "sparse", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x"))
     assert rc == 1 and len(err) == 1 and err[0].startswith("error:")
     bad = tmp_path / "other-schema"

@@ -1,0 +1,142 @@
+"""Checkpoints: a directory with ``model.safetensors`` (the weights) and ``config.json`` (the
+:class:`~ocdrive_agents.policies.config.ModelConfig` that rebuilds the model, plus the caller's
+metadata).
+
+:func:`save_checkpoint` writes them (each file atomically, weights first); :func:`load_checkpoint`
+reads them back without pickle and fails with one clear :class:`CheckpointError` line when the
+directory is incomplete, corrupt, or holds another model.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+
+from ocdrive_agents.files import atomic_write, atomic_write_text
+from ocdrive_agents.policies.config import CheckpointError, ModelConfig, ModelError
+from ocdrive_agents.policies.policy import OCDrivePolicy
+
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+CHECKPOINT_FORMAT = "ocdrive-policy"
+CHECKPOINT_VERSION = 1
+
+
+def save_checkpoint(directory: str | os.PathLike, model: OCDrivePolicy, extra: Mapping[str, Any] | None = None) -> Path:
+    """Write ``model.safetensors`` and ``config.json`` under ``directory`` (created if needed).
+
+    ``extra`` (JSON-serialisable: epoch, metrics, dataset, ...) is stored in ``config.json`` and
+    returned by :func:`load_checkpoint`. Each file is written under a temporary name and renamed,
+    weights first, so a ``config.json`` always sits beside complete weights.
+    """
+    from safetensors.torch import save_file
+
+    if not isinstance(model, OCDrivePolicy):
+        raise ModelError(f"save_checkpoint saves an OCDrivePolicy, got {type(model).__name__}")
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
+    doc = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION,
+           "config": model.config.to_dict(), "extra": dict(extra or {})}
+    try:  # before writing anything
+        text = json.dumps(doc, indent=2, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise ModelError(f"save_checkpoint: extra must be JSON-serialisable (finite numbers, str, lists, "
+                         f"dicts): {exc}") from None
+    atomic_write(directory / WEIGHTS_FILE,
+                 lambda p: save_file(state, str(p), metadata={"format": "pt", "model": model.config.name}))
+    atomic_write_text(directory / CONFIG_FILE, text + "\n")
+    return directory
+
+
+def read_checkpoint_config(directory: str | os.PathLike) -> tuple[ModelConfig, dict[str, Any]]:
+    """The :class:`ModelConfig` and metadata of a checkpoint, without reading its weights."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise CheckpointError(f"checkpoint {str(directory)!r} is not a directory; give the directory "
+                              f"that holds {CONFIG_FILE} and {WEIGHTS_FILE}")
+    path = directory / CONFIG_FILE
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {str(directory)!r} has no {CONFIG_FILE}; is it a checkpoint "
+                              "directory written by save_checkpoint (or an unfinished one)?")
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"checkpoint {str(path)!r} is not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != CHECKPOINT_FORMAT or "config" not in doc:
+        raise CheckpointError(f"{str(path)!r} is not an OCDrive policy config (expected format "
+                              f"{CHECKPOINT_FORMAT!r} with a 'config')")
+    if doc.get("format_version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{str(path)!r} has format_version {doc.get('format_version')!r}; this version "
+                              f"reads {CHECKPOINT_VERSION}")
+    try:
+        config = ModelConfig.from_dict(doc["config"])
+    except (ModelError, TypeError) as exc:
+        raise CheckpointError(f"checkpoint {str(directory)!r}: bad config in {CONFIG_FILE}: {exc}") from None
+    extra = doc.get("extra") or {}
+    return config, dict(extra) if isinstance(extra, dict) else {"extra": extra}
+
+
+def read_checkpoint_weights(directory: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """The tensors and header metadata of ``model.safetensors`` (read without pickle)."""
+    from safetensors import safe_open
+
+    path = Path(directory) / WEIGHTS_FILE
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {str(directory)!r} has no {WEIGHTS_FILE}")
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as fh:
+            meta = dict(fh.metadata() or {})
+            state = {k: fh.get_tensor(k) for k in fh.keys()}
+    except Exception as exc:  # safetensors raises its own SafetensorError, OSError, ValueError...
+        raise CheckpointError(f"checkpoint {str(path)!r} is corrupt or not a safetensors file "
+                              f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
+    return state, meta
+
+
+def load_weights_into(model: OCDrivePolicy, state: Mapping[str, torch.Tensor], source: str,
+                      saved_model: str | None = None) -> None:
+    """Copy ``state`` into ``model``, or raise :class:`CheckpointError` saying how they differ."""
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = sorted(k for k in set(own) & set(state) if tuple(own[k].shape) != tuple(state[k].shape))
+    if missing or unexpected or shapes:
+        problems = []
+        if missing:
+            problems.append(f"{len(missing)} missing (e.g. {missing[0]})")
+        if unexpected:
+            problems.append(f"{len(unexpected)} unexpected (e.g. {unexpected[0]})")
+        if shapes:
+            k = shapes[0]
+            problems.append(f"{len(shapes)} of another shape (e.g. {k}: {tuple(state[k].shape)} "
+                            f"vs {tuple(own[k].shape)})")
+        origin = (f"; they were saved from model {saved_model!r}" if saved_model and saved_model != model.name
+                  else "")
+        raise CheckpointError(f"{source}: weights do not fit model {model.name!r}: {', '.join(problems)}{origin}")
+    with torch.no_grad():
+        for k, v in own.items():
+            v.copy_(state[k])
+
+
+def load_checkpoint(directory: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[OCDrivePolicy, dict[str, Any]]:
+    """Rebuild a policy from a :func:`save_checkpoint` directory: ``(model, extra)``.
+
+    The model is returned in eval mode on ``device``. Only JSON and safetensors are read.
+    """
+    config, extra = read_checkpoint_config(directory)
+    state, meta = read_checkpoint_weights(directory)
+    try:
+        model = OCDrivePolicy(config)
+    except ModelError as exc:
+        raise CheckpointError(f"checkpoint {str(directory)!r}: cannot build its model: {exc}") from None
+    load_weights_into(model, state, f"checkpoint {str(directory)!r}", saved_model=meta.get("model"))
+    return model.to(device).eval(), extra
+
+
+__all__ = ["WEIGHTS_FILE", "CONFIG_FILE", "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "save_checkpoint",
+           "read_checkpoint_config", "read_checkpoint_weights", "load_weights_into", "load_checkpoint"]

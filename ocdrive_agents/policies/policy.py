@@ -1,0 +1,166 @@
+"""One policy of the family: backbone, head and final layer (:class:`OCDrivePolicy`), and
+:func:`build_model`.
+
+For every head (:mod:`ocdrive_agents.policies.heads`) a final linear layer maps ``x = [head's
+part, G]`` (optionally with the ego speed appended, ``use_speed=True``) to the action logits; an
+optional second linear layer maps it to ``offline_bins ** 2`` classes for the offline
+future-speed task.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import torch
+import torch.nn as nn
+
+from ocdrive_agents.policies.backbones import build_backbone
+from ocdrive_agents.policies.config import SPEED_SCALE_MPS, ModelConfig, ModelError, check_fields
+from ocdrive_agents.policies.heads import HeadOutput, build_head
+
+
+class PolicyOutput(NamedTuple):
+    """What a policy returns: the logits and what it attended to.
+
+    ``weights`` are the selector's softmax weights w̄ over each frame's real boxes (for ``sparse``
+    the weights of all boxes, kept or not, as in Algorithm 1; for ``heuristic`` ``1 / n_kept`` on
+    the kept boxes), zero on padding; ``kept`` marks the boxes a top-k head used; ``attention``
+    is the pixel attention map (sums to 1 over the ``h x w`` cells of each frame).
+    """
+
+    logits: torch.Tensor                    #: [B, n_actions]
+    offline_logits: torch.Tensor | None     #: [B, offline_bins ** 2], or None
+    weights: torch.Tensor | None            #: [B, K] (object heads), or None
+    kept: torch.Tensor | None               #: [B, K] bool (sparse, sparse_concat, heuristic), or None
+    attention: torch.Tensor | None          #: [B, h, w] (pixel_attention), or None
+    features: torch.Tensor                  #: [B, feature_size], the final layer's input
+
+
+class OCDrivePolicy(nn.Module):
+    """One of the six policies of :data:`~ocdrive_agents.names.MODEL_NAMES` (built by :func:`build_model`).
+
+    Call it as ``model(image, boxes, box_mask, speed=None) -> PolicyOutput``:
+
+    * ``image``: ``Tensor[B, H, W, 3]`` uint8 0..255 (the env's observation; a float tensor in
+      this layout is read as 0..255 too) **or** ``Tensor[B, 3, H, W]`` float in [0, 1] (what
+      Stable-Baselines3 hands a features extractor after ``VecTransposeImage`` and its /255).
+      A uint8 ``[B, 3, H, W]`` is read as 0..255.
+    * ``boxes``: ``Tensor[B, K, 4]`` xyxy in input pixels (any K, 0 included); ``None`` = no boxes.
+    * ``box_mask``: ``Tensor[B, K]`` of any int, float or bool dtype; nonzero marks a real box.
+    * ``speed``: ``Tensor[B]`` or ``Tensor[B, 1]`` ego speed in m/s (required iff ``use_speed``).
+
+    Its modules: ``backbone``, the head's layers (``roi_proj``, ``selector``, ``attention``, as
+    the head has them; :attr:`head` is the head itself), ``dropout``, ``action_head`` and
+    ``offline_head`` (None without ``offline_bins``).
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.backbone = build_backbone(config)
+        self.stride = self.backbone.stride
+        C = self.backbone.out_channels
+        self.head = build_head(config, C, self.stride)
+        for name, layer in self.head.layers().items():
+            self.add_module(name, layer)      # the weights' names in every checkpoint
+        self.feature_size = self.head.out_dim + C + int(config.use_speed)
+        self.dropout = nn.Dropout(config.dropout) if config.dropout > 0 else nn.Identity()
+        self.action_head = nn.Linear(self.feature_size, config.n_actions)
+        self.offline_head = (nn.Linear(self.feature_size, config.offline_bins ** 2)
+                             if config.offline_bins > 0 else None)
+
+    @property
+    def name(self) -> str:
+        return self.config.name
+
+    # -- inputs --------------------------------------------------------------------------------
+
+    def normalize_image(self, image: torch.Tensor) -> torch.Tensor:
+        """Any accepted image layout -> the backbone's input: ``Tensor[B, 3, H, W]`` float,
+        ``(pixel / 255 - mean) / std`` per channel, channels-last in memory.
+
+        Layouts: ``[B, H, W, 3]`` (uint8, or float 0..255) or ``[B, 3, H, W]`` (float in [0, 1],
+        or uint8 0..255). One copy for the dtype and layout, then the scaling in place.
+        """
+        if not isinstance(image, torch.Tensor) or image.dim() != 4:
+            shape = tuple(image.shape) if isinstance(image, torch.Tensor) else type(image).__name__
+            raise ModelError(f"image must be a Tensor[B, H, W, 3] or [B, 3, H, W], got {shape}")
+        channels_first = image.shape[1] == 3 and image.shape[-1] != 3
+        if not channels_first and image.shape[-1] != 3:
+            raise ModelError(f"image must have 3 colour channels, first or last; got shape {tuple(image.shape)}")
+        if channels_first:
+            x, scale = image, (1.0 if image.is_floating_point() else 1.0 / 255.0)
+        else:
+            x, scale = image.permute(0, 3, 1, 2), 1.0 / 255.0  # a view: NHWC memory is channels-last
+        # a fresh channels-last float copy (never the caller's tensor), then normalised in place
+        x = x.to(dtype=self.action_head.weight.dtype, memory_format=torch.channels_last, copy=True)
+        mean, std = self.backbone.pixel_mean, self.backbone.pixel_std
+        if len(set(mean)) == 1 and len(set(std)) == 1:  # scalar ops: ~3x faster than a [1, 3, 1, 1] broadcast
+            return x.mul_(scale / std[0]).sub_(mean[0] / std[0])
+        m = x.new_tensor(mean).view(1, 3, 1, 1)
+        sd = x.new_tensor(std).view(1, 3, 1, 1)
+        return x.mul_(scale).sub_(m).div_(sd)
+
+    def _prepare_boxes(self, boxes: torch.Tensor | None, box_mask: torch.Tensor | None,
+                       batch: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(boxes [B, K, 4] float32, mask [B, K] bool)`` on ``device``; ``K = 0`` for no boxes."""
+        if boxes is None:
+            return torch.zeros(batch, 0, 4, device=device), torch.zeros(batch, 0, dtype=torch.bool, device=device)
+        if boxes.dim() != 3 or boxes.shape[0] != batch or boxes.shape[2] != 4:
+            raise ModelError(f"boxes must be a Tensor[B={batch}, K, 4] (xyxy pixels), got {tuple(boxes.shape)}")
+        if box_mask is None:
+            raise ModelError("box_mask is required with boxes (Tensor[B, K], nonzero = a real box)")
+        if tuple(box_mask.shape) != tuple(boxes.shape[:2]):
+            raise ModelError(f"box_mask must be a Tensor[B, K] = {tuple(boxes.shape[:2])} like boxes, "
+                             f"got {tuple(box_mask.shape)}")
+        mask = box_mask if box_mask.dtype == torch.bool else box_mask != 0
+        return boxes.to(device=device, dtype=torch.float32), mask.to(device)
+
+    # -- the forward pass ----------------------------------------------------------------------
+
+    def encode(self, image: torch.Tensor, boxes: torch.Tensor | None = None, box_mask: torch.Tensor | None = None,
+               speed: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadOutput]:
+        """The final layer's input ``x [B, feature_size]`` and what the head computed."""
+        x = self.normalize_image(image)
+        B = x.shape[0]
+        boxes, mask = self._prepare_boxes(boxes, box_mask, B, x.device)
+        fmap = self.backbone(x)                                            # F [B, C, h, w]
+        G = fmap.mean(dim=(2, 3))                                          # [B, C]
+        head = self.head(fmap, G, boxes, mask, x.shape[2:])
+        parts = [head.representation, G]
+        if self.config.use_speed:
+            if speed is None:
+                raise ModelError(f"model {self.name!r} was built with use_speed=True: pass speed (Tensor[B] in m/s)")
+            parts.append(speed.reshape(B, 1).to(G) / SPEED_SCALE_MPS)
+        return torch.cat(parts, dim=1), head
+
+    def features(self, image: torch.Tensor, boxes: torch.Tensor | None = None, box_mask: torch.Tensor | None = None,
+                 speed: torch.Tensor | None = None) -> torch.Tensor:
+        """The final layer's input, ``Tensor[B, feature_size]`` (what an SB3 extractor returns)."""
+        return self.encode(image, boxes, box_mask, speed)[0]
+
+    def forward(self, image: torch.Tensor, boxes: torch.Tensor | None = None, box_mask: torch.Tensor | None = None,
+                speed: torch.Tensor | None = None) -> PolicyOutput:
+        x, head = self.encode(image, boxes, box_mask, speed)
+        h = self.dropout(x)
+        return PolicyOutput(logits=self.action_head(h),
+                            offline_logits=self.offline_head(h) if self.offline_head is not None else None,
+                            weights=head.weights, kept=head.kept, attention=head.attention, features=x)
+
+
+def build_model(config_or_name: ModelConfig | str, **overrides: Any) -> OCDrivePolicy:
+    """A fresh policy from a :class:`ModelConfig` or a model name, with ``overrides`` applied.
+
+    ``build_model("sparse", k=3)`` is ``OCDrivePolicy(ModelConfig(name="sparse", k=3))``.
+    """
+    if isinstance(config_or_name, ModelConfig):
+        config = config_or_name.replace(**overrides) if overrides else config_or_name
+    elif isinstance(config_or_name, str):
+        check_fields(overrides, "model option")
+        config = ModelConfig(name=config_or_name, **overrides)
+    else:
+        raise ModelError(f"build_model takes a ModelConfig or a model name, got {type(config_or_name).__name__}")
+    return OCDrivePolicy(config)
+
+
+__all__ = ["PolicyOutput", "OCDrivePolicy", "build_model"]
