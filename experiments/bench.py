@@ -15,11 +15,13 @@ import argparse
 import json
 import os
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from ocdrive_agents.cli import Parser, number, positive_int, run_main
+from ocdrive_agents.names import BOX_STREAMS, REFERENCE_DRIVERS, SCENE_ENV_IDS, SCENES
 
 
 def _pin_one_core() -> None:
@@ -89,7 +91,8 @@ def bench_world(scene: str, frames: int, repeats: int) -> dict:
 def bench_render(frames: int, repeats: int) -> dict:
     """Camera render time on a real urban frame with many agents in view, and the camera's own
     synthetic 40-agent scene."""
-    from ocdrive_env.camera import Camera, benchmark_render
+    from ocdrive_env.sensors.camera import Camera
+    from ocdrive_env.sensors.demo import benchmark_render
     from ocdrive_env.config import WorldConfig
     from ocdrive_env.locations import parse_location
     from ocdrive_env.world.sim import World
@@ -116,8 +119,8 @@ def bench_env(frames: int, repeats: int) -> dict:
     import ocdrive_env  # noqa: F401
 
     out = {}
-    for env_id in ("OCDrive-Urban-v0", "OCDrive-Highway-v0"):
-        for boxes in ("gt", "noisy"):
+    for env_id in (SCENE_ENV_IDS[s] for s in SCENES):
+        for boxes in BOX_STREAMS:
             env = gym.make(env_id, boxes=boxes, location="test-0", episode_s=3600)
             env.reset(seed=0)
             rng = np.random.default_rng(0)
@@ -134,10 +137,11 @@ def bench_detector_on_env(frames: int) -> dict:
     """Recall and precision of the noisy detector against ground truth on real env frames."""
     import gymnasium as gym
     import ocdrive_env  # noqa: F401
-    from ocdrive_env.detector import NoisyDetector, evaluate, format_table
+    from ocdrive_env.sensors.detector import NoisyDetector
+    from ocdrive_env.sensors.detector_eval import evaluate, format_table
 
     gts, dets = [], []
-    for env_id in ("OCDrive-Urban-v0", "OCDrive-Highway-v0"):
+    for env_id in (SCENE_ENV_IDS[s] for s in SCENES):
         env = gym.make(env_id, location="test-1", episode_s=3600)
         det = NoisyDetector(seed=0)
         env.reset(seed=1)
@@ -160,8 +164,7 @@ def _quality_job(job):
 def bench_expert(minutes: float, workers: int, seed: int = 0) -> list:
     import multiprocessing as mp
 
-    jobs = [(scene, drv, minutes, seed) for scene in ("urban", "highway")
-            for drv in ("expert", "expert-pid", "straight-fast")]
+    jobs = [(scene, drv, minutes, seed) for scene in SCENES for drv in REFERENCE_DRIVERS]
     if workers > 1:
         with mp.get_context("spawn").Pool(workers) as pool:
             return pool.map(_quality_job, jobs, chunksize=1)
@@ -179,20 +182,21 @@ def bench_train(data: Path | None, epochs: int = 2) -> dict:
 
     from ocdrive_agents.data.collect import Settings, collect
     from ocdrive_agents.data.dataset import open_dataset
-    from ocdrive_agents.policies.models import MODEL_NAMES, build_model
-    from ocdrive_agents.training.train import InMemoryFrames, TrainConfig, _to_torch, select_frames, train
+    from ocdrive_agents.names import MODEL_NAMES
+    from ocdrive_agents.policies import build_model
+    from ocdrive_agents.training.train import InMemoryFrames, TrainConfig, select_frames, to_tensors, train
 
     tmp = Path(tempfile.mkdtemp(prefix="ocdrive-bench-"))
     if data is None:
         data = tmp / "urban"
-        collect(Settings(env_id="OCDrive-Urban-v0", frames=6000, seed=0, episode_s=30.0), data, n_workers=2,
+        collect(Settings(env_id=SCENE_ENV_IDS["urban"], frames=6000, seed=0, episode_s=30.0), data, n_workers=2,
                 quiet=True)
     out = {"data": str(data), "threads": torch.get_num_threads()}
     ds = open_dataset(data)
     cfg0 = TrainConfig(model="sparse")
     tr, _, _ = select_frames(ds, cfg0)
     store = InMemoryFrames(ds, tr[:128 * 16], "gt")
-    tensors = [_to_torch(b, "gt") for b in store.batches(np.arange(store.n), 128)]
+    tensors = [to_tensors(b, "gt") for b in store.batches(np.arange(store.n), 128)]
     for name in MODEL_NAMES:
         model = build_model(TrainConfig(model=name).model_config(ds.manifest["image_size"]))
         opt = torch.optim.Adam(model.parameters(), lr=1e-3, weight_decay=1e-4)
@@ -228,10 +232,10 @@ def bench_rollout(minutes: float = 1.0, checkpoint: Path | None = None) -> dict:
     freshly initialised weights: the cost does not depend on them) and for the expert."""
     import torch
 
+    from ocdrive_agents.drivers import PolicyDriver
     from ocdrive_agents.evaluation.protocol import Protocol, run_rollout
+    from ocdrive_agents.policies import build_model, load_checkpoint
     from ocdrive_env.expert import Expert
-    from ocdrive_agents.policies.models import build_model, load_checkpoint
-    from ocdrive_agents.evaluation.rollout import PolicyDriver
 
     torch.set_num_threads(1)
     net = load_checkpoint(checkpoint)[0] if checkpoint else build_model("sparse")
@@ -246,8 +250,86 @@ def bench_rollout(minutes: float = 1.0, checkpoint: Path | None = None) -> dict:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+# ------------------------------------------------------------------------------ the sections
+def _world_section(args, results: dict) -> None:
+    ref = bench_intersection_v0(min(args.frames, 300), args.repeats)
+    urban = bench_world("urban", args.frames, args.repeats)
+    hw = bench_world("highway", args.frames, args.repeats)
+    results["world"] = {"intersection-v0": ref, "urban": urban, "highway": hw}
+    print("World step at 12 Hz, one core (median of %d runs)" % args.repeats)
+    print(f"  {'world':<18}{'agents':>8}{'frames/s':>11}{'vs intersection-v0':>21}")
+    print(f"  {'intersection-v0':<18}{ref['mean_vehicles']:>8.0f}{ref['fps']:>11.0f}{1.0:>20.1f}x")
+    for name, r in (("OCDrive urban", urban), ("OCDrive highway", hw)):
+        print(f"  {name:<18}{r['agents']:>8d}{r['fps']:>11.0f}{r['fps'] / ref['fps']:>20.1f}x")
+
+
+def _render_section(args, results: dict) -> None:
+    r = bench_render(min(args.frames, 300), args.repeats)
+    results["render"] = r
+    print("\nCamera render, 96x160, one core (median ms per frame)")
+    print(f"  synthetic scene, 40 agents in view: {r['synthetic_40_agents_ms']:.2f} ms")
+    print(f"  urban test-0, 60 vehicles + 60 pedestrians ({r['urban_mean_boxes']:.1f} boxes/frame): "
+          f"{r['urban_ms']:.2f} ms")
+
+
+def _env_section(args, results: dict) -> None:
+    ref = results.get("world", {}).get("intersection-v0") or bench_intersection_v0(min(args.frames, 300), args.repeats)
+    r = bench_env(args.frames, args.repeats)
+    results["env"] = {"intersection-v0": ref["fps"], **r}
+    print("\nFull env.step with camera and boxes, one core (median frames/s)")
+    print(f"  {'env':<30}{'frames/s':>10}{'vs intersection-v0':>21}")
+    print(f"  {'intersection-v0 (Kinematics)':<30}{ref['fps']:>10.0f}{1.0:>20.1f}x")
+    for k, v in r.items():
+        print(f"  {k:<30}{v:>10.0f}{v / ref['fps']:>20.1f}x")
+
+
+def _detector_section(args, results: dict) -> None:
+    r = bench_detector_on_env(min(args.frames, 600))
+    results["detector"] = r["result"]
+    print("\nNoisy detector vs ground truth on env frames (urban + highway test-1, IoU 0.5)")
+    print(r["table"])
+
+
+def _expert_section(args, results: dict) -> None:
+    from ocdrive_agents.evaluation.quality import format_quality
+
+    rows = bench_expert(args.minutes, args.workers)
+    results["expert"] = [q.to_dict() for q in rows]
+    print(f"\nDriving quality on training locations, {args.minutes:g} simulated minutes per row "
+          "(episodes of 120 s; stuck = no progress for 15 s / 60 s)")
+    print(format_quality(rows))
+
+
+def _train_section(args, results: dict) -> None:
+    r = bench_train(args.data)
+    results["train"] = r
+    print(f"\nBehavioural cloning, batch 128, 96x160, {r['threads']} torch threads (frames/s; ratio = from disk / "
+          "in-memory tensors)")
+    print(f"  {'model':<16}{'in memory':>10}{'from disk':>10}{'ratio':>7}{'3 epochs+read':>15}{'ratio':>7}")
+    for name, v in r.items():
+        if isinstance(v, dict):
+            print(f"  {name:<16}{v['pure_fps']:>10.0f}{v['train_fps']:>10.0f}{v['ratio']:>7.2f}"
+                  f"{v['fps_3_epochs_with_load']:>15.0f}{v['ratio_with_load']:>7.2f}")
+
+
+def _rollout_section(args, results: dict) -> None:
+    r = bench_rollout(checkpoint=args.checkpoint)
+    results["rollout"] = r
+    print("\nClosed loop on one core, urban test-0, sim + camera + agent + intervention protocol (median of 3 "
+          "one-minute rollouts)")
+    for name, v in r.items():
+        print(f"  {name:<10}{v['fps']:>8.0f} frames/s")
+
+
+SECTIONS = {"world": _world_section, "render": _render_section, "env": _env_section, "detector": _detector_section,
+            "expert": _expert_section, "train": _train_section, "rollout": _rollout_section}
+"""The sections, in the order they run; each adds its figures to the results and prints them."""
+
+
+# ------------------------------------------------------------------------------ the CLI
+def build_parser() -> Parser:
+    ap = Parser(prog="python -m experiments.bench", description=__doc__,
+                formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", default="world,render,env,detector",
                     help="comma-separated sections among world, render, env, detector, expert, train, rollout "
                          "(default: the four world speed sections)")
@@ -255,84 +337,33 @@ def main(argv: list[str] | None = None) -> int:
                     help="rollout section: a sparse checkpoint to drive (default: fresh weights)")
     ap.add_argument("--data", type=Path, default=None,
                     help="train section: dataset to train from (default: collect a 6000-frame urban one)")
-    ap.add_argument("--minutes", type=float, default=20.0,
+    ap.add_argument("--minutes", type=number(0.0, 1e6, "minutes", low_open=True), default=20.0,
                     help="expert section: simulated minutes per driver and scene (default 20)")
-    ap.add_argument("--workers", type=int, default=1,
+    ap.add_argument("--workers", type=positive_int, default=1,
                     help="expert section: processes driving in parallel (default 1)")
-    ap.add_argument("--frames", type=int, default=600, help="frames per timed run (default 600)")
-    ap.add_argument("--repeats", type=int, default=3, help="timed runs per figure; the median is reported (default 3)")
+    ap.add_argument("--frames", type=positive_int, default=600, help="frames per timed run (default 600)")
+    ap.add_argument("--repeats", type=positive_int, default=3,
+                    help="timed runs per figure; the median is reported (default 3)")
     ap.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
-    args = ap.parse_args(argv)
-    if args.frames <= 0 or args.repeats <= 0:
-        print("error: --frames and --repeats must be positive", file=sys.stderr)
-        return 2
-    if args.minutes <= 0 or args.workers <= 0:
-        print("error: --minutes and --workers must be positive", file=sys.stderr)
-        return 2
-    if not {"expert", "train"} & set(args.only.split(",")):   # rollout: one core, as the target says
-        _pin_one_core()
-    sections = set(args.only.split(","))
-    results: dict = {}
-    if "world" in sections:
-        ref = bench_intersection_v0(min(args.frames, 300), args.repeats)
-        urban = bench_world("urban", args.frames, args.repeats)
-        hw = bench_world("highway", args.frames, args.repeats)
-        results["world"] = {"intersection-v0": ref, "urban": urban, "highway": hw}
-        print("World step at 12 Hz, one core (median of %d runs)" % args.repeats)
-        print(f"  {'world':<18}{'agents':>8}{'frames/s':>11}{'vs intersection-v0':>21}")
-        print(f"  {'intersection-v0':<18}{ref['mean_vehicles']:>8.0f}{ref['fps']:>11.0f}{1.0:>20.1f}x")
-        for name, r in (("OCDrive urban", urban), ("OCDrive highway", hw)):
-            print(f"  {name:<18}{r['agents']:>8d}{r['fps']:>11.0f}{r['fps'] / ref['fps']:>20.1f}x")
-    if "render" in sections:
-        r = bench_render(min(args.frames, 300), args.repeats)
-        results["render"] = r
-        print("\nCamera render, 96x160, one core (median ms per frame)")
-        print(f"  synthetic scene, 40 agents in view: {r['synthetic_40_agents_ms']:.2f} ms")
-        print(f"  urban test-0, 60 vehicles + 60 pedestrians ({r['urban_mean_boxes']:.1f} boxes/frame): "
-              f"{r['urban_ms']:.2f} ms")
-    if "env" in sections:
-        ref = results.get("world", {}).get("intersection-v0") or bench_intersection_v0(min(args.frames, 300), args.repeats)
-        r = bench_env(args.frames, args.repeats)
-        results["env"] = {"intersection-v0": ref["fps"], **r}
-        print("\nFull env.step with camera and boxes, one core (median frames/s)")
-        print(f"  {'env':<30}{'frames/s':>10}{'vs intersection-v0':>21}")
-        print(f"  {'intersection-v0 (Kinematics)':<30}{ref['fps']:>10.0f}{1.0:>20.1f}x")
-        for k, v in r.items():
-            print(f"  {k:<30}{v:>10.0f}{v / ref['fps']:>20.1f}x")
-    if "detector" in sections:
-        r = bench_detector_on_env(min(args.frames, 600))
-        results["detector"] = r["result"]
-        print("\nNoisy detector vs ground truth on env frames (urban + highway test-1, IoU 0.5)")
-        print(r["table"])
-    if "expert" in sections:
-        from ocdrive_agents.evaluation.quality import format_quality
+    return ap
 
-        rows = bench_expert(args.minutes, args.workers)
-        results["expert"] = [q.to_dict() for q in rows]
-        print(f"\nDriving quality on training locations, {args.minutes:g} simulated minutes per row "
-              "(episodes of 120 s; stuck = no progress for 15 s / 60 s)")
-        print(format_quality(rows))
-    if "train" in sections:
-        r = bench_train(args.data)
-        results["train"] = r
-        print(f"\nBehavioural cloning, batch 128, 96x160, {r['threads']} torch threads (frames/s; ratio = from disk / "
-              "in-memory tensors)")
-        print(f"  {'model':<16}{'in memory':>10}{'from disk':>10}{'ratio':>7}{'3 epochs+read':>15}{'ratio':>7}")
-        for name, v in r.items():
-            if isinstance(v, dict):
-                print(f"  {name:<16}{v['pure_fps']:>10.0f}{v['train_fps']:>10.0f}{v['ratio']:>7.2f}"
-                      f"{v['fps_3_epochs_with_load']:>15.0f}{v['ratio_with_load']:>7.2f}")
-    if "rollout" in sections:
-        r = bench_rollout(checkpoint=args.checkpoint)
-        results["rollout"] = r
-        print("\nClosed loop on one core, urban test-0, sim + camera + agent + intervention protocol (median of 3 "
-              "one-minute rollouts)")
-        for name, v in r.items():
-            print(f"  {name:<10}{v['fps']:>8.0f} frames/s")
+
+def _run(args) -> int:
+    sections = set(args.only.split(","))
+    if not {"expert", "train"} & sections:   # rollout: one core, as the target says
+        _pin_one_core()
+    results: dict = {}
+    for name, section in SECTIONS.items():
+        if name in sections:
+            section(args, results)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2, default=float))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main(build_parser(), argv, _run)
 
 
 if __name__ == "__main__":

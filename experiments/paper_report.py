@@ -1,7 +1,9 @@
 """The last stage of :mod:`experiments.paper`: tables, figures and the check of the paper's claims.
 
 Everything here is computed from the study's own outputs (evaluation directories, the offline
-study, the DAgger runs); nothing is typed in except the paper's Table I.
+study, the DAgger runs); nothing is typed in except the paper's Table I
+(:data:`experiments.study.PAPER_TABLE_I`). :func:`write` takes the scale, the work folder, the
+results folder and the study's state; :func:`update_readme` copies the results into README.md.
 """
 
 from __future__ import annotations
@@ -9,19 +11,24 @@ from __future__ import annotations
 import csv
 import datetime as _dt
 import json
+import re
 import shutil
 from pathlib import Path
 
 import numpy as np
 
 from ocdrive_agents.evaluation.protocol import summarize
+from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES, OBJECT_AGNOSTIC, OBJECT_MODELS, SCENES
 
-from .paper import (BOXES, DAGGER_MODELS, LABELS, MODELS, OBJECT_AGNOSTIC, OBJECT_CENTRIC, PAPER_FRACTIONS,
-                    PAPER_TABLE_I, REFERENCE, SCENES, STAGES, _git_commit)
+from .study import (DAGGER_MODELS, PAPER_FRACTIONS, PAPER_TABLE_I, REFERENCE, STAGES, Scale, dagger_dir, eval_dir,
+                    git_commit, offline_dir)
 
 METRICS = (("distance_between_interventions_m", "m between interventions", 0),
            ("interventions_per_100m", "interventions / 100 m", 2),
            ("collisions_per_100m", "collisions / 100 m", 2))
+"""The closed-loop tables' statistics: key, column title, decimals."""
+IPM = "interventions_per_100m"
+"""The statistic the claims compare."""
 N_BOOT = 2000
 
 
@@ -39,7 +46,7 @@ def _pooled(evals: list, scene: str) -> dict:
     return summarize(rs, N_BOOT) if rs else None
 
 
-def _compare(a: dict, b: dict, key: str = "interventions_per_100m") -> str:
+def _compare(a: dict, b: dict, key: str = IPM) -> str:
     """'lower' when a's interval lies below b's, 'higher' when above, else 'overlap'."""
     if a[key]["ci_high"] < b[key]["ci_low"]:
         return "lower"
@@ -48,84 +55,107 @@ def _compare(a: dict, b: dict, key: str = "interventions_per_100m") -> str:
     return "overlap"
 
 
-def claims(ev: dict, offline_doc: dict | None) -> list[dict]:
-    """Each of the paper's claims with what our numbers say: ``holds``, ``does not hold`` or
-    ``inconclusive`` (95% intervals overlap), and the numbers behind it."""
-    out = []
-    ipm = "interventions_per_100m"
+def _town(ev: dict, agent: str, boxes: str, scene: str = "urban") -> dict:
+    return ev[(agent, boxes)].metrics["per_scene"][scene]
 
-    def m(agent, boxes, scene):
-        return ev[(agent, boxes)].metrics["per_scene"][scene]
 
-    # 1. object-centric beats object-agnostic in the town
+def _claim_object_centric(ev: dict) -> dict:
+    """1. Object-centric models beat object-agnostic ones in the town (rollouts of each family pooled)."""
     parts, verdicts = [], []
-    for boxes in BOXES:
-        oc = _pooled([ev[(x, boxes)] for x in OBJECT_CENTRIC], "urban")
+    for boxes in BOX_STREAMS:
+        oc = _pooled([ev[(x, boxes)] for x in OBJECT_MODELS], "urban")
         oa = _pooled([ev[(x, boxes)] for x in OBJECT_AGNOSTIC], "urban")
         c = _compare(oc, oa)
         verdicts.append({"lower": "holds", "higher": "does not hold", "overlap": "inconclusive"}[c])
-        parts.append(f"{boxes}: object-centric {fmt(oc[ipm])} vs object-agnostic {fmt(oa[ipm])} interventions/100 m")
-    out.append({"claim": "Object-centric models beat object-agnostic ones in the town",
-                "verdict": _join(verdicts), "evidence": "; ".join(parts) + " (rollouts of each family pooled)"})
-    # 2. sparse is the best model
+        parts.append(f"{boxes}: object-centric {fmt(oc[IPM])} vs object-agnostic {fmt(oa[IPM])} interventions/100 m")
+    return {"claim": "Object-centric models beat object-agnostic ones in the town",
+            "verdict": _join(verdicts), "evidence": "; ".join(parts) + " (rollouts of each family pooled)"}
+
+
+def _claim_sparse_best(ev: dict) -> dict:
+    """2. The sparse model is the best in the town."""
     parts, verdicts = [], []
-    for boxes in BOXES:
-        ranked = sorted(MODELS, key=lambda x: m(x, boxes, "urban")[ipm]["mean"])
+    for boxes in BOX_STREAMS:
+        ranked = sorted(MODEL_NAMES, key=lambda x: _town(ev, x, boxes)[IPM]["mean"])
         best = ranked[0]
         rank = ranked.index("sparse") + 1
+        sparse = _town(ev, "sparse", boxes)
         if best == "sparse":
-            others = [x for x in MODELS if x != "sparse"]
-            clear = all(_compare(m("sparse", boxes, "urban"), m(x, boxes, "urban")) == "lower" for x in others)
+            others = [x for x in MODEL_NAMES if x != "sparse"]
+            clear = all(_compare(sparse, _town(ev, x, boxes)) == "lower" for x in others)
             verdicts.append("holds" if clear else "inconclusive")
         else:
-            c = _compare(m("sparse", boxes, "urban"), m(best, boxes, "urban"))
+            c = _compare(sparse, _town(ev, best, boxes))
             verdicts.append("does not hold" if c == "higher" else "inconclusive")
-        parts.append(f"{boxes}: sparse ranks {rank} of 6 ({fmt(m('sparse', boxes, 'urban')[ipm])}); best "
-                     f"{LABELS[best]} {fmt(m(best, boxes, 'urban')[ipm])}")
-    out.append({"claim": "The sparse object model is the best (town, interventions/100 m)",
-                "verdict": _join(verdicts), "evidence": "; ".join(parts)})
-    # 3. the learned selector is at least as good as the heuristic one
-    # (holds: sparse's mean is no worse; inconclusive: worse within the intervals; does not hold: worse beyond them)
+        parts.append(f"{boxes}: sparse ranks {rank} of 6 ({fmt(sparse[IPM])}); best "
+                     f"{LABELS[best]} {fmt(_town(ev, best, boxes)[IPM])}")
+    return {"claim": "The sparse object model is the best (town, interventions/100 m)",
+            "verdict": _join(verdicts), "evidence": "; ".join(parts)}
+
+
+def _claim_learned_selector(ev: dict) -> dict:
+    """3. The learned selector is at least as good as the heuristic one (holds: sparse's mean is no
+    worse; inconclusive: worse within the intervals; does not hold: worse beyond them)."""
     parts, verdicts = [], []
-    for boxes in BOXES:
-        a, b = m("sparse", boxes, "urban"), m("heuristic", boxes, "urban")
-        if a[ipm]["mean"] <= b[ipm]["mean"]:
+    for boxes in BOX_STREAMS:
+        a, b = _town(ev, "sparse", boxes), _town(ev, "heuristic", boxes)
+        if a[IPM]["mean"] <= b[IPM]["mean"]:
             verdicts.append("holds")
         else:
             verdicts.append("does not hold" if _compare(a, b) == "higher" else "inconclusive")
-        parts.append(f"{boxes}: sparse {fmt(a[ipm])} vs heuristic {fmt(b[ipm])}")
-    out.append({"claim": "A learned selector is at least as good as the size heuristic (town, interventions/100 m)",
-                "verdict": _join(verdicts), "evidence": "; ".join(parts)})
-    # 4. noisy boxes cost little
-    gt = _pooled([ev[(x, "gt")] for x in OBJECT_CENTRIC], "urban")
-    noisy = _pooled([ev[(x, "noisy")] for x in OBJECT_CENTRIC], "urban")
+        parts.append(f"{boxes}: sparse {fmt(a[IPM])} vs heuristic {fmt(b[IPM])}")
+    return {"claim": "A learned selector is at least as good as the size heuristic (town, interventions/100 m)",
+            "verdict": _join(verdicts), "evidence": "; ".join(parts)}
+
+
+def _claim_noisy_boxes(ev: dict) -> dict:
+    """4. Noisy detector boxes cost little (object-centric models pooled, town)."""
+    gt = _pooled([ev[(x, "gt")] for x in OBJECT_MODELS], "urban")
+    noisy = _pooled([ev[(x, "noisy")] for x in OBJECT_MODELS], "urban")
     c = _compare(noisy, gt)
-    out.append({"claim": "Noisy detector boxes cost little (object-centric models, town)",
-                "verdict": {"higher": "does not hold", "lower": "holds", "overlap": "holds"}[c],
-                "evidence": f"noisy {fmt(noisy[ipm])} vs ground truth {fmt(gt[ipm])} interventions/100 m"})
-    # 5. the highway is easy for all
-    easier = []
-    for x in MODELS:
-        for boxes in BOXES:
-            easier.append(m(x, boxes, "highway")[ipm]["mean"] <= m(x, boxes, "urban")[ipm]["mean"])
-    hw = _pooled([ev[(x, b)] for x in MODELS for b in BOXES], "highway")
-    ur = _pooled([ev[(x, b)] for x in MODELS for b in BOXES], "urban")
-    out.append({"claim": "The highway is easier than the town, for every model",
-                "verdict": "holds" if all(easier) else "does not hold",
-                "evidence": f"{sum(easier)} of {len(easier)} model/box pairs have no more interventions per 100 m on the "
-                            f"highway; all models pooled: highway {fmt(hw[ipm])} vs town {fmt(ur[ipm])}"})
-    # 6. offline: sparse best with little data
+    return {"claim": "Noisy detector boxes cost little (object-centric models, town)",
+            "verdict": {"higher": "does not hold", "lower": "holds", "overlap": "holds"}[c],
+            "evidence": f"noisy {fmt(noisy[IPM])} vs ground truth {fmt(gt[IPM])} interventions/100 m"}
+
+
+def _claim_highway(ev: dict) -> dict:
+    """5. The highway is easier than the town for every model and box stream."""
+    easier = [_town(ev, x, boxes, "highway")[IPM]["mean"] <= _town(ev, x, boxes)[IPM]["mean"]
+              for x in MODEL_NAMES for boxes in BOX_STREAMS]
+    hw = _pooled([ev[(x, b)] for x in MODEL_NAMES for b in BOX_STREAMS], "highway")
+    ur = _pooled([ev[(x, b)] for x in MODEL_NAMES for b in BOX_STREAMS], "urban")
+    return {"claim": "The highway is easier than the town, for every model",
+            "verdict": "holds" if all(easier) else "does not hold",
+            "evidence": f"{sum(easier)} of {len(easier)} model/box pairs have no more interventions per 100 m on the "
+                        f"highway; all models pooled: highway {fmt(hw[IPM])} vs town {fmt(ur[IPM])}"}
+
+
+def _claim_offline(offline_doc: dict) -> dict:
+    """6. Offline, the sparse model has the lowest test loss at the small data fractions (<= 10%)."""
+    res = offline_doc["results"]
+    fr = [f"{f:g}" for f in offline_doc["fractions"]]
+    small = [f for f in fr if float(f) <= 0.1] or fr[:1]
+    ranks = {f: sorted(res, key=lambda x: res[x][f]["test_loss"]).index("sparse") + 1 for f in small}
+    best = {f: min(res, key=lambda x: res[x][f]["test_loss"]) for f in small}
+    return {"claim": "Offline, the sparse model models the data best when data is scarce (Table I, 5-10%)",
+            "verdict": "holds" if all(r == 1 for r in ranks.values()) else "does not hold",
+            "evidence": "; ".join(f"{float(f):.0%}: sparse {res['sparse'][f]['test_loss']:.2f} ranks "
+                                  f"{ranks[f]} of {len(res)}, best {LABELS.get(best[f], best[f])} "
+                                  f"{res[best[f]][f]['test_loss']:.2f}" for f in small)}
+
+
+def claims(ev: dict, offline_doc: dict | None) -> list[dict]:
+    """Each of the paper's claims with what our numbers say: ``holds``, ``does not hold`` or
+    ``inconclusive`` (95% intervals overlap), and the numbers behind it.
+
+    Args:
+        ev: ``{(agent, boxes): Evaluation}`` of every model on both box streams.
+        offline_doc: the offline study's ``offline.json``, or None when it did not run.
+    """
+    out = [_claim_object_centric(ev), _claim_sparse_best(ev), _claim_learned_selector(ev), _claim_noisy_boxes(ev),
+           _claim_highway(ev)]
     if offline_doc:
-        res = offline_doc["results"]
-        fr = [f"{f:g}" for f in offline_doc["fractions"]]
-        small = [f for f in fr if float(f) <= 0.1] or fr[:1]
-        ranks = {f: sorted(res, key=lambda x: res[x][f]["test_loss"]).index("sparse") + 1 for f in small}
-        best = {f: min(res, key=lambda x: res[x][f]["test_loss"]) for f in small}
-        out.append({"claim": "Offline, the sparse model models the data best when data is scarce (Table I, 5-10%)",
-                    "verdict": "holds" if all(r == 1 for r in ranks.values()) else "does not hold",
-                    "evidence": "; ".join(f"{float(f):.0%}: sparse {res['sparse'][f]['test_loss']:.2f} ranks "
-                                          f"{ranks[f]} of {len(res)}, best {LABELS.get(best[f], best[f])} "
-                                          f"{res[best[f]][f]['test_loss']:.2f}" for f in small)})
+        out.append(_claim_offline(offline_doc))
     return out
 
 
@@ -136,11 +166,12 @@ def _join(verdicts: list[str]) -> str:
 
 # ------------------------------------------------------------------------------ tables
 def scene_table(ev: dict, scene: str) -> str:
-    head = ["model"] + [f"{b.upper() if b == 'gt' else 'noisy'}: {name}" for b in BOXES for _, name, _ in METRICS]
+    """The closed-loop table of ``scene``: one row per reference and model, both box streams side by side."""
+    head = ["model"] + [f"{b.upper() if b == 'gt' else 'noisy'}: {name}" for b in BOX_STREAMS for _, name, _ in METRICS]
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
-    for agent in REFERENCE + MODELS:
+    for agent in REFERENCE + MODEL_NAMES:
         cells = [LABELS[agent]]
-        for boxes in BOXES:
+        for boxes in BOX_STREAMS:
             e = ev.get((agent, boxes)) or ev.get((agent, "gt"))
             ms = e.metrics["per_scene"][scene]
             cells += [fmt(ms[k], p) for k, _, p in METRICS]
@@ -149,10 +180,11 @@ def scene_table(ev: dict, scene: str) -> str:
 
 
 def offline_table(doc: dict) -> str:
+    """Table I's shape: test loss per model and data fraction (the best in bold, the paper's in brackets)."""
     fr = doc["fractions"]
     lines = ["| % data trained on | " + " | ".join(f"{f:.0%}" for f in fr) + " |", "|---|" + "---:|" * len(fr)]
     best = {f"{f:g}": min(v[f"{f:g}"]["test_loss"] for v in doc["results"].values()) for f in fr}
-    for name in MODELS:
+    for name in MODEL_NAMES:
         row = doc["results"].get(name)
         if row is None:
             continue
@@ -169,15 +201,17 @@ def offline_table(doc: dict) -> str:
 
 
 def dagger_rows(work: Path) -> dict:
+    """``{model: rounds}`` of the DAgger runs that finished (their ``dagger.json``)."""
     rows = {}
     for model in DAGGER_MODELS:
-        p = work / "dagger" / model / "dagger.json"
+        p = dagger_dir(work, model) / "dagger.json"
         if p.exists():
             rows[model] = json.loads(p.read_text())["rounds"]
     return rows
 
 
 def dagger_table(rows: dict) -> str:
+    """One row per model and DAgger round."""
     lines = ["| model | round | beta | aggregate frames | learner acted | val accuracy | interventions / 100 m | "
              "collisions / 100 m | m between interventions |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     def cell(r, key, p=2):
@@ -194,6 +228,7 @@ def dagger_table(rows: dict) -> str:
 
 
 def plot_dagger(rows: dict, path: Path) -> Path:
+    """Interventions per 100 m (town, 95% interval) by DAgger round, one line per model."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -203,11 +238,11 @@ def plot_dagger(rows: dict, path: Path) -> Path:
 
     fig, ax = plt.subplots(figsize=(6.0, 4.0), dpi=150)
     for i, (model, rs) in enumerate(rows.items()):
-        rs = [r for r in rs if r.get("interventions_per_100m")]
+        rs = [r for r in rs if r.get(IPM)]
         x = np.array([r["round"] for r in rs], float) + (i - 0.5) * 0.08
-        y = np.array([r["interventions_per_100m"]["mean"] for r in rs])
-        lo = y - np.array([r["interventions_per_100m"]["ci_low"] for r in rs])
-        hi = np.array([r["interventions_per_100m"]["ci_high"] for r in rs]) - y
+        y = np.array([r[IPM]["mean"] for r in rs])
+        lo = y - np.array([r[IPM]["ci_low"] for r in rs])
+        hi = np.array([r[IPM]["ci_high"] for r in rs]) - y
         ax.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3, color=MODEL_COLORS.get(model), label=LABELS[model])
     ax.set_xlabel("DAgger round (0 = behavioural cloning)")
     ax.set_ylabel("interventions per 100 m (town, 95% CI)")
@@ -222,6 +257,7 @@ def plot_dagger(rows: dict, path: Path) -> Path:
 
 
 def stage_times(state: dict) -> dict:
+    """Wall seconds per stage of the finished tasks."""
     t = {s: 0.0 for s in STAGES}
     for key, v in state["tasks"].items():
         t[v["stage"]] = t.get(v["stage"], 0.0) + float(v.get("wall_s", 0.0))
@@ -229,51 +265,63 @@ def stage_times(state: dict) -> dict:
 
 
 def slowest_tasks(state: dict, n: int = 5) -> list[tuple[str, float]]:
+    """The ``n`` slowest finished tasks, ``(key, wall seconds)``."""
     return sorted(((k, v["wall_s"]) for k, v in state["tasks"].items()), key=lambda kv: -kv[1])[:n]
 
 
 # ------------------------------------------------------------------------------ the report
-def write(study) -> dict:
-    from ocdrive_agents.evaluation.report import (load_evaluation, plot_frames, plot_interventions, plot_maps,
-                                       plot_performance, write_tables)
+def load_evaluations(work: Path) -> dict:
+    """``{(agent, boxes): Evaluation}``: the references on GT boxes and every model on both box
+    streams, each named as the tables name it."""
+    from ocdrive_agents.evaluation.report import load_evaluation
 
-    out = study.out
-    out.mkdir(parents=True, exist_ok=True)
-    for old in out.glob("fig*.png"):
-        old.unlink()
     ev = {}
     for agent in REFERENCE:
-        e = load_evaluation(study.eval_dir(agent, "gt"))
+        e = load_evaluation(eval_dir(work, agent, "gt"))
         e.name = LABELS[agent]
         ev[(agent, "gt")] = e
-    for boxes in BOXES:
-        for model in MODELS:
-            e = load_evaluation(study.eval_dir(model, boxes))
+    for boxes in BOX_STREAMS:
+        for model in MODEL_NAMES:
+            e = load_evaluation(eval_dir(work, model, boxes))
             e.name = f"{LABELS[model]} ({boxes})"
             ev[(model, boxes)] = e
-    order = [ev[(a, "gt")] for a in REFERENCE] + [ev[(m, b)] for m in MODELS for b in BOXES]
+    return ev
+
+
+def _closed_loop_outputs(ev: dict, scale: Scale, out: Path) -> list[Path]:
+    """Figs. 4-7 and ``table.md``/``table.csv`` of every evaluation, written into ``out``; returns the figures."""
+    from ocdrive_agents.evaluation.report import (plot_frames, plot_interventions, plot_maps, plot_performance,
+                                                  write_tables)
+
+    order = [ev[(a, "gt")] for a in REFERENCE] + [ev[(m, b)] for m in MODEL_NAMES for b in BOX_STREAMS]
     figures = [plot_performance(order, out / "fig5_driving_performance.png"),
                plot_interventions(order, out / "fig6_interventions.png")]
-    figures += plot_maps([ev[(a, "gt")] for a in study.s.maps], out)
-    for model in study.s.video:
-        for boxes in BOXES:
+    figures += plot_maps([ev[(a, "gt")] for a in scale.maps], out)
+    for model in scale.video:
+        for boxes in BOX_STREAMS:
             p = plot_frames(ev[(model, boxes)], out / f"fig4_frames_{model}_{boxes}.png", max_frames=9)
             if p is not None:
                 figures.append(p)
     write_tables(order, out)
-    off_dir = study.work / "offline"
-    offline_doc = json.loads((off_dir / "offline.json").read_text()) if (off_dir / "offline.json").exists() else None
+    return figures
+
+
+def _offline_outputs(work: Path, out: Path, figures: list[Path]) -> dict | None:
+    """The offline study's ``offline.json`` (None when it did not run), its figure and table copied into ``out``."""
+    off_dir = offline_dir(work)
+    if not (off_dir / "offline.json").exists():
+        return None
+    offline_doc = json.loads((off_dir / "offline.json").read_text())
     if offline_doc:
         shutil.copy2(off_dir / "offline_loss.png", out / "table1_offline_loss.png")
         shutil.copy2(off_dir / "table.csv", out / "table1_offline.csv")
         figures.append(out / "table1_offline_loss.png")
-    drows = dagger_rows(study.work)
-    if drows:
-        figures.append(plot_dagger(drows, out / "dagger_interventions.png"))
-    cl = claims(ev, offline_doc)
-    times = stage_times(study.state)
-    # ---- machine-readable
-    main_rows = []
+    return offline_doc
+
+
+def main_rows(ev: dict) -> list[dict]:
+    """``main_table.csv``'s rows: one per evaluation and scene with the closed-loop statistics and causes."""
+    rows = []
     for (agent, boxes), e in ev.items():
         for scene in SCENES:
             ms = e.metrics["per_scene"][scene]
@@ -282,18 +330,21 @@ def write(study) -> dict:
             for k, _, _ in METRICS:
                 row.update({f"{k}_{s}": round(ms[k][s], 5) for s in ("mean", "ci_low", "ci_high")})
             row.update({f"interventions_{c}": n for c, n in ms["interventions_by_cause"].items()})
-            main_rows.append(row)
-    with open(out / "main_table.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(main_rows[0]))
+            rows.append(row)
+    return rows
+
+
+def _write_csv(rows: list[dict], path: Path) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
-        w.writerows(main_rows)
-    doc = {"scale": study.s.name, "describe": study.s.describe(), "commit": _git_commit(),
-           "date": _dt.date.today().isoformat(), "stage_wall_s": times, "main": main_rows, "claims": cl,
-           "offline": offline_doc, "dagger": drows, "figures": [p.name for p in figures]}
-    (out / "results.json").write_text(json.dumps(doc, indent=1))
-    # ---- results.md
-    md = [f"# Results: `python -m experiments.paper --scale {study.s.name}`", "",
-          f"Commit {doc['commit'] or '?'}, {doc['date']}. {study.s.describe()}.", "",
+        w.writerows(rows)
+
+
+def _results_md(doc: dict, scale: Scale, ev: dict, state: dict) -> str:
+    """``results.md``: the closed-loop tables, the claims, Table I, DAgger, the figures and the time spent."""
+    md = [f"# Results: `python -m experiments.paper --scale {scale.name}`", "",
+          f"Commit {doc['commit'] or '?'}, {doc['date']}. {scale.describe()}.", "",
           "Means over rollouts with [95% bootstrap intervals over rollouts]; rates pool events over distance. "
           "The expert does not look at boxes; its rows are one evaluation shown under both box streams. "
           "The paper prints Figs. 5-7 as plots without numbers, so only Table I has the paper's numbers beside "
@@ -302,29 +353,81 @@ def write(study) -> dict:
         md += [f"## Closed loop, {'town' if scene == 'urban' else 'highway'} ({scene}, held-out locations)", "",
                scene_table(ev, scene), ""]
     md += ["## The paper's claims in our world", "", "| claim | verdict | evidence |", "|---|---|---|"]
-    md += [f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} |" for c in cl]
+    md += [f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} |" for c in doc["claims"]]
     md += [""]
-    if offline_doc:
-        md += ["## Offline (Table I shape)", "",
-               f"Test cross-entropy of the 900-way future-speed head on {offline_doc['test_frames']:,} frames from the "
-               f"held-out towns (lower is better; ours, and the paper's real dash-cam number in brackets); uniform "
-               f"guessing {offline_doc['uniform_loss']:.2f}, the training bin frequencies "
-               f"{offline_doc['prior_loss']:.2f}.", "", offline_table(offline_doc), "",
-               "![Table I](table1_offline_loss.png)", ""]
-    if drows:
-        md += ["## DAgger (town, ground-truth boxes)", "", dagger_table(drows), "",
-               "![DAgger](dagger_interventions.png)", ""]
-    md += ["## Figures", ""]
-    md += [f"![{p.stem}]({p.name})" for p in figures if p.name.startswith(("fig5", "fig6", "fig4"))]
-    maps = [p.name for p in figures if p.name.startswith("fig7")]
+    md += _offline_md(doc["offline"]) + _dagger_md(doc["dagger"]) + _figures_md(doc["figures"])
+    md += _times_md(doc["stage_wall_s"], state)
+    return "\n".join(md)
+
+
+def _offline_md(offline_doc: dict | None) -> list[str]:
+    if not offline_doc:
+        return []
+    return ["## Offline (Table I shape)", "",
+            f"Test cross-entropy of the 900-way future-speed head on {offline_doc['test_frames']:,} frames from the "
+            f"held-out towns (lower is better; ours, and the paper's real dash-cam number in brackets); uniform "
+            f"guessing {offline_doc['uniform_loss']:.2f}, the training bin frequencies "
+            f"{offline_doc['prior_loss']:.2f}.", "", offline_table(offline_doc), "",
+            "![Table I](table1_offline_loss.png)", ""]
+
+
+def _dagger_md(drows: dict) -> list[str]:
+    if not drows:
+        return []
+    return ["## DAgger (town, ground-truth boxes)", "", dagger_table(drows), "", "![DAgger](dagger_interventions.png)",
+            ""]
+
+
+def _figures_md(names: list[str]) -> list[str]:
+    md = ["## Figures", ""]
+    md += [f"![{Path(n).stem}]({n})" for n in names if n.startswith(("fig5", "fig6", "fig4"))]
+    maps = [n for n in names if n.startswith("fig7")]
     if maps:
         md += ["", f"Fig. 7 maps ({len(maps)} locations): " + ", ".join(f"[{n}]({n})" for n in maps)]
         md += ["", f"![{maps[0]}]({maps[0]})"]
+    return md
+
+
+def _times_md(times: dict, state: dict) -> list[str]:
     total = sum(times.values())
-    md += ["", "## Where the time went", "", "| stage | wall time (s) | share |", "|---|---:|---:|"]
+    md = ["", "## Where the time went", "", "| stage | wall time (s) | share |", "|---|---:|---:|"]
     md += [f"| {s} | {t:.0f} | {t / max(total, 1e-9):.0%} |" for s, t in times.items()]
-    md += [f"| total | {total:.0f} | |", "", "Slowest tasks: " + ", ".join(f"{k} {v:.0f} s" for k, v in slowest_tasks(study.state)), ""]
-    (out / "results.md").write_text("\n".join(md))
+    md += [f"| total | {total:.0f} | |", "",
+           "Slowest tasks: " + ", ".join(f"{k} {v:.0f} s" for k, v in slowest_tasks(state)), ""]
+    return md
+
+
+def write(scale: Scale, work: Path, out: Path, state: dict) -> dict:
+    """Every table and figure of the study in ``work`` into ``out``: ``results.md``, ``results.json``,
+    ``main_table.csv``, ``table.md``/``table.csv`` and the figures (earlier ``fig*.png`` are removed).
+
+    Args:
+        scale: the study's scale (its maps and video models, its description).
+        work: the study's work folder (evaluations, offline study, DAgger runs).
+        out: the results folder, created if missing.
+        state: the study's bookkeeping (``study.json``: the finished tasks and their wall times).
+    Returns:
+        the ``results.json`` document.
+    """
+    work, out = Path(work), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for old in out.glob("fig*.png"):
+        old.unlink()
+    ev = load_evaluations(work)
+    figures = _closed_loop_outputs(ev, scale, out)
+    offline_doc = _offline_outputs(work, out, figures)
+    drows = dagger_rows(work)
+    if drows:
+        figures.append(plot_dagger(drows, out / "dagger_interventions.png"))
+    cl = claims(ev, offline_doc)
+    times = stage_times(state)
+    rows = main_rows(ev)
+    _write_csv(rows, out / "main_table.csv")
+    doc = {"scale": scale.name, "describe": scale.describe(), "commit": git_commit(),
+           "date": _dt.date.today().isoformat(), "stage_wall_s": times, "main": rows, "claims": cl,
+           "offline": offline_doc, "dagger": drows, "figures": [p.name for p in figures]}
+    (out / "results.json").write_text(json.dumps(doc, indent=1))
+    (out / "results.md").write_text(_results_md(doc, scale, ev, state))
     return doc
 
 
@@ -335,8 +438,6 @@ README_END = "<!-- results:end -->"
 def update_readme(readme: Path, results_dir: Path) -> bool:
     """Replace the block between the README's result markers with ``results.md`` (headings one
     level down, figure paths from the repository root). Returns False when there are no markers."""
-    import re
-
     text = readme.read_text()
     if README_START not in text or README_END not in text:
         return False

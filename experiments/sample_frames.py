@@ -15,7 +15,10 @@ import gymnasium as gym
 import numpy as np
 
 import ocdrive_env  # noqa: F401
-from ocdrive_env.detector import NoisyDetector
+from ocdrive_agents.cli import Parser, run_main, seed
+from ocdrive_env.control import LEFT, RIGHT, SLOW, STRAIGHT, action_index
+from ocdrive_env.sensors.detector import NoisyDetector
+from ocdrive_env.sensors.overlay import draw_boxes
 
 SHOTS = [
     ("urban-day", "OCDrive-Urban-v0", "test-2", 10.0, 240),
@@ -28,25 +31,22 @@ def _keep_lane(world) -> int:
     """A scripted driver: straight-slow, steering left/right towards the lane's heading."""
     lane, s, lat, h = world.nearest_lane()
     err = (h - world.ego.heading + np.pi) % (2 * np.pi) - np.pi - 0.15 * lat
-    return 3 * (0 if err > 0.04 else 2 if err < -0.04 else 1) + 1
+    return action_index(LEFT if err > 0.04 else RIGHT if err < -0.04 else STRAIGHT, SLOW)
 
 
-def _draw(image: np.ndarray, boxes, classes, scores=None, scale: int = 3) -> np.ndarray:
-    img = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-    for i, b in enumerate(boxes):
-        col = (255, 60, 200) if classes[i] == 0 else (60, 255, 60)
-        x0, y0, x1, y1 = (int(round(v * scale)) for v in b)
-        cv2.rectangle(img, (x0, y0), (x1 - 1, y1 - 1), col, 1)
-        if scores is not None:
-            cv2.putText(img, f"{scores[i]:.2f}", (x0, max(9, y0 - 2)), cv2.FONT_HERSHEY_PLAIN, 0.8, col, 1)
-    return img
+def _draw(image: np.ndarray, boxes, classes, scores=None) -> np.ndarray:
+    return draw_boxes(image, boxes, classes, scores, scale=3, font_scale=0.8, text_min_y=9)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> Parser:
+    ap = Parser(prog="python -m experiments.sample_frames", description=__doc__,
+                formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("docs/frames"), help="output folder (default docs/frames)")
-    ap.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
-    args = ap.parse_args(argv)
+    ap.add_argument("--seed", type=seed, default=0, help="episode seed (default 0)")
+    return ap
+
+
+def _run(args) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     for name, env_id, loc, hour, frames in SHOTS:
         env = gym.make(env_id, location=loc, time_of_day_h=hour, render_mode="rgb_array")
@@ -71,6 +71,10 @@ def main(argv: list[str] | None = None) -> int:
         cv2.imwrite(str(args.out / f"{name}-debug-view.png"), cv2.cvtColor(view, cv2.COLOR_RGB2BGR))
         print(f"wrote {path} ({len(g['boxes'])} GT boxes, {len(d)} detections)")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main(build_parser(), argv, _run)
 
 
 if __name__ == "__main__":

@@ -9,6 +9,9 @@ import pytest
 
 from experiments import paper
 from experiments.paper_report import claims
+from experiments.stages import Study, Task
+from experiments.study import DAGGER_MODELS, REFERENCE, SCALES, StudyError, eval_dir, run_dir
+from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES, OBJECT_AGNOSTIC, SCENES, run_name
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -49,11 +52,11 @@ def test_tables_hold_every_model_scene_and_box_stream(study):
     with open(out / "main_table.csv") as fh:
         rows = list(csv.DictReader(fh))
     keys = {(r["scene"], r["boxes"], r["model"]) for r in rows}
-    for scene in paper.SCENES:
-        for boxes in paper.BOXES:
-            for model in paper.MODELS:
+    for scene in SCENES:
+        for boxes in BOX_STREAMS:
+            for model in MODEL_NAMES:
                 assert (scene, boxes, model) in keys
-        for ref in paper.REFERENCE:
+        for ref in REFERENCE:
             assert (scene, "gt", ref) in keys
     for r in rows:
         lo, m, hi = (float(r[f"interventions_per_100m_{s}"]) for s in ("ci_low", "mean", "ci_high"))
@@ -62,16 +65,16 @@ def test_tables_hold_every_model_scene_and_box_stream(study):
     doc = json.loads((out / "results.json").read_text())
     assert doc["scale"] == "tiny" and len(doc["claims"]) == 6
     assert {c["verdict"].split(" (")[0] for c in doc["claims"]} <= {"holds", "does not hold", "inconclusive", "mixed"}
-    assert set(doc["offline"]["results"]) == set(paper.MODELS)
-    assert set(doc["dagger"]) == set(paper.DAGGER_MODELS)
+    assert set(doc["offline"]["results"]) == set(MODEL_NAMES)
+    assert set(doc["dagger"]) == set(DAGGER_MODELS)
     for rows_ in doc["dagger"].values():
         assert [r["round"] for r in rows_] == [0, 1]
     md = (out / "results.md").read_text()
     for title in ("Closed loop, town", "Closed loop, highway", "The paper's claims", "Offline (Table I shape)",
                   "DAgger", "Where the time went"):
         assert title in md, title
-    for model in paper.MODELS:
-        assert f"| {paper.LABELS[model]} |" in md
+    for model in MODEL_NAMES:
+        assert f"| {LABELS[model]} |" in md
     # the paper's Table I sits beside ours
     assert "(1.80)" in md and "(2.10)" in md
     assert all(doc["stage_wall_s"][s] > 0 for s in ("collect", "train", "evaluate", "offline", "dagger"))
@@ -101,20 +104,20 @@ def test_study_with_other_settings_is_refused(study, capsys):
 ])
 def test_bad_input_is_one_line(args, needle, tmp_path, capsys):
     work = tmp_path / "w"
-    with pytest.raises(SystemExit) if "huge" in args else _nullcontext():
-        rc = paper.main(args + ["--work", str(work), "--out", str(tmp_path / "o")])
-        assert rc == 2
+    rc = paper.main(args + ["--work", str(work), "--out", str(tmp_path / "o")])
     err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln]
-    assert needle in err[-1]
+    assert rc == 2 and len(err) == 1 and err[0].startswith("error:") and needle in err[0]
     assert not work.exists()
 
 
-class _nullcontext:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
+def test_runs_are_named_scene_model_boxes(tmp_path):
+    study = Study(SCALES["tiny"], tmp_path / "w", tmp_path / "o", workers=1, device="cpu")
+    train = [t.key for t in study.tasks() if t.stage == "train"]
+    want = [f"train/{run_name(s, m, b)}" for s in SCENES for b in BOX_STREAMS for m in MODEL_NAMES]
+    assert train == want and len(set(train)) == 2 * 2 * 6
+    assert run_dir(tmp_path, "urban", "sparse", "noisy") == tmp_path / "runs" / "urban-sparse-noisy"
+    assert eval_dir(tmp_path, "expert", "gt") == tmp_path / "eval" / "expert-gt"
+    assert not (tmp_path / "w").exists()           # listing the tasks writes nothing
 
 
 def _fake_eval(ipm: dict):
@@ -142,8 +145,8 @@ def _fake_eval(ipm: dict):
 def test_claims_read_the_numbers():
     # object-centric models clearly better in the town, sparse best, highway easy for all
     rates = {}
-    for boxes in paper.BOXES:
-        for m in paper.MODELS:
+    for boxes in BOX_STREAMS:
+        for m in MODEL_NAMES:
             town = {"baseline": 6, "pixel_attention": 5, "dense": 2, "sparse": 1, "sparse_concat": 2, "heuristic": 3}[m]
             rates[(m, boxes)] = {"urban": float(town), "highway": 0.0}
     out = claims(_fake_eval(rates), None)
@@ -154,21 +157,21 @@ def test_claims_read_the_numbers():
     assert verdicts["The highway is easier than the town, for every model"] == "holds"
     # and the reverse world
     for key in rates:
-        rates[key] = {"urban": 1.0 if key[0] in paper.OBJECT_AGNOSTIC else 5.0, "highway": 7.0}
+        rates[key] = {"urban": 1.0 if key[0] in OBJECT_AGNOSTIC else 5.0, "highway": 7.0}
     verdicts = {c["claim"]: c["verdict"] for c in claims(_fake_eval(rates), None)}
     assert verdicts["Object-centric models beat object-agnostic ones in the town"] == "does not hold"
     assert verdicts["The highway is easier than the town, for every model"] == "does not hold"
 
 
 def test_a_failing_task_is_one_line_and_keeps_what_finished(tmp_path, monkeypatch):
-    study = paper.Study(paper.SCALES["tiny"], tmp_path / "w", tmp_path / "o", workers=1, device="cpu")
+    study = Study(SCALES["tiny"], tmp_path / "w", tmp_path / "o", workers=1, device="cpu")
 
     def boom():
         raise TypeError("unsupported operand")
 
-    tasks = [paper.Task("collect/a", "collect", 1.0, lambda: None), paper.Task("train/b", "train", 1.0, boom)]
+    tasks = [Task("collect/a", "collect", 1.0, lambda: None), Task("train/b", "train", 1.0, boom)]
     monkeypatch.setattr(study, "tasks", lambda: tasks)
-    with pytest.raises(paper.StudyError) as err:
+    with pytest.raises(StudyError) as err:
         study.run()
     msg = str(err.value)
     assert "train/b failed with TypeError" in msg and "\n" not in msg

@@ -262,6 +262,26 @@ def test_help_explains_and_bad_input_is_one_line(tmp_path, capsys, evals):
         load_evaluation(broken)
 
 
+@pytest.mark.parametrize("flags,needle", [(["--dpi", "20"], "--dpi"), (["--max-frames", "0"], "--max-frames"),
+                                          (["--dpi", "many"], "--dpi")])
+def test_bad_flag_values_are_one_line_and_write_nothing(flags, needle, evals, tmp_path, capsys):
+    assert main([str(evals[0]), "--out", str(tmp_path / "o")] + flags) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and needle in err and err.count("\n") == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_package_and_the_command_module_offer_the_same_functions():
+    import ocdrive_agents.evaluation.report as room
+    import ocdrive_agents.report as command
+
+    for name in room.__all__:
+        assert getattr(command, name) is getattr(room, name), name
+    from ocdrive_agents.evaluation.report.frames import draw_attention_frame as direct
+
+    assert direct is draw_attention_frame
+
+
 def test_rollouts_come_from_metrics_json_without_a_rollouts_folder(evals, tmp_path):
     copy = tmp_path / "copy"
     copy.mkdir()

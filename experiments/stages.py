@@ -1,0 +1,266 @@
+"""The study as a list of resumable tasks, and the stages they run.
+
+:class:`Study` lists every task of a scale (:meth:`Study.tasks`), runs those not finished yet with
+one progress bar, keeps what finished in ``<work>/study.json`` and one log per stage in
+``<work>/logs/<stage>.log``. The stages call the project's own commands as functions:
+``ocdrive_agents.data.collect``, ``ocdrive_agents.training.train``, the closed-loop evaluation,
+``ocdrive_agents.offline`` and ``ocdrive_agents.dagger``; the report stage is
+:mod:`experiments.paper_report`. ``python -m experiments.paper`` is the command.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from ocdrive_agents.files import write_json
+from ocdrive_agents.names import BOX_STREAMS, FRAME_HZ, MODEL_NAMES, SCENE_ENV_IDS, SCENES, run_name
+from ocdrive_env.errors import OCDriveError
+
+from .study import (DAGGER_MODELS, REFERENCE, Scale, StudyError, dagger_dir, data_dir, eval_dir, offline_dir,
+                    run_dir)
+
+
+@dataclass
+class Task:
+    """One resumable step of the study; ``run()`` does it (its output goes to the stage log)."""
+
+    key: str                  # unique, e.g. "train/urban-sparse-gt"
+    stage: str                # collect | train | evaluate | offline | dagger | report
+    cost: float               # estimated seconds on a 2-core CPU (weights the progress bar)
+    run: object = field(repr=False, default=None)
+
+
+class Study:
+    """One study: a scale, a work folder (data, runs, evaluations, logs, ``study.json``) and a results folder."""
+
+    def __init__(self, scale: Scale, work: Path, out: Path, workers: int, device: str, seed: int = 0,
+                 ship: bool = False) -> None:
+        self.s, self.work, self.out = scale, Path(work), Path(out)
+        self.workers, self.device, self.seed, self.ship = workers, device, seed, ship
+        self.state_path = self.work / "study.json"
+        self.state = self._load_state()
+
+    # ------------------------------------------------------------------ state
+    def _settings(self) -> dict:
+        return {"scale": asdict(self.s), "seed": self.seed}
+
+    def _load_state(self) -> dict:
+        if self.state_path.exists():
+            try:
+                st = json.loads(self.state_path.read_text())
+            except (OSError, json.JSONDecodeError) as exc:
+                raise StudyError(f"{self.state_path} is unreadable ({exc}); delete it to redo the bookkeeping "
+                                 "(finished data and runs are reused)") from None
+            if json.loads(json.dumps(self._settings())) != st.get("settings"):
+                raise StudyError(f"{self.work} holds a study with other settings; pass another --work, or "
+                                 "--overwrite to start again there")
+            return st
+        return {"settings": self._settings(), "tasks": {}}
+
+    def _save_state(self) -> None:
+        self.work.mkdir(parents=True, exist_ok=True)
+        write_json(self.state_path, self.state, indent=1)
+
+    # ------------------------------------------------------------------ tasks
+    def tasks(self) -> list[Task]:
+        """Every task of the study, in the order they run, each with its estimated seconds."""
+        s, t = self.s, []
+        for scene in SCENES:
+            n = s.frames[scene]
+            t.append(Task(f"collect/{scene}", "collect", n / 230, lambda sc=scene, n=n: self._collect(sc, n, "train")))
+        t.append(Task("collect/urban-test", "collect", s.test_frames / 230,
+                      lambda: self._collect("urban", s.test_frames, "test")))
+        for scene in SCENES:
+            for boxes in BOX_STREAMS:
+                for model in MODEL_NAMES:
+                    cost = 4 + 0.9 * s.frames[scene] * s.epochs / 1400
+                    t.append(Task(f"train/{run_name(scene, model, boxes)}", "train", cost,
+                                  lambda sc=scene, m=model, b=boxes: self._train(sc, m, b)))
+        per_eval = 8 * s.rollouts * s.minutes * 60 * FRAME_HZ / (150 * min(self.workers, 2)) + 6
+        for agent in REFERENCE:
+            t.append(Task(f"evaluate/{agent}-gt", "evaluate", per_eval, lambda a=agent: self._evaluate(a, "gt")))
+        for boxes in BOX_STREAMS:
+            for model in MODEL_NAMES:
+                t.append(Task(f"evaluate/{model}-{boxes}", "evaluate", per_eval * 1.1,
+                              lambda m=model, b=boxes: self._evaluate(m, b)))
+        off = 6 * (4 * len(s.fractions) + 0.9 * sum(s.fractions) * s.frames["urban"] * s.offline_epochs / 1400)
+        t.append(Task("offline/urban", "offline", off, self._offline))
+        for model in DAGGER_MODELS:
+            t.append(Task(f"dagger/{model}", "dagger", self._dagger_cost(), lambda m=model: self._dagger(m)))
+        t.append(Task("report", "report", 30, self._report))
+        return t
+
+    def _dagger_cost(self) -> float:
+        s, r = self.s, self.s.dagger_rounds
+        return r * (s.dagger_frames / 120 + 8 + (s.frames["urban"] + r * s.dagger_frames) * s.dagger_round_epochs
+                    / 1400) + (r + 1) * 6 * s.dagger_eval_rollouts * s.dagger_eval_minutes * 60 * FRAME_HZ / 300
+
+    def run(self, only: set[str] | None = None) -> dict:
+        """Run the tasks not finished yet (of the stages in ``only``; the report always), keeping each
+        finished one in ``study.json``; returns the state."""
+        from tqdm import tqdm
+
+        todo = [x for x in self.tasks() if not self.state["tasks"].get(x.key, {}).get("done") or x.stage == "report"]
+        if only:
+            todo = [x for x in todo if x.stage in only]
+        (self.work / "logs").mkdir(parents=True, exist_ok=True)
+        total = sum(x.cost for x in todo)
+        # one bar for the whole study, weighted by each task's estimated seconds
+        bar = tqdm(total=max(round(total), 1), unit="s (est.)", desc=f"study {self.s.name}", dynamic_ncols=True,
+                   file=sys.stderr)
+        try:
+            for task in todo:
+                bar.set_description(f"{self.s.name}: {task.key}")
+                t0 = time.perf_counter()
+                self._run_task(task)
+                wall = time.perf_counter() - t0
+                self.state["tasks"][task.key] = {"done": True, "stage": task.stage, "wall_s": round(wall, 2),
+                                                 "estimate_s": round(task.cost, 1)}
+                self._save_state()
+                bar.update(round(task.cost))
+        finally:
+            bar.close()
+            self.close()
+        return self.state
+
+    def _run_task(self, task: Task) -> None:
+        """One task with its output in the stage log; a failure is one line (a bug's traceback goes to the log)."""
+        log_path = self.work / "logs" / f"{task.stage}.log"
+        with open(log_path, "a", buffering=1) as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+            print(f"\n==== {task.key}  ({time.strftime('%Y-%m-%d %H:%M:%S')})", flush=True)
+            try:
+                task.run()
+            except (OCDriveError, OSError, ValueError) as exc:
+                print(f"error: {exc}", flush=True)
+                raise StudyError(f"{task.key} failed: {exc} (log: {log_path}); fix it and run the same "
+                                 "command again to continue") from None
+            except Exception as exc:                  # a bug: its traceback goes to the stage log
+                import traceback
+
+                traceback.print_exc(file=log)
+                raise StudyError(f"{task.key} failed with {type(exc).__name__}: {exc} (traceback in "
+                                 f"{log_path}); finished tasks are kept") from None
+
+    # ------------------------------------------------------------------ stage 1
+    def _collect(self, scene: str, frames: int, locations: str) -> None:
+        from ocdrive_agents.data.collect import Settings, collect
+        from ocdrive_agents.data.dataset import MANIFEST_NAME, read_manifest
+
+        name = scene if locations == "train" else f"{scene}-test"
+        out = data_dir(self.work, name)
+        seed = self.seed if locations == "train" else self.seed + 1
+        settings = Settings(env_id=SCENE_ENV_IDS[scene], frames=frames, seed=seed, episode_s=self.s.episode_s,
+                            locations=locations)
+        if (out / MANIFEST_NAME).exists() and read_manifest(out).get("complete"):
+            print(f"{out} is complete")
+            return
+        collect(settings, out, n_workers=self.workers, resume=(out / MANIFEST_NAME).exists(), quiet=False)
+
+    # ------------------------------------------------------------------ stage 2
+    def _train(self, scene: str, model: str, boxes: str) -> None:
+        from ocdrive_agents.training.train import SUMMARY_FILE, TrainConfig, train
+
+        out = run_dir(self.work, scene, model, boxes)
+        if (out / SUMMARY_FILE).exists():
+            print(f"{out} is trained")
+            return
+        cfg = TrainConfig(model=model, boxes=boxes, epochs=self.s.epochs, seed=self.seed)
+        resume = (out / "resume").exists()
+        summary = train(cfg, data_dir(self.work, scene), out, resume=resume, overwrite=not resume, progress=False,
+                        device=self.device)
+        v = summary["history"][-1].get("val", {})
+        print(f"{out}: val loss {v.get('loss', float('nan')):.4f}, accuracy {v.get('accuracy', float('nan')):.3f}, "
+              f"{summary['frames_per_s']:.0f} frames/s")
+
+    # ------------------------------------------------------------------ stage 3
+    def _locations(self) -> list[tuple[str, str]]:
+        from ocdrive_agents.evaluation.rollout import resolve_locations
+
+        return resolve_locations("test", "all")
+
+    def _evaluate(self, agent: str, boxes: str) -> None:
+        from ocdrive_agents.evaluation.protocol import Protocol
+        from ocdrive_agents.evaluation.rollout import format_table, run_evaluation
+
+        protocol = Protocol(rollouts=self.s.rollouts, minutes=self.s.minutes)
+        ck = None if agent in REFERENCE else {sc: run_dir(self.work, sc, agent, boxes) for sc in SCENES}
+        doc = run_evaluation(agent, self._locations(), boxes, protocol, eval_dir(self.work, agent, boxes),
+                             checkpoint=ck, seed=self.seed, workers=self.workers, video=agent in self.s.video,
+                             progress=False, pool=self._rollout_pool())
+        print(format_table(doc))
+
+    def _rollout_pool(self):
+        """One pool of rollout workers for every evaluation (saves starting torch in each)."""
+        if self.workers < 2:
+            return None
+        if getattr(self, "_pool", None) is None:
+            import multiprocessing as mp
+
+            self._pool = mp.get_context("spawn").Pool(self.workers)
+        return self._pool
+
+    def close(self) -> None:
+        """Stop the rollout workers, if any were started."""
+        pool = getattr(self, "_pool", None)
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+            self._pool = None
+
+    # ------------------------------------------------------------------ stage 4
+    def _offline(self) -> None:
+        from ocdrive_agents import offline
+
+        offline.run(MODEL_NAMES, data_dir(self.work, "urban"), offline_dir(self.work), fractions=self.s.fractions,
+                    test_data=data_dir(self.work, "urban-test"), epochs=self.s.offline_epochs, seed=self.seed,
+                    progress=True, device=self.device)
+
+    def _dagger(self, model: str) -> None:
+        from ocdrive_agents.dagger.rounds import DaggerConfig, run_dagger
+
+        cfg = DaggerConfig(model=model, env_id=SCENE_ENV_IDS["urban"], rounds=self.s.dagger_rounds,
+                           frames_per_round=self.s.dagger_frames, seed=self.seed, boxes="gt",
+                           epochs=self.s.epochs, round_epochs=self.s.dagger_round_epochs,
+                           episode_s=self.s.episode_s, eval_rollouts=self.s.dagger_eval_rollouts,
+                           eval_minutes=self.s.dagger_eval_minutes, workers=self.workers)
+        out = dagger_dir(self.work, model)
+        run_dagger(cfg, out, data=data_dir(self.work, "urban"),
+                   round0_checkpoint=run_dir(self.work, "urban", model, "gt"), resume=(out / "dagger.json").exists(),
+                   progress=False, device=self.device)
+
+    # ------------------------------------------------------------------ stage 5
+    def _report(self) -> None:
+        from experiments import paper_report
+
+        paper_report.write(self.s, self.work, self.out, self.state)
+        if self.ship:
+            ship_checkpoints(self.s, self.work)
+
+
+def ship_checkpoints(scale: Scale, work: Path) -> Path:
+    """Copy every trained model's weights and config (no optimiser state, no logs) of the study in
+    ``work`` into the package."""
+    from ocdrive_agents.drivers import SHIPPED, shipped_checkpoint
+    from ocdrive_agents.policies import CONFIG_FILE, WEIGHTS_FILE
+
+    SHIPPED.mkdir(parents=True, exist_ok=True)
+    for scene in SCENES:
+        for model in MODEL_NAMES:
+            for boxes in BOX_STREAMS:
+                src = run_dir(work, scene, model, boxes)
+                dst = shipped_checkpoint(scene, model, boxes)
+                dst.mkdir(parents=True, exist_ok=True)
+                for name in (WEIGHTS_FILE, CONFIG_FILE):
+                    shutil.copy2(src / name, dst / name)
+    (SHIPPED / "README.md").write_text(
+        f"# Shipped checkpoints\n\nTrained by `python -m experiments.paper --scale {scale.name} --ship` "
+        f"({scale.describe()}).\n\n`<scene>-<model>-<boxes>/` holds one model: `model.safetensors` and its "
+        "config, loadable with `ocdrive_agents.models.load_checkpoint(dir)`. `python -m ocdrive_agents.rollout "
+        "--model NAME` uses them when there is no `runs/<scene>-<model>` of your own.\n")
+    return SHIPPED

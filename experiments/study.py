@@ -1,0 +1,127 @@
+"""The paper study's fixed facts, defined here once: its scales, the drivers it compares, the
+paper's own numbers, where each output lives under the work folder, and its stages.
+
+The model family, the labels, the scenes and the box streams are the project's (see
+:mod:`ocdrive_agents.names`); this module adds only what belongs to the study.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+
+from ocdrive_agents.names import REFERENCE_DRIVERS, run_name
+from ocdrive_env.errors import OCDriveError
+
+ROOT = Path(__file__).resolve().parent.parent
+"""The repository (README.md, ``experiments/results``)."""
+
+REFERENCE: tuple[str, ...] = tuple(d for d in REFERENCE_DRIVERS if d.startswith("expert"))
+"""The references the study evaluates beside the models: the expert and the expert through the PID."""
+DAGGER_MODELS: tuple[str, ...] = ("sparse", "baseline")
+"""The models of the DAgger comparison."""
+
+PAPER_TABLE_I: dict[str, tuple[float, ...]] = {
+    "baseline": (2.52, 2.40, 2.29, 1.94, 1.80),
+    "pixel_attention": (2.70, 2.33, 2.15, 1.96, 1.84),
+    "dense": (2.34, 2.24, 2.07, 2.06, 2.01),
+    "heuristic": (2.48, 2.39, 2.31, 2.13, 2.10),
+    "sparse": (2.31, 2.23, 2.19, 2.07, 2.10),
+    "sparse_concat": (2.37, 2.31, 2.04, 1.93, 1.82),
+}
+"""The paper's Table I (test cross-entropy on real dash-cam data), by model, per data fraction."""
+PAPER_FRACTIONS: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 1.0)
+"""The data fractions of :data:`PAPER_TABLE_I`'s columns."""
+
+STAGES: tuple[str, ...] = ("collect", "train", "evaluate", "offline", "dagger", "report")
+"""The study's stages, in the order they run."""
+
+
+class StudyError(OCDriveError):
+    """The study cannot start or go on; the message says what to do."""
+
+
+@dataclass(frozen=True)
+class Scale:
+    """What one scale of the study runs. Frame rates are 12 Hz."""
+
+    name: str
+    frames: dict                     # scene -> demonstration frames
+    episode_s: float                 # demonstration episode length
+    test_frames: int                 # urban frames from the held-out towns (offline test set)
+    epochs: int
+    rollouts: int                    # per held-out location
+    minutes: float                   # per rollout
+    fractions: tuple
+    offline_epochs: int
+    dagger_rounds: int
+    dagger_frames: int               # per round
+    dagger_round_epochs: int
+    dagger_eval_minutes: float
+    dagger_eval_rollouts: int = 1
+    video: tuple = ("sparse", "pixel_attention")   # models whose rollouts save frames (Figs. 4/8)
+    maps: tuple = ("expert", "baseline", "pixel_attention", "sparse")  # panels of Fig. 7 (GT boxes)
+
+    def describe(self) -> str:
+        return (f"{self.frames['urban']:,} urban + {self.frames['highway']:,} highway demonstration frames "
+                f"({self.episode_s:g} s episodes, noise injection), {self.epochs} epochs at batch 128; "
+                f"{self.rollouts} rollout(s) x {self.minutes:g} min on each of the 8 held-out locations; "
+                f"offline: fractions {', '.join(f'{f:g}' for f in self.fractions)} x {self.offline_epochs} epochs, "
+                f"tested on {self.test_frames:,} frames from the held-out towns; DAgger: {self.dagger_rounds} "
+                f"round(s) of {self.dagger_frames:,} frames, {self.dagger_round_epochs} epoch(s) each, evaluated "
+                f"{self.dagger_eval_rollouts} x {self.dagger_eval_minutes:g} min per held-out town")
+
+
+SCALES: dict[str, Scale] = {
+    "tiny": Scale("tiny", frames={"urban": 480, "highway": 360}, episode_s=20.0, test_frames=240, epochs=1,
+                  rollouts=1, minutes=0.1, fractions=(0.5, 1.0), offline_epochs=1, dagger_rounds=1,
+                  dagger_frames=240, dagger_round_epochs=1, dagger_eval_minutes=0.1),
+    "small": Scale("small", frames={"urban": 20000, "highway": 10000}, episode_s=60.0, test_frames=4000, epochs=3,
+                   rollouts=2, minutes=1.5, fractions=PAPER_FRACTIONS, offline_epochs=3, dagger_rounds=2,
+                   dagger_frames=3000, dagger_round_epochs=1, dagger_eval_minutes=1.5),
+    "paper": Scale("paper", frames={"urban": 800_000, "highway": 800_000}, episode_s=120.0, test_frames=50_000,
+                   epochs=3, rollouts=10, minutes=10.0, fractions=PAPER_FRACTIONS, offline_epochs=3,
+                   dagger_rounds=5, dagger_frames=50_000, dagger_round_epochs=1, dagger_eval_minutes=10.0,
+                   dagger_eval_rollouts=3),
+}
+"""``tiny``: a smoke run of a few minutes; ``small``: about an hour on a 2-core CPU; ``paper``: the
+paper's protocol, for a GPU machine."""
+
+
+# ------------------------------------------------------------------------------ the work folder
+def data_dir(work: Path, name: str) -> Path:
+    """A collected dataset: ``urban``, ``highway`` (training locations) or ``urban-test`` (held-out towns)."""
+    return Path(work) / "data" / name
+
+
+def run_dir(work: Path, scene: str, model: str, boxes: str) -> Path:
+    """One trained model, ``runs/<scene>-<model>-<boxes>`` (:func:`~ocdrive_agents.names.run_name`)."""
+    return Path(work) / "runs" / run_name(scene, model, boxes)
+
+
+def eval_dir(work: Path, agent: str, boxes: str) -> Path:
+    """One closed-loop evaluation of a model or reference on every held-out location, ``eval/<agent>-<boxes>``."""
+    return Path(work) / "eval" / f"{agent}-{boxes}"
+
+
+def offline_dir(work: Path) -> Path:
+    """The Table I study."""
+    return Path(work) / "offline"
+
+
+def dagger_dir(work: Path, model: str) -> Path:
+    """One model's DAgger rounds."""
+    return Path(work) / "dagger" / model
+
+
+def git_commit() -> str | None:
+    """The short commit of the code, with ``+changes`` when the working tree differs from it."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              timeout=5).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (head + ("+changes" if dirty else "")) or None
