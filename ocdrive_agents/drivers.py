@@ -14,14 +14,17 @@ benchmark and the study all use it.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
 from ocdrive_env.control import FAST, STRAIGHT, action_index
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.expert import Expert, ExpertConfig
+
+from ocdrive_agents.names import run_name
 
 
 @runtime_checkable
@@ -97,36 +100,58 @@ class PolicyDriver:
 SHIPPED = Path(__file__).resolve().parent / "checkpoints"
 """The package's own trained models (the small study's), used when there is no run of your own."""
 
+REFERENCE: dict[str, Callable[[], Driver]] = {"expert": Expert, "expert-pid": ExpertPID, "straight-fast": ConstantDriver}
+"""The drivers of :data:`~ocdrive_agents.names.REFERENCE_DRIVERS` (no checkpoint), by name."""
+
 
 def shipped_checkpoint(scene: str, model: str, boxes: str = "gt") -> Path:
-    """Where the package's own trained model of ``scene``/``model``/``boxes`` is (it may not exist)."""
-    return SHIPPED / f"{scene}-{model}-{boxes}"
+    """Where the package's own trained model of ``scene``/``model``/``boxes`` is (it may not exist):
+    ``ocdrive_agents/checkpoints/<scene>-<model>-<boxes>``."""
+    return SHIPPED / run_name(scene, model, boxes)
 
 
 def default_checkpoint(scene: str, model: str, boxes: str = "gt") -> Path:
-    """``runs/<scene>-<model>`` (your own training run) if it exists, else the shipped model."""
-    own = Path("runs") / f"{scene}-{model}"
+    """``runs/<scene>-<model>-<boxes>`` (your own training run, :func:`~ocdrive_agents.names.run_name`)
+    if it exists, else the shipped model of the same name."""
+    own = Path("runs") / run_name(scene, model, boxes)
     if own.exists():
         return own
     shipped = shipped_checkpoint(scene, model, boxes)
     return shipped if shipped.exists() else own
 
 
-def load_agent(model: str, checkpoint: str | None, scene: str, boxes: str = "gt"):
-    if model == "expert":
-        return Expert()
-    if model == "expert-pid":
-        return ExpertPID()
-    if model == "straight-fast":
-        return ConstantDriver()
-    from ocdrive_agents.policies.models import load_checkpoint
+def trained_boxes(extra: dict) -> str | None:
+    """The box stream a checkpoint was trained on, from the training settings saved with it
+    (``extra["train"]["boxes"]``), or ``None`` where it does not say."""
+    train = extra.get("train") if isinstance(extra, dict) else None
+    boxes = train.get("boxes") if isinstance(train, dict) else None
+    return boxes if isinstance(boxes, str) else None
+
+
+def load_agent(model: str, checkpoint: str | os.PathLike | None, scene: str, boxes: str = "gt", *,
+               allow_other_boxes: bool = False) -> Driver:
+    """The driver called ``model``: a reference driver (:data:`REFERENCE`, no checkpoint), or a
+    trained policy from ``checkpoint`` (default :func:`default_checkpoint` of ``scene``,
+    ``model``, ``boxes``) as a :class:`PolicyDriver`.
+
+    A checkpoint must hold a ``model`` and, unless ``allow_other_boxes``, have been trained on
+    the ``boxes`` stream it is to see (a checkpoint that does not record its stream is accepted).
+    Raises :class:`~ocdrive_env.errors.OCDriveError` (one line) otherwise.
+    """
+    if model in REFERENCE:
+        return REFERENCE[model]()
+    from ocdrive_agents.policies import load_checkpoint
 
     path = Path(checkpoint) if checkpoint else default_checkpoint(scene, model, boxes)
     if not path.exists():
         raise OCDriveError(f"no checkpoint at {path}; train one with: python -m ocdrive_agents.train --model {model} "
-                           f"--data data/{scene} --out {path}   (or pass --checkpoint DIR)")
-    net, _ = load_checkpoint(path)
+                           f"--data data/{scene} --boxes {boxes} --out {path}   (or pass --checkpoint DIR)")
+    net, extra = load_checkpoint(path)
     if net.config.name != model:
         raise OCDriveError(f"checkpoint {path} holds a {net.config.name!r} model, not {model!r}; pass "
                            f"--model {net.config.name} or another --checkpoint")
+    trained = trained_boxes(extra)
+    if trained is not None and trained != boxes and not allow_other_boxes:
+        raise OCDriveError(f"checkpoint {path} was trained on {trained} boxes, not {boxes}; evaluate it with "
+                           f"--boxes {trained}, or pass --any-boxes (allow_other_boxes=True) to drive it on {boxes} boxes")
     return PolicyDriver(net)

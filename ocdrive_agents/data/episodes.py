@@ -2,8 +2,14 @@
 
 An episode starts at a random training location (``location="train"``), is driven by the
 privileged expert (:mod:`ocdrive_env.expert`) with periodic noise injection
-(:mod:`ocdrive_agents.noise`), and records per frame everything DESIGN.md section 2 lists. The
-expert's *clean* command is what is labelled; the executed command carries the noise.
+(:mod:`ocdrive_agents.data.noise`), and records per frame the camera, both box streams, the
+speed, the expert's label and commands, the noise flags, the pose, the time, collisions and the
+future speeds (:data:`FRAME_FIELDS`). The expert's *clean* command is what is labelled; the
+executed command carries the noise.
+
+The episode is the one driving loop (:func:`ocdrive_agents.driving.drive`) with the
+:class:`Demonstrator` at the wheel and an :class:`EpisodeRecorder`; DAgger's mixture episode
+(:mod:`ocdrive_agents.dagger.mixture`) records through the same recorder.
 
 Everything is a function of the :class:`EpisodeSpec`: the same spec gives the same arrays, bit
 for bit, in any process.
@@ -16,14 +22,15 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ocdrive_env.control import N_ACTIONS
-from ocdrive_env.envs import MAX_BOXES, OCDriveEnv
-from ocdrive_env.locations import parse_location
+from ocdrive_env.envs import OCDriveEnv
+from ocdrive_env.expert import Expert, ExpertConfig, discretise, world_of
+from ocdrive_env.spec import ENV_SCENES, MAX_BOXES, seconds_for
 
-from ocdrive_env.expert import Expert, ExpertConfig, discretise
 from ocdrive_agents.data.noise import NoiseConfig, NoiseInjector
+from ocdrive_agents.driving import Hooks, SeparateCollisions, command_of, drive
 
-ENV_SCENES = {"OCDrive-Urban-v0": "urban", "OCDrive-Highway-v0": "highway"}
 FUTURE_FRAMES = 4            # 1/3 s at 12 Hz: the horizon of the future-speed targets
+PROGRESS_EVERY = 48          # frames between two progress reports (4 s at 12 Hz)
 DRIVERS = ("expert", "expert-pid")
 
 # name -> (dtype, per-frame shape; "H", "W" are the image size, K the box slots)
@@ -92,11 +99,24 @@ class Episode:
         return len(self.frames["label"])
 
 
+def episode_seconds(frames: int) -> float:
+    """The env's ``episode_s`` for an episode of ``frames`` recorded frames: the future-speed
+    horizon and two frames of margin beyond them, at least one second."""
+    return max(seconds_for(frames + FUTURE_FRAMES + 2), 1.0)
+
+
 def make_env(spec: EpisodeSpec) -> OCDriveEnv:
-    scene = ENV_SCENES[spec.env_id]
-    episode_s = (spec.frames + FUTURE_FRAMES + 2) / 12.0
-    return OCDriveEnv(scene=scene, location=spec.location, boxes="gt", action_mode="continuous",
-                      image_size=tuple(spec.image_size), episode_s=max(episode_s, 1.0))
+    """An environment for :func:`drive_episode` (continuous actions, ground-truth boxes observed;
+    both streams are recorded)."""
+    return OCDriveEnv(scene=ENV_SCENES[spec.env_id], location=spec.location, boxes="gt", action_mode="continuous",
+                      image_size=tuple(spec.image_size), episode_s=episode_seconds(spec.frames))
+
+
+def fits(env: OCDriveEnv, env_id: str, image_size: tuple[int, int]) -> bool:
+    """Whether ``env`` drives the scene of ``env_id`` with a camera of ``image_size`` (so an env
+    can be reused across the episodes of one dataset)."""
+    return env.world_config.scene == ENV_SCENES[env_id] and \
+        (env.camera_config.height_px, env.camera_config.width_px) == tuple(image_size)
 
 
 def future_speeds(pose: np.ndarray, dt: float, horizon: int = FUTURE_FRAMES) -> np.ndarray:
@@ -141,6 +161,93 @@ def record_frame(out: dict, t: int, env: OCDriveEnv, obs: dict, info: dict, pose
     out["collision"][t] = info["collision"] != "none"
 
 
+class EpisodeRecorder(Hooks):
+    """Records an episode as :func:`~ocdrive_agents.driving.drive` drives it: the poses of
+    ``frames + FUTURE_FRAMES`` frames (the future speeds look ahead) and, for the first ``frames``,
+    what :func:`record_frame` stores plus the driver's columns (:meth:`columns`, a subclass's).
+
+    ``progress`` (optional) is called with the number of frames recorded since its last call.
+    """
+
+    def __init__(self, env: OCDriveEnv, frames: int, fields: dict | None = None, progress=None) -> None:
+        self.env, self.T = env, int(frames)
+        self.out = new_frames(env, self.T, fields)
+        self.poses = np.zeros((self.T + FUTURE_FRAMES, 3))
+        self.progress, self.pending = progress, 0
+
+    def columns(self, t: int, obs: dict, info: dict, action, command: np.ndarray, driver_acted: bool) -> dict:
+        """The driver's fields of frame ``t`` (name -> value)."""
+        return {}
+
+    def record(self, t, obs, info, action, command, driver_acted) -> None:
+        e = world_of(self.env).ego
+        self.poses[t] = (e.x, e.y, e.heading)
+        if t >= self.T:
+            return
+        record_frame(self.out, t, self.env, obs, info, self.poses[t])
+        for name, value in self.columns(t, obs, info, action, command, driver_acted).items():
+            self.out[name][t] = value
+        self.pending += 1
+        if self.progress is not None and self.pending >= PROGRESS_EVERY:
+            self.progress(self.pending)
+            self.pending = 0
+
+    def finish(self) -> dict[str, np.ndarray]:
+        """The recorded frames, with the future speeds (after the last frame is driven)."""
+        if self.progress is not None and self.pending:
+            self.progress(self.pending)
+            self.pending = 0
+        self.out["future_speed"] = future_speeds(self.poses, world_of(self.env).config.dt, FUTURE_FRAMES)
+        assert self.out["label"].max(initial=0) < N_ACTIONS
+        return self.out
+
+
+def episode_attrs(env: OCDriveEnv, env_id: str, index: int, seed: int, frames: int, driver: str) -> dict:
+    """The per-episode values of a recorded episode (after it was driven)."""
+    world = world_of(env)
+    return {"index": int(index), "seed": int(seed), "env_id": env_id, "scene": ENV_SCENES[env_id],
+            "location": world.location.name, "location_seed": int(world.location.seed),
+            "time_of_day_h": float(world.time_of_day_h), "frames": int(frames), "driver": driver}
+
+
+class Demonstrator:
+    """The expert as a demonstration driver (a :class:`~ocdrive_agents.drivers.Driver`): its
+    continuous command (``discrete=False``) or its discretised label through the shared PID
+    (``discrete=True``), with the noise of ``noise`` injected. After each ``act`` the clean
+    ``command``, its ``label`` and the noise flags ``noisy``/``after`` are those of the frame."""
+
+    action_mode = "continuous"
+
+    def __init__(self, expert: ExpertConfig, noise: NoiseConfig, discrete: bool) -> None:
+        self.config, self.noise_config, self.discrete = expert, noise, discrete
+        self.expert = Expert(expert)
+        self.noise: NoiseInjector | None = None
+        self.command, self.label, self.noisy, self.after = None, 0, False, False
+
+    def reset(self, env, seed: int | None = None) -> None:
+        self.expert.reset(env, seed=seed)
+        self.noise = NoiseInjector(self.noise_config, dt=world_of(env).config.dt, seed=int(seed or 0) ^ 0x0015E)
+
+    def act(self, obs, env) -> np.ndarray:
+        w = world_of(env)
+        self.command = self.expert.act(obs, env)
+        self.label = discretise(self.command, w.ego.speed, w.config.speed_limit, self.config)
+        base = command_of(env, self.label) if self.discrete else np.asarray(self.command, dtype=np.float64)
+        executed, self.noisy, self.after = self.noise.apply(base)
+        return executed
+
+
+class _DemoRecorder(EpisodeRecorder):
+    def __init__(self, env: OCDriveEnv, frames: int, progress, demonstrator: Demonstrator) -> None:
+        super().__init__(env, frames, progress=progress)
+        self.demonstrator = demonstrator
+
+    def columns(self, t, obs, info, action, command, driver_acted) -> dict:
+        d = self.demonstrator
+        return {"label": d.label, "expert_command": d.command, "executed_command": command, "noise": d.noisy,
+                "after_noise": d.after}
+
+
 def drive_episode(spec: EpisodeSpec, progress=None, env: OCDriveEnv | None = None) -> Episode:
     """Drive and record one episode.
 
@@ -153,53 +260,16 @@ def drive_episode(spec: EpisodeSpec, progress=None, env: OCDriveEnv | None = Non
     if spec.driver not in DRIVERS:
         raise ValueError(f"driver={spec.driver!r} is not valid; choose one of {list(DRIVERS)}")
     env = env or make_env(spec)
-    if env.world_config.scene != ENV_SCENES[spec.env_id] or \
-            (env.camera_config.height_px, env.camera_config.width_px) != tuple(spec.image_size):
+    if not fits(env, spec.env_id, spec.image_size):
         raise ValueError(f"env of scene {env.world_config.scene} at {env.camera_config.height_px}x"
                          f"{env.camera_config.width_px} cannot drive {spec.env_id} at {spec.image_size}; use make_env(spec)")
     # a reused env drives this spec's location (the world keeps its caches)
-    env.location_spec = env.world.location_spec = parse_location(env.world_config.scene, spec.location)
-    env.episode_s = max((spec.frames + FUTURE_FRAMES + 2) / 12.0, 1.0)
-    obs, info = env.reset(seed=int(spec.seed))
-    world = env.world
-    expert = Expert(spec.expert)
-    expert.reset(env, seed=int(spec.seed))
-    noise = NoiseInjector(spec.noise, dt=world.config.dt, seed=int(spec.seed) ^ 0x0015E)
-    T, H = spec.frames, FUTURE_FRAMES
-    out = new_frames(env, T)
-    poses = np.zeros((T + H, 3))
-    pending = 0
-    for t in range(T + H):
-        e = world.ego
-        poses[t] = (e.x, e.y, e.heading)
-        command = expert.act(obs, env)
-        label = discretise(command, e.speed, world.config.speed_limit, spec.expert)
-        if spec.driver == "expert-pid":
-            base = np.asarray(env.pid(label, e.speed, e.yaw_rate), dtype=np.float64)
-        else:
-            base = np.asarray(command, dtype=np.float64)
-        executed, noisy, after = noise.apply(base)
-        if t < T:
-            record_frame(out, t, env, obs, info, poses[t])
-            out["label"][t] = label
-            out["expert_command"][t] = command
-            out["executed_command"][t] = executed
-            out["noise"][t] = noisy
-            out["after_noise"][t] = after
-            pending += 1
-            if progress is not None and pending >= 48:
-                progress(pending)
-                pending = 0
-        obs, _, _, _, info = env.step(executed.astype(np.float32))
-        if info["new_collision"]:
-            # the expert is near-perfect but not perfect: separate the bodies and drive on
-            world.clear_collision()
-    if progress is not None and pending:
-        progress(pending)
-    out["future_speed"] = future_speeds(poses, world.config.dt, H)
-    assert out["label"].max(initial=0) < N_ACTIONS
-    attrs = {"index": int(spec.index), "seed": int(spec.seed), "env_id": spec.env_id,
-             "scene": ENV_SCENES[spec.env_id], "location": world.location.name,
-             "location_seed": int(world.location.seed), "time_of_day_h": float(world.time_of_day_h),
-             "frames": int(T), "driver": spec.driver}
-    return Episode(frames=out, attrs=attrs)
+    obs, info = env.reset(seed=int(spec.seed),
+                          options={"location": spec.location, "episode_s": episode_seconds(spec.frames)})
+    demonstrator = Demonstrator(spec.expert, spec.noise, discrete=spec.driver == "expert-pid")
+    demonstrator.reset(env, seed=int(spec.seed))
+    recorder = _DemoRecorder(env, spec.frames, progress, demonstrator)
+    # the expert is near-perfect but not perfect: after a collision separate the bodies and drive on
+    drive(env, demonstrator, spec.frames + FUTURE_FRAMES, obs, info, [recorder, SeparateCollisions(env, observe=False)])
+    attrs = episode_attrs(env, spec.env_id, spec.index, spec.seed, spec.frames, spec.driver)
+    return Episode(frames=recorder.finish(), attrs=attrs)

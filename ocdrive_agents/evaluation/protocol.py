@@ -10,11 +10,13 @@ driver's command is executed as it is. An **incident** is
 * ``stuck``: no progress (1 m along the road) for ``stuck_s`` seconds.
 
 Each incident is recorded (cause, kind, time, place, distance so far) and the privileged expert
-takes over: the bodies in contact are separated (``World.clear_collision``, which also puts a car
+takes over: the bodies in contact are separated (``env.separate_collision``, which also puts a car
 that is off the road or against a wall back on its lane), and the expert drives for at least
 ``takeover_min_s`` seconds and until it has recovered (on a lane running its way within 1 m of
 its centre, nothing in contact, moving). Frames under intervention add no distance, and
-incidents during an intervention are the expert's, not counted.
+incidents during an intervention are the expert's, not counted. A rollout is the one driving loop
+(:func:`ocdrive_agents.driving.drive`) with the agent at the wheel, the :class:`Intervener`
+taking it over and a :class:`RolloutLog` recording.
 
 Metrics (:func:`aggregate`): per rollout, then per location, per scene and overall, each as a
 mean over rollouts with a 95% percentile-bootstrap interval over rollouts. Rates are pooled
@@ -33,12 +35,13 @@ import numpy as np
 
 from ocdrive_env.envs import OCDriveEnv
 from ocdrive_env.errors import OCDriveError, check_range
-
 from ocdrive_env.expert import Expert, world_of
+from ocdrive_env.spec import COLLISION_KINDS, frames_for
+
+from ocdrive_agents.driving import Hooks, drive
+from ocdrive_agents.names import INCIDENT_CAUSES
 
 SCHEMA_VERSION = 1
-CAUSES = ("collision", "stuck", "offroad")
-KINDS = ("vehicle", "pedestrian", "static")
 
 
 @dataclass(frozen=True)
@@ -64,21 +67,78 @@ class Protocol:
 PAPER = Protocol(rollouts=10, minutes=10.0)
 
 
-class Intervener:
-    """Runs the incident detection and the expert take-over for one environment."""
+class RolloutLog(Hooks):
+    """What a rollout records: the distance the agent drove, its incidents (counted by cause and
+    by what was hit), the stretches between them, the frames under intervention and every
+    ``trajectory_every``-th position (after the step, flagged when the expert drove)."""
 
-    def __init__(self, env: OCDriveEnv, protocol: Protocol, seed: int) -> None:
+    def __init__(self, env: OCDriveEnv, protocol: Protocol) -> None:
+        self.env, self.every = env, protocol.trajectory_every
+        self.distance_m = 0.0
+        self.collisions = {k: 0 for k in COLLISION_KINDS}
+        self.causes = {c: 0 for c in INCIDENT_CAUSES}
+        self.incidents: list[dict] = []
+        self.stretches: list[float] = []
+        self.last_incident_m = 0.0
+        self.frames_intervened = 0
+        self.trajectory: dict[str, list] = {"t": [], "x": [], "y": [], "intervened": []}
+        self._intervened = False
+
+    def record(self, t, obs, info, action, command, driver_acted) -> None:
+        self._intervened = not driver_acted
+
+    def stepped(self, t, obs, info):
+        if t % self.every == 0:
+            w = world_of(self.env)
+            self.trajectory["t"].append(round(w.time_s, 3))
+            self.trajectory["x"].append(round(float(w.ego.x), 2))
+            self.trajectory["y"].append(round(float(w.ego.y), 2))
+            self.trajectory["intervened"].append(int(self._intervened))
+        return obs, info
+
+    def incident(self, cause: str, kind: str | None) -> None:
+        """Count an incident of ``cause`` (``kind``: what was hit, for a collision) here and now."""
+        w = world_of(self.env)
+        self.causes[cause] += 1
+        if kind is not None:
+            self.collisions[kind] += 1
+        self.incidents.append({"cause": cause, "kind": kind, "time_s": round(float(w.time_s), 3),
+                               "x": round(float(w.ego.x), 2), "y": round(float(w.ego.y), 2),
+                               "distance_m": round(self.distance_m, 2)})
+        self.stretches.append(round(self.distance_m - self.last_incident_m, 2))
+        self.last_incident_m = self.distance_m
+
+    def to_record(self, scene: str, boxes: str, seed: int, minutes: float, frames: int) -> dict:
+        """The rollout's record (the schema of ``rollouts/*.json``)."""
+        return {"location": world_of(self.env).location.name, "scene": scene, "boxes": boxes, "seed": int(seed),
+                "minutes": minutes, "frames": frames, "frames_intervened": self.frames_intervened,
+                "distance_m": round(self.distance_m, 3), "collisions": self.collisions, "interventions": self.causes,
+                "incidents": self.incidents, "distance_between_interventions_m": self.stretches,
+                "trajectory": self.trajectory}
+
+
+class Intervener(Hooks):
+    """Runs the incident detection and the expert take-over for one environment (see the module
+    docstring): while ``active`` the expert drives; the agent's own frames add distance to
+    ``log`` and may start an incident."""
+
+    def __init__(self, env: OCDriveEnv, protocol: Protocol, seed: int, agent=None, log: RolloutLog | None = None,
+                 offroad: bool = False) -> None:
         self.env, self.p = env, protocol
         self.expert = Expert()
         self.seed = seed
+        self.agent, self.log = agent, log if log is not None else RolloutLog(env, protocol)
+        self.dt = world_of(env).config.dt
         self.active = False
         self.since = 0.0
         self.no_progress_s = 0.0
         self.moved = 0.0
+        self.was_off = bool(offroad)
+        self.intervened = False
 
     def start(self) -> None:
-        w = world_of(self.env)
-        w.clear_collision()
+        """Take over: separate the bodies in contact, the expert drives from here."""
+        self.env.separate_collision(observe=False)
         self.expert.reset(self.env, seed=self.seed)
         self.env.pid.reset()
         self.active, self.since = True, 0.0
@@ -91,12 +151,65 @@ class Intervener:
         return (abs(lateral) < self.p.recovered_lateral_m and dh < np.radians(30) and not contact
                 and w.ego.speed > self.p.recovered_speed)
 
+    def hand_back(self) -> None:
+        """The agent drives again, its PID and progress counters afresh."""
+        self.active = False
+        self.env.pid.reset()
+        if hasattr(self.agent, "resume"):
+            self.agent.resume(self.env)
+        self.no_progress_s, self.moved = 0.0, 0.0
 
-def _command(env: OCDriveEnv, action) -> np.ndarray:
-    if isinstance(action, (int, np.integer)):
-        e = world_of(env).ego
-        return np.asarray(env.pid(int(action), e.speed, e.yaw_rate), dtype=np.float32)
-    return np.asarray(action, dtype=np.float32)
+    def choose(self, t, obs, info):
+        self.intervened = self.active
+        return self.expert.act(obs, self.env) if self.active else None
+
+    def stepped(self, t, obs, info):
+        if self.intervened:
+            self._expert_frame(info)
+        else:
+            self._agent_frame(info)
+        self.was_off = bool(info["offroad"])
+        return obs, info
+
+    def _expert_frame(self, info: dict) -> None:
+        self.log.frames_intervened += 1
+        self.since += self.dt
+        if info["new_collision"]:
+            self.env.separate_collision(observe=False)   # the expert's own bump: separate and drive on, not counted
+        if self.since >= self.p.takeover_min_s and self.recovered():
+            self.hand_back()
+
+    def _agent_frame(self, info: dict) -> None:
+        progress = max(float(info["distance_m"]), 0.0)
+        self.log.distance_m += progress
+        self.moved += progress
+        if self.moved >= 1.0:
+            self.moved, self.no_progress_s = 0.0, 0.0
+        else:
+            self.no_progress_s += self.dt
+        cause, kind = self._incident(info)
+        if cause is not None:
+            self.log.incident(cause, kind)
+            self.start()
+
+    def _incident(self, info: dict) -> tuple[str | None, str | None]:
+        if info["new_collision"]:
+            return "collision", info["collision"]
+        if info["offroad"] and not self.was_off:
+            return "offroad", None
+        if self.no_progress_s >= self.p.stuck_s:
+            return "stuck", None
+        return None, None
+
+
+class FrameCallback(Hooks):
+    """Calls ``on_frame(env, obs, action, intervened)`` before every step (for videos)."""
+
+    def __init__(self, env: OCDriveEnv, on_frame) -> None:
+        self.env, self.on_frame = env, on_frame
+
+    def record(self, t, obs, info, action, command, driver_acted) -> None:
+        self.on_frame(self.env, obs, action, not driver_acted)
 
 
 def run_rollout(agent, scene: str, location: str, boxes: str, seed: int, protocol: Protocol,
@@ -109,75 +222,14 @@ def run_rollout(agent, scene: str, location: str, boxes: str, seed: int, protoco
     env = OCDriveEnv(scene=scene, location=location, boxes=boxes, action_mode="continuous",
                      image_size=image_size, episode_s=p.minutes * 60.0 + 1.0)
     obs, info = env.reset(seed=int(seed))
-    w = env.world
     agent.reset(env, seed=int(seed))
-    iv = Intervener(env, p, seed=int(seed) ^ 0x1E5)
-    dt = w.config.dt
-    n_frames = int(round(p.minutes * 60.0 * w.config.frame_hz))
-    dist = 0.0
-    coll = {k: 0 for k in KINDS}
-    causes = {c: 0 for c in CAUSES}
-    incidents: list[dict] = []
-    stretches: list[float] = []
-    last_incident_dist = 0.0
-    traj = {"t": [], "x": [], "y": [], "intervened": []}
-    frames_iv = 0
-    was_off = bool(info["offroad"])
-    for t in range(n_frames):
-        intervened = iv.active
-        if intervened:
-            action = iv.expert.act(obs, env)
-        else:
-            action = agent.act(obs, env)
-        if on_frame is not None:
-            on_frame(env, obs, action, intervened)
-        obs, _, _, _, info = env.step(_command(env, action))
-        if t % p.trajectory_every == 0:
-            traj["t"].append(round(w.time_s, 3))
-            traj["x"].append(round(float(w.ego.x), 2))
-            traj["y"].append(round(float(w.ego.y), 2))
-            traj["intervened"].append(int(intervened))
-        if intervened:
-            frames_iv += 1
-            iv.since += dt
-            if info["new_collision"]:
-                w.clear_collision()        # the expert's own bump: separate and drive on, not counted
-            if iv.since >= p.takeover_min_s and iv.recovered():
-                iv.active = False
-                env.pid.reset()
-                if hasattr(agent, "resume"):
-                    agent.resume(env)
-                iv.no_progress_s, iv.moved = 0.0, 0.0
-            was_off = bool(info["offroad"])
-            continue
-        dist += max(float(info["distance_m"]), 0.0)
-        iv.moved += max(float(info["distance_m"]), 0.0)
-        if iv.moved >= 1.0:
-            iv.moved, iv.no_progress_s = 0.0, 0.0
-        else:
-            iv.no_progress_s += dt
-        cause, kind = None, None
-        if info["new_collision"]:
-            cause, kind = "collision", info["collision"]
-        elif info["offroad"] and not was_off:
-            cause = "offroad"
-        elif iv.no_progress_s >= p.stuck_s:
-            cause = "stuck"
-        was_off = bool(info["offroad"])
-        if cause is not None:
-            causes[cause] += 1
-            if kind is not None:
-                coll[kind] += 1
-            incidents.append({"cause": cause, "kind": kind, "time_s": round(float(w.time_s), 3),
-                              "x": round(float(w.ego.x), 2), "y": round(float(w.ego.y), 2),
-                              "distance_m": round(dist, 2)})
-            stretches.append(round(dist - last_incident_dist, 2))
-            last_incident_dist = dist
-            iv.start()
-    return {"location": w.location.name, "scene": scene, "boxes": boxes, "seed": int(seed),
-            "minutes": p.minutes, "frames": n_frames, "frames_intervened": frames_iv, "distance_m": round(dist, 3),
-            "collisions": coll, "interventions": causes, "incidents": incidents,
-            "distance_between_interventions_m": stretches, "trajectory": traj}
+    log = RolloutLog(env, p)
+    hooks: list[Hooks] = [log, Intervener(env, p, seed=int(seed) ^ 0x1E5, agent=agent, log=log, offroad=info["offroad"])]
+    if on_frame is not None:
+        hooks.append(FrameCallback(env, on_frame))
+    n_frames = frames_for(p.minutes * 60.0, world_of(env).config.frame_hz)
+    drive(env, agent, n_frames, obs, info, hooks)
+    return log.to_record(scene, boxes, seed, p.minutes, n_frames)
 
 
 # --------------------------------------------------------------------------- metrics
@@ -219,8 +271,8 @@ def summarize(rollouts: list[dict], n_boot: int = 2000, seed: int = 0) -> dict:
         "collisions_per_100m": _stat(pooled(ncol, dist), pooled_boot(ncol, dist)),
         "interventions_per_100m": _stat(pooled(niv, dist), pooled_boot(niv, dist)),
         "distance_between_interventions_m": _stat(dbi(dist, niv), dbi_boot(dist, niv)),
-        "collisions_by_kind": {k: int(sum(r["collisions"][k] for r in rollouts)) for k in KINDS},
-        "interventions_by_cause": {c: int(sum(r["interventions"][c] for r in rollouts)) for c in CAUSES},
+        "collisions_by_kind": {k: int(sum(r["collisions"][k] for r in rollouts)) for k in COLLISION_KINDS},
+        "interventions_by_cause": {c: int(sum(r["interventions"][c] for r in rollouts)) for c in INCIDENT_CAUSES},
         "distance_between_interventions_list": [s for r in rollouts for s in r["distance_between_interventions_m"]],
     }
     return out

@@ -6,7 +6,8 @@ locations without the camera, for a given number of simulated minutes, in episod
 stuck (no progress for ``stuck_s``) and times stuck for good (no progress for ``stuck_for_good_s``).
 After a collision the bodies are separated (``World.clear_collision``) and driving goes on; after
 ``offroad_reset_s`` off the road the car is put back on its lane, so one bad moment does not end a
-run. Run it with ``python -m experiments.bench --only expert``.
+run. The drive is the one driving loop (:func:`ocdrive_agents.driving.drive`) on a camera-less
+:class:`BareWorld`. Run it with ``python -m experiments.bench --only expert``.
 """
 
 from __future__ import annotations
@@ -19,13 +20,14 @@ import numpy as np
 
 from ocdrive_env.config import WorldConfig
 from ocdrive_env.control import PIDController
+from ocdrive_env.errors import OCDriveError
 from ocdrive_env.locations import parse_location
+from ocdrive_env.spec import frames_for
 from ocdrive_env.world.sim import World
 
-from ocdrive_agents.drivers import ConstantDriver, ExpertPID
-from ocdrive_env.expert import Expert
-
-DRIVERS = {"expert": Expert, "expert-pid": ExpertPID, "straight-fast": ConstantDriver}
+from ocdrive_agents.drivers import load_agent
+from ocdrive_agents.driving import Hooks, drive
+from ocdrive_agents.names import REFERENCE_DRIVERS
 
 
 @dataclass
@@ -57,63 +59,130 @@ class Quality:
         return d
 
 
+class BareWorld:
+    """A bare ``World`` on training locations, with no camera, as the car of
+    :func:`~ocdrive_agents.driving.drive`: it has the shared PID (``pid``), a ``world``, and
+    :meth:`step` returns ``(None, info)`` with the env's ``distance_m``, ``collision``,
+    ``new_collision`` and ``offroad``.
+
+    The benchmark drives a bare world rather than a camera-less env because rendering is most of
+    a frame's time, and because the env draws each episode's world seed from its own generator
+    while the benchmark seeds the world directly (its numbers stay those it always gave).
+    Commands are executed in ``float64``, as given (the env's action space is ``float32``).
+    """
+
+    def __init__(self, scene: str) -> None:
+        cfg = WorldConfig(scene=scene)
+        self.world = World(cfg, parse_location(scene, "train"))
+        self.pid = PIDController(cfg.speed_limit, cfg.dt)
+
+    def reset(self, seed: int) -> None:
+        self.world.reset(seed)
+        self.pid.reset()
+
+    def step(self, command: np.ndarray) -> tuple[None, dict]:
+        ev = self.world.step(*command)
+        return None, {"distance_m": ev.progress_m, "collision": ev.collision, "new_collision": ev.new_collision,
+                      "offroad": ev.offroad}
+
+    def separate_collision(self, observe: bool = False) -> None:
+        """Separate the bodies in contact with the ego (and put it back on its lane if off it)."""
+        self.world.clear_collision()
+
+
+class _Timed:
+    """A driver whose ``act`` time is summed in ``seconds``."""
+
+    def __init__(self, driver) -> None:
+        self.driver, self.seconds = driver, 0.0
+
+    def reset(self, env, seed: int | None = None) -> None:
+        self.driver.reset(env, seed=seed)
+
+    def act(self, obs, env):
+        a = time.perf_counter()
+        act = self.driver.act(obs, env)
+        self.seconds += time.perf_counter() - a
+        return act
+
+
+class _Counter(Hooks):
+    """Counts what :class:`Quality` reports, frame by frame; :meth:`new_episode` resets the
+    per-episode state (progress, off-road time)."""
+
+    def __init__(self, q: "Quality", car: BareWorld, stuck_s: float, stuck_for_good_s: float,
+                 offroad_reset_s: float, progress) -> None:
+        self.q, self.car, self.progress = q, car, progress
+        self.stuck_s, self.stuck_for_good_s, self.offroad_reset_s = stuck_s, stuck_for_good_s, offroad_reset_s
+        self.dt = car.world.config.dt
+        self.collisions: Counter = Counter()
+        self.new_episode()
+
+    def new_episode(self) -> None:
+        self.since_progress, self.moved, self.off_for, self.was_off, self.stuck_counted = 0.0, 0.0, 0.0, False, 0
+
+    def stepped(self, t, obs, info):
+        q = self.q
+        q.distance_m += max(info["distance_m"], 0.0)
+        if info["new_collision"]:
+            self.collisions[info["collision"]] += 1
+            self.car.separate_collision()
+        if info["offroad"] and not self.was_off:
+            q.offroad_events += 1
+        self.was_off = info["offroad"]
+        self.off_for = self.off_for + self.dt if info["offroad"] else 0.0
+        if self.off_for > self.offroad_reset_s:
+            self.car.separate_collision()
+            self.off_for = 0.0
+        self._progress(max(info["distance_m"], 0.0))
+        if self.progress is not None:
+            self.progress(1)
+        return obs, info
+
+    def _progress(self, metres: float) -> None:
+        self.moved += metres
+        if self.moved > 1.0:
+            self.moved, self.since_progress, self.stuck_counted = 0.0, 0.0, 0
+            return
+        self.since_progress += self.dt
+        if self.since_progress >= self.stuck_s and self.stuck_counted == 0:
+            self.q.stuck_events += 1
+            self.stuck_counted = 1
+        if self.since_progress >= self.stuck_for_good_s and self.stuck_counted == 1:
+            self.q.stuck_for_good += 1
+            self.stuck_counted = 2
+
+
 def measure(scene: str, driver: str, minutes: float, seed: int = 0, episode_s: float = 120.0,
             stuck_s: float = 15.0, stuck_for_good_s: float = 60.0, offroad_reset_s: float = 2.0,
             progress=None) -> Quality:
-    """Drive ``driver`` for ``minutes`` of simulated time on ``scene`` training locations."""
-    cfg = WorldConfig(scene=scene)
-    w = World(cfg, parse_location(scene, "train"))
-    d = DRIVERS[driver]()
-    pid = PIDController(cfg.speed_limit, cfg.dt)
+    """Drive ``driver`` (one of :data:`~ocdrive_agents.names.REFERENCE_DRIVERS`) for ``minutes``
+    of simulated time on ``scene`` training locations; ``progress`` (optional) is called with 1
+    every frame."""
+    if driver not in REFERENCE_DRIVERS:
+        raise OCDriveError(f"driver={driver!r} cannot be benchmarked without a camera; choose one of "
+                           f"{', '.join(REFERENCE_DRIVERS)}")
+    car = BareWorld(scene)
+    d = _Timed(load_agent(driver, None, scene))
     q = Quality(scene=scene, driver=driver, minutes=minutes)
-    coll: Counter = Counter()
-    n_total = int(round(minutes * 60 * 12))
-    per_ep = int(round(episode_s * 12))
+    counter = _Counter(q, car, stuck_s, stuck_for_good_s, offroad_reset_s, progress)
+    n_total = frames_for(minutes * 60)
+    per_ep = frames_for(episode_s)
     done = 0
-    t_drv = 0.0
     t0 = time.perf_counter()
     ep_seeds = np.random.SeedSequence([seed, 0x0A11]).generate_state(1 + n_total // per_ep)
     while done < n_total:
-        w.reset(int(ep_seeds[q.episodes]))
-        d.reset(w, seed=int(ep_seeds[q.episodes]) ^ 1)
-        pid.reset()
+        car.reset(int(ep_seeds[q.episodes]))
+        d.reset(car, seed=int(ep_seeds[q.episodes]) ^ 1)
         q.episodes += 1
-        since_progress, moved, off_for, was_off, stuck_counted = 0.0, 0.0, 0.0, False, 0
-        for _ in range(min(per_ep, n_total - done)):
-            a = time.perf_counter()
-            act = d.act(None, w)
-            t_drv += time.perf_counter() - a
-            cmd = pid(act, w.ego.speed, w.ego.yaw_rate) if isinstance(act, (int, np.integer)) else act
-            ev = w.step(*cmd)
-            done += 1
-            q.distance_m += max(ev.progress_m, 0.0)
-            if ev.new_collision:
-                coll[ev.collision] += 1
-                w.clear_collision()
-            if ev.offroad and not was_off:
-                q.offroad_events += 1
-            was_off = ev.offroad
-            off_for = off_for + cfg.dt if ev.offroad else 0.0
-            if off_for > offroad_reset_s:
-                w.clear_collision()
-                off_for = 0.0
-            moved += max(ev.progress_m, 0.0)
-            if moved > 1.0:
-                moved, since_progress, stuck_counted = 0.0, 0.0, 0
-            else:
-                since_progress += cfg.dt
-                if since_progress >= stuck_s and stuck_counted == 0:
-                    q.stuck_events += 1
-                    stuck_counted = 1
-                if since_progress >= stuck_for_good_s and stuck_counted == 1:
-                    q.stuck_for_good += 1
-                    stuck_counted = 2
-            if progress is not None:
-                progress(1)
+        counter.new_episode()
+        frames = min(per_ep, n_total - done)
+        drive(car, d, frames, None, None, [counter], step=car.step)
+        done += frames
     el = time.perf_counter() - t0
-    q.collisions = dict(coll)
+    q.collisions = dict(counter.collisions)
     q.frames_per_s = done / el
-    q.driver_ms_per_frame = 1e3 * t_drv / max(done, 1)
+    q.driver_ms_per_frame = 1e3 * d.seconds / max(done, 1)
     return q
 
 

@@ -169,7 +169,7 @@ def test_rollout_cli_bad_input_is_one_line(args, needle, capsys, tmp_path):
 
 
 def test_checkpoint_of_another_model_is_refused(tmp_path, capsys):
-    from ocdrive_agents.policies.models import build_model, save_checkpoint
+    from ocdrive_agents.policies import build_model, save_checkpoint
 
     save_checkpoint(tmp_path / "ck", build_model("baseline", image_size=(96, 160)))
     rc = rollout_main(["--model", "sparse", "--checkpoint", str(tmp_path / "ck"), "--out", str(tmp_path / "x")])
