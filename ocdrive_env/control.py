@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import OCDriveError, check_range
+from .spec import FRAME_HZ
 
 LEFT, STRAIGHT, RIGHT = 0, 1, 2
 FAST, SLOW, STOP = 0, 1, 2
@@ -79,10 +80,10 @@ class PIDController:
 
     Args:
         speed_limit: m/s, the "fast" target.
-        dt: seconds per frame (1/12 by default).
+        dt: seconds per frame (``1 / FRAME_HZ`` by default).
     """
 
-    def __init__(self, speed_limit: float, dt: float = 1 / 12, config: PIDConfig = PIDConfig()) -> None:
+    def __init__(self, speed_limit: float, dt: float = 1 / FRAME_HZ, config: PIDConfig = PIDConfig()) -> None:
         self.speed_limit = float(speed_limit)
         self.dt = float(dt)
         self.cfg = config

@@ -9,14 +9,13 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .camera import Camera, CameraConfig
 from .config import WorldConfig
 from .control import N_ACTIONS, PIDController
-from .detector import DetectorConfig, NoisyDetector
 from .errors import OCDriveError, check_choice
 from .locations import parse_location
-from .topdown import TopDownMap
-from .spec import BOX_STREAMS, FRAME_HZ, IMAGE_SIDE_PX, MAX_BOXES
+from .sensors import Camera, CameraConfig, DetectorConfig, NoisyDetector, TopDownMap
+from .sensors.overlay import draw_boxes
+from .spec import BOX_STREAMS, FRAME_HZ, IMAGE_SIDE_PX, MAX_BOXES, NO_COLLISION
 from .world.sim import World
 
 RESET_OPTIONS = ("location", "episode_s")
@@ -59,7 +58,7 @@ class OCDriveEnv(gym.Env):
     | `speed`     | Box(0, 50, (1,), float32)      | ego speed, m/s                                 |
 
     ``boxes="gt"`` gives the tight boxes of the visible pixels of each object (nearest first);
-    ``boxes="noisy"`` the output of :class:`~ocdrive_env.detector.NoisyDetector` (by score).
+    ``boxes="noisy"`` the output of :class:`~ocdrive_env.sensors.detector.NoisyDetector` (by score).
 
     ## Rewards
 
@@ -120,14 +119,10 @@ class OCDriveEnv(gym.Env):
         check_choice("action_mode", action_mode, ACTION_MODES)
         if render_mode is not None:
             check_choice("render_mode", render_mode, self.metadata["render_modes"])
-        lo, hi = IMAGE_SIDE_PX
-        try:
-            h, w = (int(v) for v in image_size)
-        except (TypeError, ValueError):
-            raise OCDriveError(f"image_size={image_size!r} must be (height, width) in pixels, each {lo}..{hi}") from None
-        if not (lo <= h <= hi and lo <= w <= hi):
-            raise OCDriveError(f"image_size={image_size!r} is out of range; each side must be {lo}..{hi} pixels")
+        h, w = _check_image_size(image_size)
         _check_episode_s(episode_s)
+        _check_flag("terminate_on_collision", terminate_on_collision)
+        _check_flag("expert_labels", expert_labels)
         self.world_config = WorldConfig(scene=scene, n_vehicles=n_vehicles, n_pedestrians=n_pedestrians,
                                         speed_limit_kmh=speed_limit_kmh, time_of_day_h=time_of_day_h)
         self.location_spec = parse_location(scene, location)
@@ -137,16 +132,13 @@ class OCDriveEnv(gym.Env):
         self.episode_s = float(episode_s)
         self.terminate_on_collision = bool(terminate_on_collision)
         self.render_mode = render_mode
-        if not isinstance(expert_labels, bool):
-            raise OCDriveError(f"expert_labels={expert_labels!r} must be True or False")
-        self.expert_labels = expert_labels
+        self.expert_labels = bool(expert_labels)
         self._expert = None
         self.world = World(self.world_config, self.location_spec)
         self.pid = PIDController(self.world_config.speed_limit, self.world_config.dt)
         self.detector = NoisyDetector(detector or DetectorConfig())
         self._camera: Camera | None = None
         self._map: TopDownMap | None = None
-        self._scene_id = None
         K = MAX_BOXES
         self.observation_space = spaces.Dict({
             "image": spaces.Box(0, 255, (h, w, 3), np.uint8),
@@ -165,6 +157,7 @@ class OCDriveEnv(gym.Env):
         self._last_frame = None
         self._last_boxes = None
         self._noisy = None
+        self._needs_reset = True
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -178,10 +171,10 @@ class OCDriveEnv(gym.Env):
         self.world.reset(episode_seed)
         self.detector.reset(episode_seed ^ 0x5EED)
         self.pid.reset()
-        if self._scene_id is not id(self.world.scene):
+        if self._camera is None or self._camera.scene is not self.world.scene:   # a new location
             self._camera = Camera(self.world.scene, self.camera_config)
             self._map = None
-            self._scene_id = id(self.world.scene)
+        self._needs_reset = False
         self._events = None
         self._command = (0.0, 0.0, 0.0)
         if self.expert_labels:
@@ -193,16 +186,18 @@ class OCDriveEnv(gym.Env):
         return obs, self._info()
 
     def step(self, action):
+        self._require_reset("step()")
         throttle, steer, brake = self._command = self._to_command(action)
         ev = self._events = self.world.step(throttle, steer, brake)
         obs = self._observe()
         reward = ev.progress_m - (COLLISION_PENALTY if ev.new_collision else 0.0) \
             - (OFFROAD_PENALTY_PER_S * self.world_config.dt if ev.offroad else 0.0)
-        terminated = self.terminate_on_collision and ev.collision != "none"
+        terminated = self.terminate_on_collision and ev.collision != NO_COLLISION
         truncated = self.world.time_s >= self.episode_s - 1e-9
         return obs, float(reward), bool(terminated), bool(truncated), self._info()
 
     def render(self):
+        self._require_reset("render()")
         if self.render_mode != "rgb_array":
             return None
         return self.debug_view()
@@ -215,24 +210,31 @@ class OCDriveEnv(gym.Env):
         renders again; ``info`` keeps this frame's events). With ``observe=False`` returns ``None``
         and the last observation stays the one ``step`` gave.
         """
+        self._require_reset("separate_collision()")
         self.world.clear_collision()
         if not observe:
             return None
         return self._observe(), self._info()
 
     # ------------------------------------------------------------------ helpers
+    def _require_reset(self, what: str) -> None:
+        if self._needs_reset:
+            raise OCDriveError(f"{what} before reset(): call reset() first")
+
     def _apply_options(self, options: dict[str, Any]) -> None:
         if not isinstance(options, dict):
             raise OCDriveError(f"options={options!r} must be a dict with keys among {list(RESET_OPTIONS)}")
         unknown = sorted(set(options) - set(RESET_OPTIONS))
         if unknown:
             raise OCDriveError(f"reset options {unknown} are not known; give only {list(RESET_OPTIONS)}")
+        # check every option before applying any, so a refused reset changes nothing
         if "episode_s" in options:
             _check_episode_s(options["episode_s"])
+        location = parse_location(self.world_config.scene, options["location"]) if "location" in options else None
+        if "episode_s" in options:
             self.episode_s = float(options["episode_s"])
-        if "location" in options:
-            self.location_spec = self.world.location_spec = parse_location(self.world_config.scene,
-                                                                           options["location"])
+        if location is not None:
+            self.location_spec = self.world.location_spec = location
 
     def _to_command(self, action) -> tuple[float, float, float]:
         if self.action_mode == "discrete":
@@ -276,6 +278,7 @@ class OCDriveEnv(gym.Env):
         for both (as dataset collection does) gives the same detections the ``boxes="noisy"``
         environment would have seen.
         """
+        self._require_reset("box_streams()")
         keys = ("boxes", "box_mask", "box_class", "box_score")
         return {"gt": dict(zip(keys, self._gt_boxes())), "noisy": dict(zip(keys, self._noisy_boxes()))}
 
@@ -297,7 +300,7 @@ class OCDriveEnv(gym.Env):
             "ego_pose": np.array([e.x, e.y, e.heading]),
             "speed": float(e.speed),
             "distance_m": 0.0 if ev is None else ev.progress_m,
-            "collision": "none" if ev is None else ev.collision,
+            "collision": NO_COLLISION if ev is None else ev.collision,
             "new_collision": False if ev is None else ev.new_collision,
             "collided_ids": () if ev is None else ev.collided_ids,
             "offroad": False if ev is None else ev.offroad,
@@ -317,25 +320,40 @@ class OCDriveEnv(gym.Env):
 
     def debug_view(self, scale: int = 3) -> np.ndarray:
         """The camera (scaled up) with its boxes, beside a top-down map around the ego."""
+        self._require_reset("debug_view()")
         if self._map is None:
             self._map = TopDownMap(self.world.scene, px_per_m=3.0)
-        frame = self._last_frame
-        img = cv2.resize(frame.image, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
         boxes, mask, cls, score = self._last_boxes
-        for b, m, c, s in zip(boxes, mask, cls, score):
-            if not m:
-                continue
-            col = (255, 60, 200) if c == 0 else (60, 255, 60)
-            x0, y0, x1, y1 = (int(round(v * scale)) for v in b)
-            cv2.rectangle(img, (x0, y0), (x1 - 1, y1 - 1), col, 1)
-            if self.boxes_mode == "noisy":
-                cv2.putText(img, f"{s:.2f}", (x0, max(8, y0 - 2)), cv2.FONT_HERSHEY_PLAIN, 0.7, col, 1)
+        real = mask.astype(bool)
+        img = draw_boxes(self._last_frame.image, boxes[real], cls[real],
+                         score[real] if self.boxes_mode == "noisy" else None, scale=scale)
         H = img.shape[0]
         top = self._map.draw(self.world.agents(), self.world.ego_corners(), center=self.world.ego.xy, size_px=(H, H))
         e = self.world.ego
         txt = f"{self.world.location.name}  {e.speed * 3.6:4.1f} km/h  {self.world.time_of_day_h:4.1f} h"
         cv2.putText(img, txt, (4, H - 6), cv2.FONT_HERSHEY_PLAIN, 0.9, (255, 255, 255), 1)
         return np.concatenate([img, top], axis=1)
+
+
+def _check_image_size(image_size) -> tuple[int, int]:
+    """``(height, width)`` from a pair of whole numbers of pixels, each within ``IMAGE_SIDE_PX``
+    (non-integers are refused, not truncated)."""
+    lo, hi = IMAGE_SIDE_PX
+    try:
+        size = tuple(image_size)
+    except TypeError:
+        size = ()
+    if len(size) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in size):
+        raise OCDriveError(f"image_size={image_size!r} must be (height, width) in whole pixels, each {lo}..{hi}")
+    h, w = int(size[0]), int(size[1])
+    if not (lo <= h <= hi and lo <= w <= hi):
+        raise OCDriveError(f"image_size={image_size!r} is out of range; each side must be {lo}..{hi} pixels")
+    return h, w
+
+
+def _check_flag(name: str, value) -> None:
+    if not isinstance(value, (bool, np.bool_)):
+        raise OCDriveError(f"{name}={value!r} must be True or False")
 
 
 def _check_episode_s(episode_s) -> None:

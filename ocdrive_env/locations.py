@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import OCDriveError
+from .spec import SCENES
 
 TRAIN_SEEDS = range(0, 10_000)
 TEST_SEED_BASE = {"urban": 1_000_000, "highway": 2_000_000}
@@ -39,7 +40,7 @@ class Location:
 
 def held_out_locations(scene: str | None = None) -> list[str]:
     """The held-out location names, e.g. ``["urban/test-0", ..., "highway/test-1"]``."""
-    scenes = [scene] if scene else ["urban", "highway"]
+    scenes = [scene] if scene else list(SCENES)
     return [f"{s}/test-{k}" for s in scenes for k in range(N_TEST[s])]
 
 

@@ -40,3 +40,7 @@ def frames_for(seconds: float, hz: float = FRAME_HZ) -> int:
 def seconds_for(frames: int, hz: float = FRAME_HZ) -> float:
     """Simulated seconds that ``frames`` frames span."""
     return frames / hz
+
+
+NO_COLLISION: str = "none"
+"""``info["collision"]`` (and ``FrameEvents.collision``) when the ego touches nothing."""

@@ -1,4 +1,5 @@
-"""Small vectorised 2D geometry: oriented-box overlap and point-in-polygon tests."""
+"""Small vectorised 2D geometry: oriented-box overlap, point-in-polygon tests, and the shapes
+(lines, turns, rectangles, dashes) the scene generators build from."""
 
 from __future__ import annotations
 
@@ -40,3 +41,74 @@ def points_in_convex(points: np.ndarray, polys: np.ndarray) -> np.ndarray:
     d = points[:, None, None, :] - polys[None]                           # [P, Q, V, 2]
     cross = e[None, ..., 0] * d[..., 1] - e[None, ..., 1] * d[..., 0]    # [P, Q, V]
     return (cross >= -1e-9).all(-1)
+
+
+# ------------------------------------------------------------------ shapes of the generated scenes
+def line_points(p0: np.ndarray, p1: np.ndarray, step: float = 1.0) -> np.ndarray:
+    """``float64[n, 2]`` points from ``p0`` to ``p1`` (both included), at most ``step`` apart."""
+    n = max(2, int(np.ceil(np.linalg.norm(p1 - p0) / step)) + 1)
+    t = np.linspace(0, 1, n)[:, None]
+    return p0 + (p1 - p0) * t
+
+
+def fillet(p0: np.ndarray, corner: np.ndarray, p1: np.ndarray, step: float = 1.0) -> np.ndarray:
+    """A 90-degree turn from ``p0`` to ``p1`` whose tangents meet at ``corner``: a circular arc of
+    the largest radius that fits (the shorter leg), joined by straight pieces to the longer leg.
+    Constant curvature, so a car steering a fixed radius can follow it. Returns ``float64[n, 2]``."""
+    a, b = corner - p0, p1 - corner
+    la, lb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
+    ua, ub = a / la, b / lb
+    r = min(la, lb)
+    t0 = corner - ua * r                      # arc start, on the incoming leg
+    t1 = corner + ub * r                      # arc end, on the outgoing leg
+    centre = t0 + (t1 - corner)               # the corner reflected through the chord's midpoint
+    a0 = np.arctan2(*(t0 - centre)[::-1])
+    a1 = np.arctan2(*(t1 - centre)[::-1])
+    da = (a1 - a0 + np.pi) % (2 * np.pi) - np.pi
+    n = max(6, int(np.ceil(abs(da) * r / step)) + 1)
+    ang = a0 + da * np.linspace(0, 1, n)
+    arc = centre + r * np.stack([np.cos(ang), np.sin(ang)], -1)
+    parts = []
+    if la - r > 1e-6:
+        parts.append(line_points(p0, t0, step)[:-1])
+    parts.append(arc)
+    if lb - r > 1e-6:
+        parts.append(line_points(t1, p1, step)[1:])
+    return np.vstack(parts)
+
+
+def ccw(poly: np.ndarray) -> np.ndarray:
+    """``poly`` (``float[n, 2]``) wound counter-clockwise (reversed if it was clockwise)."""
+    x, y = poly[:, 0], poly[:, 1]
+    area = 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)
+    return poly if area >= 0 else poly[::-1].copy()
+
+
+def oriented_rect(center: np.ndarray, u: np.ndarray, half_len: float, half_w: float) -> np.ndarray:
+    """``float64[4, 2]`` counter-clockwise rectangle centred on ``center``, long axis along the
+    unit vector ``u`` (half length ``half_len``), half width ``half_w``."""
+    r = np.array([u[1], -u[0]])
+    c = np.asarray(center, dtype=np.float64)
+    q = np.array([c - u * half_len - r * half_w, c + u * half_len - r * half_w,
+                  c + u * half_len + r * half_w, c - u * half_len + r * half_w])
+    return ccw(q)
+
+
+def aabb(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
+    """``float64[4, 2]`` corners of the axis-aligned box ``[x0, x1] x [y0, y1]``."""
+    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=np.float64)
+
+
+def dashes(p0: np.ndarray, p1: np.ndarray, width: float, dash: float, gap: float) -> list[np.ndarray]:
+    """A dashed line from ``p0`` to ``p1``: one rectangle ``float64[4, 2]`` per ``dash`` metres
+    long dash, ``gap`` metres apart (half a gap at each end), ``width`` wide."""
+    d = p1 - p0
+    L = float(np.linalg.norm(d))
+    u = d / max(L, 1e-9)
+    out = []
+    s = gap / 2
+    while s + dash <= L:
+        c = p0 + u * (s + dash / 2)
+        out.append(oriented_rect(c, u, dash / 2, width / 2))
+        s += dash + gap
+    return out

@@ -3,7 +3,7 @@
 Coordinates everywhere in OCDrive: metres, right-handed, x east, y north, z up; headings in
 radians, counter-clockwise from +x. Traffic drives on the right.
 
-The camera (``ocdrive_env.camera``) and the top-down map read only these two structures, so
+The camera (:mod:`ocdrive_env.sensors.camera`) and the top-down map read only these two structures, so
 they never depend on how the simulator stores its state.
 """
 
@@ -16,6 +16,8 @@ import numpy as np
 # Agent kinds (also the box classes of the observation).
 VEHICLE = 0
 PEDESTRIAN = 1
+KIND_NAMES: tuple[str, ...] = ("vehicle", "pedestrian")
+"""Name of each agent kind, indexed by kind (``KIND_NAMES[VEHICLE] == "vehicle"``)."""
 
 # Ground layers, painted in this order (later on top).
 GROUND_GRASS = 0

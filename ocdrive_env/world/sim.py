@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..spec import COLLISION_KINDS, NO_COLLISION, frames_for
 from .ego import Ego, EgoParams
 from .geometry import boxes_overlap, points_in_convex
 from .highway import Highway, HighwayLayout, generate_highway
@@ -24,7 +25,7 @@ if TYPE_CHECKING:
     from ..config import WorldConfig
     from ..locations import Location
 
-NO_COLLISION, VEHICLE_COLLISION, PEDESTRIAN_COLLISION, STATIC_COLLISION = "none", "vehicle", "pedestrian", "static"
+VEHICLE_COLLISION, PEDESTRIAN_COLLISION, STATIC_COLLISION = COLLISION_KINDS
 
 
 @lru_cache(maxsize=8)
@@ -188,70 +189,81 @@ class World:
         return float(np.argmin(d))
 
     def _populate(self, initial: bool = False) -> None:
+        """Keep the density: spawn vehicles (and pedestrians) out of the ego's sight up to the
+        configured numbers, a few tries per frame (many at the start of an episode)."""
+        if self.is_urban:
+            self._populate_town(initial)
+        else:
+            self._populate_highway(initial)
+
+    def _populate_town(self, initial: bool) -> None:
         cfg, rng, tr = self.config, self.rng, self.traffic
         ego = self.ego.xy
-        if self.is_urban:
-            g: Town = self.geometry
-            road = tr.road_lanes
-            weights = g.lanes.length[road] / g.lanes.length[road].sum()
-            tries = 0
-            while len(tr) < cfg.n_vehicles and tries < (4 * cfg.n_vehicles if initial else 2):
-                tries += 1
-                lane = int(rng.choice(road, p=weights))
-                L = g.lanes.length[lane]
-                if L < 12:
+        g: Town = self.geometry
+        road = tr.road_lanes
+        weights = g.lanes.length[road] / g.lanes.length[road].sum()
+        tries = 0
+        while len(tr) < cfg.n_vehicles and tries < (4 * cfg.n_vehicles if initial else 2):
+            tries += 1
+            lane = int(rng.choice(road, p=weights))
+            L = g.lanes.length[lane]
+            if L < 12:
+                continue
+            s = float(rng.uniform(4.0, L - 8.0))
+            xy, _ = g.lanes.pose(np.array([lane]), np.array([s]))
+            far = 20.0 if initial else 45.0
+            if np.hypot(*(xy[0] - ego)) < far or not tr.free_spot(lane, s):
+                continue
+            tr.add(self._new_id(), lane, s)
+        # once a second, despawn vehicles stuck for long, out of the ego's way
+        if not initial and self.frame % max(1, frames_for(1.0, cfg.frame_hz)) == 0 and len(tr):
+            stuck = np.nonzero((tr.stopped_for > 40.0) & (np.hypot(*(tr.xy - ego).T) > 40.0))[0]
+            if len(stuck):
+                tr.remove(stuck)
+        peds = self.pedestrians
+        tries = 0
+        edges = g.ped_sidewalk_edges
+        while len(peds) < cfg.n_pedestrians and tries < (4 * cfg.n_pedestrians if initial else 2):
+            tries += 1
+            a, b, _ = edges[rng.integers(len(edges))]
+            if rng.random() < 0.5:
+                a, b = b, a
+            frac = float(rng.uniform(0.05, 0.95))
+            p = g.ped_nodes[a] + frac * (g.ped_nodes[b] - g.ped_nodes[a])
+            if np.hypot(*(p - ego)) < (8.0 if initial else 40.0):
+                continue
+            peds.add(self._new_id(), a, b, frac)
+
+    def _populate_highway(self, initial: bool) -> None:
+        """Vehicles far (320 m) from the ego are despawned; new ones appear 150-260 m ahead or
+        behind (anywhere within 220 m at the start)."""
+        cfg, rng, tr = self.config, self.rng, self.traffic
+        g: Highway = self.geometry
+        n_c = len(g.centre)
+        ego_st = self._ego_station()
+        if len(tr):
+            st = self._stations()
+            rel = (st - ego_st + n_c / 2) % n_c - n_c / 2
+            far = np.nonzero(np.abs(rel) * (g.length_m / n_c) > 320.0)[0]
+            if len(far):
+                tr.remove(far)
+        tries = 0
+        step_m = g.length_m / n_c
+        while len(tr) < cfg.n_vehicles and tries < (6 * cfg.n_vehicles if initial else 2):
+            tries += 1
+            lane = int(rng.integers(len(g.lane_info)))
+            if initial:
+                rel_m = float(rng.uniform(-220, 220))
+                if abs(rel_m) < 20:
                     continue
-                s = float(rng.uniform(4.0, L - 8.0))
-                xy, _ = g.lanes.pose(np.array([lane]), np.array([s]))
-                far = 20.0 if initial else 45.0
-                if np.hypot(*(xy[0] - ego)) < far or not tr.free_spot(lane, s):
-                    continue
-                tr.add(self._new_id(), lane, s)
-            # despawn vehicles stuck for long, out of the ego's way
-            if not initial and self.frame % 12 == 0 and len(tr):
-                stuck = np.nonzero((tr.stopped_for > 40.0) & (np.hypot(*(tr.xy - ego).T) > 40.0))[0]
-                if len(stuck):
-                    tr.remove(stuck)
-            peds = self.pedestrians
-            tries = 0
-            edges = g.ped_sidewalk_edges
-            while len(peds) < cfg.n_pedestrians and tries < (4 * cfg.n_pedestrians if initial else 2):
-                tries += 1
-                a, b, _ = edges[rng.integers(len(edges))]
-                if rng.random() < 0.5:
-                    a, b = b, a
-                frac = float(rng.uniform(0.05, 0.95))
-                p = g.ped_nodes[a] + frac * (g.ped_nodes[b] - g.ped_nodes[a])
-                if np.hypot(*(p - ego)) < (8.0 if initial else 40.0):
-                    continue
-                peds.add(self._new_id(), a, b, frac)
-        else:
-            g: Highway = self.geometry
-            n_c = len(g.centre)
-            ego_st = self._ego_station()
-            if len(tr):
-                st = self._stations()
-                rel = (st - ego_st + n_c / 2) % n_c - n_c / 2
-                far = np.nonzero(np.abs(rel) * (g.length_m / n_c) > 320.0)[0]
-                if len(far):
-                    tr.remove(far)
-            tries = 0
-            step_m = g.length_m / n_c
-            while len(tr) < cfg.n_vehicles and tries < (6 * cfg.n_vehicles if initial else 2):
-                tries += 1
-                lane = int(rng.integers(len(g.lane_info)))
-                if initial:
-                    rel_m = float(rng.uniform(-220, 220))
-                    if abs(rel_m) < 20:
-                        continue
-                else:
-                    rel_m = float(rng.choice([-1, 1]) * rng.uniform(150, 260))
-                ci = int(round(ego_st + rel_m / step_m)) % n_c
-                j = ci if lane < g.n_lanes else n_c - 1 - ci
-                s = float(g.lanes.cum[g.lanes.point_offset[lane] + j] - g.lanes.start_s[lane])
-                if not tr.free_spot(lane, s, 15.0):
-                    continue
-                tr.add(self._new_id(), lane, s)
+            else:
+                rel_m = float(rng.choice([-1, 1]) * rng.uniform(150, 260))
+            ci = int(round(ego_st + rel_m / step_m)) % n_c
+            j = ci if lane < g.n_lanes else n_c - 1 - ci
+            s = float(g.lanes.cum[g.lanes.point_offset[lane] + j] - g.lanes.start_s[lane])
+            if not tr.free_spot(lane, s, 15.0):
+                continue
+            tr.add(self._new_id(), lane, s)
 
     def _stations(self) -> np.ndarray:
         g: Highway = self.geometry

@@ -189,91 +189,123 @@ class Traffic:
         n = len(self.ids)
         if n == 0:
             return
-        p, L = self.p, self.lanes.length
-        gap = np.full(n, np.inf)
-        lead_v = np.zeros(n)
-        # vehicles on each lane, sorted by s
+        by_lane = self._by_lane()
+        reserved = set(r for r in self.reserved if r >= 0) | self._occupied() | set(ego_claim)
+        approaching: list[tuple[int, int, float]] = []   # (vehicle, connector, time to stop line)
+        gap, lead_v = np.full(n, np.inf), np.zeros(n)
+        for k in range(n):
+            gap[k], lead_v[k] = self._front(k, by_lane, crosswalk_busy, approaching)
+        if len(obstacles_xy):
+            gap, lead_v = self._corridor(gap, lead_v, obstacles_xy, obstacles_radius)
+        self._reserve(approaching, reserved, crosswalk_busy, by_lane, ego_xy)
+        self._drive(dt, gap, lead_v)
+        self._lane_transitions()
+        self._lane_changes(dt, by_lane, ego_pose)
+        self._update_pose()
+
+    def _by_lane(self) -> dict[int, list[int]]:
+        """Vehicles on each lane, sorted by s; half-way through a lane change, a body still
+        blocks the lane it left."""
         by_lane: dict[int, list[int]] = {}
         for k in np.argsort(self.s, kind="stable"):
             by_lane.setdefault(int(self.lane[k]), []).append(int(k))
             if abs(self.lat[k]) > 0.6:
-                # half-way through a lane change, the body still blocks the lane it left
                 li = self.info[int(self.lane[k])]
                 origin = li.left if self.lat[k] > 0 else li.right
                 if origin >= 0:
                     by_lane.setdefault(origin, []).append(int(k))
+        return by_lane
+
+    def _occupied(self) -> set[int]:
+        """Connectors with a vehicle on them (one that just left a connector still has its tail
+        in the box)."""
         occupied = set(int(l) for l in self.lane[self.is_connector[self.lane]])
-        # a vehicle that just left a connector still has its tail in the box
-        for k in range(n):
+        for k in range(len(self.ids)):
             if self.prev[k] >= 0 and self.is_connector[self.prev[k]] and self.s[k] < self.length[k] + 1.0:
                 occupied.add(self.prev[k])
-        reserved = set(r for r in self.reserved if r >= 0) | occupied | set(ego_claim)
-        approaching: list[tuple[int, int, float]] = []   # (vehicle, connector, time to stop line)
+        return occupied
 
-        for k in range(n):
-            lane_k = int(self.lane[k])
-            s_k = float(self.s[k])
-            half = self.length[k] / 2
-            # leader along the route
-            ks = by_lane[lane_k]
-            pos = ks.index(k)
-            dist_base = -s_k
-            path = [lane_k] + self.routes[k]
-            for depth, ln in enumerate(path):
-                if dist_base > p.lookahead_m:
-                    break
-                cand = by_lane.get(ln, [])
-                if depth == 0:
-                    cand = ks[pos + 1:]
-                elif self.siblings[ln]:
-                    cand = cand + [j for o in self.siblings[ln] for j in by_lane.get(o, [])
-                                   if self.s[j] < self.length[j] + 8.0]
-                    cand.sort(key=lambda j: self.s[j])
-                if cand:
-                    j = cand[0]
-                    g = dist_base + self.s[j] - half - self.length[j] / 2
-                    if g < gap[k]:
-                        gap[k], lead_v[k] = g, self.v[j]
-                    break
-                dist_base += L[ln]
-            # stop line before a connector not yet reserved
-            nxt = self.routes[k][0] if self.routes[k] else -1
-            if nxt >= 0 and self.is_connector[nxt] and not self.is_connector[lane_k] and self.reserved[k] != nxt:
-                to_line = L[lane_k] - s_k - half
-                approaching.append((k, nxt, to_line / max(self.v[k], 0.5)))
-                stop = to_line - self.info[lane_k].stop_back_m
-                if stop < gap[k]:
-                    gap[k], lead_v[k] = max(stop, 0.0), 0.0
-            # occupied crosswalks ahead on the route
-            base = -s_k
-            for ln in path:
-                if base > p.lookahead_m:
-                    break
-                for cw, a, b in self.info[ln].crosswalks:
-                    if crosswalk_busy[cw]:
-                        d_front = base + a - half
-                        d_back = base + b + half
-                        if d_back > 0 and d_front > -0.5:   # not yet on it
-                            g = d_front - 1.0
-                            if g < gap[k]:
-                                gap[k], lead_v[k] = max(g, 0.0), 0.0
-                base += L[ln]
+    def _front(self, k: int, by_lane: dict[int, list[int]], crosswalk_busy: np.ndarray,
+               approaching: list[tuple[int, int, float]]) -> tuple[float, float]:
+        """Gap (bumper to bumper) and speed of what vehicle ``k`` follows: the nearest of its
+        leader along the route, the stop line before a connector not yet reserved (``k`` is then
+        ``approaching`` it) and an occupied crosswalk ahead; ``(inf, 0)`` when free."""
+        p, L = self.p, self.lanes.length
+        lane_k = int(self.lane[k])
+        s_k = float(self.s[k])
+        half = self.length[k] / 2
+        path = [lane_k] + self.routes[k]
+        gap, lead_v = np.inf, 0.0
+        leader = self._leader(k, path, by_lane)
+        if leader is not None and leader[0] < gap:
+            gap, lead_v = leader
+        nxt = self.routes[k][0] if self.routes[k] else -1
+        if nxt >= 0 and self.is_connector[nxt] and not self.is_connector[lane_k] and self.reserved[k] != nxt:
+            to_line = L[lane_k] - s_k - half
+            approaching.append((k, nxt, to_line / max(self.v[k], 0.5)))
+            stop = to_line - self.info[lane_k].stop_back_m
+            if stop < gap:
+                gap, lead_v = max(stop, 0.0), 0.0
+        base = -s_k
+        for ln in path:
+            if base > p.lookahead_m:
+                break
+            for cw, a, b in self.info[ln].crosswalks:
+                if crosswalk_busy[cw]:
+                    d_front = base + a - half
+                    d_back = base + b + half
+                    if d_back > 0 and d_front > -0.5:   # not yet on it
+                        g = d_front - 1.0
+                        if g < gap:
+                            gap, lead_v = max(g, 0.0), 0.0
+            base += L[ln]
+        return gap, lead_v
 
-        # corridor obstacles (ego, jaywalkers), vectorised
-        if len(obstacles_xy):
-            c, s_ = np.cos(self.heading), np.sin(self.heading)
-            d = obstacles_xy[None, :, :] - self.xy[:, None, :]
-            lon = d[..., 0] * c[:, None] + d[..., 1] * s_[:, None]
-            lat = -d[..., 0] * s_[:, None] + d[..., 1] * c[:, None]
-            reach = self.width[:, None] / 2 + obstacles_radius[None, :] + 0.6
-            ahead = (lon > 0) & (lon < p.lookahead_m) & (np.abs(lat) < reach)
-            g = np.where(ahead, lon - self.length[:, None] / 2 - obstacles_radius[None, :], np.inf)
-            gmin = g.min(axis=1)
-            closer = gmin < gap
-            gap = np.where(closer, np.maximum(gmin - 1.0, 0.0), gap)
-            lead_v = np.where(closer, 0.0, lead_v)
+    def _leader(self, k: int, path: list[int], by_lane: dict[int, list[int]]) -> tuple[float, float] | None:
+        """Gap to and speed of the first vehicle ahead of ``k`` along ``path`` (its lane, then
+        its route) within ``lookahead_m``; vehicles just entering a sibling connector count."""
+        L = self.lanes.length
+        half = self.length[k] / 2
+        ks = by_lane[path[0]]
+        pos = ks.index(k)
+        dist_base = -float(self.s[k])
+        for depth, ln in enumerate(path):
+            if dist_base > self.p.lookahead_m:
+                break
+            cand = by_lane.get(ln, [])
+            if depth == 0:
+                cand = ks[pos + 1:]
+            elif self.siblings[ln]:
+                cand = cand + [j for o in self.siblings[ln] for j in by_lane.get(o, [])
+                               if self.s[j] < self.length[j] + 8.0]
+                cand.sort(key=lambda j: self.s[j])
+            if cand:
+                j = cand[0]
+                return dist_base + self.s[j] - half - self.length[j] / 2, self.v[j]
+            dist_base += L[ln]
+        return None
 
-        # intersection reservations, first come first served within a tick
+    def _corridor(self, gap: np.ndarray, lead_v: np.ndarray, obstacles_xy: np.ndarray,
+                  obstacles_radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``gap``, ``lead_v`` lowered for obstacles (the ego, jaywalkers) standing in a
+        vehicle's corridor ahead (vectorised)."""
+        p = self.p
+        c, s_ = np.cos(self.heading), np.sin(self.heading)
+        d = obstacles_xy[None, :, :] - self.xy[:, None, :]
+        lon = d[..., 0] * c[:, None] + d[..., 1] * s_[:, None]
+        lat = -d[..., 0] * s_[:, None] + d[..., 1] * c[:, None]
+        reach = self.width[:, None] / 2 + obstacles_radius[None, :] + 0.6
+        ahead = (lon > 0) & (lon < p.lookahead_m) & (np.abs(lat) < reach)
+        g = np.where(ahead, lon - self.length[:, None] / 2 - obstacles_radius[None, :], np.inf)
+        gmin = g.min(axis=1)
+        closer = gmin < gap
+        return np.where(closer, np.maximum(gmin - 1.0, 0.0), gap), np.where(closer, 0.0, lead_v)
+
+    def _reserve(self, approaching: list[tuple[int, int, float]], reserved: set[int], crosswalk_busy: np.ndarray,
+                 by_lane: dict[int, list[int]], ego_xy: np.ndarray | None) -> None:
+        """Intersection reservations, first come first served within a tick: a vehicle first in
+        its lane and close enough to decide reserves its connector when it may enter."""
+        p = self.p
         for k, con, ttl in sorted(approaching, key=lambda a: a[2]):
             if int(self.lane[k]) not in by_lane or by_lane[int(self.lane[k])][-1] != k:
                 continue
@@ -284,7 +316,12 @@ class Traffic:
                 self.held_stopped[k] = 0.0
                 reserved.add(con)
 
-        # speeds and positions
+    def _drive(self, dt: float, gap: np.ndarray, lead_v: np.ndarray) -> None:
+        """Speeds and positions by the IDM (slower on and before turns); a vehicle that reserved
+        a path but then had to stop before it (someone stepped onto the zebra) gives the path
+        back after a while instead of blocking the intersection."""
+        p, L = self.p, self.lanes.length
+        n = len(self.ids)
         v0 = self.v0.copy()
         turning = self.is_turn[self.lane]
         v0[turning] *= p.turn_speed_factor
@@ -298,8 +335,6 @@ class Traffic:
         self.v = np.maximum(self.v + a * dt, 0.0)
         self.s = self.s + self.v * dt
         self.stopped_for = np.where(self.v < 0.1, self.stopped_for + dt, 0.0)
-        # a vehicle that reserved a path but then had to stop before it (someone stepped onto the
-        # zebra) gives the path back after a while instead of blocking the intersection
         for k in range(n):
             if self.reserved[k] >= 0 and self.lane[k] != self.reserved[k] and self.v[k] < 0.3:
                 self.held_stopped[k] += dt
@@ -307,7 +342,11 @@ class Traffic:
                     self.reserved[k] = -1
                     self.held_stopped[k] = 0.0
         self.lat = self.lat * np.exp(-dt / (p.lane_change_duration_s / 4))
-        # lane transitions
+
+    def _lane_transitions(self) -> None:
+        """Vehicles past the end of their lane move on to the next lane of their route (a
+        reservation ends once its connector is left)."""
+        L = self.lanes.length
         for k in np.nonzero(self.s >= L[self.lane])[0]:
             while self.s[k] >= L[self.lane[k]]:
                 self.s[k] -= L[self.lane[k]]
@@ -320,12 +359,10 @@ class Traffic:
                 if self.reserved[k] != nxt and self.is_connector[old]:
                     self.reserved[k] = -1
                 self._extend_route(k)
-        for k in range(n):
+        for k in range(len(self.ids)):
             if self.reserved[k] >= 0 and self.lane[k] != self.reserved[k] and self.is_connector[self.prev[k]] \
                     and self.prev[k] == self.reserved[k]:
                 self.reserved[k] = -1
-        self._lane_changes(dt, by_lane, ego_pose)
-        self._update_pose()
 
     def _may_enter(self, k, con, reserved, approaching, crosswalk_busy, by_lane, ego_xy) -> bool:
         if any(c in reserved for c in self.conflicts[con]):

@@ -1,4 +1,4 @@
-"""Tests of the software front camera (``ocdrive_env.camera``) on small synthetic scenes."""
+"""Tests of the software front camera (``ocdrive_env.sensors.camera``) on small synthetic scenes."""
 
 from __future__ import annotations
 
@@ -7,13 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from ocdrive_env.camera import (
-    Camera,
-    CameraConfig,
-    CameraFrame,
-    make_demo_agents,
-    make_demo_scene,
-)
+from ocdrive_env.sensors.camera import Camera, CameraConfig, CameraFrame
+from ocdrive_env.sensors.demo import make_demo_agents, make_demo_scene
 from ocdrive_env.world.scene import PEDESTRIAN, VEHICLE, AgentArrays, StaticScene
 
 H, W = 96, 160
@@ -284,7 +279,7 @@ def test_large_scene_texture_memory_is_bounded() -> None:
     for x in (-700.0, 0.0, 700.0):
         fr = c.render(x, -1.75, 0.0, AgentArrays.empty(), 12.0)
         assert fr.image.shape == (H, W, 3)
-    total = sum(lv.tex.nbytes for lv in c._levels if lv.tex is not None)
+    total = sum(lv.tex.nbytes for lv in c._ground.levels if lv.tex is not None)
     assert total <= 16 * 2 ** 20
 
 

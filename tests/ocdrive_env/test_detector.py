@@ -1,4 +1,5 @@
-"""Tests of the noisy detector (ocdrive_env.detector): statistics measured on real outputs."""
+"""Tests of the noisy detector (ocdrive_env.sensors.detector) and its evaluation
+(ocdrive_env.sensors.detector_eval): statistics measured on real outputs."""
 
 from __future__ import annotations
 
@@ -9,16 +10,9 @@ import time
 import numpy as np
 import pytest
 
-from ocdrive_env.detector import (
-    PEDESTRIAN,
-    VEHICLE,
-    DetectorConfig,
-    Detections,
-    NoisyDetector,
-    benchmark_detector,
-    box_iou,
-    evaluate,
-)
+from ocdrive_env.sensors.detector import DetectorConfig, Detections, NoisyDetector
+from ocdrive_env.sensors.detector_eval import benchmark_detector, box_iou, evaluate
+from ocdrive_env.world.scene import PEDESTRIAN, VEHICLE
 
 HW = (96, 160)
 H, W = HW

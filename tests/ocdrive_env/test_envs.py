@@ -8,6 +8,7 @@ import pytest
 
 import ocdrive_env
 from ocdrive_env.errors import OCDriveError
+from ocdrive_env.spec import NO_COLLISION, frames_for
 
 ENV_IDS = ["OCDrive-Urban-v0", "OCDrive-Highway-v0"]
 
@@ -30,8 +31,8 @@ def test_gymnasium_and_sb3_env_checkers_pass_without_warnings(env_id, boxes):
         warnings.simplefilter("always")
         gym_check(env.unwrapped, skip_render_check=True)
         sb3_check(env.unwrapped, warn=True)
-    # DESIGN.md fixes `boxes` as (K, 4); SB3 flags any 2-D non-image vector, and its flatten
-    # default works on it, so that one warning is expected. Anything else is not.
+    # The observation's `boxes` is (K, 4) by design; SB3 flags any 2-D non-image vector, and its
+    # flatten default works on it, so that one warning is expected. Anything else is not.
     expected = "Your observation boxes has an unconventional shape"
     ours = [w for w in caught if not str(w.message).startswith(expected)]
     assert not ours, [str(w.message) for w in ours]
@@ -165,3 +166,145 @@ def test_expert_labels_drive_the_car_like_the_expert():
     assert "expert_action" not in info
     with pytest.raises(OCDriveError):
         gym.make("OCDrive-Urban-v0", expert_labels="yes")
+
+
+# --------------------------------------------------------------------------- argument types
+@pytest.mark.parametrize("kwargs,match", [
+    ({"terminate_on_collision": "no"}, "terminate_on_collision='no'"),
+    ({"terminate_on_collision": 1}, "terminate_on_collision=1"),
+    ({"terminate_on_collision": None}, "terminate_on_collision=None"),
+    ({"episode_s": True}, "episode_s=True"),
+    ({"image_size": (96.7, 160.2)}, r"image_size=\(96.7, 160.2\)"),
+    ({"image_size": (96, 160.0)}, "whole pixels"),
+    ({"image_size": (96, 160, 3)}, "image_size"),
+    ({"image_size": "96x160"}, "image_size"),
+])
+def test_arguments_of_the_wrong_type_are_refused_not_coerced(kwargs, match):
+    with pytest.raises(OCDriveError, match=match):
+        gym.make("OCDrive-Urban-v0", **kwargs)
+
+
+def test_flags_and_sizes_of_the_right_type_are_accepted():
+    env = gym.make("OCDrive-Urban-v0", terminate_on_collision=np.bool_(True), image_size=(np.int64(48), 80))
+    obs, _ = env.reset(seed=0)
+    assert obs["image"].shape == (48, 80, 3) and env.unwrapped.terminate_on_collision is True
+
+
+@pytest.mark.parametrize("size", [(95, 159), (33, 33), (8, 9)])
+def test_odd_image_sizes_render_without_warnings(size):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env = gym.make("OCDrive-Urban-v0", image_size=size, location="test-0", boxes="noisy")
+        obs, _ = env.reset(seed=0)
+        for _ in range(12):
+            obs, _, _, _, info = env.step(3)
+    assert obs["image"].shape == (*size, 3)
+    assert env.observation_space.contains(obs)
+    g = info["gt_boxes"]["boxes"]
+    assert np.all(g[:, [0, 2]] <= size[1]) and np.all(g[:, [1, 3]] <= size[0])
+    # the centre column of an odd width is drawn like its neighbours (no hole where its ray is exact)
+    img = obs["image"].astype(int)
+    mid = size[1] // 2
+    if size[1] > 8:
+        assert np.abs(img[:, mid] - (img[:, mid - 1] + img[:, mid + 1]) / 2).mean() < 20
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_step_and_render_before_reset_say_call_reset_first(env_id):
+    for render_mode in (None, "rgb_array"):
+        env = gym.make(env_id, render_mode=render_mode).unwrapped
+        for call in (lambda: env.step(3), env.render, env.separate_collision, env.box_streams):
+            with pytest.raises(OCDriveError, match=r"call reset\(\) first"):
+                call()
+    env.reset(seed=0)
+    env.step(3)
+    assert env.render().ndim == 3
+
+
+# --------------------------------------------------------------------------- reset options
+def _steps_to_truncation(env, limit=10_000) -> int:
+    for t in range(1, limit):
+        _, _, term, trunc, _ = env.step(5)
+        if term or trunc:
+            return t
+    return limit
+
+
+def test_reset_options_set_location_and_time_limit_for_this_and_later_episodes():
+    env = gym.make("OCDrive-Urban-v0", location="test-0", episode_s=120.0)
+    _, info = env.reset(seed=0, options={"location": "test-1", "episode_s": 5})
+    assert info["location"] == "urban/test-1"
+    assert _steps_to_truncation(env) == frames_for(5)
+    obs, info = env.reset(seed=1)                      # both stay in force
+    assert info["location"] == "urban/test-1"
+    fresh = gym.make("OCDrive-Urban-v0", location="test-1", episode_s=5.0)
+    obs_fresh, _ = fresh.reset(seed=1)                 # the same episode as an env built so
+    np.testing.assert_array_equal(obs["image"], obs_fresh["image"])
+    assert _steps_to_truncation(env) == frames_for(5)
+    _, info = env.reset(seed=2, options={"location": 123456})
+    assert info["location"] == "urban/seed-123456" and _steps_to_truncation(env) == frames_for(5)
+
+
+@pytest.mark.parametrize("options,match", [
+    ({"weather": "rain"}, "weather"),
+    ({"episode_s": 0.5}, "episode_s=0.5"),
+    ({"episode_s": 7.0, "location": "test-9"}, "test-9"),
+    ("test-1", "options='test-1'"),
+])
+def test_bad_reset_options_are_refused_and_change_nothing(options, match):
+    env = gym.make("OCDrive-Urban-v0", location="test-2", episode_s=3.0)
+    with pytest.raises(OCDriveError, match=match):
+        env.reset(seed=0, options=options)
+    _, info = env.reset(seed=0)
+    assert info["location"] == "urban/test-2" and env.unwrapped.episode_s == 3.0
+
+
+# --------------------------------------------------------------------------- separate_collision
+def _collide(env, place) -> dict:
+    """Step once (braking) after ``place(world)`` put something on top of the ego; the info."""
+    place(env.unwrapped.world)
+    _, _, _, _, info = env.step(5)
+    assert info["collision"] != NO_COLLISION
+    return info
+
+
+def test_separate_collision_removes_a_vehicle_in_contact_and_observes_the_new_state():
+    env = gym.make("OCDrive-Urban-v0", location="test-0", n_pedestrians=0)
+    env.reset(seed=0)
+    w = env.unwrapped.world
+    vid = int(max(w.traffic.ids, default=0)) + 1000
+
+    def vehicle_on_ego(world):
+        lane, s, _, _ = world.nearest_lane()
+        world.traffic.add(vid, lane, s, v=0.0)
+
+    info = _collide(env, vehicle_on_ego)
+    assert info["collision"] == "vehicle" and vid in info["collided_ids"]
+    obs, info = env.unwrapped.separate_collision()
+    assert w.contact() == NO_COLLISION and vid not in w.traffic.ids
+    assert vid not in info["gt_boxes"]["ids"]
+    np.testing.assert_array_equal(info["ego_pose"], [w.ego.x, w.ego.y, w.ego.heading])
+    assert env.observation_space.contains(obs)
+    _, _, _, _, info = env.step(5)                     # and it drives on without a new incident
+    assert info["collision"] == NO_COLLISION and not info["new_collision"]
+
+
+def test_separate_collision_puts_an_ego_in_a_wall_back_on_its_lane():
+    env = gym.make("OCDrive-Urban-v0", location="test-0", n_vehicles=0, n_pedestrians=0)
+    obs0, _ = env.reset(seed=0)
+    w = env.unwrapped.world
+    fp = w.scene.building_footprints[0]
+
+    def ego_in_building(world):
+        world.ego.x, world.ego.y = (float(v) for v in fp.mean(axis=0))
+
+    info = _collide(env, ego_in_building)
+    assert info["collision"] == "static"
+    inside = np.array(info["ego_pose"])
+    obs, info = env.unwrapped.separate_collision()
+    assert w.contact() == NO_COLLISION and abs(w.nearest_lane()[2]) < 0.5      # on a lane centre
+    assert np.hypot(*(np.array(info["ego_pose"][:2]) - inside[:2])) > 1.0   # it moved
+    np.testing.assert_array_equal(info["ego_pose"], [w.ego.x, w.ego.y, w.ego.heading])
+    assert info["speed"] == 0.0
+    assert not np.array_equal(obs["image"], obs0["image"]) and env.observation_space.contains(obs)
+    assert env.unwrapped.separate_collision(observe=False) is None

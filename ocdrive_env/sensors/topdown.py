@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .world.scene import PEDESTRIAN, AgentArrays, StaticScene
+from ocdrive_env.world.scene import PEDESTRIAN, AgentArrays, StaticScene
 
 GROUND_RGB = {
     "grass": (96, 128, 80),

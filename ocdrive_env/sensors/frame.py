@@ -1,0 +1,191 @@
+"""From the camera's face buffer to a frame: colours, the instance buffer and the ground-truth boxes.
+
+Step 4 of the camera pipeline (see :mod:`ocdrive_env.sensors.camera`): from the instance
+buffer, the tight box of each agent's visible pixels; its visible fraction is visible pixels /
+pixels of its unoccluded silhouette (the same faces rasterised alone, clipped to the image;
+exactly 1 when nothing painted after it overlaps it). An agent gets a box iff the box is at
+least ``min_box_px`` pixels wide *and* high and its visible fraction is ``>= min_visible_fraction``.
+Boxes are sorted nearest first (horizontal distance from the camera to the agent centre, ties by id).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from ocdrive_env.world.scene import AgentArrays
+
+from .raster import SHIFT
+
+if TYPE_CHECKING:
+    from .camera import CameraConfig
+
+
+@dataclass
+class CameraFrame:
+    """One rendered frame.
+
+    Attributes:
+        image: ``uint8[H, W, 3]`` RGB.
+        instance: ``int32[H, W]`` agent id per pixel, 0 for sky, ground and buildings.
+        boxes: ``float32[M, 4]`` xyxy pixel boxes of the visible agents (tight box of their
+            visible pixels), nearest first.
+        box_ids: ``int64[M]`` agent ids. box_class: ``int64[M]`` agent kind
+            (:data:`~ocdrive_env.world.scene.VEHICLE` or ``PEDESTRIAN``). visible_fraction:
+            ``float32[M]`` in (0, 1].
+        box_distance: ``float32[M]`` horizontal distance camera -> agent centre, metres.
+    """
+
+    image: np.ndarray
+    instance: np.ndarray
+    boxes: np.ndarray
+    box_ids: np.ndarray
+    box_class: np.ndarray
+    visible_fraction: np.ndarray
+    box_distance: np.ndarray
+
+    @staticmethod
+    def empty(image: np.ndarray) -> "CameraFrame":
+        """A frame of ``image`` with no agent pixels and no boxes."""
+        H, W = image.shape[:2]
+        return CameraFrame(image=image, instance=np.zeros((H, W), np.int32),
+                           boxes=np.zeros((0, 4), np.float32), box_ids=np.zeros(0, np.int64),
+                           box_class=np.zeros(0, np.int64), visible_fraction=np.zeros(0, np.float32),
+                           box_distance=np.zeros(0, np.float32))
+
+
+@dataclass
+class Paint:
+    """The rasterised faces of one frame.
+
+    Attributes:
+        fb: ``int32[H, W]`` face buffer, 1-based index into ``polys`` (0 where no face).
+        polys: screen polygons of the faces in painting order. f_part: ``[F]`` part of each face;
+        f_col: ``uint8[F, 3]`` its colour. p_obj: ``[P]`` object of each part (buildings
+        ``0 .. nb-1``, then agents). nb, na: numbers of buildings and agents drawn.
+        rank: ``[nb + na]`` painting rank. over: ``bool[n, n]`` screen-box overlaps.
+        obj_dist: ``[n]`` horizontal distances. obj_box: ``[n, 4]`` screen boxes.
+    """
+
+    fb: np.ndarray
+    polys: list
+    f_part: np.ndarray
+    f_col: np.ndarray
+    p_obj: np.ndarray
+    nb: int
+    na: int
+    rank: np.ndarray
+    over: np.ndarray
+    obj_dist: np.ndarray
+    obj_box: np.ndarray
+
+
+def finish_frame(img: np.ndarray, paint: Paint | None, agents: AgentArrays, asel: np.ndarray,
+                 config: CameraConfig, scratch: np.ndarray) -> CameraFrame:
+    """Colour ``img`` from the face buffer and read the agents' instance ids and boxes.
+
+    Args:
+        img: ``uint8[H, W, 3]`` the background (painted in place). paint: the faces, or None.
+        asel: agent rows drawn (agent slot ``i`` is ``agents[asel[i]]``). scratch: ``uint8[H, W]``
+            reusable buffer for silhouettes.
+    """
+    frame = CameraFrame.empty(img)
+    if paint is None or not paint.polys:
+        return frame
+    _paint_colours(img, paint)
+    if paint.na == 0:
+        return frame
+    f_obj = paint.p_obj[paint.f_part]
+    nb, na = paint.nb, paint.na
+    slot_lut = np.zeros(len(paint.polys) + 1, np.int32)     # face -> agent slot 1..na (0: none)
+    slot_lut[1:] = np.where(f_obj >= nb, f_obj - nb + 1, 0)
+    ids = np.zeros(na + 1, np.int32)
+    ids[1:] = np.asarray(agents.ids)[asel]
+    frame.instance = np.take(ids[slot_lut], paint.fb)
+    boxes = _tight_boxes(frame.instance, paint.fb, slot_lut, na, config.min_box_px)
+    if boxes is None:
+        return frame
+    present, counts, r0, r1, c0, c1 = boxes
+    frac = _visible_fractions(paint, f_obj, present, counts, scratch)
+    keep = frac >= config.min_visible_fraction
+    present, r0, r1, c0, c1, frac = (present[keep], r0[keep], r1[keep], c0[keep], c1[keep],
+                                     frac[keep])
+    rows_sel = asel[present - 1]
+    dist = paint.obj_dist[present - 1 + nb]
+    aid = np.asarray(agents.ids)[rows_sel].astype(np.int64)
+    o = np.lexsort((aid, dist))
+    out = np.empty((len(o), 4), np.float32)
+    out[:, 0], out[:, 1], out[:, 2], out[:, 3] = c0[o], r0[o], c1[o], r1[o]
+    frame.boxes = out
+    frame.box_ids = aid[o]
+    frame.box_class = np.asarray(agents.kind)[rows_sel][o].astype(np.int64)
+    frame.visible_fraction = frac[o].astype(np.float32)
+    frame.box_distance = dist[o].astype(np.float32)
+    return frame
+
+
+def _paint_colours(img: np.ndarray, paint: Paint) -> None:
+    """Copy each painted pixel's face colour into ``img``: one 32-bit gather per pixel (RGBA
+    packed), then a masked copy."""
+    H, W = paint.fb.shape
+    c4 = np.zeros((len(paint.polys) + 1, 4), np.uint8)
+    c4[1:, :3] = paint.f_col
+    packed = np.take(c4.view(np.uint32).reshape(-1), paint.fb).view(np.uint8).reshape(H, W, 4)
+    cv2.copyTo(cv2.cvtColor(packed, cv2.COLOR_RGBA2RGB), (paint.fb > 0).view(np.uint8), img)
+
+
+def _tight_boxes(instance: np.ndarray, fb: np.ndarray, slot_lut: np.ndarray, na: int, min_box_px: int
+                 ) -> tuple[np.ndarray, ...] | None:
+    """Per agent slot with visible pixels and a box at least ``min_box_px`` wide and high: the
+    slots ``present [m]`` (1-based), the pixel ``counts [na + 1]`` of every slot and the box
+    rows ``r0, r1`` and columns ``c0, c1`` ``[m]`` (end exclusive). None when no agent pixel."""
+    H, W = fb.shape
+    pix = instance.reshape(-1).nonzero()[0]
+    if len(pix) == 0:
+        return None
+    sl = slot_lut.take(fb.reshape(-1).take(pix))
+    r = pix // W
+    cc = pix - r * W
+    counts = np.bincount(sl, minlength=na + 1)
+    present = counts[1:].nonzero()[0] + 1
+    rows = np.zeros((na + 1) * H, bool)
+    cols = np.zeros((na + 1) * W, bool)
+    rows[sl * H + r] = True
+    cols[sl * W + cc] = True
+    rp = rows.reshape(na + 1, H)[present]
+    cp = cols.reshape(na + 1, W)[present]
+    r0 = rp.argmax(1)
+    r1 = H - rp[:, ::-1].argmax(1)
+    c0 = cp.argmax(1)
+    c1 = W - cp[:, ::-1].argmax(1)
+    keep = (c1 - c0 >= min_box_px) & (r1 - r0 >= min_box_px)
+    return present[keep], counts, r0[keep], r1[keep], c0[keep], c1[keep]
+
+
+def _visible_fractions(paint: Paint, f_obj: np.ndarray, present: np.ndarray, counts: np.ndarray,
+                       scratch: np.ndarray) -> np.ndarray:
+    """``float64[m]`` visible pixels / silhouette pixels of the agents in slots ``present``, in
+    [0, 1]; silhouettes are drawn only for agents that something painted later overlaps on screen."""
+    H, W = paint.fb.shape
+    nb = paint.nb
+    frac = np.ones(len(present))
+    objs = present - 1 + nb
+    later = paint.over[objs] & (paint.rank[None, :] > paint.rank[objs][:, None])
+    fill = cv2.fillConvexPoly
+    for q in later.any(1).nonzero()[0]:
+        o = objs[q]
+        bx = paint.obj_box[o]
+        xa = int(max(0, math.floor(bx[0]) - 2))
+        xb = int(min(W, math.ceil(bx[2]) + 2))
+        ya = int(max(0, math.floor(bx[1]) - 2))
+        yb = int(min(H, math.ceil(bx[3]) + 2))
+        scratch[ya:yb, xa:xb] = 0
+        for fi in np.flatnonzero(f_obj == o):
+            fill(scratch, paint.polys[fi], 1, cv2.LINE_8, SHIFT)
+        sil = int(np.count_nonzero(scratch[ya:yb, xa:xb]))
+        frac[q] = counts[present[q]] / max(sil, 1)
+    return np.minimum(frac, 1.0)
