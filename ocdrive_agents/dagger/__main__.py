@@ -1,5 +1,5 @@
 """``python -m ocdrive_agents.dagger``."""
 
-from ocdrive_agents.dagger.rounds import main
+from ocdrive_agents.dagger.cli import main
 
 raise SystemExit(main())

@@ -8,17 +8,10 @@ A dataset is a directory::
     shard-00001.h5         episodes E..2E-1
     ...
 
-Each shard holds, under ``frames/``, one resizable chunked dataset per frame field (the fields
-of :data:`ocdrive_agents.episodes.FRAME_FIELDS`, plus the per-frame columns of
-:data:`EXTRA_FIELDS`), under ``episodes/`` one column per episode attribute (:data:`EPISODE_COLUMNS`;
-``start`` is the episode's first row in the shard), and the root attributes ``schema_version``,
-``n_frames``, ``n_episodes`` and, written last, ``complete=True``. A shard is written to
-``<name>.tmp`` and renamed to ``<name>`` only once complete, so a file with the final name is
-never a partial one.
-
-Images are chunked one frame per chunk with gzip level 1 (see :data:`IMAGE_COMPRESSION`); the
-small fields are chunked by up to 1024 frames with shuffle + gzip level 4. Every chunk carries a Fletcher-32 checksum, so a damaged chunk is
-an error, never silently wrong data.
+The shards' layout and every HDF5 write (:class:`ShardWriter`, :func:`check_shard`,
+:func:`add_columns`, :func:`copy_shard`, :func:`rewrite_shard`) are in
+:mod:`ocdrive_agents.data.shards`; their names are importable from here too. This module holds
+the manifest (:func:`write_manifest`, :func:`read_manifest`) and the reader.
 
 The reader (:func:`open_dataset`) validates the manifest and every shard's header, then reads
 lazily: shards are opened on first access in each process (never inherited across ``fork`` or
@@ -30,7 +23,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 from collections import OrderedDict
 from pathlib import Path
 from typing import Iterable, Mapping
@@ -39,228 +31,15 @@ import h5py
 import numpy as np
 
 import ocdrive_env
-from ocdrive_env.errors import OCDriveError
 
 from ocdrive_agents import files
 from ocdrive_agents.files import TMP_SUFFIX, unlock_directory  # noqa: F401 (re-exported for the writers)
+from ocdrive_agents.data.shards import (EPISODE_COLUMNS, EXTRA_FIELDS, IMAGE_COMPRESSION,  # noqa: F401 (re-exported)
+                                        LARGE_FIELD_BYTES, SCHEMA_VERSION, SHARD_PATTERN, SMALL_CHUNK_FRAMES,
+                                        SMALL_CHUNK_MAX_BYTES, SMALL_COMPRESSION, DatasetError, ShardWriter,
+                                        add_columns, check_shard, copy_shard, rewrite_shard, shard_name)
 
-SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"
-SHARD_PATTERN = re.compile(r"^shard-\d{5}\.h5$")
-
-#: per-frame columns the writer adds to the episode's own fields
-EXTRA_FIELDS: dict[str, str] = {
-    "episode": "int32",            # global episode index
-    "frame_in_episode": "int32",
-    "location_seed": "int64",
-    "time_of_day_h": "float32",
-}
-
-#: per-episode columns of a shard's ``episodes/`` group (``start``: first row in the shard)
-EPISODE_COLUMNS: dict[str, object] = {
-    "index": np.int64, "start": np.int64, "length": np.int64, "seed": np.int64,
-    "location": str, "location_seed": np.int64, "time_of_day_h": np.float64, "driver": str,
-}
-
-#: compression of image-like fields (>= 4 KiB per frame), chunked one frame per chunk. Measured on
-#: 900 rendered 96x160 frames (urban + highway, median of 5): gzip-1 writes 0.23 ms/frame, reads
-#: a random frame in 0.11 ms and stores 5.3 kB/frame; LZF writes 0.24 ms/frame, reads in 0.17 ms
-#: and stores 6.7 kB/frame (raw: 46.1 kB). The flat-shaded frames suit deflate; gzip is also
-#: readable by any HDF5 tool, LZF only through h5py.
-IMAGE_COMPRESSION: tuple[str, object] = ("gzip", 1)
-SMALL_COMPRESSION: tuple[str, object] = ("gzip", 4)
-LARGE_FIELD_BYTES = 4096
-SMALL_CHUNK_FRAMES = 1024
-SMALL_CHUNK_MAX_BYTES = 1 << 20
-
-
-class DatasetError(OCDriveError):
-    """A dataset on disk (or a request for one) is unusable: one line saying what and what to do."""
-
-
-def shard_name(k: int) -> str:
-    """File name of shard ``k``."""
-    return f"shard-{k:05d}.h5"
-
-
-# ---------------------------------------------------------------------------------------- writing
-class ShardWriter:
-    """Write episodes into one HDF5 shard.
-
-    The file is written at ``path + ".tmp"`` and renamed to ``path`` by :meth:`close` (or on
-    leaving a ``with`` block normally). Leaving the block by an exception closes the ``.tmp``
-    file without marking it complete and leaves it there; :meth:`abort` does the same
-    explicitly (and removes it with ``remove=True``).
-
-    Args:
-        path: final file name of the shard.
-        attrs: extra root attributes (JSON-able scalars or strings), e.g. the env id.
-        image_compression: ``("gzip", level)`` (default level 1) or ``("lzf", None)`` for image-like fields.
-    """
-
-    def __init__(self, path: str | os.PathLike, attrs: Mapping | None = None,
-                 image_compression: tuple[str, object] = IMAGE_COMPRESSION) -> None:
-        self.path = Path(path)
-        self.tmp_path = Path(str(self.path) + TMP_SUFFIX)
-        self.image_compression = image_compression
-        self.n_frames = 0
-        self.n_episodes = 0
-        self._episodes: dict[str, list] = {name: [] for name in EPISODE_COLUMNS}
-        self._layout: dict[str, tuple[np.dtype, tuple]] | None = None
-        self._buffers: dict[str, list[np.ndarray]] = {}
-        self._closed = False
-        try:
-            self.tmp_path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = h5py.File(self.tmp_path, "w", rdcc_nbytes=4 << 20, locking=False)
-        except OSError as exc:
-            raise DatasetError(f"cannot create shard {self.tmp_path}: {exc}; check the directory "
-                               "exists and is writable") from None
-        self._file.attrs["schema_version"] = SCHEMA_VERSION
-        self._file.attrs["complete"] = False
-        for key, value in (attrs or {}).items():
-            self._file.attrs[key] = value
-        self._frames = self._file.create_group("frames")
-
-    # -- layout
-    def _create(self, frames: Mapping[str, np.ndarray]) -> None:
-        layout = {}
-        for name, arr in frames.items():
-            arr = np.asarray(arr)
-            layout[name] = (arr.dtype, arr.shape[1:])
-        for name, dtype in EXTRA_FIELDS.items():
-            if name in layout:
-                raise DatasetError(f"episode field {name!r} clashes with a column the writer adds; rename it")
-            layout[name] = (np.dtype(dtype), ())
-        for name, (dtype, shape) in layout.items():
-            row_bytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-            if row_bytes >= LARGE_FIELD_BYTES:
-                chunks = (1,) + shape
-                compression, opts = self.image_compression
-                shuffle = False
-            else:
-                rows = max(1, min(SMALL_CHUNK_FRAMES, SMALL_CHUNK_MAX_BYTES // max(row_bytes, 1)))
-                chunks = (rows,) + shape
-                compression, opts = SMALL_COMPRESSION
-                shuffle = dtype.itemsize > 1
-            self._frames.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
-                                        chunks=chunks, compression=compression, compression_opts=opts,
-                                        shuffle=shuffle, fletcher32=True)
-            if chunks[0] > 1:
-                self._buffers[name] = []
-        self._layout = layout
-
-    def _flush(self, name: str, final: bool) -> None:
-        """Write the buffered rows of a small field in whole chunks (all of them when ``final``):
-        a compressed chunk written once is never rewritten, so the file has no dead space."""
-        parts = self._buffers[name]
-        if not parts:
-            return
-        ds = self._frames[name]
-        rows = ds.chunks[0]
-        buffered = sum(len(p) for p in parts)
-        n = buffered if final else (buffered // rows) * rows
-        if n == 0:
-            return
-        data = np.concatenate(parts) if len(parts) > 1 else parts[0]
-        at = ds.shape[0]
-        ds.resize(at + n, axis=0)
-        ds[at:at + n] = data[:n]
-        self._buffers[name] = [data[n:]] if n < buffered else []
-
-    def write(self, episode) -> None:
-        """Append one episode: an :class:`ocdrive_agents.episodes.Episode` (or anything with
-        ``frames``, a dict of equal-length arrays, and ``attrs`` with ``index``, ``seed``,
-        ``location``, ``location_seed``, ``time_of_day_h`` and ``driver``)."""
-        if self._closed:
-            raise DatasetError(f"shard {self.path} is already closed; open a new ShardWriter")
-        frames, attrs = episode.frames, episode.attrs
-        lengths = {name: len(arr) for name, arr in frames.items()}
-        if len(set(lengths.values())) != 1:
-            raise DatasetError(f"episode {attrs.get('index')} has fields of different lengths {lengths}; "
-                               "every field needs one row per frame")
-        T = next(iter(lengths.values()))
-        if self._layout is None:
-            self._create(frames)
-        own = {k for k in self._layout if k not in EXTRA_FIELDS}
-        if set(frames) != own:
-            raise DatasetError(f"episode {attrs.get('index')} has fields {sorted(frames)}, the shard has "
-                               f"{sorted(own)}; all episodes of a shard need the same fields")
-        columns = dict(frames)
-        columns["episode"] = np.full(T, int(attrs["index"]), np.int32)
-        columns["frame_in_episode"] = np.arange(T, dtype=np.int32)
-        columns["location_seed"] = np.full(T, int(attrs["location_seed"]), np.int64)
-        columns["time_of_day_h"] = np.full(T, float(attrs["time_of_day_h"]), np.float32)
-        for name, arr in columns.items():
-            dtype, shape = self._layout[name]
-            arr = np.asarray(arr)
-            if arr.shape[1:] != shape or arr.dtype != dtype:
-                raise DatasetError(f"episode {attrs.get('index')} field {name!r} is {arr.dtype}{list(arr.shape[1:])}, "
-                                   f"the shard has {dtype}{list(shape)}; all episodes need the same image size and fields")
-        start = self.n_frames
-        for name, arr in columns.items():
-            if name in self._buffers:
-                self._buffers[name].append(arr)
-                self._flush(name, final=False)
-            else:
-                ds = self._frames[name]
-                ds.resize(start + T, axis=0)
-                if T:
-                    ds[start:start + T] = arr
-        row = {"index": int(attrs["index"]), "start": start, "length": T, "seed": int(attrs["seed"]),
-               "location": str(attrs["location"]), "location_seed": int(attrs["location_seed"]),
-               "time_of_day_h": float(attrs["time_of_day_h"]), "driver": str(attrs["driver"])}
-        for name in EPISODE_COLUMNS:
-            self._episodes[name].append(row[name])
-        self.n_frames += T
-        self.n_episodes += 1
-
-    def close(self) -> Path:
-        """Finish the shard: write the episodes table and counts, ``complete=True`` last, then
-        rename ``.tmp`` to the final name. Returns the final path."""
-        if self._closed:
-            return self.path
-        f = self._file
-        if self._layout is None:
-            raise DatasetError(f"shard {self.path} has no episodes; write at least one before closing")
-        for name in self._buffers:
-            self._flush(name, final=True)
-        group = f.create_group("episodes")
-        for name, kind in EPISODE_COLUMNS.items():
-            values = self._episodes[name]
-            if kind is str:
-                group.create_dataset(name, data=np.array(values, dtype=object), dtype=h5py.string_dtype())
-            else:
-                group.create_dataset(name, data=np.asarray(values, dtype=kind))
-        f.attrs["n_frames"] = self.n_frames
-        f.attrs["n_episodes"] = self.n_episodes
-        f.flush()
-        f.attrs["complete"] = True
-        f.close()
-        self._closed = True
-        files.fsync_path(self.tmp_path)
-        os.replace(self.tmp_path, self.path)
-        files.fsync_dir(self.path.parent)
-        return self.path
-
-    def abort(self, remove: bool = False) -> None:
-        """Close the ``.tmp`` file without marking it complete (deleting it with ``remove``)."""
-        if not self._closed:
-            self._closed = True
-            try:
-                self._file.close()
-            except Exception:  # noqa: BLE001 - closing a half-written file must not mask the cause
-                pass
-        if remove:
-            self.tmp_path.unlink(missing_ok=True)
-
-    def __enter__(self) -> "ShardWriter":
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
 
 
 # --------------------------------------------------------------------------------------- manifest
@@ -281,17 +60,10 @@ def write_manifest(directory: str | os.PathLike, manifest: Mapping) -> Path:
     data = {"schema_version": SCHEMA_VERSION, "package_version": ocdrive_env.__version__}
     data.update(manifest)
     path = directory / MANIFEST_NAME
-    tmp = directory / (MANIFEST_NAME + TMP_SUFFIX)
     try:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=2, sort_keys=False)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        files.write_json(path, data)
     except OSError as exc:
         raise DatasetError(f"cannot write {path}: {exc}; check the directory is writable") from None
-    files.fsync_dir(directory)
     return path
 
 
@@ -330,47 +102,6 @@ def resume_hint(manifest: Mapping, directory) -> str:
     if command:
         return f"{command} --resume"
     return f"python -m ocdrive_agents.collect --out {directory} --resume (with the original settings)"
-
-
-def check_shard(path: Path, expected_frames: int | None = None, expected_episodes: int | None = None) -> dict:
-    """Open a shard's header and check it; returns ``{"n_frames", "n_episodes", "episodes": {col: array}}``.
-
-    Raises :class:`DatasetError` when the file is missing, cannot be opened (truncated, not
-    HDF5), is not marked complete, or its counts differ from the expected ones.
-    """
-    if not path.is_file():
-        raise DatasetError(f"shard {path} is missing")
-    try:
-        with h5py.File(path, "r", locking=False) as f:
-            attrs = dict(f.attrs)
-            if attrs.get("schema_version") != SCHEMA_VERSION:
-                raise DatasetError(f"shard {path} has schema version {attrs.get('schema_version')!r}, "
-                                   f"expected {SCHEMA_VERSION}")
-            if not attrs.get("complete", False):
-                raise DatasetError(f"shard {path} is not marked complete")
-            n_frames, n_episodes = int(attrs["n_frames"]), int(attrs["n_episodes"])
-            episodes = {}
-            for name, kind in EPISODE_COLUMNS.items():
-                values = f["episodes"][name][()]
-                if kind is str:
-                    values = np.array([v.decode() if isinstance(v, bytes) else str(v) for v in values], dtype=object)
-                episodes[name] = values
-            lengths = {name: ds.shape[0] for name, ds in f["frames"].items()}
-            layout = {name: (ds.dtype, ds.shape[1:]) for name, ds in f["frames"].items()}
-    except DatasetError:
-        raise
-    except (OSError, KeyError, ValueError) as exc:
-        raise DatasetError(f"shard {path} is truncated or corrupt ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
-    if set(lengths.values()) != {n_frames}:
-        raise DatasetError(f"shard {path} is corrupt: its fields have {sorted(set(lengths.values()))} rows, "
-                           f"its header says {n_frames}")
-    if len(episodes["index"]) != n_episodes or int(np.sum(episodes["length"])) != n_frames:
-        raise DatasetError(f"shard {path} is corrupt: its episodes table does not add up to {n_frames} frames")
-    if expected_frames is not None and n_frames != expected_frames:
-        raise DatasetError(f"shard {path} has {n_frames} frames, the manifest says {expected_frames}")
-    if expected_episodes is not None and n_episodes != expected_episodes:
-        raise DatasetError(f"shard {path} has {n_episodes} episodes, the manifest says {expected_episodes}")
-    return {"n_frames": n_frames, "n_episodes": n_episodes, "episodes": episodes, "layout": layout}
 
 
 # ---------------------------------------------------------------------------------------- reading
@@ -682,5 +413,6 @@ def dataset_files(directory: Path) -> list[Path]:
     return out
 
 
-__all__ = ["SCHEMA_VERSION", "DatasetError", "ShardWriter", "write_manifest", "read_manifest", "open_dataset",
-           "Dataset", "check_shard", "shard_name", "EXTRA_FIELDS", "EPISODE_COLUMNS", "dataset_files"]
+__all__ = ["SCHEMA_VERSION", "MANIFEST_NAME", "DatasetError", "ShardWriter", "write_manifest", "read_manifest",
+           "open_dataset", "Dataset", "check_shard", "shard_name", "EXTRA_FIELDS", "EPISODE_COLUMNS", "dataset_files",
+           "add_columns", "copy_shard", "rewrite_shard", "lock_directory", "resume_hint"]

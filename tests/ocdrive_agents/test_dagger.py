@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from ocdrive_agents.dagger import rounds as dagger
+from ocdrive_agents.dagger import collection, rounds
 from ocdrive_agents.data.collect import Settings, collect
-from ocdrive_agents.dagger.rounds import (DAGGER_FIELDS, DaggerConfig, DaggerError, MixtureSpec, after_collision, beta_schedule,
+from ocdrive_agents.dagger import (DAGGER_FIELDS, DaggerConfig, DaggerError, MixtureSpec, after_collision, beta_schedule,
                                    drive_mixture_episode, main, make_mixture_env, run_dagger)
 from ocdrive_agents.data.dataset import open_dataset
 from ocdrive_agents.data.episodes import FRAME_FIELDS
-from ocdrive_agents.policies.models import load_checkpoint
+from ocdrive_agents.policies import load_checkpoint
 from ocdrive_agents.evaluation.rollout import PolicyDriver
 from ocdrive_agents.training.train import TrainConfig, train
 from ocdrive_env.control import PIDController
@@ -190,7 +190,7 @@ def test_aggregate_respects_max_frames_dropping_the_oldest_round_first(clean_run
 def test_resume_after_killed_rounds_continues_at_that_round(round0, clean_run, tmp_path, monkeypatch):
     out = tmp_path / "run"
     cfg = small_cfg()
-    real_drive, real_train = dagger.drive_mixture_episode, dagger.train
+    real_drive, real_train = collection.drive_mixture_episode, rounds.train
     calls = {"n": 0}
 
     def dies_in_round_1(spec, *a, **k):        # killed while collecting round 1: one shard done, one half-written
@@ -199,7 +199,7 @@ def test_resume_after_killed_rounds_continues_at_that_round(round0, clean_run, t
             raise KeyboardInterrupt
         return real_drive(spec, *a, **k)
 
-    monkeypatch.setattr(dagger, "drive_mixture_episode", dies_in_round_1)
+    monkeypatch.setattr(collection, "drive_mixture_episode", dies_in_round_1)
     with pytest.raises(KeyboardInterrupt):
         run_dagger(cfg, out, data=round0, **QUIET)
     doc = json.loads((out / "dagger.json").read_text())
@@ -207,14 +207,14 @@ def test_resume_after_killed_rounds_continues_at_that_round(round0, clean_run, t
     assert len(list((out / "data").glob("*.h5"))) > len(open_dataset(out / "data").manifest["shards"])
     row0 = doc["rounds"][0]
 
-    monkeypatch.setattr(dagger, "drive_mixture_episode", real_drive)
+    monkeypatch.setattr(collection, "drive_mixture_episode", real_drive)
 
     def dies_training_round_2(tcfg, data, run_dir, **k):    # killed while training round 2
         if run_dir.name == "round-2":
             k["stop_after_steps"] = 1
         return real_train(tcfg, data, run_dir, **k)
 
-    monkeypatch.setattr(dagger, "train", dies_training_round_2)
+    monkeypatch.setattr(rounds, "train", dies_training_round_2)
     with pytest.raises(DaggerError, match="already holds"):
         run_dagger(cfg, out, data=round0, **QUIET)                   # neither --resume nor --overwrite
     with pytest.raises(KeyboardInterrupt):
@@ -223,7 +223,7 @@ def test_resume_after_killed_rounds_continues_at_that_round(round0, clean_run, t
     assert [r["round"] for r in doc["rounds"]] == [0, 1] and doc["rounds"][0] == row0
     row1 = doc["rounds"][1]
 
-    monkeypatch.setattr(dagger, "train", real_train)
+    monkeypatch.setattr(rounds, "train", real_train)
     with pytest.raises(DaggerError, match="--rounds 2 there, 3 here"):
         run_dagger(small_cfg(rounds=3), out, data=round0, resume=True, **QUIET)
     doc = run_dagger(cfg, out, data=round0, resume=True, **QUIET)
@@ -254,6 +254,15 @@ def test_round0_checkpoint_is_used_instead_of_training(round0, bc, tmp_path):
     with pytest.raises(DaggerError, match="needs --data"):
         run_dagger(small_cfg(), tmp_path / "x", round0_checkpoint=bc, **QUIET)
     assert not (tmp_path / "x").exists()
+
+
+def test_round0_larger_than_max_frames_is_cut_down_first(round0, bc, tmp_path):
+    doc = run_dagger(small_cfg(rounds=1, frames_per_round=120, max_frames=300), tmp_path / "cut", data=round0,
+                     round0_checkpoint=bc, **QUIET)
+    # 480 expert frames under --max-frames 300: round 0 is cut to 300, then pays for round 1's 120
+    assert [r["aggregate_by_round"] for r in doc["rounds"]] == [{"0": 300}, {"0": 180, "1": 120}]
+    ds = open_dataset(tmp_path / "cut" / "data")
+    assert len(ds) == 300 and ds.manifest["rounds"]["0"]["dropped"] == 300 and ds.manifest["rounds"]["1"]["dropped"] == 0
 
 
 def test_train_init_from_must_be_the_same_model(round0, bc, tmp_path):

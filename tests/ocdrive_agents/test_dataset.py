@@ -11,6 +11,7 @@ import pytest
 
 from ocdrive_agents.data.dataset import (EXTRA_FIELDS, SCHEMA_VERSION, DatasetError, ShardWriter, open_dataset,
                                     read_manifest, shard_name, write_manifest)
+from ocdrive_agents.data.shards import add_columns, check_shard, copy_shard, rewrite_shard
 from ocdrive_agents.data.episodes import FRAME_FIELDS, EpisodeSpec, drive_episode, make_env
 from ocdrive_agents.data.noise import NoiseConfig
 from ocdrive_env.errors import OCDriveError
@@ -201,6 +202,45 @@ def test_dataset_survives_pickle_and_dataloader_workers(episodes, dataset_dir):
     want = expected_columns(episodes)
     np.testing.assert_array_equal(np.concatenate(labels), want["label"][train])
     np.testing.assert_array_equal(np.concatenate(eps), want["episode"][train])
+
+
+# ---------------------------------------------------------------------- rewriting shards
+def test_a_copied_shard_gets_columns_and_the_source_is_untouched(episodes, dataset_dir, tmp_path):
+    src = dataset_dir / shard_name(0)                  # episodes 0 and 1: 132 frames
+    before = src.read_bytes()
+    tag = np.arange(132, dtype=np.int32)[::-1].copy()
+    dst = copy_shard(src, tmp_path / shard_name(0), {"round": np.array(3, np.int16), "tag": tag}, attrs={"round": 3})
+    assert src.read_bytes() == before and dst == tmp_path / shard_name(0)
+    assert not list(tmp_path.glob("*.tmp"))
+    assert check_shard(dst, 132, 2)["n_frames"] == 132
+    want = expected_columns(episodes[:2])
+    with h5py.File(dst, "r") as f:
+        rnd = f["frames/round"]
+        assert rnd.dtype == np.int16 and (rnd[()] == 3).all() and rnd.fletcher32 and rnd.maxshape == (None,)
+        np.testing.assert_array_equal(f["frames/tag"][()], tag)
+        np.testing.assert_array_equal(f["frames/label"][()], want["label"])
+        assert f.attrs["round"] == 3 and f.attrs["env_id"] == "OCDrive-Urban-v0"
+    add_columns(dst, {"round": np.array(4, np.int16)})                 # replaced in place
+    with h5py.File(dst, "r") as f:
+        assert (f["frames/round"][()] == 4).all()
+    with pytest.raises(DatasetError, match="5 rows.*132 frames"):
+        add_columns(dst, {"bad": np.zeros(5)})
+
+
+def test_a_rewritten_shard_keeps_a_prefix_of_the_episodes_named(episodes, dataset_dir, tmp_path):
+    src = copy_shard(dataset_dir / shard_name(0), tmp_path / shard_name(0), {"round": np.array(2, np.int16)})
+    out = rewrite_shard(src, tmp_path / shard_name(5), {1: 72, 0: 10, 7: 3})
+    info = check_shard(out, 82, 2)
+    assert list(info["episodes"]["index"]) == [0, 1] and list(info["episodes"]["length"]) == [10, 72]
+    assert list(info["episodes"]["location"]) == [episodes[0].attrs["location"], episodes[1].attrs["location"]]
+    want = expected_columns(episodes[:2])
+    rows = np.r_[0:10, 60:132]
+    with h5py.File(out, "r") as f:
+        assert set(f["frames"]) == set(want) | {"round"} and f.attrs["env_id"] == "OCDrive-Urban-v0"
+        for name in ("image", "label", "frame_in_episode", "episode", "time_of_day_h"):
+            np.testing.assert_array_equal(f["frames"][name][()], want[name][rows].astype(f["frames"][name].dtype), name)
+        assert (f["frames/round"][()] == 2).all()
+    assert rewrite_shard(src, tmp_path / shard_name(6), {0: 0}) is None and not (tmp_path / shard_name(6)).exists()
 
 
 # ---------------------------------------------------------------------- damaged datasets

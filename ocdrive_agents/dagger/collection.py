@@ -1,0 +1,143 @@
+"""Collecting one DAgger round: its episodes planned from the settings, driven by the
+expert/learner mixture in worker processes, written as shards of the aggregate.
+
+Episode ``j`` of round ``i`` is seeded by ``SeedSequence([seed, i, j])`` (location, traffic,
+route, and the per-frame coin of who acts), so a round does not depend on the number of
+workers. Episodes are grouped into shards of consecutive episodes as the collection does
+(:func:`ocdrive_agents.data.collect.plan_shards`).
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ocdrive_agents.dagger.config import DaggerConfig
+from ocdrive_agents.dagger.mixture import MixtureSpec, drive_mixture_episode, make_mixture_env
+from ocdrive_agents.dagger.schedule import beta_schedule
+from ocdrive_agents.data.collect import MIN_SHARDS, SHARD_TARGET_FRAMES
+from ocdrive_agents.data.dataset import ShardWriter, shard_name
+from ocdrive_agents.drivers import PolicyDriver
+from ocdrive_agents.policies import load_checkpoint
+
+ENTRY_KEYS = ("file", "frames", "episodes", "first_episode", "round")
+"""What the aggregate's manifest lists of each shard."""
+
+
+# ------------------------------------------------------------------------------ the plan
+def episode_seed(seed: int, round_index: int, j: int) -> int:
+    """The seed of episode ``j`` of round ``round_index`` of a run with ``seed``."""
+    return int(np.random.SeedSequence([int(seed), int(round_index), int(j)]).generate_state(1, np.uint32)[0])
+
+
+def plan_round(cfg: DaggerConfig, round_index: int, first_episode: int) -> list[list[MixtureSpec]]:
+    """Round ``round_index``'s episodes, grouped into shards of consecutive episodes (as collection does).
+
+    ``cfg.frames_per_round`` frames in episodes of ``cfg.episode_frames`` (the last one
+    shorter), numbered from ``first_episode``."""
+    per = cfg.episode_frames
+    n = math.ceil(cfg.frames_per_round / per)
+    beta = beta_schedule(cfg.beta, cfg.beta_param, round_index, cfg.rounds)
+    specs = [MixtureSpec(env_id=cfg.env_id, index=first_episode + j, seed=episode_seed(cfg.seed, round_index, j),
+                         frames=per if j < n - 1 else cfg.frames_per_round - per * (n - 1), round=round_index,
+                         beta=beta, image_size=tuple(cfg.image_size), boxes=cfg.boxes)
+             for j in range(n)]
+    per_shard = max(1, round(SHARD_TARGET_FRAMES / per))
+    per_shard = max(1, min(per_shard, math.ceil(n / MIN_SHARDS)))
+    return [specs[a:a + per_shard] for a in range(0, n, per_shard)]
+
+
+# ------------------------------------------------------------------------------ the workers
+_WORKER: dict = {}
+
+
+def _load_learner(checkpoint: str) -> PolicyDriver:
+    model, _ = load_checkpoint(checkpoint)
+    return PolicyDriver(model)
+
+
+def _init_worker(checkpoint: str) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)      # the main process handles Ctrl-C
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER.clear()
+    _WORKER["learner"] = _load_learner(checkpoint)
+
+
+def _collect_shard(task: tuple[str, list[MixtureSpec]]) -> dict:
+    """Drive a group of episodes and write them as one shard; returns its manifest entry + stats."""
+    path, specs = task
+    learner = _WORKER["learner"]
+    env = _WORKER.get("env")
+    if env is None:
+        env = _WORKER["env"] = make_mixture_env(specs[0])
+    learner_frames = collisions = 0
+    t0 = time.perf_counter()
+    with ShardWriter(path, attrs={"env_id": specs[0].env_id, "round": int(specs[0].round)}) as writer:
+        for spec in specs:
+            ep = drive_mixture_episode(spec, learner, env=env)
+            writer.write(ep)
+            learner_frames += int((~ep.frames["expert_acted"]).sum())
+            collisions += int(np.sum(np.diff(ep.frames["collision"].astype(np.int8), prepend=0) > 0))
+    return {"file": Path(path).name, "frames": sum(s.frames for s in specs), "episodes": len(specs),
+            "first_episode": specs[0].index, "round": int(specs[0].round), "learner_frames": learner_frames,
+            "collisions": collisions, "seconds": time.perf_counter() - t0}
+
+
+def _run_tasks(tasks: list, checkpoint: Path, workers: int, progress: bool, desc: str) -> list[dict]:
+    """Run :func:`_collect_shard` over ``tasks`` (in a pool of ``workers`` spawned processes when
+    more than one); returns the results in the order of ``tasks``."""
+    total = sum(sum(s.frames for s in specs) for _, specs in tasks)
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, unit="frame", dynamic_ncols=True, disable=not progress)
+    results = []
+    try:
+        if workers > 1 and len(tasks) > 1:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(str(checkpoint),)) as pool:
+                for res in pool.imap_unordered(_collect_shard, tasks):
+                    results.append(res)
+                    bar.update(res["frames"])
+        else:
+            _WORKER.clear()
+            _WORKER["learner"] = _load_learner(str(checkpoint))
+            try:
+                for task in tasks:
+                    res = _collect_shard(task)
+                    results.append(res)
+                    bar.update(res["frames"])
+            finally:
+                _WORKER.clear()
+    finally:
+        bar.close()
+    order = {Path(p).name: k for k, (p, _) in enumerate(tasks)}
+    return sorted(results, key=lambda r: order[r["file"]])
+
+
+def collect_round(cfg: DaggerConfig, round_index: int, data_dir: Path, next_shard: int, next_episode: int,
+                  learner: Path, progress: bool) -> tuple[list[dict], dict, int, int]:
+    """Collect round ``round_index`` (>= 1) into ``data_dir`` with the learner of the checkpoint
+    directory ``learner``; shards are numbered from ``next_shard``, episodes from ``next_episode``.
+
+    Returns ``(manifest entries, stats, next_shard, next_episode)``; stats: ``frames``,
+    ``episodes``, ``learner_frames``, ``collisions`` (new contacts) and ``beta``.
+    """
+    plan = plan_round(cfg, round_index, next_episode)
+    tasks = [(str(data_dir / shard_name(next_shard + k)), specs) for k, specs in enumerate(plan)]
+    res = _run_tasks(tasks, learner, cfg.workers, progress, f"round {round_index} collect")
+    entries = [{k: x[k] for k in ENTRY_KEYS} for x in res]
+    stats = {"frames": sum(x["frames"] for x in res), "episodes": sum(x["episodes"] for x in res),
+             "learner_frames": sum(x["learner_frames"] for x in res),
+             "collisions": sum(x["collisions"] for x in res),
+             "beta": beta_schedule(cfg.beta, cfg.beta_param, round_index, cfg.rounds)}
+    return entries, stats, next_shard + len(plan), next_episode + sum(len(s) for s in plan)
+
+
+__all__ = ["episode_seed", "plan_round", "collect_round", "ENTRY_KEYS"]

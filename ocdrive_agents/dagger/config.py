@@ -1,0 +1,132 @@
+"""The settings of a DAgger run (:class:`DaggerConfig`) and the command line that rebuilds them."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from ocdrive_env.spec import BOX_STREAMS, ENV_SCENES, frames_for
+
+from ocdrive_agents.cli import SEED_MAX, check_image_size, check_number, check_whole, command_line
+from ocdrive_agents.dagger.mixture import DaggerError
+from ocdrive_agents.dagger.schedule import beta_schedule
+from ocdrive_agents.names import MODEL_NAMES
+from ocdrive_agents.policies import ModelConfig, ModelError
+
+PROG = "ocdrive_agents.dagger"
+"""The command, as ``python -m`` runs it."""
+
+RETRAIN: tuple[str, ...] = ("continue", "scratch")
+"""How each round's model is trained: on from the last round's weights, or a fresh one."""
+
+MANY = 10 ** 12
+"""Upper bound of the frame counts (a bound that no run reaches)."""
+
+CONFIG_FLAGS: dict[str, str] = {
+    "model": "--model", "env_id": "--env", "rounds": "--rounds", "frames_per_round": "--frames-per-round",
+    "beta": "--beta", "beta_param": "--beta-param", "max_frames": "--max-frames", "seed": "--seed",
+    "boxes": "--boxes", "retrain": "--retrain", "epochs": "--epochs", "round_epochs": "--round-epochs",
+    "round0_frames": "--round0-frames", "episode_s": "--episode-s", "image_size": "--image-size",
+    "eval_rollouts": "--eval-rollouts", "eval_minutes": "--eval-minutes"}
+"""The command-line flag of each field of :class:`DaggerConfig` (``workers`` is no setting)."""
+
+FLAGS: dict[str, str] = {**CONFIG_FLAGS, "data": "--data", "round0_checkpoint": "--round0-checkpoint"}
+"""The flag of every setting recorded in ``dagger.json`` (the config's and round 0's inputs)."""
+
+
+def default_workers() -> int:
+    """Worker processes when none are asked for: one per CPU core."""
+    return os.cpu_count() or 1
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """Everything that decides a DAgger run (all but ``workers`` must match on resume).
+
+    The fields are the command's flags (:data:`CONFIG_FLAGS`; see ``python -m
+    ocdrive_agents.dagger --help``). Raises :class:`DaggerError` for a value out of range.
+    """
+
+    model: str = "sparse"
+    env_id: str = "OCDrive-Urban-v0"
+    rounds: int = 3
+    frames_per_round: int = 3000
+    beta: str = "linear"
+    beta_param: float | None = None
+    max_frames: int | None = None
+    seed: int = 0
+    boxes: str = "gt"
+    retrain: str = "continue"
+    epochs: int = 3
+    round_epochs: int = 1
+    round0_frames: int = 20000
+    episode_s: float = 60.0
+    image_size: tuple[int, int] = (96, 160)
+    eval_rollouts: int = 1
+    eval_minutes: float = 2.0
+    workers: int = field(default_factory=default_workers)
+
+    def __post_init__(self) -> None:
+        self._check_names()
+        self._whole("rounds", 1, 1000)
+        self._whole("frames_per_round", 1, MANY)
+        beta_schedule(self.beta, self.beta_param, 1, self.rounds)        # kind and parameter
+        if self.max_frames is not None:
+            self._whole("max_frames", 1, MANY)
+            if self.max_frames < self.frames_per_round:
+                raise DaggerError(f"max_frames={self.max_frames} is below frames_per_round={self.frames_per_round}: "
+                                  "a round's own frames would not fit; raise --max-frames or lower --frames-per-round")
+        self._whole("seed", 0, SEED_MAX)
+        for name in ("epochs", "round_epochs"):
+            self._whole(name, 1, 10_000)
+        self._whole("round0_frames", 1, MANY)
+        check_number("episode_s", self.episode_s, 1.0, 3600.0, error=DaggerError)
+        self._check_image_size()
+        self._whole("eval_rollouts", 0, 1000)
+        check_number("eval_minutes", self.eval_minutes, 0.0, 24 * 60.0, low_open=True, error=DaggerError)
+        self._whole("workers", 1, 4096)
+
+    def _whole(self, name: str, low: int, high: int) -> None:
+        object.__setattr__(self, name, check_whole(name, getattr(self, name), low, high, DaggerError))
+
+    def _check_names(self) -> None:
+        for name, value, choices in (("model", self.model, MODEL_NAMES), ("env_id", self.env_id, sorted(ENV_SCENES)),
+                                     ("boxes", self.boxes, BOX_STREAMS), ("retrain", self.retrain, RETRAIN)):
+            if value not in choices:
+                raise DaggerError(f"{name}={value!r} is not valid; choose one of {', '.join(choices)}")
+
+    def _check_image_size(self) -> None:
+        """The env's range of sides (:data:`~ocdrive_env.spec.IMAGE_SIDE_PX`), then the models'
+        own (:class:`~ocdrive_agents.policies.ModelConfig`): every round trains one."""
+        size = check_image_size("image_size", self.image_size, DaggerError)
+        try:
+            ModelConfig(name=self.model, image_size=size)
+        except ModelError as exc:
+            raise DaggerError(f"{exc}: every round trains a {self.model} model on these images") from None
+        object.__setattr__(self, "image_size", size)
+
+    @property
+    def episode_frames(self) -> int:
+        """Frames of one episode (``episode_s`` at the env's frame rate, at least 1)."""
+        return max(1, frames_for(self.episode_s))
+
+    def betas(self) -> list[float]:
+        """``beta_0 .. beta_rounds``."""
+        return [beta_schedule(self.beta, self.beta_param, i, self.rounds) for i in range(self.rounds + 1)]
+
+    def record(self) -> dict:
+        """The settings as stored in (and compared against) ``dagger.json``; ``workers`` left out."""
+        d = asdict(self)
+        d.pop("workers")
+        d["image_size"] = list(self.image_size)
+        return json.loads(json.dumps(d))
+
+    def command(self, out: Path, data: Path | None = None, round0_checkpoint: Path | None = None) -> str:
+        """The command line that runs these settings into ``out`` (with round 0's inputs)."""
+        return command_line(PROG, self, CONFIG_FLAGS,
+                            {"--out": out, "--data": data, "--round0-checkpoint": round0_checkpoint})
+
+
+__all__ = ["DaggerConfig", "CONFIG_FLAGS", "FLAGS", "RETRAIN", "PROG", "default_workers"]
