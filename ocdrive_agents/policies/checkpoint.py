@@ -1,16 +1,22 @@
 """Checkpoints: a directory with ``model.safetensors`` (the weights) and ``config.json`` (the
-:class:`~ocdrive_agents.policies.config.ModelConfig` that rebuilds the model, plus the caller's
-metadata).
+:class:`~ocdrive_agents.policies.config.ModelConfig` that rebuilds the model, the caller's
+metadata, and ``weights_sha256``: the SHA-256 of ``model.safetensors``).
 
 :func:`save_checkpoint` writes them (each file atomically, weights first); :func:`load_checkpoint`
 reads them back without pickle and fails with one clear :class:`CheckpointError` line when the
-directory is incomplete, corrupt, or holds another model.
+directory is incomplete, corrupt, or holds another model, when ``model.safetensors`` does not
+match the checksum its ``config.json`` records (a damaged file, or weights and config of two
+different saves), or when a weight is NaN or infinite (a model that cannot drive). A checkpoint
+saved before checksums were recorded has none in its ``config.json``: it gets every check but
+the checksum.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -24,6 +30,17 @@ WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 CHECKPOINT_FORMAT = "ocdrive-policy"
 CHECKPOINT_VERSION = 1
+CHECKSUM_KEY = "weights_sha256"
+"""The key of ``config.json`` that holds the SHA-256 (hex) of ``model.safetensors``."""
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The SHA-256 (hex) of the bytes of the file ``path``."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def save_checkpoint(directory: str | os.PathLike, model: OCDrivePolicy, extra: Mapping[str, Any] | None = None) -> Path:
@@ -31,31 +48,38 @@ def save_checkpoint(directory: str | os.PathLike, model: OCDrivePolicy, extra: M
 
     ``extra`` (JSON-serialisable: epoch, metrics, dataset, ...) is stored in ``config.json`` and
     returned by :func:`load_checkpoint`. Each file is written under a temporary name and renamed,
-    weights first, so a ``config.json`` always sits beside complete weights.
+    weights first, so a ``config.json`` always sits beside complete weights; it records their
+    SHA-256, so weights and config of two different saves are told apart on load.
     """
-    from safetensors.torch import save_file
+    from safetensors.torch import save
 
     if not isinstance(model, OCDrivePolicy):
         raise ModelError(f"save_checkpoint saves an OCDrivePolicy, got {type(model).__name__}")
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
+    blob = save(state, metadata={"format": "pt", "model": model.config.name})
     doc = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION,
-           "config": model.config.to_dict(), "extra": dict(extra or {})}
+           "config": model.config.to_dict(), "extra": dict(extra or {}),
+           CHECKSUM_KEY: hashlib.sha256(blob).hexdigest()}
     try:  # before writing anything
         text = json.dumps(doc, indent=2, allow_nan=False)
     except (TypeError, ValueError) as exc:
         raise ModelError(f"save_checkpoint: extra must be JSON-serialisable (finite numbers, str, lists, "
                          f"dicts): {exc}") from None
-    atomic_write(directory / WEIGHTS_FILE,
-                 lambda p: save_file(state, str(p), metadata={"format": "pt", "model": model.config.name}))
+    atomic_write(directory / WEIGHTS_FILE, lambda p: p.write_bytes(blob))
     atomic_write_text(directory / CONFIG_FILE, text + "\n")
     return directory
 
 
 def read_checkpoint_config(directory: str | os.PathLike) -> tuple[ModelConfig, dict[str, Any]]:
     """The :class:`ModelConfig` and metadata of a checkpoint, without reading its weights."""
-    directory = Path(directory)
+    config, extra, _ = _read_config(Path(directory))
+    return config, extra
+
+
+def _read_config(directory: Path) -> tuple[ModelConfig, dict[str, Any], str | None]:
+    """``config.json``: the config, the metadata and the recorded checksum (None if it has none)."""
     if not directory.is_dir():
         raise CheckpointError(f"checkpoint {str(directory)!r} is not a directory; give the directory "
                               f"that holds {CONFIG_FILE} and {WEIGHTS_FILE}")
@@ -77,15 +101,43 @@ def read_checkpoint_config(directory: str | os.PathLike) -> tuple[ModelConfig, d
         config = ModelConfig.from_dict(doc["config"])
     except (ModelError, TypeError) as exc:
         raise CheckpointError(f"checkpoint {str(directory)!r}: bad config in {CONFIG_FILE}: {exc}") from None
+    checksum = doc.get(CHECKSUM_KEY)
+    if checksum is not None and not (isinstance(checksum, str) and re.fullmatch(r"[0-9a-f]{64}", checksum)):
+        raise CheckpointError(f"{str(path)!r} has a {CHECKSUM_KEY} that is not a SHA-256 ({checksum!r}); "
+                              "the file is damaged")
     extra = doc.get("extra") or {}
-    return config, dict(extra) if isinstance(extra, dict) else {"extra": extra}
+    return config, dict(extra) if isinstance(extra, dict) else {"extra": extra}, checksum
 
 
-def read_checkpoint_weights(directory: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """The tensors and header metadata of ``model.safetensors`` (read without pickle)."""
+def read_checkpoint_weights(directory: str | os.PathLike,
+                            verify: bool = True) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """The tensors and header metadata of ``model.safetensors`` (read without pickle); with
+    ``verify`` checked as :func:`verify_weights` does."""
+    state, meta = _read_weights(Path(directory))
+    if verify:
+        verify_weights(directory, state, _read_config(Path(directory))[2])
+    return state, meta
+
+
+def verify_weights(directory: str | os.PathLike, state: Mapping[str, torch.Tensor], checksum: str | None) -> None:
+    """Raise :class:`CheckpointError` when ``model.safetensors`` of ``directory`` does not have
+    the SHA-256 ``checksum`` (skipped when None: a checkpoint saved before checksums) or when a
+    floating-point tensor of ``state`` (its weights) holds a NaN or an infinity."""
+    path = Path(directory) / WEIGHTS_FILE
+    if checksum is not None and file_sha256(path) != checksum:
+        raise CheckpointError(f"checkpoint {str(path)!r} does not match the {CHECKSUM_KEY} in its {CONFIG_FILE} "
+                              "(the file is damaged, or the two files come from different saves); train it "
+                              "again or restore both files")
+    bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise CheckpointError(f"checkpoint {str(path)!r} holds NaN or infinite weights ({len(bad)} tensors, "
+                              f"e.g. {bad[0]}); it cannot drive, train it again or use another checkpoint")
+
+
+def _read_weights(directory: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
     from safetensors import safe_open
 
-    path = Path(directory) / WEIGHTS_FILE
+    path = directory / WEIGHTS_FILE
     if not path.is_file():
         raise CheckpointError(f"checkpoint {str(directory)!r} has no {WEIGHTS_FILE}")
     try:
@@ -126,17 +178,21 @@ def load_weights_into(model: OCDrivePolicy, state: Mapping[str, torch.Tensor], s
 def load_checkpoint(directory: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[OCDrivePolicy, dict[str, Any]]:
     """Rebuild a policy from a :func:`save_checkpoint` directory: ``(model, extra)``.
 
-    The model is returned in eval mode on ``device``. Only JSON and safetensors are read.
+    The model is returned in eval mode on ``device``. Only JSON and safetensors are read; the
+    weights are checked (:func:`verify_weights`) after they are found to fit the model, so weights
+    of another model are reported as such.
     """
-    config, extra = read_checkpoint_config(directory)
-    state, meta = read_checkpoint_weights(directory)
+    config, extra, checksum = _read_config(Path(directory))
+    state, meta = read_checkpoint_weights(directory, verify=False)
     try:
         model = OCDrivePolicy(config)
     except ModelError as exc:
         raise CheckpointError(f"checkpoint {str(directory)!r}: cannot build its model: {exc}") from None
     load_weights_into(model, state, f"checkpoint {str(directory)!r}", saved_model=meta.get("model"))
+    verify_weights(directory, state, checksum)
     return model.to(device).eval(), extra
 
 
-__all__ = ["WEIGHTS_FILE", "CONFIG_FILE", "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "save_checkpoint",
-           "read_checkpoint_config", "read_checkpoint_weights", "load_weights_into", "load_checkpoint"]
+__all__ = ["WEIGHTS_FILE", "CONFIG_FILE", "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CHECKSUM_KEY", "file_sha256",
+           "save_checkpoint", "read_checkpoint_config", "read_checkpoint_weights", "verify_weights",
+           "load_weights_into", "load_checkpoint"]

@@ -1,38 +1,102 @@
-"""A run's log: one row per log step and per validation in ``<out>/metrics.csv`` (appended, so a
-resumed run goes on in the same file) and the same scalars in TensorBoard (``<out>/tb``)."""
+"""A run's log: one row per log step and per validation in ``<out>/metrics.csv`` and the same
+scalars in TensorBoard (``<out>/tb``).
+
+A new run writes the header atomically before any row, so the file always has one. A resumed
+run goes on in the same files from the step its resume state was saved at: ``metrics.csv`` is
+first rewritten to the header and the complete rows up to that step, and every TensorBoard event
+file to its events up to that step (each file atomically), so what a killed run logged after its
+last save is dropped and every log holds each step once, for any reader.
+"""
 
 from __future__ import annotations
 
 import csv
+import io
 from pathlib import Path
 from typing import Any
 
 from ocdrive_env.control import ACTION_NAMES
+
+from ocdrive_agents.files import TMP_SUFFIX, atomic_write, atomic_write_text
 
 METRICS_FILE = "metrics.csv"
 TENSORBOARD_DIR = "tb"
 COLUMNS = (["epoch", "step", "split", "loss", "accuracy"] + [f"acc_{n}" for n in ACTION_NAMES]
            + ["frames_per_s", "elapsed_s"])
 """The columns of ``metrics.csv``: ``acc_<action>`` is the recall of that action (blank when absent)."""
+HEADER = ",".join(COLUMNS)
+"""The first line of ``metrics.csv``."""
+
+
+def rows_up_to(path: Path, step: int) -> list[list[str]]:
+    """The complete rows of the ``metrics.csv`` at ``path`` whose step is at most ``step`` (none
+    if there is no such file); a row cut off by a kill, or the header, is not one."""
+    if not path.is_file():
+        return []
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    kept = []
+    for r in rows:
+        if len(r) == len(COLUMNS) and r[1].isdigit() and int(r[1]) <= step:
+            kept.append(r)
+    return kept
+
+
+def _csv_text(rows: list[list[Any]]) -> str:
+    buf = io.StringIO()
+    csv.writer(buf).writerows(rows)
+    return buf.getvalue()
+
+
+def _summary_after(event: Any, step: int) -> bool:
+    return event.HasField("summary") and event.step > step
+
+
+def cut_tensorboard(tb: Path, step: int) -> None:
+    """Drop the summaries logged after ``step`` from every event file in ``tb`` (each file that
+    changes is rewritten atomically; a record cut off by a kill goes too)."""
+    if not tb.is_dir():
+        return
+    from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
+    from tensorboard.compat.proto.event_pb2 import Event
+    from tensorboard.summary.writer.record_writer import RecordWriter
+
+    for path in sorted(tb.glob("events.out.tfevents.*")):
+        if path.name.endswith(TMP_SUFFIX):
+            path.unlink()                             # a rewrite cut off by a kill
+            continue
+        records = list(RawEventFileLoader(str(path)).Load())
+        kept = [r for r in records if not _summary_after(Event.FromString(r), step)]
+        if len(kept) == len(records) and path.stat().st_size == sum(len(r) + 16 for r in records):
+            continue
+
+        def write(tmp: Path, kept: list[bytes] = kept) -> None:
+            with open(tmp, "wb") as fh:
+                writer = RecordWriter(fh)
+                for r in kept:
+                    writer.write(r)
+        atomic_write(path, write)
 
 
 class TrainLog:
-    """``metrics.csv`` (header written when the file is new) and, if available, TensorBoard."""
+    """``metrics.csv`` and, if available, TensorBoard; ``resume_step``: go on from that step
+    (the rows after it dropped), None for a new run."""
 
-    def __init__(self, out: Path, tensorboard: bool = True) -> None:
+    def __init__(self, out: Path, resume_step: int | None = None, tensorboard: bool = True) -> None:
         self.path = out / METRICS_FILE
-        new = not self.path.exists()
+        kept = [] if resume_step is None else rows_up_to(self.path, resume_step)
+        atomic_write_text(self.path, _csv_text([COLUMNS] + kept))
         self.fh = open(self.path, "a", newline="")
         self.w = csv.writer(self.fh)
-        if new:
-            self.w.writerow(COLUMNS)
         self.tb = None
         if tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
-                self.tb = SummaryWriter(str(out / TENSORBOARD_DIR))
             except ImportError:  # pragma: no cover - tensorboard is a dependency
-                self.tb = None
+                return
+            if resume_step is not None:
+                cut_tensorboard(out / TENSORBOARD_DIR, resume_step)
+            self.tb = SummaryWriter(str(out / TENSORBOARD_DIR))
 
     def row(self, epoch: int, step: int, split: str, metrics: dict[str, Any], fps: float = float("nan"),
             elapsed: float = float("nan")) -> None:
@@ -56,4 +120,4 @@ class TrainLog:
             self.tb.close()
 
 
-__all__ = ["METRICS_FILE", "TENSORBOARD_DIR", "COLUMNS", "TrainLog"]
+__all__ = ["METRICS_FILE", "TENSORBOARD_DIR", "COLUMNS", "HEADER", "rows_up_to", "cut_tensorboard", "TrainLog"]

@@ -11,15 +11,20 @@ learning rate 1e-3, weight decay 1e-4, batch 128, 3 epochs, softmax cross-entrop
   (``<out>/tb``): loss, accuracy, and accuracy per action (the recall of each of the 9 actions).
 * ``<out>`` is always a loadable checkpoint of the last finished epoch (``model.safetensors`` +
   ``config.json``, read back with :func:`ocdrive_agents.policies.load_checkpoint`, no pickle).
-  ``<out>/resume/`` holds the model, optimizer and position every ``--save-every`` steps, so
-  ``--resume`` continues an interrupted run where it stopped, with the same batches.
+  ``<out>/resume/state.safetensors`` holds the model, optimizer and position every ``--save-every``
+  steps, in one file renamed into place at once, so ``--resume`` continues an interrupted (even
+  ``kill -9``-ed) run where it was last saved, with the same batches, to the same weights bit for
+  bit; the logs go on from that step too.
+* ``--overwrite`` deletes only what train writes, in a directory that is a training run; a lock
+  keeps a second run out of the same ``<out>`` (:mod:`~ocdrive_agents.training.rundir`).
 * The frames are read into memory once when they fit in ``--cache-gb``; otherwise they are
   streamed in shuffled blocks of consecutive frames, read ahead by a background thread.
 
 The parts: :mod:`~ocdrive_agents.training.config` (:class:`TrainConfig`),
 :mod:`~ocdrive_agents.training.frames` (which frames, held how),
 :mod:`~ocdrive_agents.training.resume` (``<out>/resume/``), :mod:`~ocdrive_agents.training.log`
-(``metrics.csv`` and TensorBoard); this module runs the loop and the command.
+(``metrics.csv`` and TensorBoard), :mod:`~ocdrive_agents.training.rundir` (``<out>``); this
+module runs the loop and the command.
 """
 
 from __future__ import annotations
@@ -28,7 +33,6 @@ import argparse
 import json
 import math
 import os
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -45,17 +49,18 @@ from ocdrive_agents.cli import (EXIT_OK, Parser, UsageError, fraction, nonneg_in
 from ocdrive_agents.data.dataset import open_dataset
 from ocdrive_agents.files import write_json
 from ocdrive_agents.names import BOX_STREAMS, MODEL_NAMES
-from ocdrive_agents.policies import (CheckpointError, OCDrivePolicy, PolicyOutput, build_model, load_weights_into,
-                                     read_checkpoint_config, read_checkpoint_weights, save_checkpoint)
+from ocdrive_agents.policies import (CONFIG_FILE, CheckpointError, OCDrivePolicy, PolicyOutput, build_model,
+                                     load_weights_into, read_checkpoint_config, read_checkpoint_weights,
+                                     save_checkpoint)
 from ocdrive_agents.training.config import TrainConfig, TrainError
 from ocdrive_agents.training.frames import (InMemoryFrames, StreamedFrames, epoch_order, open_stores, select_frames,
                                            to_tensors)
 from ocdrive_agents.training.log import METRICS_FILE, TrainLog
-from ocdrive_agents.training.resume import (OPTIMIZER_FILE, RESUME_DIR, STATE_FILE, load_resume, restore_optimizer,
+from ocdrive_agents.training.resume import (OPTIMIZER_FILE, RESUME_DIR, STATE_FILE, has_resume, load_resume, restore,
                                             save_resume, settings_differences)
+from ocdrive_agents.training.rundir import (LOCK_FILE, RUN_FILES, SUMMARY_FILE, check_out, lock_run, make_out,
+                                            remove_run, unlock_run)
 from ocdrive_agents.training.speedbins import SpeedBins
-
-SUMMARY_FILE = "train.json"
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -94,19 +99,6 @@ def evaluate(model: OCDrivePolicy, store, batch_size: int = 256, bins: SpeedBins
 
 
 # --------------------------------------------------------------------------- setting a run up
-def _prepare_out(out: Path, resume: bool, overwrite: bool) -> None:
-    """Make ``out`` ready: empty (or replaced with ``overwrite``), or holding the run to resume."""
-    if out.exists() and any(out.iterdir()):
-        if overwrite:
-            shutil.rmtree(out)
-        elif not resume:
-            raise TrainError(f"--out {out} already holds a run; pass --resume to continue it, --overwrite to "
-                             "replace it, or choose another --out")
-    elif resume:
-        raise TrainError(f"nothing to resume in {out}; run without --resume to start")
-    out.mkdir(parents=True, exist_ok=True)
-
-
 def _settings(cfg: TrainConfig, ds, data: Path, init_from: str | os.PathLike | None) -> dict[str, Any]:
     """What ``--resume`` compares: the config, the data and the starting weights."""
     return {"config": json.loads(json.dumps(asdict(cfg))), "data": str(data.resolve()), "dataset_frames": len(ds),
@@ -142,30 +134,35 @@ def _init_weights(model: OCDrivePolicy, path: Path) -> None:
 
 
 class _Start(NamedTuple):
-    """Where a run starts: epoch, batch within it, steps done and the epochs' history."""
+    """Where a run starts: epoch, batch within it, steps done, the epochs' history and the
+    training log's window (:meth:`_Window.state`) at that batch."""
 
     epoch: int
     batch: int
     step: int
     history: list
+    window: dict | None = None
 
 
 def _start(out: Path, model: OCDrivePolicy, opt: torch.optim.Optimizer, settings: dict[str, Any], resume: bool,
            echo: Callable[[str], Any]) -> _Start:
-    """The beginning, or with ``resume`` the saved position (model, optimizer and RNG restored)."""
+    """The beginning, or with ``resume`` the saved position (model, optimizer and RNG restored).
+    A run cut off before its first save (logs, no resume state, no checkpoint) starts again."""
     if not resume:
         return _Start(0, 0, 0, [])
-    if not (out / RESUME_DIR / STATE_FILE).exists():
-        raise TrainError(f"{out} has no {RESUME_DIR}/{STATE_FILE} to resume from; start again with --overwrite")
-    loaded, saved = load_resume(out)
-    diff = settings_differences(saved["doc"].get("settings", {}), settings)
+    if not has_resume(out):
+        if (out / SUMMARY_FILE).exists() or (out / CONFIG_FILE).exists():
+            raise TrainError(f"{out} has no {RESUME_DIR}/{STATE_FILE} to resume from; start again with --overwrite")
+        echo(f"{out} has no resume state yet (cut off before its first save); starting from the beginning")
+        return _Start(0, 0, 0, [])
+    saved = load_resume(out)
+    diff = settings_differences(saved.doc.get("settings", {}), settings)
     if diff:
         raise TrainError(f"--resume with other settings than {out} was started with ({'; '.join(diff)}); "
                          "use the same flags or --overwrite")
-    model.load_state_dict(loaded.state_dict())
-    restore_optimizer(opt, saved)
-    doc = saved["doc"]
-    start = _Start(doc["epoch"], doc["batch"], doc["step"], doc.get("history", []))
+    restore(saved, model, opt, f"the resume state of {out}")
+    doc = saved.doc
+    start = _Start(doc["epoch"], doc["batch"], doc["step"], doc.get("history", []), doc.get("window"))
     echo(f"resuming {out} at epoch {start.epoch + 1}, batch {start.batch} (step {start.step})")
     return start
 
@@ -185,27 +182,36 @@ class _Run:
     bins: SpeedBins | None
     log: TrainLog
     bar: Any                         # a tqdm bar, or None
-    log_every: int
-    save_every: int
-    stop_after_steps: int | None
+    start: _Start
+    n_batches: int                   # batches per epoch
     step: int
     history: list
+    log_every: int = 50
+    save_every: int = 200
+    stop_after_steps: int | None = None
     frames_done: int = 0             # frames trained in this call
     steps_here: int = 0              # steps taken in this call
     loop_s: float = 0.0              # seconds in the epochs' batch loops
     t_start: float = field(default_factory=time.perf_counter)
 
-    def position(self, epoch: int, batch: int) -> dict[str, Any]:
-        """The resume state of the run at ``batch`` of ``epoch`` (both 0-based)."""
+    def position(self, epoch: int, batch: int, window: "_Window | None" = None) -> dict[str, Any]:
+        """The resume state of the run at ``batch`` of ``epoch`` (both 0-based), with the log's
+        ``window`` there (None at the start of an epoch)."""
         return {"epoch": epoch, "batch": batch, "step": self.step, "settings": self.settings,
-                "history": self.history}
+                "history": self.history, "window": None if window is None else window.state()}
 
 
 class _Window:
-    """The training loss and accuracy since the last log row."""
+    """The training loss and accuracy since the last log row (``saved``: a :meth:`state` to go on from)."""
 
-    def __init__(self) -> None:
+    def __init__(self, saved: dict | None = None) -> None:
         self.loss, self.correct, self.n, self.t = 0.0, 0, 0, time.perf_counter()
+        if saved:
+            self.loss, self.correct, self.n = float(saved["loss"]), int(saved["correct"]), int(saved["n"])
+
+    def state(self) -> dict[str, Any]:
+        """What a resumed run needs to log the same rows: the sums since the last row."""
+        return {"loss": self.loss, "correct": self.correct, "n": self.n}
 
     def add(self, loss: torch.Tensor, logits: torch.Tensor, label: torch.Tensor) -> None:
         self.loss += loss.item() * len(label)
@@ -239,11 +245,12 @@ def _step(run: _Run, batch: dict, epoch: int, b: int) -> tuple[torch.Tensor, tor
     return loss, logits, label
 
 
-def _train_epoch(run: _Run, store, epoch: int, first: int, n_batches: int) -> None:
-    """The batches ``first..`` of ``epoch``: steps, log rows and resume saves."""
+def _train_epoch(run: _Run, store, epoch: int, first: int, n_batches: int, window: dict | None = None) -> None:
+    """The batches ``first..`` of ``epoch`` (``window``: the log's, saved at batch ``first``):
+    steps, log rows and resume saves."""
     cfg = run.cfg
     order = epoch_order(store, np.random.default_rng([cfg.seed, epoch]))
-    window = _Window()
+    window = _Window(window)
     t_epoch = time.perf_counter()
     for b, batch in enumerate(store.batches(order, cfg.batch_size, start=first), start=first):
         window.add(*_step(run, batch, epoch, b))
@@ -257,7 +264,7 @@ def _train_epoch(run: _Run, store, epoch: int, first: int, n_batches: int) -> No
                         elapsed=time.perf_counter() - run.t_start)
             window = _Window()
         if run.step % run.save_every == 0 and b + 1 < n_batches:
-            save_resume(run.out, run.model, run.opt, run.position(epoch, b + 1))
+            save_resume(run.out, run.model, run.opt, run.position(epoch, b + 1, window))
     run.loop_s += time.perf_counter() - t_epoch
 
 
@@ -293,6 +300,10 @@ def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, res
           init_from: str | os.PathLike | None = None, device: str = "cpu") -> dict:
     """Train and return the summary written to ``<out>/train.json``.
 
+    ``resume`` goes on from ``<out>``'s resume state; ``overwrite`` first deletes the run in
+    ``<out>`` (what may be deleted or resumed, and the lock that makes a second run into the same
+    ``<out>`` a :class:`TrainError`: :mod:`~ocdrive_agents.training.rundir`).
+
     ``stop_after_steps`` interrupts the run (``KeyboardInterrupt``) after that many steps in this
     call, as Ctrl-C would: for tests of ``resume``.
 
@@ -306,41 +317,74 @@ def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, res
     """
     out, data = Path(out), Path(data)
     ds = open_dataset(data)
+    existing = check_out(out, resume, overwrite)
+    make_out(out)
+    lock = lock_run(out)
+    try:
+        if overwrite and existing:
+            remove_run(out, existing, echo)
+        pace = dict(log_every=log_every, save_every=save_every, stop_after_steps=stop_after_steps)
+        run, stores, split = _set_up(cfg, ds, data, out, resume, init_from, device, cache_gb, progress, echo, pace)
+        _loop(run, stores)
+        elapsed = time.perf_counter() - run.t_start
+        summary = {"settings": run.settings, "split": split.info, "history": run.history, "train_seconds": elapsed,
+                   "load_seconds": stores.load_seconds, "frames_per_s": run.frames_done / max(elapsed, 1e-9),
+                   "step_frames_per_s": run.frames_done / max(run.loop_s, 1e-9),
+                   "chance_loss": _chance_loss(ds, split.train, split.val, run.bins), "in_memory": stores.in_memory}
+        write_json(out / SUMMARY_FILE, summary)
+        return summary
+    finally:
+        unlock_run(out, lock)
+
+
+class _Split(NamedTuple):
+    """The frames a run trains and validates on (indices into the dataset), and how they were chosen."""
+
+    train: np.ndarray
+    val: np.ndarray
+    info: dict
+
+
+def _set_up(cfg: TrainConfig, ds, data: Path, out: Path, resume: bool, init_from: str | os.PathLike | None,
+            device: str, cache_gb: float, progress: bool, echo: Callable[[str], Any],
+            pace: dict[str, Any]) -> tuple[_Run, Any, _Split]:
+    """The run in the locked ``out``: the model (fresh, or where the resume state left it), the
+    frames and the logs (gone on from the resumed step); ``pace``: :class:`_Run`'s
+    ``log_every``, ``save_every`` and ``stop_after_steps``."""
     manifest = ds.manifest
     image_size = manifest.get("image_size") or manifest.get("settings", {}).get("image_size")  # None: the default
-    _prepare_out(out, resume, overwrite)
     torch.manual_seed(cfg.seed)
-    train_idx, val_idx, split_info = select_frames(ds, cfg)
+    split = _Split(*select_frames(ds, cfg))
     settings = _settings(cfg, ds, data, init_from)
     model, dev = _build_model(cfg, image_size, init_from, device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = _start(out, model, opt, settings, resume, echo)
-    stores = open_stores(ds, train_idx, val_idx, cfg, model.config.image_size, cache_gb, progress)
+    stores = open_stores(ds, split.train, split.val, cfg, model.config.image_size, cache_gb, progress)
     n_batches = int(math.ceil(stores.train.n / cfg.batch_size))
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=cfg.epochs * n_batches, initial=start.epoch * n_batches + start.batch,
                    desc=f"train {cfg.model}", unit="batch", dynamic_ncols=True)
+    log = TrainLog(out, resume_step=start.step if resume else None)
     run = _Run(cfg=cfg, out=out, data=data, settings=settings, model=model, opt=opt, device=dev, bins=cfg.speed_bins(),
-               log=TrainLog(out), bar=bar, log_every=log_every, save_every=save_every,
-               stop_after_steps=stop_after_steps, step=start.step, history=start.history)
-    model.train()
+               log=log, bar=bar, start=start, n_batches=n_batches, step=start.step, history=start.history, **pace)
+    return run, stores, split
+
+
+def _loop(run: _Run, stores) -> None:
+    """The epochs from the run's start to the last, each validated and saved."""
+    start = run.start
+    run.model.train()
     try:
-        for epoch in range(start.epoch, cfg.epochs):
-            _train_epoch(run, stores.train, epoch, start.batch if epoch == start.epoch else 0, n_batches)
+        for epoch in range(start.epoch, run.cfg.epochs):
+            first = start.batch if epoch == start.epoch else 0
+            _train_epoch(run, stores.train, epoch, first, run.n_batches, start.window if first else None)
             _end_epoch(run, epoch, stores.val)
     finally:
-        if bar is not None:
-            bar.close()
+        if run.bar is not None:
+            run.bar.close()
         run.log.close()
-    elapsed = time.perf_counter() - run.t_start
-    summary = {"settings": settings, "split": split_info, "history": run.history, "train_seconds": elapsed,
-               "load_seconds": stores.load_seconds, "frames_per_s": run.frames_done / max(elapsed, 1e-9),
-               "step_frames_per_s": run.frames_done / max(run.loop_s, 1e-9),
-               "chance_loss": _chance_loss(ds, train_idx, val_idx, run.bins), "in_memory": stores.in_memory}
-    write_json(out / SUMMARY_FILE, summary)
-    return summary
 
 
 # --------------------------------------------------------------------------- CLI
@@ -349,11 +393,14 @@ def build_parser() -> Parser:
     d = TrainConfig()
     ap = Parser(prog="python -m ocdrive_agents.train", description=__doc__.split("\n\n")[0].replace("``", ""),
                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                epilog="Exit codes: 0 done, 1 error (one line on stderr), 2 bad arguments, "
+                epilog=f"One run at a time writes in --out ({LOCK_FILE}); a second one is refused. "
+                       "Exit codes: 0 done, 1 error (one line on stderr), 2 bad arguments, "
                        "130 interrupted (rerun with --resume).")
     ap.add_argument("--model", required=True, help=f"policy to train: one of {', '.join(MODEL_NAMES)}")
     ap.add_argument("--data", required=True, type=Path, help="dataset directory written by ocdrive_agents.collect")
-    ap.add_argument("--out", required=True, type=Path, help="run directory (checkpoint, metrics.csv, tb/, train.json)")
+    ap.add_argument("--out", required=True, type=Path,
+                    help=f"run directory, created if missing; empty unless --resume or --overwrite. Train writes "
+                         f"only {', '.join(RUN_FILES)} there")
     ap.add_argument("--boxes", default=d.boxes, choices=BOX_STREAMS,
                     help=f"box stream the object models see (default: {d.boxes})")
     ap.add_argument("--epochs", type=positive_int, default=d.epochs,
@@ -381,8 +428,14 @@ def build_parser() -> Parser:
     ap.add_argument("--threads", type=nonneg_int, default=0, help="torch CPU threads (default: 0 = torch's choice)")
     ap.add_argument("--device", default="cpu", help="torch device, e.g. cuda (default: cpu)")
     g = ap.add_mutually_exclusive_group()
-    g.add_argument("--resume", action="store_true", help="continue the interrupted run in --out (same flags)")
-    g.add_argument("--overwrite", action="store_true", help="delete the run in --out and start again")
+    g.add_argument("--resume", action="store_true",
+                   help="continue the interrupted (or killed) run in --out from its last save, to the weights an "
+                        "uninterrupted run reaches (same flags); the logs go on from that step")
+    g.add_argument("--overwrite", action="store_true",
+                   help=f"delete the run in --out and start again. Only a training run is emptied: a directory "
+                        f"holding {SUMMARY_FILE}, a checkpoint's {CONFIG_FILE}, {RESUME_DIR}/ or train's "
+                        f"{METRICS_FILE}; only the files train writes are deleted, any other file is kept; "
+                        f"any other directory is refused, untouched")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     return ap
 
@@ -427,4 +480,4 @@ def main(argv: list[str] | None = None) -> int:
 
 __all__ = ["TrainConfig", "TrainError", "InMemoryFrames", "StreamedFrames", "select_frames", "to_tensors", "evaluate",
            "target_logits", "train", "build_parser", "main", "SUMMARY_FILE", "METRICS_FILE", "RESUME_DIR",
-           "STATE_FILE", "OPTIMIZER_FILE"]
+           "STATE_FILE", "OPTIMIZER_FILE", "LOCK_FILE", "RUN_FILES"]

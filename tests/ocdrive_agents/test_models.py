@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
 
@@ -378,6 +379,8 @@ def test_save_load_round_trip(tmp_path):
         a, b = model(d["image"], d["boxes"], d["box_mask"]), loaded(d["image"], d["boxes"], d["box_mask"])
         assert torch.equal(a.logits, b.logits) and torch.equal(a.offline_logits, b.offline_logits)
     assert sorted(p.name for p in (tmp_path / "sparse").iterdir()) == ["config.json", "model.safetensors"]
+    recorded = json.loads((tmp_path / "sparse" / "config.json").read_text())["weights_sha256"]
+    assert recorded == hashlib.sha256((tmp_path / "sparse" / "model.safetensors").read_bytes()).hexdigest()
 
 
 def _one_line_error(fn, match: str) -> str:

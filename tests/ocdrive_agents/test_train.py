@@ -76,6 +76,9 @@ def test_interrupted_run_resumes_to_the_same_weights(data, tmp_path):
         train(cfg, data, tmp_path / "cut", **quiet)
     resumed = train(cfg, data, tmp_path / "cut", resume=True, **quiet)
     assert resumed["history"][-1]["step"] == full["history"][-1]["step"]
+    # the log rows after the last save (step 20) were dropped on resume: each step once, as uninterrupted
+    rows = [(tmp_path / r / "metrics.csv").read_text().splitlines() for r in ("full", "cut")]
+    assert [r.split(",")[:-2] for r in rows[0]] == [r.split(",")[:-2] for r in rows[1]]
     a, _ = load_checkpoint(tmp_path / "full")
     b, _ = load_checkpoint(tmp_path / "cut")
     for (k, va), (_, vb) in zip(a.state_dict().items(), b.state_dict().items()):
