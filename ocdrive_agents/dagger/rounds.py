@@ -78,6 +78,7 @@ SCHEMA_VERSION = 1
 SUMMARY_NAME = "dagger.json"
 LOCK_NAME = ".dagger.lock"
 DATA_DIR = "data"
+EVAL_DIR = "eval"                   # round-<i>/eval: the round's closed-loop evaluation
 EVAL_IMAGE_SIZE = (96, 160)
 """The images of the closed-loop evaluation: :func:`~ocdrive_agents.evaluation.rollout.run_evaluation`
 renders at the env's default size."""
@@ -229,6 +230,7 @@ def _train(run: _Run, r: int, aggregate_frames: int) -> tuple[dict, str, Path | 
         s = summary.get("settings", {})
         if s.get("dataset_frames") != aggregate_frames or s.get("config", {}).get("epochs") != tcfg.epochs:
             summary, again = None, False
+            shutil.rmtree(run_dir / EVAL_DIR, ignore_errors=True)   # it evaluated the out-of-date model
     if summary is None:
         summary = train(tcfg, run.data_dir, run_dir, resume=again, overwrite=not again, progress=run.progress,
                         echo=run.echo, init_from=init_from, device=run.device)
@@ -240,7 +242,7 @@ def _evaluate(run: _Run, r: int, locations: list, protocol: Protocol) -> dict | 
     cfg, run_dir = run.cfg, run.out / f"round-{r}"
     if cfg.eval_rollouts <= 0:
         return None
-    return run_evaluation(cfg.model, locations, cfg.boxes, protocol, run_dir / "eval", checkpoint=run_dir,
+    return run_evaluation(cfg.model, locations, cfg.boxes, protocol, run_dir / EVAL_DIR, checkpoint=run_dir,
                           seed=cfg.seed, workers=cfg.workers, progress=run.progress)
 
 
