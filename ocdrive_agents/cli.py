@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import numbers
 import re
 import shlex
 import signal
@@ -52,8 +53,7 @@ class Parser(argparse.ArgumentParser):
 # ------------------------------------------------------------------------------ validators
 def check_whole(name: str, value: Any, low: int, high: int, error: type[Exception] = OCDriveError) -> int:
     """``value`` as an ``int`` if it is a whole number (not a bool) in ``[low, high]``, else ``error``."""
-    if isinstance(value, bool) or not isinstance(value, int) and not (hasattr(value, "__index__")
-                                                                       and not isinstance(value, float)):
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise error(f"{name}={value!r} must be a whole number in [{low}, {high}]")
     v = int(value)
     if not low <= v <= high:
@@ -80,7 +80,8 @@ def check_image_size(name: str, value: Any, error: type[Exception] = OCDriveErro
         size = tuple(value)
     except TypeError:
         size = ()
-    if len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi for v in size):
+    if len(size) != 2 or not all(isinstance(v, numbers.Integral) and not isinstance(v, bool) and lo <= v <= hi
+                                 for v in size):
         raise error(f"{name}={value!r} must be (height, width) in whole pixels, each {lo}..{hi}")
     return int(size[0]), int(size[1])
 

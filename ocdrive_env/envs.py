@@ -15,7 +15,7 @@ from .errors import OCDriveError, check_choice
 from .locations import parse_location
 from .sensors import Camera, CameraConfig, DetectorConfig, NoisyDetector, TopDownMap
 from .sensors.overlay import draw_boxes
-from .spec import BOX_STREAMS, FRAME_HZ, IMAGE_SIDE_PX, MAX_BOXES, NO_COLLISION
+from .spec import BOX_STREAMS, FRAME_HZ, IMAGE_SIDE_PX, IMAGE_SIZE, MAX_BOXES, NO_COLLISION
 from .world.sim import World
 
 RESET_OPTIONS = ("location", "episode_s")
@@ -109,7 +109,7 @@ class OCDriveEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": FRAME_HZ}
 
     def __init__(self, scene: str = "urban", location: str | int | None = "train", boxes: str = "gt",
-                 action_mode: str = "discrete", image_size: tuple[int, int] = (96, 160),
+                 action_mode: str = "discrete", image_size: tuple[int, int] = IMAGE_SIZE,
                  n_vehicles: int | None = None, n_pedestrians: int | None = None,
                  speed_limit_kmh: float = 20.0, time_of_day_h: float | None = None,
                  episode_s: float = 120.0, terminate_on_collision: bool = False,

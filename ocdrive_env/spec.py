@@ -28,6 +28,9 @@ MAX_BOXES: int = 32
 COLLISION_KINDS: tuple[str, ...] = ("vehicle", "pedestrian", "static")
 """What the ego can hit; ``info["collision"]`` is one of these or ``"none"``."""
 
+IMAGE_SIZE: tuple[int, int] = (96, 160)
+"""The camera's default image ``(height, width)`` in pixels."""
+
 IMAGE_SIDE_PX: tuple[int, int] = (8, 2048)
 """Smallest and largest camera image side (height or width) in pixels, inclusive."""
 

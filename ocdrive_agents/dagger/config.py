@@ -7,7 +7,7 @@ import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from ocdrive_env.spec import BOX_STREAMS, ENV_SCENES, frames_for
+from ocdrive_env.spec import BOX_STREAMS, ENV_SCENES, IMAGE_SIZE, frames_for
 
 from ocdrive_agents.cli import SEED_MAX, check_image_size, check_number, check_whole, command_line
 from ocdrive_agents.dagger.mixture import DaggerError
@@ -63,7 +63,7 @@ class DaggerConfig:
     round_epochs: int = 1
     round0_frames: int = 20000
     episode_s: float = 60.0
-    image_size: tuple[int, int] = (96, 160)
+    image_size: tuple[int, int] = IMAGE_SIZE
     eval_rollouts: int = 1
     eval_minutes: float = 2.0
     workers: int = field(default_factory=default_workers)

@@ -16,6 +16,7 @@ import numpy as np
 
 from ocdrive_env.envs import OCDriveEnv
 from ocdrive_env.errors import OCDriveError
+from ocdrive_env.spec import IMAGE_SIZE
 
 from ocdrive_agents.data.episodes import (ENV_SCENES, FRAME_FIELDS, FUTURE_FRAMES, Episode, EpisodeRecorder,
                                           episode_attrs, episode_seconds, fits)
@@ -51,7 +52,7 @@ class MixtureSpec:
     frames: int
     round: int
     beta: float
-    image_size: tuple[int, int] = (96, 160)
+    image_size: tuple[int, int] = IMAGE_SIZE
     boxes: str = "gt"
     location: str = "train"
 

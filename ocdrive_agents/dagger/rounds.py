@@ -61,6 +61,7 @@ from pathlib import Path
 from typing import Callable
 
 import ocdrive_env
+from ocdrive_env.spec import IMAGE_SIZE
 
 from ocdrive_agents.dagger.aggregate import Aggregate, clean, import_round0, remove_staging
 from ocdrive_agents.dagger.collection import collect_round, episode_seed, plan_round  # noqa: F401 (re-exported)
@@ -79,7 +80,7 @@ SUMMARY_NAME = "dagger.json"
 LOCK_NAME = ".dagger.lock"
 DATA_DIR = "data"
 EVAL_DIR = "eval"                   # round-<i>/eval: the round's closed-loop evaluation
-EVAL_IMAGE_SIZE = (96, 160)
+EVAL_IMAGE_SIZE = IMAGE_SIZE
 """The images of the closed-loop evaluation: :func:`~ocdrive_agents.evaluation.rollout.run_evaluation`
 renders at the env's default size."""
 

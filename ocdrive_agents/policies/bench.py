@@ -12,13 +12,13 @@ import torch
 import torch.nn.functional as F
 
 from ocdrive_env.control import N_ACTIONS
-from ocdrive_env.spec import MAX_BOXES
+from ocdrive_env.spec import IMAGE_SIZE, MAX_BOXES
 
 from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.policies.policy import build_model
 
 
-def synthetic_batch(batch: int, image_size: tuple[int, int] = (96, 160), max_boxes: int = MAX_BOXES,
+def synthetic_batch(batch: int, image_size: tuple[int, int] = IMAGE_SIZE, max_boxes: int = MAX_BOXES,
                     generator: torch.Generator | None = None, n_boxes: Iterable[int] | None = None) -> dict[str, torch.Tensor]:
     """A random batch shaped like the env's observations: ``image [B, H, W, 3]`` uint8, ``boxes
     [B, K, 4]``, ``box_mask [B, K]``, ``speed [B, 1]``, ``action [B]``.
@@ -46,7 +46,7 @@ def synthetic_batch(batch: int, image_size: tuple[int, int] = (96, 160), max_box
 
 
 def benchmark(names: Iterable[str] = MODEL_NAMES, batch: int = 128, steps: int = 8, warmup: int = 2,
-              image_size: tuple[int, int] = (96, 160), seed: int = 0,
+              image_size: tuple[int, int] = IMAGE_SIZE, seed: int = 0,
               overrides: Mapping[str, Any] | None = None) -> dict[str, dict[str, float]]:
     """Frames per second of each model on tensors already in memory (no data loading).
 

@@ -8,14 +8,14 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 from ocdrive_env.errors import OCDriveError
+from ocdrive_env.spec import IMAGE_SIZE
 
-from ocdrive_agents.cli import check_whole
+from ocdrive_agents.cli import check_image_size, check_whole
 from ocdrive_agents.names import MODEL_NAMES
 
 SPEED_SCALE_MPS = 10.0
 """The ego speed (m/s) is divided by this before it enters the final layer (``use_speed=True``)."""
 
-IMAGE_SIDE_RANGE = (16, 4096)
 """Image sides (pixels) a model config accepts: wider than the env's, for footage of other cameras."""
 
 
@@ -38,7 +38,7 @@ class ModelConfig:
     """which head: one of :data:`~ocdrive_agents.names.MODEL_NAMES`"""
     k: int = 5
     """objects kept by the sparse heads (``sparse``, ``sparse_concat``, ``heuristic``)"""
-    image_size: tuple[int, int] = (96, 160)
+    image_size: tuple[int, int] = IMAGE_SIZE
     """(height, width) of the images the model is trained on, in pixels (recorded for users and
     the benchmark; the network is fully convolutional and runs on other sizes too)"""
     backbone: str = "small"
@@ -121,14 +121,7 @@ class ModelConfig:
 
 
 def _image_size(value: Any) -> tuple[int, int]:
-    low, high = IMAGE_SIDE_RANGE
-    try:
-        size = tuple(int(v) for v in value)
-    except (TypeError, ValueError):
-        size = ()
-    if len(size) != 2 or not all(low <= v <= high for v in size):
-        raise ModelError(f"image_size={value!r} must be (height, width), each {low}..{high} pixels")
-    return size
+    return check_image_size("image_size", value, ModelError)
 
 
 def _channels(value: Any) -> tuple[int, ...]:
@@ -149,4 +142,4 @@ def check_fields(data: Mapping[str, Any], what: str) -> None:
         raise ModelError(f"unknown {what} field(s) {', '.join(map(repr, unknown))}; known: {', '.join(sorted(known))}")
 
 
-__all__ = ["ModelConfig", "ModelError", "CheckpointError", "SPEED_SCALE_MPS", "IMAGE_SIDE_RANGE", "check_fields"]
+__all__ = ["ModelConfig", "ModelError", "CheckpointError", "SPEED_SCALE_MPS", "check_fields"]

@@ -18,6 +18,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ocdrive_env.spec import IMAGE_SIZE
 from ocdrive_env.world.scene import KIND_NAMES, PEDESTRIAN, VEHICLE
 
 from .detector import DetectorConfig, NoisyDetector
@@ -242,7 +243,7 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _synthetic_gt(n_frames: int, rng: np.random.Generator, image_hw=(96, 160),
+def _synthetic_gt(n_frames: int, rng: np.random.Generator, image_hw=IMAGE_SIZE,
                   episode_len: int = 60) -> list[dict[str, np.ndarray]]:
     """Frames of tracked objects with a realistic spread of sizes and occlusions: per episode
     of ``episode_len`` frames, ~20 objects (70 % vehicles; ~6 in view per frame), each in view
@@ -290,7 +291,7 @@ def _synthetic_gt(n_frames: int, rng: np.random.Generator, image_hw=(96, 160),
 
 
 def benchmark_detector(n_frames: int = 2000, seed: int = 0,
-                       config: DetectorConfig | None = None, image_hw=(96, 160),
+                       config: DetectorConfig | None = None, image_hw=IMAGE_SIZE,
                        verbose: bool = True) -> dict:
     """Runs the detector on synthetic GT frames (see ``_synthetic_gt``) and returns the
     :func:`evaluate` result plus ``us_per_frame`` and ``gt_per_frame``; prints the table when

@@ -89,7 +89,7 @@ def test_beta_schedules_give_the_documented_values():
 
 @pytest.mark.parametrize("bad", [dict(rounds=0), dict(beta="exponential", beta_param=1.5), dict(model="resnet"),
                                  dict(max_frames=100, frames_per_round=200), dict(retrain="warm"), dict(boxes="lidar"),
-                                 dict(eval_minutes=0), dict(image_size=(8, 8)), dict(env_id="CartPole-v1")])
+                                 dict(eval_minutes=0), dict(image_size=(7, 7)), dict(env_id="CartPole-v1")])
 def test_config_rejects_bad_settings(bad):
     with pytest.raises(DaggerError):
         DaggerConfig(workers=1, **bad)
