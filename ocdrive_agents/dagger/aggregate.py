@@ -7,7 +7,9 @@ fields of :data:`ocdrive_agents.data.episodes.FRAME_FIELDS` plus, per frame,
 ``learner_action``). Round-0 shards are copies of the expert dataset with those columns added
 (round 0, expert acted, no learner action). ``manifest.json`` lists per shard its round, and per
 round what was collected and dropped (``rounds``), where the next shard and episode numbers
-start, and where round 0 came from (``round0_source``).
+start, and where round 0 came from (``round0_source``); its ``kind`` is ``dagger``, the rule
+:func:`~ocdrive_agents.data.dataset.open_dataset` checks it by (its shards in round order, each
+round's frames as recorded: see :mod:`ocdrive_agents.data.manifest`).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from ocdrive_env.spec import ENV_SCENES
 from ocdrive_agents.dagger.config import DaggerConfig
 from ocdrive_agents.dagger.mixture import DAGGER_FIELDS, DaggerError
 from ocdrive_agents.data.collect import Settings, collect
-from ocdrive_agents.data.dataset import (MANIFEST_NAME, TMP_SUFFIX, DatasetError, check_shard, copy_shard,
+from ocdrive_agents.data.dataset import (KIND_DAGGER, MANIFEST_NAME, TMP_SUFFIX, DatasetError, check_shard, copy_shard,
                                          read_manifest, rewrite_shard, shard_name)
 
 EXPERT_DIR = "expert-data"
@@ -203,7 +205,7 @@ class Aggregate:
 
     def manifest(self, cfg: DaggerConfig, command: str) -> dict:
         """The aggregate's ``manifest.json`` (for :func:`~ocdrive_agents.data.dataset.write_manifest`)."""
-        return {"package_version": ocdrive_env.__version__, "dagger": True, "env_id": cfg.env_id,
+        return {"package_version": ocdrive_env.__version__, "kind": KIND_DAGGER, "dagger": True, "env_id": cfg.env_id,
                 "scene": ENV_SCENES[cfg.env_id], "image_size": list(cfg.image_size), "seed": cfg.seed,
                 "expert": asdict(ExpertConfig()), "round0_source": self.source,
                 "n_frames": self.n_frames, "n_episodes": int(sum(e["episodes"] for e in self.shards)),

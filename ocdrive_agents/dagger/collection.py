@@ -3,13 +3,12 @@ expert/learner mixture in worker processes, written as shards of the aggregate.
 
 Episode ``j`` of round ``i`` is seeded by ``SeedSequence([seed, i, j])`` (location, traffic,
 route, and the per-frame coin of who acts), so a round does not depend on the number of
-workers. Episodes are grouped into shards of consecutive episodes as the collection does
-(:func:`ocdrive_agents.data.collect.plan_shards`).
+workers. Episodes are grouped into shards of consecutive episodes by the collection's rule
+(:mod:`ocdrive_agents.data.plan`).
 """
 
 from __future__ import annotations
 
-import math
 import multiprocessing as mp
 import signal
 import time
@@ -20,8 +19,8 @@ import numpy as np
 from ocdrive_agents.dagger.config import DaggerConfig
 from ocdrive_agents.dagger.mixture import MixtureSpec, drive_mixture_episode, make_mixture_env
 from ocdrive_agents.dagger.schedule import beta_schedule
-from ocdrive_agents.data.collect import MIN_SHARDS, SHARD_TARGET_FRAMES
 from ocdrive_agents.data.dataset import ShardWriter, shard_name
+from ocdrive_agents.data.plan import episode_lengths, group_shards
 from ocdrive_agents.drivers import PolicyDriver
 from ocdrive_agents.policies import load_checkpoint
 
@@ -40,16 +39,11 @@ def plan_round(cfg: DaggerConfig, round_index: int, first_episode: int) -> list[
 
     ``cfg.frames_per_round`` frames in episodes of ``cfg.episode_frames`` (the last one
     shorter), numbered from ``first_episode``."""
-    per = cfg.episode_frames
-    n = math.ceil(cfg.frames_per_round / per)
     beta = beta_schedule(cfg.beta, cfg.beta_param, round_index, cfg.rounds)
     specs = [MixtureSpec(env_id=cfg.env_id, index=first_episode + j, seed=episode_seed(cfg.seed, round_index, j),
-                         frames=per if j < n - 1 else cfg.frames_per_round - per * (n - 1), round=round_index,
-                         beta=beta, image_size=tuple(cfg.image_size), boxes=cfg.boxes)
-             for j in range(n)]
-    per_shard = max(1, round(SHARD_TARGET_FRAMES / per))
-    per_shard = max(1, min(per_shard, math.ceil(n / MIN_SHARDS)))
-    return [specs[a:a + per_shard] for a in range(0, n, per_shard)]
+                         frames=frames, round=round_index, beta=beta, image_size=tuple(cfg.image_size), boxes=cfg.boxes)
+             for j, frames in enumerate(episode_lengths(cfg.frames_per_round, cfg.episode_frames))]
+    return group_shards(specs, cfg.episode_frames)
 
 
 # ------------------------------------------------------------------------------ the workers

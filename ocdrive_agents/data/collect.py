@@ -3,7 +3,8 @@
 The job is a deterministic list of episodes: ``--frames`` is cut into episodes of
 ``--episode-s`` seconds (12 frames a second; the last one shorter), episode ``i`` is driven from
 the seed ``SeedSequence([--seed, i])`` at a random training location, and consecutive episodes
-are grouped into shards of a fixed size (:func:`plan_shards`). Worker processes take shards
+are grouped into shards of a fixed size (:func:`plan_shards`, by the rule of
+:mod:`ocdrive_agents.data.plan`). Worker processes take shards
 from a queue, each reusing one environment, and write them through :class:`ShardWriter` (a
 ``.tmp`` file renamed when complete). What is collected depends only on the settings, never on
 ``--workers``.
@@ -11,14 +12,18 @@ from a queue, each reusing one environment, and write them through :class:`Shard
 ``manifest.json`` is written at the start with ``complete: false`` and rewritten at the end with
 the counts and ``complete: true``. An interrupted run (Ctrl-C, a kill, a crash) keeps its
 complete shards; the same command with ``--resume`` checks the settings match, deletes the
-stray ``.tmp`` files and collects only what is missing or damaged.
+stray ``.tmp`` files, verifies every shard it finds in full (every chunk of every field and the
+episodes table read through their checksums, and the shard's env, image size, driver, settings
+and episodes, by index, seed and length, those of the plan; :func:`verify_kept`) and collects
+again what is missing, damaged or another collection's. The result is the uninterrupted
+collection, byte for byte.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
-import math
 import multiprocessing as mp
 import os
 import queue
@@ -37,14 +42,14 @@ from ocdrive_env.expert import ExpertConfig
 from ocdrive_env.locations import N_TEST
 from ocdrive_env.spec import ENV_SCENES, FRAME_HZ, frames_for
 
-from ocdrive_agents import cli
-from ocdrive_agents.data.dataset import (MANIFEST_NAME, TMP_SUFFIX, DatasetError, ShardWriter, check_shard, dataset_files,
-                                         lock_directory, read_manifest, shard_name, unlock_directory, write_manifest)
+from ocdrive_agents import cli, workers
+from ocdrive_agents.data.dataset import (KIND_COLLECTION, MANIFEST_NAME, SETTINGS_DIGEST, TMP_SUFFIX, DatasetError,
+                                         ShardWriter, dataset_files, lock_directory, read_manifest, shard_name,
+                                         unlock_directory, verify_shard, write_manifest)
 from ocdrive_agents.data.episodes import DRIVERS, EpisodeSpec, drive_episode, make_env
 from ocdrive_agents.data.noise import NoiseConfig
+from ocdrive_agents.data.plan import MIN_SHARDS, SHARD_TARGET_FRAMES, episode_lengths, group_shards  # noqa: F401
 
-SHARD_TARGET_FRAMES = 3600    # a shard holds about this many frames (5 min of driving) ...
-MIN_SHARDS = 16               # ... but a job is cut into at least this many shards when it can be
 LOCK_NAME = ".collect.lock"
 LOCATIONS = ("train", "test")
 MAX_FRAMES = 100_000_000      # 1e8 frames (about 3.2 simulated months; 530 GB of shards): the largest job accepted
@@ -94,6 +99,14 @@ class Settings:
                           "image_size": list(self.image_size), "driver": self.driver,
                           "noise": _config_dict(self.noise), "expert": _config_dict(self.expert)})
 
+    def digest(self) -> str:
+        """SHA-256 (hex) of :meth:`record` without ``frames_requested``: of everything that decides
+        what an episode of a given index and length holds (``--frames`` decides only how many
+        there are). Its shards and manifest carry it as
+        :data:`~ocdrive_agents.data.manifest.SETTINGS_DIGEST`."""
+        record = {k: v for k, v in self.record().items() if k != "frames_requested"}
+        return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
+
     def command(self, out: Path) -> str:
         """The command line that collects exactly this dataset into ``out``."""
         return cli.command_line(PROG, self, FLAGS, extra={"--noise-every": float(self.noise.every_s),
@@ -130,12 +143,9 @@ def episode_seed(seed: int, index: int) -> int:
 
 def plan_episodes(settings: Settings) -> list[EpisodeSpec]:
     """The job's episodes, in order: ``frames`` cut into ``episode_frames`` pieces, last one shorter."""
-    per = settings.episode_frames
-    n = math.ceil(settings.frames / per)
     n_test = N_TEST[ENV_SCENES[settings.env_id]]
     specs = []
-    for i in range(n):
-        frames = per if i < n - 1 else settings.frames - per * (n - 1)
+    for i, frames in enumerate(episode_lengths(settings.frames, settings.episode_frames)):
         specs.append(EpisodeSpec(env_id=settings.env_id, index=i, seed=episode_seed(settings.seed, i), frames=frames,
                                  image_size=tuple(settings.image_size), driver=settings.driver,
                                  noise=settings.noise, expert=settings.expert,
@@ -146,19 +156,45 @@ def plan_episodes(settings: Settings) -> list[EpisodeSpec]:
 def plan_shards(settings: Settings) -> list[ShardPlan]:
     """Group the episodes into shards of ``E`` consecutive episodes, ``E`` = the number that makes
     about :data:`SHARD_TARGET_FRAMES` frames, lowered so a job has at least :data:`MIN_SHARDS`
-    shards when it has that many episodes (so small jobs still spread over the workers)."""
-    specs = plan_episodes(settings)
-    per_shard = max(1, round(SHARD_TARGET_FRAMES / settings.episode_frames))
-    per_shard = max(1, min(per_shard, math.ceil(len(specs) / MIN_SHARDS)))
-    return [ShardPlan(k, shard_name(k), tuple(specs[a:a + per_shard]))
-            for k, a in enumerate(range(0, len(specs), per_shard))]
+    shards when it has that many episodes (:func:`ocdrive_agents.data.plan.group_shards`)."""
+    groups = group_shards(plan_episodes(settings), settings.episode_frames)
+    return [ShardPlan(k, shard_name(k), tuple(group)) for k, group in enumerate(groups)]
+
+
+def shard_attrs(settings: Settings, plan: ShardPlan) -> dict:
+    """The root attributes of the shard ``plan`` of the collection ``settings``."""
+    return {"env_id": settings.env_id, "image_size": list(settings.image_size), "driver": settings.driver,
+            "shard": plan.index, "first_episode": plan.episodes[0].index, SETTINGS_DIGEST: settings.digest()}
+
+
+def verify_kept(path: Path, plan: ShardPlan, settings: Settings) -> None:
+    """Check the shard ``path`` in full: every checksum (:func:`~ocdrive_agents.data.shards.verify_shard`)
+    and that it is ``plan``'s shard of the collection ``settings`` (its attributes as
+    :func:`shard_attrs`, minus the settings digest that shards written before it lack, and its
+    episodes' indices, seeds and lengths those of the plan). Raises :class:`DatasetError`."""
+    info = verify_shard(path, plan.frames, len(plan.episodes))
+    attrs, table = info["attrs"], info["episodes"]
+    want = shard_attrs(settings, plan)
+    digest = want.pop(SETTINGS_DIGEST)
+    diffs = [f"{key} {attrs.get(key)!r}, the plan's {value!r}" for key, value in want.items() if attrs.get(key) != value]
+    if attrs.get(SETTINGS_DIGEST, digest) != digest:
+        diffs.append("collected with other settings (seed, episode length, locations, noise or expert)")
+    planned = {"index": [e.index for e in plan.episodes], "seed": [e.seed for e in plan.episodes],
+               "length": [e.frames for e in plan.episodes], "driver": [settings.driver] * len(plan.episodes)}
+    for key, value in planned.items():
+        wrong = [j for j, (got, planned_value) in enumerate(zip(table[key], value)) if got != planned_value]
+        if wrong:
+            j = wrong[0]
+            diffs.append(f"episode {plan.episodes[j].index} has {key} {table[key][j]!r}, the plan's {value[j]!r}")
+    if diffs:
+        raise DatasetError(f"shard {path} is not this collection's ({'; '.join(diffs[:2])})")
 
 
 # ------------------------------------------------------------------------------------ workers
 def _worker(tasks, results, parent_pid: int, lock_fd: int | None) -> None:
     """Worker process: take shards from ``tasks`` until ``None``, write them, report to ``results``."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)      # the main process handles Ctrl-C
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)     # and stops workers with SIGTERM: die quietly
+    workers.watch_parent(parent_pid)                 # Ctrl-C is the main process's; die with it, even on kill -9
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)     # the main process stops workers with SIGTERM: die quietly
     if lock_fd is not None:
         try:
             os.close(lock_fd)                            # the lock belongs to the main process
@@ -207,14 +243,13 @@ def _run_workers(todo: list[ShardPlan], out: Path, settings: Settings, n_workers
 
     ctx = _mp_context()
     tasks, results = ctx.Queue(), ctx.Queue()
-    attrs = {"env_id": settings.env_id, "image_size": list(settings.image_size), "driver": settings.driver}
     n_workers = max(1, min(n_workers, len(todo)))
     procs = [ctx.Process(target=_worker, args=(tasks, results, os.getpid(), lock_fd), daemon=True,
                          name=f"collect-worker-{w}") for w in range(n_workers)]
     for p in procs:          # before the first put: no queue feeder thread exists at fork time
         p.start()
     for plan in todo:
-        tasks.put((plan, str(out / plan.file), {**attrs, "shard": plan.index, "first_episode": plan.episodes[0].index}))
+        tasks.put((plan, str(out / plan.file), shard_attrs(settings, plan)))
     for _ in range(n_workers):
         tasks.put(None)
     remaining = {plan.index for plan in todo}
@@ -271,7 +306,8 @@ def _lock(out: Path):
 
 def _manifest(settings: Settings, plans: list[ShardPlan], out: Path, n_workers: int, complete: bool,
               done: set[int], extra: dict | None = None) -> dict:
-    data = {"package_version": ocdrive_env.__version__, **settings.record(), "n_workers": n_workers,
+    data = {"package_version": ocdrive_env.__version__, "kind": KIND_COLLECTION, **settings.record(),
+            SETTINGS_DIGEST: settings.digest(), "n_workers": n_workers,
             "n_frames": sum(p.frames for p in plans if p.index in done),
             "n_episodes": sum(len(p.episodes) for p in plans if p.index in done),
             "n_shards": len(plans), "shards": [p.entry() for p in plans], "complete": complete,
@@ -307,6 +343,9 @@ def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: 
             overwrite: bool = False, quiet: bool = False) -> dict:
     """Collect (or finish) the dataset ``settings`` describes into ``out``; returns its manifest.
 
+    With ``resume``, the shards already in ``out`` are kept only when they pass
+    :func:`verify_kept`; the others are collected again.
+
     Raises :class:`DatasetError` for a directory that is in the way (existing data without
     ``resume``/``overwrite``, other settings on resume, a collection already running there) and
     :class:`KeyboardInterrupt` when interrupted (complete shards are kept).
@@ -314,48 +353,12 @@ def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: 
     out = Path(out)
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr))
     plans = plan_shards(settings)
-    total = sum(p.frames for p in plans)
-    if out.exists() and not out.is_dir():
-        raise DatasetError(f"--out {out} exists and is not a directory; choose a directory path")
-    existing = _contents(out)
-    has_manifest = (out / MANIFEST_NAME).is_file()
-    if existing and not (resume or overwrite):
-        what = "a dataset" if has_manifest else f"{len(existing)} files"
-        raise DatasetError(f"--out {out} already holds {what}; pass --resume to continue it, --overwrite to "
-                           "replace it, or choose another --out")
-    foreign = [p for p in existing if p not in set(dataset_files(out))]
-    if existing and overwrite and not has_manifest and foreign:
-        raise DatasetError(f"--overwrite: {out} holds files that are not an OCDrive dataset (e.g. {foreign[0].name}); "
-                           "refusing to delete them, choose another --out")
-    if existing and resume and not has_manifest:
-        raise DatasetError(f"cannot --resume {out}: it has no {MANIFEST_NAME}; pass --overwrite to start again "
-                           "or choose another --out")
-    old = read_manifest(out) if (existing and resume) else None
-    if old is not None:
-        _compare(old, settings, plans, out)
-
+    existing, old = _check_out(out, settings, plans, resume, overwrite)
     out.mkdir(parents=True, exist_ok=True)
     lock_fd = _lock(out)
     try:
-        if overwrite and existing:
-            for p in dataset_files(out):
-                p.unlink()
-            say(f"--overwrite: removed the old dataset in {out}")
-        done: set[int] = set()
-        for p in out.iterdir():
-            if p.name.endswith(TMP_SUFFIX):
-                p.unlink()                                  # a shard (or manifest) cut off mid-write
-        if old is not None:
-            for plan in plans:
-                path = out / plan.file
-                if not path.exists():
-                    continue
-                try:
-                    check_shard(path, plan.frames, len(plan.episodes))
-                    done.add(plan.index)
-                except DatasetError as exc:
-                    say(f"--resume: {exc}; collecting it again")
-                    path.unlink()
+        _clear(out, overwrite and bool(existing), say)
+        done = _kept_shards(out, plans, settings, say) if old is not None else set()
         todo = [p for p in plans if p.index not in done]
         if old is not None:
             say(f"--resume: {len(done)} of {len(plans)} shards complete, {len(todo)} to collect")
@@ -365,6 +368,7 @@ def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: 
                 f"{max(1, min(n_workers, len(todo)))} worker(s) -> {out}")
         write_manifest(out, _manifest(settings, plans, out, n_workers, False, done))
         t0 = time.perf_counter()
+        total = sum(p.frames for p in plans)
         done_frames = sum(p.frames for p in plans if p.index in done)
         if todo:
             _run_workers(todo, out, settings, n_workers, total, done_frames, lock_fd, quiet)
@@ -378,6 +382,66 @@ def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: 
         return manifest
     finally:
         unlock_directory(out / LOCK_NAME, lock_fd)
+
+
+def _check_out(out: Path, settings: Settings, plans: list[ShardPlan], resume: bool,
+               overwrite: bool) -> tuple[list[Path], dict | None]:
+    """What ``out`` holds (its files, and with ``resume`` its manifest, checked to be this
+    collection's), after checking that this collection may write there; touches nothing."""
+    if out.exists() and not out.is_dir():
+        raise DatasetError(f"--out {out} exists and is not a directory; choose a directory path")
+    existing = _contents(out)
+    has_manifest = (out / MANIFEST_NAME).is_file()
+    if existing and not (resume or overwrite):
+        what = "a dataset" if has_manifest else f"{len(existing)} files"
+        raise DatasetError(f"--out {out} already holds {what}; pass --resume to continue it, --overwrite to "
+                           "replace it, or choose another --out")
+    foreign = [p for p in existing if p not in set(dataset_files(out))]
+    if existing and overwrite and not has_manifest and foreign:
+        raise DatasetError(f"--overwrite: {out} holds files that are not an OCDrive dataset (e.g. {foreign[0].name}); "
+                           "refusing to delete them, choose another --out")
+    if resume and not has_manifest and all(p.name.endswith(TMP_SUFFIX) for p in existing):
+        existing = []       # killed before its first manifest was in place: only cut-off writes, start afresh
+    if existing and resume and not has_manifest:
+        raise DatasetError(f"cannot --resume {out}: it has no {MANIFEST_NAME}; pass --overwrite to start again "
+                           "or choose another --out")
+    old = read_manifest(out) if (existing and resume) else None
+    if old is not None:
+        _compare(old, settings, plans, out)
+    return existing, old
+
+
+def _clear(out: Path, overwrite: bool, say) -> None:
+    """Delete the old dataset (``overwrite``) and the ``.tmp`` files of writes cut off midway."""
+    if overwrite:
+        for p in dataset_files(out):
+            p.unlink()
+        say(f"--overwrite: removed the old dataset in {out}")
+    for p in out.iterdir():
+        if p.name.endswith(TMP_SUFFIX):
+            p.unlink()                                  # a shard (or manifest) cut off mid-write
+
+
+def _kept_shards(out: Path, plans: list[ShardPlan], settings: Settings, say) -> set[int]:
+    """The indices of the planned shards in ``out`` that pass :func:`verify_kept`; the others,
+    and shard files the plan does not name, are deleted."""
+    done: set[int] = set()
+    for plan in plans:
+        path = out / plan.file
+        if not path.exists():
+            continue
+        try:
+            verify_kept(path, plan, settings)
+            done.add(plan.index)
+        except DatasetError as exc:
+            say(f"--resume: {exc}; collecting it again")
+            path.unlink()
+    planned = {plan.file for plan in plans}
+    for path in dataset_files(out):
+        if path.name != MANIFEST_NAME and path.name not in planned:
+            say(f"--resume: {path} is no shard of this collection's plan; deleting it")
+            path.unlink()
+    return done
 
 
 # ------------------------------------------------------------------------------------ the CLI

@@ -2,106 +2,47 @@
 
 A dataset is a directory::
 
-    manifest.json          what was collected and how (schema version, env, expert and noise
-                           config, seeds, package version, counts, shard list, ``complete``)
+    manifest.json          what was collected and how (schema version, kind, env, expert and
+                           noise config, seeds, package version, counts, shard list, ``complete``)
     shard-00000.h5         episodes 0..E-1, one row per frame
     shard-00001.h5         episodes E..2E-1
     ...
 
-The shards' layout and every HDF5 write (:class:`ShardWriter`, :func:`check_shard`,
-:func:`add_columns`, :func:`copy_shard`, :func:`rewrite_shard`) are in
-:mod:`ocdrive_agents.data.shards`; their names are importable from here too. This module holds
-the manifest (:func:`write_manifest`, :func:`read_manifest`) and the reader.
+The shards' layout, their checksums and every HDF5 write (:class:`ShardWriter`,
+:func:`check_shard`, :func:`verify_shard`, :func:`add_columns`, :func:`copy_shard`,
+:func:`rewrite_shard`) are in :mod:`ocdrive_agents.data.shards`; the manifest and its checks
+against the shards (:func:`write_manifest`, :func:`read_manifest`) in
+:mod:`ocdrive_agents.data.manifest`. Their names are importable from here too. This module
+holds the reader.
 
-The reader (:func:`open_dataset`) validates the manifest and every shard's header, then reads
-lazily: shards are opened on first access in each process (never inherited across ``fork`` or
-pickling, so a :class:`Dataset` can be handed to ``torch.utils.data.DataLoader`` workers), the
-small fields of a shard are read whole once and cached, images are read per frame.
+The reader (:func:`open_dataset`) checks the whole manifest against every shard's header and
+episodes table (each shard listed once, in plan order, inside the directory, of the same env,
+with consistent counts; see :mod:`ocdrive_agents.data.manifest`), then reads lazily: shards are
+opened on first access in each process (never inherited across ``fork`` or pickling, so a
+:class:`Dataset` can be handed to ``torch.utils.data.DataLoader`` workers), the small fields of
+a shard are read whole once and cached, images are read per frame. Opening reads no frame;
+every frame read is checked against its chunk's checksum, and :func:`verify_dataset` reads them
+all.
 """
 
 from __future__ import annotations
 
-import json
 import os
 from collections import OrderedDict
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import Iterable
 
 import h5py
 import numpy as np
 
-import ocdrive_env
-
-from ocdrive_agents import files
 from ocdrive_agents.files import TMP_SUFFIX, unlock_directory  # noqa: F401 (re-exported for the writers)
+from ocdrive_agents.data.manifest import (KIND_COLLECTION, KIND_DAGGER, MANIFEST_NAME,  # noqa: F401 (re-exported)
+                                          SETTINGS_DIGEST, check_belongs, check_manifest, dataset_files,
+                                          lock_directory, manifest_kind, read_manifest, resume_hint, write_manifest)
 from ocdrive_agents.data.shards import (EPISODE_COLUMNS, EXTRA_FIELDS, IMAGE_COMPRESSION,  # noqa: F401 (re-exported)
                                         LARGE_FIELD_BYTES, SCHEMA_VERSION, SHARD_PATTERN, SMALL_CHUNK_FRAMES,
                                         SMALL_CHUNK_MAX_BYTES, SMALL_COMPRESSION, DatasetError, ShardWriter,
-                                        add_columns, check_shard, copy_shard, rewrite_shard, shard_name)
-
-MANIFEST_NAME = "manifest.json"
-
-
-# --------------------------------------------------------------------------------------- manifest
-def lock_directory(lock_path: Path, busy: str, error: type[Exception] | None = None):
-    """:func:`ocdrive_agents.files.lock_directory` raising :class:`DatasetError` by default."""
-    return files.lock_directory(lock_path, busy, error or DatasetError)
-
-
-def write_manifest(directory: str | os.PathLike, manifest: Mapping) -> Path:
-    """Write ``manifest.json`` into ``directory`` atomically (temporary file, then rename).
-
-    ``schema_version`` and ``package_version`` are filled in when missing. The collection
-    writes, besides, ``env_id``, ``scene``, ``driver``, ``expert``, ``noise``, ``image_size``,
-    ``seed``, ``n_workers``, ``n_frames``, ``n_episodes``, ``shards`` (a list of ``{"file",
-    "frames", "episodes", "first_episode"}``) and ``complete``.
-    """
-    directory = Path(directory)
-    data = {"schema_version": SCHEMA_VERSION, "package_version": ocdrive_env.__version__}
-    data.update(manifest)
-    path = directory / MANIFEST_NAME
-    try:
-        files.write_json(path, data)
-    except OSError as exc:
-        raise DatasetError(f"cannot write {path}: {exc}; check the directory is writable") from None
-    return path
-
-
-def read_manifest(directory: str | os.PathLike) -> dict:
-    """Read and check ``directory/manifest.json`` (exists, parses, this schema version)."""
-    directory = Path(directory)
-    if not directory.is_dir():
-        raise DatasetError(f"dataset directory {directory} does not exist; collect one with "
-                           f"python -m ocdrive_agents.collect --out {directory}")
-    path = directory / MANIFEST_NAME
-    if not path.is_file():
-        raise DatasetError(f"{directory} has no {MANIFEST_NAME}, so it is not an OCDrive dataset; "
-                           f"collect one with python -m ocdrive_agents.collect --out {directory}")
-    try:
-        with open(path, encoding="utf-8") as fh:
-            data = json.load(fh)
-    except (OSError, ValueError) as exc:
-        raise DatasetError(f"{path} cannot be read ({exc}); the dataset is damaged, collect it again "
-                           "with --overwrite") from None
-    if not isinstance(data, dict):
-        raise DatasetError(f"{path} is not a manifest (a JSON object expected); collect the dataset again with --overwrite")
-    version = data.get("schema_version")
-    if version != SCHEMA_VERSION:
-        raise DatasetError(f"{directory} has dataset schema version {version!r} but this ocdrive "
-                           f"({ocdrive_env.__version__}) reads version {SCHEMA_VERSION}; use the ocdrive "
-                           f"version that wrote it ({data.get('package_version', 'unknown')}) or collect it again")
-    for key in ("shards", "complete"):
-        if key not in data:
-            raise DatasetError(f"{path} lacks {key!r}; the dataset is damaged, collect it again with --overwrite")
-    return data
-
-
-def resume_hint(manifest: Mapping, directory) -> str:
-    """The command that finishes or repairs the collection of ``directory``."""
-    command = manifest.get("command")
-    if command:
-        return f"{command} --resume"
-    return f"python -m ocdrive_agents.collect --out {directory} --resume (with the original settings)"
+                                        add_columns, check_shard, copy_shard, rewrite_shard, shard_name, verify_shard)
 
 
 # ---------------------------------------------------------------------------------------- reading
@@ -109,9 +50,11 @@ def open_dataset(directory: str | os.PathLike, fields: Iterable[str] | None = No
                  cache_bytes: int = 256 << 20) -> "Dataset":
     """Open and validate a dataset directory.
 
-    Checks the manifest (present, this schema version, ``complete``) and every shard (present,
-    opens, marked complete, frame and episode counts as the manifest says); each failure is a
-    :class:`DatasetError` naming the file and what to do.
+    Checks the manifest (present, this schema version, ``complete``, its plan and counts) and
+    every shard against it (present, opens, marked complete, the entry's frame and episode
+    counts and episodes, the manifest's env and image size, the same fields as the others);
+    each failure is a :class:`DatasetError` naming the file and what to do. Reads headers and
+    episodes tables only, no frame.
 
     Args:
         directory: the dataset directory (``--out`` of the collection).
@@ -126,26 +69,55 @@ def open_dataset(directory: str | os.PathLike, fields: Iterable[str] | None = No
         done = sum((directory / s["file"]).is_file() for s in shards)
         raise DatasetError(f"{directory} is an unfinished collection ({done} of {len(shards)} shards); finish it "
                            f"with: {resume_hint(manifest, directory)}")
-    if not shards:
-        raise DatasetError(f"{directory} has no shards; collect it again with --overwrite")
-    infos, layout = [], None
+    kind = check_manifest(directory, manifest)
+    if kind == KIND_COLLECTION:
+        _check_unlisted(directory, manifest)
+    infos = _check_shards(directory, manifest, kind, check_shard)
+    return Dataset(directory, manifest, infos, infos[0]["layout"], fields=fields, cache_bytes=cache_bytes)
+
+
+def _check_unlisted(directory: Path, manifest: dict) -> None:
+    """A collection's directory holds no shard that its manifest does not list (one would be
+    a shard dropped from the list)."""
+    listed = {entry["file"] for entry in manifest["shards"]}
+    unlisted = sorted(p.name for p in dataset_files(directory)
+                      if SHARD_PATTERN.fullmatch(p.name) and p.name not in listed)
+    if unlisted:
+        raise DatasetError(f"{directory} holds {unlisted[0]}, which its {MANIFEST_NAME} does not list (a shard "
+                           f"dropped from the list?); recollect with: {resume_hint(manifest, directory)}")
+
+
+def _check_shards(directory: Path, manifest: dict, kind: str, check) -> list[dict]:
+    """Each shard of ``manifest`` checked with ``check`` (:func:`check_shard` or
+    :func:`verify_shard`) and against its entry; returns their infos, in manifest order."""
+    shards = manifest["shards"]
+    infos, last = [], -1
     for entry in shards:
         path = directory / entry["file"]
         try:
-            info = check_shard(path, int(entry["frames"]), int(entry["episodes"]))
+            info = check(path, entry["frames"], entry["episodes"])
+            check_belongs(path, manifest, kind, entry, info)
+            index = info["episodes"]["index"]
+            if index[0] <= last:
+                raise DatasetError(f"shard {path} holds episode {index[0]}, listed already in a shard before it")
         except DatasetError as exc:
             raise DatasetError(f"{exc}; recollect it with: {resume_hint(manifest, directory)}") from None
-        if layout is None:
-            layout = info["layout"]
-        elif info["layout"] != layout:
+        if infos and info["layout"] != infos[0]["layout"]:
             raise DatasetError(f"shard {path} has other fields or shapes than {directory / shards[0]['file']}; "
                                "the dataset is mixed up, collect it again with --overwrite")
+        last = int(index[-1])
         infos.append(info)
-    total = sum(i["n_frames"] for i in infos)
-    if "n_frames" in manifest and int(manifest["n_frames"]) != total:
-        raise DatasetError(f"{directory} shards hold {total} frames, the manifest says {manifest['n_frames']}; "
-                           f"recollect with: {resume_hint(manifest, directory)}")
-    return Dataset(directory, manifest, infos, layout, fields=fields, cache_bytes=cache_bytes)
+    return infos
+
+
+def verify_dataset(directory: str | os.PathLike, fields: Iterable[str] | None = None) -> "Dataset":
+    """:func:`open_dataset`, reading besides every frame of every shard through its checksums
+    (:func:`verify_shard`): the full check, as long as reading the whole dataset once."""
+    directory = Path(directory)
+    manifest = read_manifest(directory)
+    dataset = open_dataset(directory, fields)
+    _check_shards(directory, manifest, check_manifest(directory, manifest), verify_shard)
+    return dataset
 
 
 class Dataset:
@@ -401,18 +373,7 @@ class Dataset:
                 f"{len(self._files)} shards, env={self.manifest.get('env_id')!r})")
 
 
-def dataset_files(directory: Path) -> list[Path]:
-    """The files of ``directory`` that belong to a dataset (manifest, shards, their ``.tmp``)."""
-    out = []
-    if not directory.is_dir():
-        return out
-    for p in directory.iterdir():
-        name = p.name[:-len(TMP_SUFFIX)] if p.name.endswith(TMP_SUFFIX) else p.name
-        if name == MANIFEST_NAME or SHARD_PATTERN.match(name):
-            out.append(p)
-    return out
-
-
 __all__ = ["SCHEMA_VERSION", "MANIFEST_NAME", "DatasetError", "ShardWriter", "write_manifest", "read_manifest",
-           "open_dataset", "Dataset", "check_shard", "shard_name", "EXTRA_FIELDS", "EPISODE_COLUMNS", "dataset_files",
-           "add_columns", "copy_shard", "rewrite_shard", "lock_directory", "resume_hint"]
+           "open_dataset", "verify_dataset", "Dataset", "check_shard", "verify_shard", "shard_name", "EXTRA_FIELDS",
+           "EPISODE_COLUMNS", "dataset_files", "add_columns", "copy_shard", "rewrite_shard", "lock_directory",
+           "resume_hint", "KIND_COLLECTION", "KIND_DAGGER"]

@@ -9,8 +9,15 @@ episode's first row in the shard), and the root attributes ``schema_version``, `
 renamed to ``<name>`` only once complete, so a file with the final name is never a partial one.
 
 Images are chunked one frame per chunk with gzip level 1 (see :data:`IMAGE_COMPRESSION`); the
-small fields are chunked by up to 1024 frames with shuffle + gzip level 4. Every chunk carries a
-Fletcher-32 checksum, so a damaged chunk is an error, never silently wrong data.
+small fields are chunked by up to 1024 frames with shuffle + gzip level 4.
+
+Every stored array is checksummed, so damage is an error, never silently wrong data: each chunk
+of a ``frames/`` field carries a Fletcher-32 checksum (HDF5 checks it on every read), and each
+``episodes/`` column a SHA-256 of its values in its :data:`CHECKSUM_ATTR` attribute (checked by
+:func:`check_shard`, whenever a shard is opened; shards written before it existed have none and
+still open). :func:`check_shard` reads the header and the episodes table (cheap: what opening a
+dataset does); :func:`verify_shard` also reads every chunk of every field (what a resumed
+collection does with the shards it keeps).
 
 Every HDF5 write of the package is here: :class:`ShardWriter` (new shards), :func:`add_columns`
 (per-frame columns added in place), :func:`copy_shard` (a copy with added columns) and
@@ -20,6 +27,8 @@ and the reader are in :mod:`ocdrive_agents.data.dataset`.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import re
 import shutil
@@ -67,6 +76,12 @@ SMALL_CHUNK_MAX_BYTES = 1 << 20
 #: root attributes that every shard writer sets itself (not copied when a shard is rewritten)
 _OWN_ATTRS = ("schema_version", "complete", "n_frames", "n_episodes")
 
+CHECKSUM_ATTR = "sha256"
+"""Attribute of each ``episodes/`` column: the SHA-256 (hex) of its values (:func:`column_digest`)."""
+
+VERIFY_BLOCK_BYTES = 8 << 20
+""":func:`verify_shard` reads a field this many bytes at a time (whole chunks)."""
+
 
 class DatasetError(OCDriveError):
     """A dataset on disk (or a request for one) is unusable: one line saying what and what to do."""
@@ -95,6 +110,32 @@ def _storage(dtype: np.dtype, shape: tuple, image_compression: tuple[str, object
 
 def _text(value) -> str:
     return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def _plain(value):
+    """A root attribute as plain Python (str, int, float, bool or a list of them)."""
+    if isinstance(value, bytes):
+        return value.decode()
+    if isinstance(value, np.ndarray):
+        return [_plain(v) for v in value.tolist()]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _reason(exc: Exception) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
+def column_digest(name: str, values, kind) -> str:
+    """SHA-256 (hex) of the ``episodes/`` column ``name``: its values as ``kind`` (a numpy scalar
+    type, stored little-endian, or ``str``, stored as a JSON list), prefixed by its name."""
+    h = hashlib.sha256(f"{name}\n".encode())
+    if kind is str:
+        h.update(json.dumps([_text(v) for v in values]).encode("utf-8"))
+    else:
+        h.update(np.asarray(values, dtype=np.dtype(kind).newbyteorder("<")).tobytes())
+    return h.hexdigest()
 
 
 # ---------------------------------------------------------------------------------------- writing
@@ -232,9 +273,10 @@ class ShardWriter:
         for name, kind in EPISODE_COLUMNS.items():
             values = self._episodes[name]
             if kind is str:
-                group.create_dataset(name, data=np.array(values, dtype=object), dtype=h5py.string_dtype())
+                ds = group.create_dataset(name, data=np.array(values, dtype=object), dtype=h5py.string_dtype())
             else:
-                group.create_dataset(name, data=np.asarray(values, dtype=kind))
+                ds = group.create_dataset(name, data=np.asarray(values, dtype=kind))
+            ds.attrs[CHECKSUM_ATTR] = column_digest(name, values, kind)
         f.attrs["n_frames"] = self.n_frames
         f.attrs["n_episodes"] = self.n_episodes
         f.flush()
@@ -269,44 +311,121 @@ class ShardWriter:
 
 # ---------------------------------------------------------------------------------------- checking
 def check_shard(path: Path, expected_frames: int | None = None, expected_episodes: int | None = None) -> dict:
-    """Open a shard's header and check it; returns ``{"n_frames", "n_episodes", "episodes": {col: array}}``.
+    """Open a shard's header and episodes table and check them (cheap: no frame is read).
 
-    Raises :class:`DatasetError` when the file is missing, cannot be opened (truncated, not
-    HDF5), is not marked complete, or its counts differ from the expected ones.
+    Returns ``{"n_frames", "n_episodes", "episodes": {column: array[n_episodes]}, "layout":
+    {field: (dtype, per-frame shape)}, "attrs": {root attribute: plain value}}``. Raises
+    :class:`DatasetError` when the file is missing, cannot be opened (truncated, not HDF5), is
+    not marked complete, has a field without checksums or an episodes column that fails its
+    checksum, does not add up (fields of other lengths than its header says, an episodes table
+    that does not tile its frames in increasing episode order), or its counts differ from the
+    expected ones.
     """
     if not path.is_file():
         raise DatasetError(f"shard {path} is missing")
     try:
         with h5py.File(path, "r", locking=False) as f:
-            attrs = dict(f.attrs)
-            if attrs.get("schema_version") != SCHEMA_VERSION:
-                raise DatasetError(f"shard {path} has schema version {attrs.get('schema_version')!r}, "
-                                   f"expected {SCHEMA_VERSION}")
-            if not attrs.get("complete", False):
-                raise DatasetError(f"shard {path} is not marked complete")
-            n_frames, n_episodes = int(attrs["n_frames"]), int(attrs["n_episodes"])
-            episodes = {}
-            for name, kind in EPISODE_COLUMNS.items():
-                values = f["episodes"][name][()]
-                if kind is str:
-                    values = np.array([_text(v) for v in values], dtype=object)
-                episodes[name] = values
-            lengths = {name: ds.shape[0] for name, ds in f["frames"].items()}
-            layout = {name: (ds.dtype, ds.shape[1:]) for name, ds in f["frames"].items()}
+            info = _read_header(path, f)
     except DatasetError:
         raise
-    except (OSError, KeyError, ValueError) as exc:
-        raise DatasetError(f"shard {path} is truncated or corrupt ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
-    if set(lengths.values()) != {n_frames}:
-        raise DatasetError(f"shard {path} is corrupt: its fields have {sorted(set(lengths.values()))} rows, "
+    except (OSError, KeyError, ValueError, TypeError) as exc:
+        raise DatasetError(f"shard {path} is truncated or corrupt ({_reason(exc)})") from None
+    _check_counts(path, info, expected_frames, expected_episodes)
+    return info
+
+
+def _read_header(path: Path, f: h5py.File) -> dict:
+    attrs = {key: _plain(value) for key, value in f.attrs.items()}
+    if attrs.get("schema_version") != SCHEMA_VERSION:
+        raise DatasetError(f"shard {path} has schema version {attrs.get('schema_version')!r}, expected {SCHEMA_VERSION}")
+    if attrs.get("complete") is not True:
+        raise DatasetError(f"shard {path} is not marked complete")
+    episodes = {name: _read_column(path, f["episodes"], name, kind) for name, kind in EPISODE_COLUMNS.items()}
+    frames = f["frames"]
+    unchecked = sorted(name for name, ds in frames.items() if not ds.fletcher32)
+    if unchecked:
+        raise DatasetError(f"shard {path} has fields without checksums ({', '.join(unchecked)}), so it was not "
+                           "written by ocdrive")
+    return {"n_frames": int(attrs["n_frames"]), "n_episodes": int(attrs["n_episodes"]), "episodes": episodes,
+            "layout": {name: (ds.dtype, ds.shape[1:]) for name, ds in frames.items()},
+            "lengths": {name: ds.shape[0] for name, ds in frames.items()}, "attrs": attrs}
+
+
+def _read_column(path: Path, group: h5py.Group, name: str, kind) -> np.ndarray:
+    """The ``episodes/`` column ``name`` (``str`` columns as an object array of ``str``), checked
+    against its stored checksum when it has one."""
+    ds = group[name]
+    values = ds[()]
+    if kind is str:
+        values = np.array([_text(v) for v in values], dtype=object)
+    stored = ds.attrs.get(CHECKSUM_ATTR)
+    if stored is not None and _text(stored) != column_digest(name, values, kind):
+        raise DatasetError(f"shard {path} is corrupt: its episodes/{name} column fails its checksum")
+    return values
+
+
+def _check_counts(path: Path, info: dict, expected_frames: int | None, expected_episodes: int | None) -> None:
+    n_frames, n_episodes, rows = info["n_frames"], info["n_episodes"], info.pop("lengths")
+    if set(rows.values()) != {n_frames}:
+        raise DatasetError(f"shard {path} is corrupt: its fields have {sorted(set(rows.values()))} rows, "
                            f"its header says {n_frames}")
-    if len(episodes["index"]) != n_episodes or int(np.sum(episodes["length"])) != n_frames:
+    table = info["episodes"]
+    lengths, starts, index = (np.asarray(table[k], np.int64) for k in ("length", "start", "index"))
+    if len(index) != n_episodes or int(np.sum(lengths)) != n_frames:
         raise DatasetError(f"shard {path} is corrupt: its episodes table does not add up to {n_frames} frames")
+    if np.any(lengths < 0) or np.any(starts != np.cumsum(lengths) - lengths) or np.any(np.diff(index) <= 0):
+        raise DatasetError(f"shard {path} is corrupt: its episodes table does not tile its frames in episode order")
     if expected_frames is not None and n_frames != expected_frames:
         raise DatasetError(f"shard {path} has {n_frames} frames, the manifest says {expected_frames}")
     if expected_episodes is not None and n_episodes != expected_episodes:
         raise DatasetError(f"shard {path} has {n_episodes} episodes, the manifest says {expected_episodes}")
-    return {"n_frames": n_frames, "n_episodes": n_episodes, "episodes": episodes, "layout": layout}
+
+
+def verify_shard(path: Path, expected_frames: int | None = None, expected_episodes: int | None = None) -> dict:
+    """:func:`check_shard`, then every chunk of every field read through its checksum: the full
+    check (it reads, and decompresses, the whole file). Returns what :func:`check_shard` returns;
+    raises :class:`DatasetError` naming the first damaged field and rows."""
+    info = check_shard(path, expected_frames, expected_episodes)
+    try:
+        with h5py.File(path, "r", locking=False) as f:
+            for name, ds in f["frames"].items():
+                _read_through(path, name, ds)
+    except DatasetError:
+        raise
+    except (OSError, KeyError, ValueError) as exc:
+        raise DatasetError(f"shard {path} is truncated or corrupt ({_reason(exc)})") from None
+    return info
+
+
+def _read_through(path: Path, name: str, ds: h5py.Dataset) -> None:
+    """Read all of ``ds``, whole chunks at a time (about :data:`VERIFY_BLOCK_BYTES`), so HDF5
+    checks every chunk's checksum."""
+    n = ds.shape[0]
+    if n == 0:
+        return
+    rows = ds.chunks[0] if ds.chunks else n
+    row_bytes = max(1, ds.dtype.itemsize * int(np.prod(ds.shape[1:], dtype=np.int64)))
+    step = rows * max(1, VERIFY_BLOCK_BYTES // (row_bytes * rows))
+    buf = np.empty((min(step, n),) + ds.shape[1:], ds.dtype)
+    for a in range(0, n, step):
+        b = min(n, a + step)
+        try:
+            ds.read_direct(buf, np.s_[a:b], np.s_[0:b - a])
+        except OSError:
+            _find_damage(path, name, ds, a, b, rows)
+
+
+def _find_damage(path: Path, name: str, ds: h5py.Dataset, a: int, b: int, rows: int) -> None:
+    """Raise :class:`DatasetError` naming the first chunk of rows ``a .. b - 1`` of ``ds`` that
+    does not read."""
+    for c in range(a, b, rows):
+        d = min(b, c + rows)
+        try:
+            ds[c:d]
+        except OSError as exc:
+            raise DatasetError(f"shard {path} is corrupt: frames/{name} rows {c}..{d - 1} fail their checksum "
+                               f"({_reason(exc)})") from None
+    raise DatasetError(f"shard {path} is corrupt: frames/{name} rows {a}..{b - 1} cannot be read")
 
 
 # ---------------------------------------------------------------------------------------- rewriting
@@ -334,7 +453,7 @@ def add_columns(path: str | os.PathLike, columns: Mapping[str, np.ndarray], attr
             for key, value in (attrs or {}).items():
                 f.attrs[key] = value
     except (OSError, KeyError) as exc:
-        raise DatasetError(f"cannot add columns to shard {path} ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__}); "
+        raise DatasetError(f"cannot add columns to shard {path} ({_reason(exc)}); "
                            "is it a complete shard?") from None
 
 
@@ -394,5 +513,6 @@ class _Episode:
 
 
 __all__ = ["SCHEMA_VERSION", "SHARD_PATTERN", "EXTRA_FIELDS", "EPISODE_COLUMNS", "IMAGE_COMPRESSION",
-           "SMALL_COMPRESSION", "LARGE_FIELD_BYTES", "SMALL_CHUNK_FRAMES", "SMALL_CHUNK_MAX_BYTES", "DatasetError",
-           "shard_name", "ShardWriter", "check_shard", "add_columns", "copy_shard", "rewrite_shard"]
+           "SMALL_COMPRESSION", "LARGE_FIELD_BYTES", "SMALL_CHUNK_FRAMES", "SMALL_CHUNK_MAX_BYTES", "CHECKSUM_ATTR",
+           "DatasetError", "shard_name", "column_digest", "ShardWriter", "check_shard", "verify_shard", "add_columns",
+           "copy_shard", "rewrite_shard"]

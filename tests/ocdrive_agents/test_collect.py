@@ -224,3 +224,18 @@ def test_requests_beyond_the_documented_maximum_are_refused_before_anything_is_w
     code, _, err = run(["--frames", MAX_FRAMES + 1, "--out", out], capsys)
     assert code == 2 and err.count("\n") == 1 and "out of range" in err
     assert not out.exists()
+
+
+def test_collection_and_dagger_rounds_cut_and_group_episodes_by_one_rule():
+    """collect.plan_shards and dagger's plan_round both use ocdrive_agents.data.plan: the same
+    episode lengths and the same shards for the same frames and episode length."""
+    from ocdrive_agents.dagger import DaggerConfig, plan_round
+    from ocdrive_agents.data.collect import Settings, plan_shards
+
+    want = {(290, 5.0): [[60], [60], [60], [60], [50]], (7, 1.0): [[7]],
+            (20000, 60.0): [[720, 720]] * 13 + [[720, 560]]}        # 28 episodes: 2 a shard, for 16+ shards
+    for (frames, episode_s), groups in want.items():
+        shards = plan_shards(Settings(env_id="OCDrive-Urban-v0", frames=frames, episode_s=episode_s))
+        rounds = plan_round(DaggerConfig(frames_per_round=frames, episode_s=episode_s, workers=1), 1, first_episode=0)
+        assert [[e.frames for e in p.episodes] for p in shards] == groups
+        assert [[s.frames for s in g] for g in rounds] == groups

@@ -40,9 +40,11 @@ def write_dataset(directory, episodes, complete=True):
                 w.write(episodes[i])
         shards.append({"file": shard_name(k), "frames": w.n_frames, "episodes": w.n_episodes,
                        "first_episode": group[0]})
-    write_manifest(directory, {"env_id": "OCDrive-Urban-v0", "scene": "urban", "image_size": list(SIZE),
-                               "n_frames": sum(s["frames"] for s in shards), "n_episodes": len(episodes),
-                               "shards": shards, "complete": complete})
+    frames = sum(s["frames"] for s in shards)
+    write_manifest(directory, {"kind": "collection", "env_id": "OCDrive-Urban-v0", "scene": "urban",
+                               "image_size": list(SIZE), "frames_requested": frames, "n_frames": frames,
+                               "n_episodes": len(episodes), "n_shards": len(shards), "shards": shards,
+                               "complete": complete})
     return directory
 
 
@@ -115,6 +117,22 @@ def test_episodes_table_and_shard_layout(episodes, dataset_dir):
         assert img.chunks == (1,) + SIZE + (3,) and img.compression == "gzip" and img.maxshape[0] is None
         assert lab.chunks[0] >= 132 and lab.compression == "gzip" and lab.maxshape[0] is None
         assert list(f["episodes/start"][()]) == [0, 60]
+
+
+def test_every_stored_array_is_checksummed(dataset_dir):
+    """Each chunk of a frame field carries Fletcher-32, each episodes column a SHA-256 of its values;
+    verify_shard reads them all and finds what check_shard finds."""
+    from ocdrive_agents.data.shards import CHECKSUM_ATTR, EPISODE_COLUMNS, column_digest, verify_shard
+
+    path = dataset_dir / shard_name(0)
+    with h5py.File(path, "r") as f:
+        assert all(ds.fletcher32 for ds in f["frames"].values())
+        assert set(f["episodes"]) == set(EPISODE_COLUMNS)
+        for name, ds in f["episodes"].items():
+            assert ds.attrs[CHECKSUM_ATTR] == column_digest(name, ds[()], EPISODE_COLUMNS[name]), name
+    full, header = verify_shard(path, 132, 2), check_shard(path, 132, 2)
+    assert full["attrs"] == header["attrs"] and full["layout"] == header["layout"]
+    np.testing.assert_array_equal(full["episodes"]["seed"], [1000, 1001])
 
 
 def test_a_failed_shard_never_looks_complete(episodes, tmp_path):
@@ -290,6 +308,9 @@ def test_unfinished_or_inconsistent_manifests_are_rejected(copy_dir, tmp_path):
     shards = [dict(s) for s in good["shards"]]
     shards[1]["frames"] += 1
     mpath.write_text(json.dumps({**good, "shards": shards}))
+    with pytest.raises(DatasetError, match="n_frames=216, its shard list adds up to 217"):
+        open_dataset(copy_dir)
+    mpath.write_text(json.dumps({**good, "shards": shards, "n_frames": 217, "frames_requested": 217}))
     with pytest.raises(DatasetError, match="has 84 frames, the manifest says 85"):
         open_dataset(copy_dir)
     mpath.write_text("{not json")
