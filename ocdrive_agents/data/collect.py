@@ -40,7 +40,7 @@ import ocdrive_env
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.expert import ExpertConfig
 from ocdrive_env.locations import N_TEST
-from ocdrive_env.spec import ENV_SCENES, FRAME_HZ, frames_for
+from ocdrive_env.spec import ENV_SCENES, FRAME_HZ, IMAGE_SIZE, frames_for
 
 from ocdrive_agents import cli, workers
 from ocdrive_agents.data.dataset import (KIND_COLLECTION, MANIFEST_NAME, SETTINGS_DIGEST, TMP_SUFFIX, DatasetError,
@@ -69,7 +69,7 @@ class Settings:
     frames: int
     seed: int = 0
     episode_s: float = 60.0
-    image_size: tuple[int, int] = (96, 160)
+    image_size: tuple[int, int] = IMAGE_SIZE
     driver: str = "expert"
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     expert: ExpertConfig = field(default_factory=ExpertConfig)
@@ -472,7 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episode-s", type=cli.seconds(1.0, 3600.0), default=60.0, metavar="S",
                    help="seconds per episode, 1..3600; each episode has a new training location, traffic and "
                         "route, and the last one is shorter when --frames does not divide evenly (default: 60 s)")
-    p.add_argument("--image-size", type=cli.image_size, default=(96, 160), metavar="HxW",
+    p.add_argument("--image-size", type=cli.image_size, default=IMAGE_SIZE, metavar="HxW",
                    help="camera image height x width in pixels, each 8..2048 (default: 96x160)")
     p.add_argument("--driver", choices=DRIVERS, default="expert",
                    help="expert: its continuous command is executed; expert-pid: its discretised label is "

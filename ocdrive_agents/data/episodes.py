@@ -24,7 +24,7 @@ import numpy as np
 from ocdrive_env.control import N_ACTIONS
 from ocdrive_env.envs import OCDriveEnv
 from ocdrive_env.expert import Expert, ExpertConfig, discretise, world_of
-from ocdrive_env.spec import ENV_SCENES, MAX_BOXES, seconds_for
+from ocdrive_env.spec import ENV_SCENES, IMAGE_SIZE, MAX_BOXES, seconds_for
 
 from ocdrive_agents.data.noise import NoiseConfig, NoiseInjector
 from ocdrive_agents.driving import Hooks, SeparateCollisions, command_of, drive
@@ -77,7 +77,7 @@ class EpisodeSpec:
     index: int
     seed: int
     frames: int
-    image_size: tuple[int, int] = (96, 160)
+    image_size: tuple[int, int] = IMAGE_SIZE
     driver: str = "expert"
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     location: str = "train"

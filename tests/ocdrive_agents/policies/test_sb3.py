@@ -14,12 +14,7 @@ from ocdrive_agents.policies import CheckpointError, ModelError, build_model, sa
 from ocdrive_agents.policies.sb3 import OCDriveExtractor, load_bc_weights
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ from ocdrive_agents.data.collect import episode_seed, main
 from ocdrive_agents.data.dataset import open_dataset, shard_name
 
 TINY = ["--frames", "290", "--episode-s", "5", "--image-size", "48x80", "--seed", "3"]   # 5 episodes, last 50 frames
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 def run(args, capsys=None):

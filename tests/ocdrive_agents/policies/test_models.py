@@ -20,13 +20,7 @@ from ocdrive_env.errors import OCDriveError
 H, W = 96, 160
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """These tests use small batches: one thread is as fast, and does not fight other processes."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _gen(seed: int = 0) -> torch.Generator:
