@@ -9,7 +9,9 @@ through the PID (:class:`ExpertPID`, the bound of every learned policy), a const
 
 :func:`load_agent` is the one place that turns a name (``expert``, ``expert-pid``,
 ``straight-fast`` or a model name) and a checkpoint into a driver; rollout, DAgger, the quality
-benchmark and the study all use it.
+benchmark and the study all use it. :func:`checkpoint_path`, :func:`weights_sha256` and
+:func:`camera_size` say which checkpoint a name drives with, what its weights are (by content) and
+what camera it sees: what a rollout record names its agent by.
 """
 
 from __future__ import annotations
@@ -97,6 +99,19 @@ class PolicyDriver:
         return int(out.logits[0].argmax())
 
 
+DEFAULT_IMAGE_SIZE: tuple[int, int] = (96, 160)
+"""The camera ``(height, width)`` of a reference driver (a learned model sees the size it was trained on)."""
+
+
+def camera_size(driver: Driver) -> tuple[int, int]:
+    """The camera ``(height, width)`` ``driver`` is to see: a trained policy's own, else
+    :data:`DEFAULT_IMAGE_SIZE`."""
+    if isinstance(driver, PolicyDriver):
+        h, w = driver.model.config.image_size
+        return int(h), int(w)
+    return DEFAULT_IMAGE_SIZE
+
+
 SHIPPED = Path(__file__).resolve().parent / "checkpoints"
 """The package's own trained models (the small study's), used when there is no run of your own."""
 
@@ -128,6 +143,22 @@ def trained_boxes(extra: dict) -> str | None:
     return boxes if isinstance(boxes, str) else None
 
 
+def checkpoint_path(model: str, checkpoint: str | os.PathLike | None, scene: str, boxes: str = "gt") -> Path | None:
+    """The checkpoint directory :func:`load_agent` reads for ``model`` (``checkpoint``, else
+    :func:`default_checkpoint`), or ``None`` for a reference driver (it has none)."""
+    if model in REFERENCE:
+        return None
+    return Path(checkpoint) if checkpoint else default_checkpoint(scene, model, boxes)
+
+
+def weights_sha256(checkpoint: str | os.PathLike) -> str:
+    """The SHA-256 (hex) of a checkpoint's weights file: the checkpoint by its content, whatever
+    directory it sits in."""
+    from ocdrive_agents.policies.checkpoint import WEIGHTS_FILE, file_sha256
+
+    return file_sha256(Path(checkpoint) / WEIGHTS_FILE)
+
+
 def load_agent(model: str, checkpoint: str | os.PathLike | None, scene: str, boxes: str = "gt", *,
                allow_other_boxes: bool = False) -> Driver:
     """The driver called ``model``: a reference driver (:data:`REFERENCE`, no checkpoint), or a
@@ -142,7 +173,7 @@ def load_agent(model: str, checkpoint: str | os.PathLike | None, scene: str, box
         return REFERENCE[model]()
     from ocdrive_agents.policies import load_checkpoint
 
-    path = Path(checkpoint) if checkpoint else default_checkpoint(scene, model, boxes)
+    path = checkpoint_path(model, checkpoint, scene, boxes)
     if not path.exists():
         raise OCDriveError(f"no checkpoint at {path}; train one with: python -m ocdrive_agents.train --model {model} "
                            f"--data data/{scene} --boxes {boxes} --out {path}   (or pass --checkpoint DIR)")

@@ -36,12 +36,21 @@ import numpy as np
 from ocdrive_env.envs import OCDriveEnv
 from ocdrive_env.errors import OCDriveError, check_range
 from ocdrive_env.expert import Expert, world_of
-from ocdrive_env.spec import COLLISION_KINDS, frames_for
+from ocdrive_env.spec import COLLISION_KINDS, frames_for, seconds_for
 
+from ocdrive_agents.cli import check_whole
 from ocdrive_agents.driving import Hooks, drive
 from ocdrive_agents.names import INCIDENT_CAUSES
 
 SCHEMA_VERSION = 1
+
+MAX_ROLLOUTS = 1000
+"""The most rollouts per location an evaluation accepts (1000 x 10 minutes is a week of simulated
+driving per location); a larger request is refused before anything is planned."""
+MIN_MINUTES = seconds_for(1) / 60.0
+"""The shortest rollout: one frame (1/12 s). A shorter one would drive no frame at all."""
+MAX_MINUTES = 24 * 60.0
+"""The longest rollout: a simulated day."""
 
 
 @dataclass(frozen=True)
@@ -57,9 +66,8 @@ class Protocol:
     trajectory_every: int = 3
 
     def __post_init__(self) -> None:
-        if not isinstance(self.rollouts, int) or self.rollouts < 1:
-            raise OCDriveError(f"rollouts={self.rollouts!r} must be a positive integer")
-        check_range("minutes", self.minutes, 0.0, 24 * 60.0, low_open=True)
+        check_whole("rollouts", self.rollouts, 1, MAX_ROLLOUTS)
+        check_range("minutes", self.minutes, MIN_MINUTES, MAX_MINUTES)
         check_range("stuck_s", self.stuck_s, 0.0, 3600.0, low_open=True)
         check_range("takeover_min_s", self.takeover_min_s, 0.0, 3600.0)
 
@@ -294,6 +302,14 @@ def aggregate(rollouts: list[dict], header: dict | None = None, n_boot: int = 20
 
 
 def protocol_dict(p: Protocol) -> dict:
+    """The protocol as ``metrics.json`` records it (without ``trajectory_every``)."""
     d = asdict(p)
     d.pop("trajectory_every", None)
+    return d
+
+
+def rollout_protocol(p: Protocol) -> dict:
+    """What of the protocol shapes one rollout's record: all of it but the number of rollouts."""
+    d = asdict(p)
+    d.pop("rollouts")
     return d

@@ -4,8 +4,12 @@ Runs ``--rollouts`` rollouts of ``--minutes`` on every chosen held-out location 
 intervention protocol of :mod:`ocdrive_agents.evaluation.protocol`, in parallel worker processes,
 and writes to ``--out`` (default ``runs/eval/<model>-<boxes>``):
 
-* ``rollouts/<location>_r<k>.json``: each rollout as soon as it finishes (a crash loses nothing
-  finished; running the same command again skips the rollouts already there);
+* ``rollouts/<location>_r<k>.json``: each rollout as soon as it finishes, naming the agent that
+  drove it (:mod:`ocdrive_agents.evaluation.records`). A crash loses nothing finished: running the
+  same command again reuses the rollouts already there, and the final ``metrics.json`` is the one
+  an uninterrupted run writes (but for timings). A folder holding another evaluation's rollouts
+  (another model, checkpoint, box stream, protocol or seed) is refused in one line, unless
+  ``--overwrite`` (which deletes only those rollout records and the metrics made from them);
 * ``metrics.json`` (schema in :mod:`ocdrive_agents.evaluation.protocol`) and ``metrics.csv``;
 * with ``--video``: the first rollout of each location as ``videos/<location>.mp4`` and a few
   ``frames/*.npz`` (boxes coloured by the selector weight, or the attention map, and the action).
@@ -14,18 +18,22 @@ The agent is a learned model (``--model NAME``, weights from ``--checkpoint`` or
 run directory ``runs/<scene>-<model>-<boxes>``, else the model shipped with the package), the
 expert (``--expert``) or the expert's discretised action through the PID (``--expert-pid``); all
 go through the same protocol. A checkpoint trained on one box stream is not evaluated on the
-other unless ``--any-boxes`` says so.
+other unless ``--any-boxes`` says so. Only held-out locations of ``--env``'s scene(s) are
+accepted. The plan (locations x rollouts x minutes, workers) is printed before the first rollout;
+at most :data:`~ocdrive_agents.evaluation.protocol.MAX_ROLLOUTS` rollouts per location, each
+at least one frame long. The workers exit with the command, even after ``kill -9``
+(:mod:`ocdrive_agents.workers`).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import json
-import multiprocessing as mp
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -33,45 +41,62 @@ from ocdrive_env.errors import OCDriveError
 from ocdrive_env.locations import held_out_locations, parse_location
 from ocdrive_env.spec import FRAME_HZ, frames_for
 
-from ocdrive_agents.cli import Parser, UsageError, number, positive_int, run_main, seed as seed_arg
-from ocdrive_agents.drivers import PolicyDriver, SHIPPED, default_checkpoint, load_agent, shipped_checkpoint  # noqa: F401
-from ocdrive_agents.evaluation.protocol import PAPER, Protocol, aggregate, protocol_dict, run_rollout
-from ocdrive_agents.files import atomic_write, write_json
-from ocdrive_agents.names import BOX_STREAMS, ENV_SCENES, MODEL_NAMES, REFERENCE_DRIVERS, SCENES
+from ocdrive_agents import workers as worker_pool
+from ocdrive_agents.cli import Parser, UsageError, bounded_int, number, run_main, seed as seed_arg
+from ocdrive_agents.drivers import (DEFAULT_IMAGE_SIZE, PolicyDriver, SHIPPED, camera_size,  # noqa: F401
+                                    checkpoint_path, default_checkpoint, load_agent, shipped_checkpoint,
+                                    weights_sha256)
+from ocdrive_agents.evaluation.protocol import (MAX_MINUTES, MAX_ROLLOUTS, MIN_MINUTES, PAPER, Protocol, aggregate,
+                                                protocol_dict, rollout_protocol, run_rollout)
+from ocdrive_agents.evaluation.records import agent_record, rollout_file, seal, survey
+from ocdrive_agents.files import atomic_write, lock_directory, unlock_directory, write_json
+from ocdrive_agents.names import BOX_STREAMS, ENV_SCENES, MODEL_NAMES, REFERENCE_DRIVERS, SCENE_ENV_IDS, SCENES
 
-DEFAULT_IMAGE_SIZE = (96, 160)
-"""The camera of a reference driver (a learned model sees the size it was trained on)."""
+MAX_WORKERS = 256
+"""The most worker processes an evaluation starts (never more than it has rollouts to drive)."""
+LOCK_FILE = ".rollout.lock"
+"""Held while an evaluation writes its folder: two evaluations never write one folder at once."""
 STAT_KEYS = ("distance_m", "collisions", "interventions", "collisions_per_100m", "interventions_per_100m",
              "distance_between_interventions_m")
 """The metrics of ``metrics.csv`` (each as mean, ci_low, ci_high)."""
 
 
 # ------------------------------------------------------------------------------ locations
-def _named_location(item: str) -> tuple[str, str]:
+def _held_out(scene: str, item: str | int, what: str) -> tuple[str, str]:
+    """``(scene, name)`` of a location that is not a training one (refused in one line)."""
+    loc = parse_location(scene, item)
+    if loc.kind == "train":
+        raise OCDriveError(f"{what} is a training location; evaluate on held-out ones: test, names like "
+                           f"{scene}/test-0, or seeds >= 10000")
+    return scene, loc.name
+
+
+def _named_location(item: str, scenes: list[str]) -> tuple[str, str]:
     sc = item.split("/")[0]
     if sc not in SCENES:
         raise OCDriveError(f"unknown location {item!r}; held-out ones are {', '.join(held_out_locations())}")
-    return sc, parse_location(sc, item).name
+    if sc not in scenes:
+        raise OCDriveError(f"location {item} is in the {sc} scene, not in {SCENE_ENV_IDS[scenes[0]]}'s "
+                           f"({scenes[0]}); pass --env {SCENE_ENV_IDS[sc]} or --env all")
+    return _held_out(sc, item, item)
 
 
 def _seed_location(item: str, scenes: list[str]) -> tuple[str, str]:
     if len(scenes) != 1:
         raise OCDriveError(f"a location seed ({item}) needs one --env (OCDrive-Urban-v0 or OCDrive-Highway-v0)")
-    loc = parse_location(scenes[0], int(item))
-    if loc.kind == "train":
-        raise OCDriveError(f"seed {item} is a training location; evaluate on held-out ones (test) or a seed >= 10000")
-    return scenes[0], loc.name
+    return _held_out(scenes[0], int(item), f"seed {item}")
 
 
 def resolve_locations(spec: str, env: str) -> list[tuple[str, str]]:
-    """``[(scene, location name)]`` for ``--locations`` (``test``, names, or integer seeds)."""
+    """``[(scene, location name)]`` for ``--locations`` (``test``, names, or integer seeds) of
+    ``env``'s scene (``all``: both); a training location, or one of another scene, is refused."""
     scenes = list(SCENES) if env == "all" else [ENV_SCENES[env]]
     out = []
     for item in [s.strip() for s in spec.split(",") if s.strip()]:
         if item == "test":
             out += [(n.split("/")[0], n) for sc in scenes for n in held_out_locations(sc)]
         elif "/" in item:
-            out.append(_named_location(item))
+            out.append(_named_location(item, scenes))
         elif item.isdigit():
             out.append(_seed_location(item, scenes))
         else:
@@ -87,10 +112,6 @@ def _loc_arg(name: str):
     if tail.startswith("seed-"):
         return int(tail[5:])
     return tail
-
-
-def _file(out: Path, loc: str, k: int) -> Path:
-    return out / "rollouts" / f"{loc.replace('/', '_')}_r{k}.json"
 
 
 # ------------------------------------------------------------------------------ one rollout (a worker)
@@ -142,76 +163,132 @@ class _Video:
             self.writer.release()
 
 
-def _job(args) -> dict:
-    (model, checkpoint, scene, loc, k, seed, boxes, protocol, out, video, any_boxes) = args
-    import torch
+@dataclass(frozen=True)
+class RolloutJob:
+    """One rollout for a worker: rollout ``k`` of ``location`` (a ``scene`` location name) with
+    ``seed``, by ``model`` from ``checkpoint`` (the resolved directory, ``None`` for a reference
+    driver), which is the ``agent`` (:func:`~ocdrive_agents.evaluation.records.agent_record`)."""
 
-    torch.set_num_threads(1)
-    agent = load_agent(model, checkpoint, scene, boxes, allow_other_boxes=any_boxes)
-    recorder = _Video(agent, out, loc) if video and k == 0 else None
-    # a learned model sees the camera at the size it was trained on
-    image_size = tuple(agent.model.config.image_size) if isinstance(agent, PolicyDriver) else DEFAULT_IMAGE_SIZE
+    model: str
+    checkpoint: str | None
+    scene: str
+    location: str
+    k: int
+    seed: int
+    boxes: str
+    protocol: Protocol
+    out: Path
+    video: bool
+    any_boxes: bool
+    agent: dict
+
+    @property
+    def file(self) -> Path:
+        return rollout_file(self.out, self.location, self.k)
+
+
+def _same_agent(job: RolloutJob, driver) -> None:
+    """Refuse a checkpoint that changed since the evaluation was planned (one still being trained)."""
+    now = None if job.checkpoint is None else weights_sha256(job.checkpoint)
+    if now != job.agent["checkpoint_sha256"] or list(camera_size(driver)) != job.agent["image_size"]:
+        raise OCDriveError(f"checkpoint {job.checkpoint} changed during the evaluation (is it still being trained?); "
+                           "run the evaluation again when it is final")
+
+
+def _job(job: RolloutJob) -> tuple[str, dict]:
+    """Drive one rollout and write its record; returns ``(file name, record)``."""
+    agent = load_agent(job.model, job.checkpoint, job.scene, job.boxes, allow_other_boxes=job.any_boxes)
+    if isinstance(agent, PolicyDriver):
+        agent.torch.set_num_threads(1)
+    _same_agent(job, agent)
+    recorder = _Video(agent, job.out, job.location) if job.video and job.k == 0 else None
     t0 = time.perf_counter()
     try:
-        rec = run_rollout(agent, scene, _loc_arg(loc), boxes, seed, protocol, on_frame=recorder, image_size=image_size)
+        rec = run_rollout(agent, job.scene, _loc_arg(job.location), job.boxes, job.seed, job.protocol,
+                          on_frame=recorder, image_size=camera_size(agent))
     finally:
         if recorder is not None:
             recorder.close()
-    rec["rollout"] = k
+    rec["rollout"] = job.k
+    rec["agent"] = job.agent
     rec["wall_s"] = round(time.perf_counter() - t0, 2)
     rec["frames_per_s"] = round(rec["frames"] / max(rec["wall_s"], 1e-9), 1)
-    write_json(_file(out, loc, k), rec, indent=None)
-    return rec
+    rec = seal(rec)
+    write_json(job.file, rec, indent=None)
+    return job.file.name, rec
 
 
 # ------------------------------------------------------------------------------ an evaluation
-def _checkpoints(model: str, scenes: list[str], checkpoint, boxes: str, any_boxes: bool) -> tuple[dict, dict]:
-    """``({scene: checkpoint or None}, {scene: the checkpoint used})``; loads each agent once so
-    that a bad checkpoint fails now, with one line, not in a worker."""
+def _per_scene(checkpoint, scenes: list[str]) -> dict[str, str | None]:
     if isinstance(checkpoint, dict):
         missing = [s for s in scenes if s not in checkpoint]
         if missing:
             raise OCDriveError(f"no checkpoint given for scene(s) {', '.join(missing)}")
-        per_scene = {s: str(checkpoint[s]) for s in scenes}
-    else:
-        per_scene = {s: None if checkpoint is None else str(checkpoint) for s in scenes}
-    used = {}
+        return {s: str(checkpoint[s]) for s in scenes}
+    return {s: None if checkpoint is None else str(checkpoint) for s in scenes}
+
+
+@dataclass
+class _Agents:
+    """The agent of each scene: the checkpoint directory it drives from, the one ``metrics.json``
+    names, and its record."""
+
+    paths: dict[str, str | None]
+    used: dict[str, str]
+    records: dict[str, dict]
+
+
+def _agents(model: str, scenes: list[str], checkpoint, boxes: str, any_boxes: bool, protocol: Protocol) -> _Agents:
+    """Loads each scene's agent once, so that a bad checkpoint fails now, with one line, not in a
+    worker, and names it by its weights' content."""
+    given = _per_scene(checkpoint, scenes)
+    agents = _Agents({}, {}, {})
     for scene in scenes:
-        load_agent(model, per_scene[scene], scene, boxes, allow_other_boxes=any_boxes)
-        if model not in REFERENCE_DRIVERS:
-            used[scene] = per_scene[scene] or str(default_checkpoint(scene, model, boxes))
-    return per_scene, used
+        driver = load_agent(model, given[scene], scene, boxes, allow_other_boxes=any_boxes)
+        path = checkpoint_path(model, given[scene], scene, boxes)
+        if path is not None:
+            agents.used[scene] = given[scene] or str(path)
+        agents.paths[scene] = None if path is None else str(path)
+        agents.records[scene] = agent_record(model, None if path is None else weights_sha256(path), boxes,
+                                             camera_size(driver), rollout_protocol(protocol))
+    return agents
 
 
-def _finished(path: Path, seed: int, minutes: float, boxes: str) -> dict | None:
-    """The rollout record at ``path`` if it is one of this evaluation (same seed, length, boxes)."""
-    if not path.exists():
-        return None
-    try:
-        rec = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-    return rec if rec.get("seed") == seed and rec.get("minutes") == minutes and rec.get("boxes") == boxes else None
+def _plan(model: str, locations: list[tuple[str, str]], boxes: str, protocol: Protocol, out: Path, agents: _Agents,
+          seed: int, video: bool, any_boxes: bool) -> list[RolloutJob]:
+    """Every rollout of the evaluation, in plan order (location by location, ``k`` ascending)."""
+    return [RolloutJob(model=model, checkpoint=agents.paths[scene], scene=scene, location=loc, k=k,
+                       seed=int(np.random.SeedSequence([seed, li, k]).generate_state(1)[0]), boxes=boxes,
+                       protocol=protocol, out=out, video=video, any_boxes=any_boxes, agent=agents.records[scene])
+            for li, (scene, loc) in enumerate(locations) for k in range(protocol.rollouts)]
 
 
-def _collect(results, done: list, bar) -> None:
-    for rec in results:
-        done.append(rec)
+def _collect(results, done: dict, bar) -> None:
+    for name, rec in results:
+        done[name] = rec
         bar.update(1)
 
 
-def _run_jobs(jobs: list, done: list, model: str, workers: int, progress: bool, pool) -> None:
+def _n_workers(workers: int, n_jobs: int, pool) -> int:
+    """How many processes drive the rollouts (1: this one)."""
+    if pool is not None and n_jobs:
+        return getattr(pool, "_processes", workers)
+    return min(workers, n_jobs) if workers > 1 and n_jobs > 1 else 1
+
+
+def _run_jobs(jobs: list[RolloutJob], done: dict, model: str, workers: int, progress: bool, pool) -> None:
     """Run the rollouts of ``jobs`` (in ``pool``, in a pool of ``workers`` of our own, or here),
-    appending each record to ``done`` as it finishes."""
+    putting each record in ``done`` (by file name) as it finishes."""
     from tqdm import tqdm
 
     bar = tqdm(total=len(jobs) + len(done), initial=len(done), desc=f"rollouts {model}", unit="rollout",
                dynamic_ncols=True, disable=not progress)
+    own_workers = _n_workers(workers, len(jobs), None)
     try:
         if pool is not None and jobs:
             _collect(pool.imap_unordered(_job, jobs), done, bar)
-        elif workers > 1 and len(jobs) > 1:
-            with mp.get_context("spawn").Pool(min(workers, len(jobs))) as own:
+        elif own_workers > 1:
+            with worker_pool.start_pool(own_workers) as own:
                 _collect(own.imap_unordered(_job, jobs), done, bar)
         else:
             _collect(map(_job, jobs), done, bar)
@@ -219,38 +296,55 @@ def _run_jobs(jobs: list, done: list, model: str, workers: int, progress: bool, 
         bar.close()
 
 
+def _plan_line(model: str, boxes: str, locations: list, protocol: Protocol, out: Path, found, n_jobs: int,
+               n_workers: int) -> str:
+    fixes = [f"{len(found.damaged)} damaged to drive again"] if found.damaged else []
+    fixes += [f"{len(found.removed)} of another evaluation deleted (--overwrite)"] if found.removed else []
+    return (f"plan: {len(locations)} location(s) x {protocol.rollouts} rollout(s) x {protocol.minutes:g} min of "
+            f"{model} on {boxes} boxes = {len(locations) * protocol.rollouts * protocol.minutes:g} simulated min; "
+            f"{len(found.finished)} finished, {n_jobs} to drive on {n_workers} worker(s)"
+            + "".join(f"; {f}" for f in fixes) + f" -> {out}")
+
+
 def run_evaluation(model: str, locations: list[tuple[str, str]], boxes: str, protocol: Protocol, out: Path,
                    checkpoint: str | os.PathLike | dict | None = None, seed: int = 0, workers: int = 1, video: bool = False,
-                   progress: bool = True, pool=None, allow_other_boxes: bool = False) -> dict:
+                   progress: bool = True, pool=None, allow_other_boxes: bool = False, overwrite: bool = False,
+                   echo: Callable[[str], None] | None = None) -> dict:
     """Evaluate one agent on ``locations`` (from :func:`resolve_locations`) and write ``out``.
 
     ``checkpoint`` is one run directory, or ``{scene: run directory}`` for locations of both
     scenes; ``None`` uses :func:`~ocdrive_agents.drivers.default_checkpoint`. ``pool``: a
-    ``multiprocessing`` pool (spawn context) to run the rollouts in, kept by a caller that
-    evaluates many agents. ``allow_other_boxes``: evaluate a checkpoint trained on the other box
-    stream (refused otherwise). Each rollout is written to ``out/rollouts`` as it finishes;
-    rollouts already there with the same seed, length and boxes are reused, so an interrupted
-    evaluation resumes. Returns the ``metrics.json`` document (also written, with ``metrics.csv``).
+    ``multiprocessing`` pool (:func:`ocdrive_agents.workers.start_pool`) to run the rollouts in,
+    kept by a caller that evaluates many agents. ``allow_other_boxes``: evaluate a checkpoint
+    trained on the other box stream (refused otherwise). Each rollout is written to
+    ``out/rollouts`` as it finishes; rollouts already there of the same agent (model, checkpoint
+    content, boxes, camera, protocol) and seed are reused, so an interrupted evaluation resumes
+    to the same ``metrics.json``. Rollouts of another evaluation are refused
+    (:class:`~ocdrive_env.errors.OCDriveError`, one line), or deleted with ``overwrite``
+    (:func:`~ocdrive_agents.evaluation.records.survey`). ``echo`` is given the plan before the
+    first rollout. Returns the ``metrics.json`` document (also written, with ``metrics.csv``).
     """
     out = Path(out)
     scenes = sorted({s for s, _ in locations})
-    per_scene, used = _checkpoints(model, scenes, checkpoint, boxes, allow_other_boxes)
-    (out / "rollouts").mkdir(parents=True, exist_ok=True)
+    agents = _agents(model, scenes, checkpoint, boxes, allow_other_boxes, protocol)
     header = {"model": model, "label": f"{model} ({boxes})", "boxes": boxes,
               "checkpoint": None if isinstance(checkpoint, dict) or checkpoint is None else str(checkpoint),
-              "checkpoints": used, "protocol": protocol_dict(protocol), "seed": seed}
-    jobs, done = [], []
-    for li, (scene, loc) in enumerate(locations):
-        for k in range(protocol.rollouts):
-            rseed = int(np.random.SeedSequence([seed, li, k]).generate_state(1)[0])
-            rec = _finished(_file(out, loc, k), rseed, protocol.minutes, boxes)
-            if rec is not None:
-                done.append(rec)
-            else:
-                jobs.append((model, per_scene[scene], scene, loc, k, rseed, boxes, protocol, out, video,
-                             allow_other_boxes))
-    _run_jobs(jobs, done, model, workers, progress, pool)
-    return write_metrics(out, done, header)
+              "checkpoints": agents.used, "agents": agents.records, "protocol": protocol_dict(protocol), "seed": seed}
+    plan = _plan(model, locations, boxes, protocol, out, agents, seed, video, allow_other_boxes)
+    (out / "rollouts").mkdir(parents=True, exist_ok=True)
+    lock = lock_directory(out / LOCK_FILE, f"{out} is being written by another evaluation; wait for it to finish "
+                          "or choose another --out", OCDriveError)
+    try:
+        found = survey(out, {j.file.name: (j.seed, j.agent) for j in plan}, agents.records, overwrite)
+        jobs = [j for j in plan if j.file.name not in found.finished]
+        if echo is not None:
+            n_workers = _n_workers(workers, len(jobs), pool)
+            echo(_plan_line(model, boxes, locations, protocol, out, found, len(jobs), n_workers))
+        done = dict(found.finished)
+        _run_jobs(jobs, done, model, workers, progress, pool)
+        return write_metrics(out, [done[j.file.name] for j in plan], header)
+    finally:
+        unlock_directory(out / LOCK_FILE, lock)
 
 
 def _csv_rows(doc: dict) -> list[list]:
@@ -311,16 +405,20 @@ def _parser() -> Parser:
                     help="test (every held-out location of the env), names like urban/test-2, or seeds >= 10000, "
                          "comma-separated (default: test)")
     ap.add_argument("--boxes", default="gt", choices=BOX_STREAMS, help="box stream the agent sees (default: gt)")
-    ap.add_argument("--rollouts", type=positive_int, default=None,
-                    help="rollouts per location (default: 3; paper protocol 10)")
-    ap.add_argument("--minutes", type=number(0.0, 24 * 60.0, "minutes", low_open=True), default=None,
-                    help="simulated minutes per rollout (default: 2; paper 10)")
+    ap.add_argument("--rollouts", type=bounded_int(1, MAX_ROLLOUTS), default=None,
+                    help=f"rollouts per location, at most {MAX_ROLLOUTS} (default: 3; paper protocol 10)")
+    ap.add_argument("--minutes", type=number(MIN_MINUTES, MAX_MINUTES, "minutes"), default=None,
+                    help=f"simulated minutes per rollout, from one frame ({MIN_MINUTES:.6f}) to {MAX_MINUTES:g} "
+                         "(default: 2; paper 10)")
     ap.add_argument("--protocol", choices=("default", "paper"), default="default",
                     help="paper: 10 rollouts x 10 minutes per location (default: 3 x 2)")
     ap.add_argument("--seed", type=seed_arg, default=0, help="seed of the rollouts (default: 0)")
-    ap.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1,
-                    help=f"parallel worker processes (default: {os.cpu_count() or 1})")
+    ap.add_argument("--workers", type=bounded_int(1, MAX_WORKERS), default=min(os.cpu_count() or 1, MAX_WORKERS),
+                    help=f"parallel worker processes, at most {MAX_WORKERS} (default: {os.cpu_count() or 1})")
     ap.add_argument("--out", type=Path, default=None, help="output directory (default: runs/eval/<model>-<boxes>)")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="delete the rollouts of another evaluation found in --out (another model, checkpoint, box "
+                         "stream, protocol or seed) and drive them again; nothing else is deleted")
     ap.add_argument("--video", action="store_true", help="also write a video and frames of each location's first rollout")
     ap.add_argument("--no-report", dest="report", action="store_false",
                     help="do not draw the figures (default: Figs. 5-7 shapes and the table in OUT/report)")
@@ -362,7 +460,8 @@ def _run(args) -> int:
     model, protocol, locations = _settings(args)
     out = _out(args)
     doc = run_evaluation(model, locations, args.boxes, protocol, out, checkpoint=args.checkpoint, seed=args.seed,
-                         workers=args.workers, video=args.video, allow_other_boxes=args.any_boxes)
+                         workers=args.workers, video=args.video, allow_other_boxes=args.any_boxes,
+                         overwrite=args.overwrite, echo=lambda line: print(line, flush=True))
     print(format_table(doc))
     fps = [r.get("frames_per_s") for r in doc["rollouts"] if r.get("frames_per_s")]
     print(f"metrics in {out / 'metrics.json'}" + (f"; {np.median(fps):.0f} frames/s per worker" if fps else ""))
