@@ -9,8 +9,6 @@ workers. Episodes are grouped into shards of consecutive episodes by the collect
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import signal
 import time
 from pathlib import Path
 
@@ -23,6 +21,7 @@ from ocdrive_agents.data.dataset import ShardWriter, shard_name
 from ocdrive_agents.data.plan import episode_lengths, group_shards
 from ocdrive_agents.drivers import PolicyDriver
 from ocdrive_agents.policies import load_checkpoint
+from ocdrive_agents.workers import start_pool
 
 ENTRY_KEYS = ("file", "frames", "episodes", "first_episode", "round")
 """What the aggregate's manifest lists of each shard."""
@@ -56,7 +55,6 @@ def _load_learner(checkpoint: str) -> PolicyDriver:
 
 
 def _init_worker(checkpoint: str) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)      # the main process handles Ctrl-C
     import torch
 
     torch.set_num_threads(1)
@@ -94,8 +92,7 @@ def _run_tasks(tasks: list, checkpoint: Path, workers: int, progress: bool, desc
     results = []
     try:
         if workers > 1 and len(tasks) > 1:
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(str(checkpoint),)) as pool:
+            with start_pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(str(checkpoint),)) as pool:
                 for res in pool.imap_unordered(_collect_shard, tasks):
                     results.append(res)
                     bar.update(res["frames"])
