@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ocdrive_agents.cli import Parser, number, positive_int, run_main
+from ocdrive_agents.files import atomic_write_text
 from ocdrive_agents.names import BOX_STREAMS, REFERENCE_DRIVERS, SCENE_ENV_IDS, SCENES
 
 
@@ -358,7 +359,7 @@ def _run(args) -> int:
             section(args, results)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(results, indent=2, default=float))
+        atomic_write_text(args.out, json.dumps(results, indent=2, default=float))
     return 0
 
 

@@ -25,19 +25,25 @@ Intermediate data, runs and evaluations go to ``--work`` (default ``runs/paper-<
 log per stage to ``<work>/logs/<stage>.log``; the results to ``--out`` (default
 ``experiments/results/<scale>``). ``--ship`` copies the trained weights into the package
 (``ocdrive_agents/checkpoints``), where ``python -m ocdrive_agents.rollout`` finds them.
+
+A kill at any moment (Ctrl-C, SIGTERM, kill -9) loses at most the task in progress: the same
+command resumes, and its results equal an uninterrupted run's. Workers of the study's pool exit
+by themselves when the study process dies. ``--overwrite`` empties only a study's work folder
+(one with this tool's ``study.json`` and nothing at its top, or among its datasets, runs,
+evaluations and logs, that the study does not write); anything else is refused in one line,
+and nothing is deleted.
 """
 
 from __future__ import annotations
 
 import os
-import shutil
 import sys
 import time
 from pathlib import Path
 
 from ocdrive_agents.cli import EXIT_USAGE, Parser, UsageError, positive_int, run_main, seed
 
-from .stages import Study
+from .stages import Study, clear_work
 from .study import ROOT, SCALES, STAGES, StudyError
 
 
@@ -71,7 +77,9 @@ def build_parser() -> Parser:
     ap.add_argument("--only", type=_stages, default=None,
                     help="comma-separated stages to run now (collect, train, evaluate, offline, dagger, report); "
                          "default: all that are not finished")
-    ap.add_argument("--overwrite", action="store_true", help="delete --work and start again")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="delete --work and start again (only a study's work folder: it holds study.json and "
+                         "nothing else the study does not write; anything else is refused)")
     ap.add_argument("--readme", action="store_true",
                     help="also write the results into README.md's Results section (between its markers)")
     ap.add_argument("--ship", action="store_true",
@@ -100,14 +108,29 @@ def _check_device(device: str) -> None:
             from None
 
 
+def _check_creatable(flag: str, path: Path) -> None:
+    """Refuse (one line, exit 1) a folder that cannot be made or written: the nearest existing
+    part of ``path`` must be a directory this process may write in. Nothing is created. (An
+    existing file at ``path`` itself is a usage error, see :func:`_open_study`.)"""
+    p = path
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if p != path and not p.is_dir():
+        raise StudyError(f"{flag} {path} cannot be created: {p} is not a directory")
+    if p.is_dir() and not os.access(p, os.W_OK | os.X_OK):
+        raise StudyError(f"{flag} {path} cannot be written: {p} is not writable; choose another {flag}")
+
+
 def _open_study(args) -> Study:
-    """The study in ``--work`` (emptied first with ``--overwrite``); refuses a work folder of other settings."""
-    work = _work(args)
-    if work.exists() and not work.is_dir():
-        raise StudyError(f"--work {work} exists and is not a directory")
-    if args.overwrite and work.exists():
-        shutil.rmtree(work)
-    return Study(SCALES[args.scale], work, _out(args), args.workers, args.device, args.seed, ship=args.ship)
+    """The study in ``--work`` (emptied first with ``--overwrite``, only when it is a study's work
+    folder); refuses a work folder of other settings, and files where the folders should be."""
+    work, out = _work(args), _out(args)
+    for flag, path in (("--work", work), ("--out", out)):
+        if path.exists() and not path.is_dir():
+            raise StudyError(f"{flag} {path} exists and is not a directory")
+    if args.overwrite:
+        clear_work(work, out)
+    return Study(SCALES[args.scale], work, out, args.workers, args.device, args.seed, ship=args.ship)
 
 
 def _update_readme(out: Path) -> None:
@@ -121,12 +144,15 @@ def _update_readme(out: Path) -> None:
 
 def _run(args) -> int:
     _check_device(args.device)
+    work, out = _work(args), _out(args)
+    for flag, path in (("--work", work), ("--out", out)):
+        _check_creatable(flag, path)
     try:
         study = _open_study(args)
     except StudyError as exc:          # a work folder that cannot be used: nothing was run
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    work, out = _work(args), _out(args)
+    study.prepare()                    # the work folder and its study.json, before the first line of output
     t0 = time.perf_counter()
     print(f"study {args.scale}: {study.s.describe()}\nwork in {work}, logs in {work / 'logs'}, results in {out}",
           file=sys.stderr)

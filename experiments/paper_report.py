@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ocdrive_agents.evaluation.protocol import summarize
+from ocdrive_agents.files import atomic_write, atomic_write_text
 from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES, OBJECT_AGNOSTIC, OBJECT_MODELS, SCENES
 
 from .study import (DAGGER_MODELS, PAPER_FRACTIONS, PAPER_TABLE_I, REFERENCE, STAGES, Scale, dagger_dir, eval_dir,
@@ -335,10 +336,13 @@ def main_rows(ev: dict) -> list[dict]:
 
 
 def _write_csv(rows: list[dict], path: Path) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+
+    atomic_write(path, write)
 
 
 def _results_md(doc: dict, scale: Scale, ev: dict, state: dict) -> str:
@@ -426,8 +430,8 @@ def write(scale: Scale, work: Path, out: Path, state: dict) -> dict:
     doc = {"scale": scale.name, "describe": scale.describe(), "commit": git_commit(),
            "date": _dt.date.today().isoformat(), "stage_wall_s": times, "main": rows, "claims": cl,
            "offline": offline_doc, "dagger": drows, "figures": [p.name for p in figures]}
-    (out / "results.json").write_text(json.dumps(doc, indent=1))
-    (out / "results.md").write_text(_results_md(doc, scale, ev, state))
+    atomic_write_text(out / "results.json", json.dumps(doc, indent=1))
+    atomic_write_text(out / "results.md", _results_md(doc, scale, ev, state))
     return doc
 
 
@@ -451,5 +455,5 @@ def update_readme(readme: Path, results_dir: Path) -> bool:
     md = md.split("\n", 1)[1].lstrip()          # its own title: the README section has one
     head, rest = text.split(README_START, 1)
     _, tail = rest.split(README_END, 1)
-    readme.write_text(head + README_START + "\n" + md.rstrip() + "\n" + README_END + tail)
+    atomic_write_text(readme, head + README_START + "\n" + md.rstrip() + "\n" + README_END + tail)
     return True

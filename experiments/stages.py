@@ -6,24 +6,34 @@ one progress bar, keeps what finished in ``<work>/study.json`` and one log per s
 ``ocdrive_agents.data.collect``, ``ocdrive_agents.training.train``, the closed-loop evaluation,
 ``ocdrive_agents.offline`` and ``ocdrive_agents.dagger``; the report stage is
 :mod:`experiments.paper_report`. ``python -m experiments.paper`` is the command.
+
+``study.json`` is written before the first task (it marks the folder as a study's, see
+:func:`clear_work`) and after each one. The evaluations share one pool of rollout workers, which
+end by themselves, quietly, when the study process dies (:func:`_init_worker`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import os
 import shutil
+import signal
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from ocdrive_agents.files import write_json
+from ocdrive_agents.files import atomic_write, atomic_write_text, write_json
 from ocdrive_agents.names import BOX_STREAMS, FRAME_HZ, MODEL_NAMES, SCENE_ENV_IDS, SCENES, run_name
 from ocdrive_env.errors import OCDriveError
 
-from .study import (DAGGER_MODELS, REFERENCE, Scale, StudyError, dagger_dir, data_dir, eval_dir, offline_dir,
-                    run_dir)
+from .study import (DAGGER_MODELS, REFERENCE, STATE_FILE, Scale, StudyError, dagger_dir, data_dir, eval_dir,
+                    foreign_entries, offline_dir, run_dir)
+
+PARENT_POLL_S = 0.2
+"""How often a rollout worker checks that the study process is still there (seconds)."""
 
 
 @dataclass
@@ -43,7 +53,7 @@ class Study:
                  ship: bool = False) -> None:
         self.s, self.work, self.out = scale, Path(work), Path(out)
         self.workers, self.device, self.seed, self.ship = workers, device, seed, ship
-        self.state_path = self.work / "study.json"
+        self.state_path = self.work / STATE_FILE
         self.state = self._load_state()
 
     # ------------------------------------------------------------------ state
@@ -66,6 +76,12 @@ class Study:
     def _save_state(self) -> None:
         self.work.mkdir(parents=True, exist_ok=True)
         write_json(self.state_path, self.state, indent=1)
+
+    def prepare(self) -> None:
+        """Create the work folder and its logs and write ``study.json`` before any task runs: from
+        then on the folder is recognisably this study's (what ``--overwrite`` asks for)."""
+        (self.work / "logs").mkdir(parents=True, exist_ok=True)
+        self._save_state()
 
     # ------------------------------------------------------------------ tasks
     def tasks(self) -> list[Task]:
@@ -109,7 +125,7 @@ class Study:
         todo = [x for x in self.tasks() if not self.state["tasks"].get(x.key, {}).get("done") or x.stage == "report"]
         if only:
             todo = [x for x in todo if x.stage in only]
-        (self.work / "logs").mkdir(parents=True, exist_ok=True)
+        self.prepare()
         total = sum(x.cost for x in todo)
         # one bar for the whole study, weighted by each task's estimated seconds
         bar = tqdm(total=max(round(total), 1), unit="s (est.)", desc=f"study {self.s.name}", dynamic_ncols=True,
@@ -202,7 +218,9 @@ class Study:
         if getattr(self, "_pool", None) is None:
             import multiprocessing as mp
 
-            self._pool = mp.get_context("spawn").Pool(self.workers)
+            _quiet_resource_tracker()
+            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_init_worker,
+                                                      initargs=(os.getpid(),))
         return self._pool
 
     def close(self) -> None:
@@ -243,6 +261,99 @@ class Study:
             ship_checkpoints(self.s, self.work)
 
 
+QUIET_TRACKER = "ignore:resource_tracker:UserWarning"
+"""A warnings filter for multiprocessing's resource tracker: after a kill -9 of the study it
+frees the pool's semaphores and would say so ("leaked semaphore objects") on the terminal."""
+
+
+def _quiet_resource_tracker() -> None:
+    """Add :data:`QUIET_TRACKER` to ``PYTHONWARNINGS`` of the processes this one starts (the
+    resource tracker reads it; nothing else warns that way)."""
+    current = os.environ.get("PYTHONWARNINGS", "")
+    if QUIET_TRACKER not in current.split(","):
+        os.environ["PYTHONWARNINGS"] = f"{current},{QUIET_TRACKER}" if current else QUIET_TRACKER
+
+
+def _init_worker(parent_pid: int) -> None:
+    """Start-up of a rollout worker: Ctrl-C is the study process's to handle (it stops the pool),
+    and a worker whose study process is gone (killed) ends at once and quietly, instead of
+    finishing its rollout and dying on a broken pipe: on Linux the kernel kills it with its
+    parent (:func:`_die_with_parent`), elsewhere a thread watches the parent's pid."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if not _die_with_parent():
+        threading.Thread(target=_exit_with_parent, args=(parent_pid,), name="exit-with-parent", daemon=True).start()
+    if os.getppid() != parent_pid:       # the parent died before the worker got here
+        os._exit(0)
+
+
+PR_SET_PDEATHSIG = 1
+"""Linux ``prctl`` option: the signal this process gets when its parent ends."""
+
+
+def _die_with_parent() -> bool:
+    """Ask Linux to SIGKILL this process when its parent ends; False where that is not available."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        return ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    """Poll the parent's pid every :data:`PARENT_POLL_S`; when it changes (the parent died and the
+    worker was adopted), end the whole process without cleanup or output."""
+    while os.getppid() == parent_pid:
+        time.sleep(PARENT_POLL_S)
+    os._exit(0)
+
+
+def clear_work(work: Path, out: Path | None = None) -> list[str]:
+    """Empty ``work`` for ``--overwrite``, but only when it is recognisably a study's work folder:
+    it holds a ``study.json`` in this tool's format and nothing the study does not write there
+    (:func:`~experiments.study.foreign_entries`; a results folder ``out`` inside it counts as the
+    study's). Otherwise raises :class:`StudyError` and deletes nothing. Returns the names removed
+    (the folder itself is kept, empty)."""
+    work = Path(work)
+    if not work.exists():
+        return []
+    if not work.is_dir():
+        raise StudyError(f"--work {work} exists and is not a directory")
+    entries = sorted(p.name for p in work.iterdir())
+    if not entries:
+        return []
+    _check_state_file(work / STATE_FILE)
+    foreign = foreign_entries(work, out)
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
+        raise StudyError(f"--overwrite refused: {work} holds what the study does not write ({shown}); nothing was "
+                         "deleted; move those away or choose another --work")
+    for name in entries:
+        p = work / name
+        shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+    return entries
+
+
+def _check_state_file(path: Path) -> None:
+    """Refuse (:class:`StudyError`) unless ``path`` is a readable ``study.json`` of this tool."""
+    why = None
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        why = f"it has no {path.name}"
+    except (OSError, ValueError) as exc:
+        why = f"its {path.name} is unreadable ({type(exc).__name__})"
+    else:
+        ok = (isinstance(doc, dict) and isinstance(doc.get("tasks"), dict)
+              and isinstance(doc.get("settings"), dict) and isinstance(doc["settings"].get("scale"), dict))
+        why = None if ok else f"its {path.name} is not a study's"
+    if why:
+        raise StudyError(f"--overwrite refused: {path.parent} is not a study work folder ({why}); nothing was "
+                         "deleted; choose another --work, or empty it yourself")
+
+
 def ship_checkpoints(scale: Scale, work: Path) -> Path:
     """Copy every trained model's weights and config (no optimiser state, no logs) of the study in
     ``work`` into the package."""
@@ -257,8 +368,9 @@ def ship_checkpoints(scale: Scale, work: Path) -> Path:
                 dst = shipped_checkpoint(scene, model, boxes)
                 dst.mkdir(parents=True, exist_ok=True)
                 for name in (WEIGHTS_FILE, CONFIG_FILE):
-                    shutil.copy2(src / name, dst / name)
-    (SHIPPED / "README.md").write_text(
+                    atomic_write(dst / name, lambda tmp, f=src / name: shutil.copy2(f, tmp))
+    atomic_write_text(
+        SHIPPED / "README.md",
         f"# Shipped checkpoints\n\nTrained by `python -m experiments.paper --scale {scale.name} --ship` "
         f"({scale.describe()}).\n\n`<scene>-<model>-<boxes>/` holds one model: `model.safetensors` and its "
         "config, loadable with `ocdrive_agents.models.load_checkpoint(dir)`. `python -m ocdrive_agents.rollout "

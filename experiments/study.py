@@ -7,11 +7,13 @@ The model family, the labels, the scenes and the box streams are the project's (
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-from ocdrive_agents.names import REFERENCE_DRIVERS, run_name
+from ocdrive_agents.files import TMP_SUFFIX
+from ocdrive_agents.names import BOX_STREAMS, MODEL_NAMES, REFERENCE_DRIVERS, SCENES, run_name
 from ocdrive_env.errors import OCDriveError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -90,6 +92,10 @@ paper's protocol, for a GPU machine."""
 
 
 # ------------------------------------------------------------------------------ the work folder
+STATE_FILE = "study.json"
+"""The study's bookkeeping at the top of the work folder (its settings and finished tasks)."""
+
+
 def data_dir(work: Path, name: str) -> Path:
     """A collected dataset: ``urban``, ``highway`` (training locations) or ``urban-test`` (held-out towns)."""
     return Path(work) / "data" / name
@@ -113,6 +119,43 @@ def offline_dir(work: Path) -> Path:
 def dagger_dir(work: Path, model: str) -> Path:
     """One model's DAgger rounds."""
     return Path(work) / "dagger" / model
+
+
+def _own_folders(work: Path) -> dict[str, set[str] | None]:
+    """The folders the study writes at the top of ``work``: name -> the names it writes inside
+    (``None``: the folder belongs to one tool whole)."""
+    data = {data_dir(work, n).name for scene in SCENES for n in (scene, f"{scene}-test")}
+    runs = {run_dir(work, sc, m, b).name for sc in SCENES for m in MODEL_NAMES for b in BOX_STREAMS}
+    evals = {eval_dir(work, a, "gt").name for a in REFERENCE}
+    evals |= {eval_dir(work, m, b).name for m in MODEL_NAMES for b in BOX_STREAMS}
+    return {"logs": {f"{s}.log" for s in STAGES}, "data": data, "runs": runs, "eval": evals,
+            offline_dir(work).name: None, "dagger": {dagger_dir(work, m).name for m in DAGGER_MODELS}}
+
+
+def foreign_entries(work: Path, out: Path | None = None) -> list[str]:
+    """The paths in ``work`` (relative, sorted) that the study does not write: anything at its top
+    but the files ``study.json`` (and its temporary file) and the folders ``logs``, ``data``,
+    ``runs``, ``eval``, ``offline`` and ``dagger``, and anything inside those but the study's own
+    stage logs, datasets, runs, evaluations and DAgger runs. The inside of each dataset, run or
+    evaluation is its tool's and is not looked at. A results folder ``out`` inside ``work`` is
+    the study's too."""
+    work = Path(work)
+    files, folders = {STATE_FILE, STATE_FILE + TMP_SUFFIX}, _own_folders(work)
+    if out is not None:
+        with contextlib.suppress(ValueError):
+            inside = Path(out).resolve().relative_to(work.resolve()).parts
+            if inside:
+                folders.setdefault(inside[0], None)
+    foreign = []
+    for top in sorted(work.iterdir()):
+        real_dir = top.is_dir() and not top.is_symlink()
+        if top.name in files and top.is_file() and not top.is_symlink():
+            continue
+        if top.name not in folders or not real_dir:
+            foreign.append(top.name)
+        elif folders[top.name] is not None:
+            foreign += [f"{top.name}/{p.name}" for p in sorted(top.iterdir()) if p.name not in folders[top.name]]
+    return foreign
 
 
 def git_commit() -> str | None:
