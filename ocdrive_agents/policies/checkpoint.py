@@ -58,7 +58,9 @@ def save_checkpoint(directory: str | os.PathLike, model: OCDrivePolicy, extra: M
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
-    blob = save(state, metadata={"format": "pt", "model": model.config.name})
+    # one metadata key: safetensors writes a header's metadata in no fixed order, and the same
+    # weights must give the same bytes (their SHA-256 names them in rollout records)
+    blob = save(state, metadata={"model": model.config.name})
     doc = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION,
            "config": model.config.to_dict(), "extra": dict(extra or {}),
            CHECKSUM_KEY: hashlib.sha256(blob).hexdigest()}

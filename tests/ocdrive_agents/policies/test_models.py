@@ -468,3 +468,20 @@ def test_benchmark_reports_rates():
     assert set(res) == {"sparse", "baseline"}
     for r in res.values():
         assert r["train_fps"] > 0 and r["forward_fps"] > r["train_fps"] * 0.5 and r["params"] > 0
+
+
+def test_the_same_weights_give_the_same_checkpoint_bytes_in_any_process(tmp_path):
+    """Rollout records name a checkpoint by the SHA-256 of its weights file, so saving the same
+    weights must give the same bytes in every process (safetensors' metadata order is not fixed
+    across processes; hash randomisation differs per process, hence subprocesses)."""
+    import hashlib
+    import subprocess
+    import sys
+
+    script = ("import sys, torch\nfrom ocdrive_agents.policies import build_model, save_checkpoint\n"
+              "torch.manual_seed(0)\nsave_checkpoint(sys.argv[1], build_model('sparse'), extra={'a': 1})\n")
+    digests = set()
+    for k in range(4):
+        subprocess.run([sys.executable, "-c", script, str(tmp_path / f"c{k}")], check=True, timeout=120)
+        digests.add(hashlib.sha256((tmp_path / f"c{k}" / "model.safetensors").read_bytes()).hexdigest())
+    assert len(digests) == 1
