@@ -163,11 +163,11 @@ def _quality_job(job):
 
 
 def bench_expert(minutes: float, workers: int, seed: int = 0) -> list:
-    import multiprocessing as mp
+    from ocdrive_agents.workers import start_pool
 
     jobs = [(scene, drv, minutes, seed) for scene in SCENES for drv in REFERENCE_DRIVERS]
     if workers > 1:
-        with mp.get_context("spawn").Pool(workers) as pool:
+        with start_pool(workers) as pool:
             return pool.map(_quality_job, jobs, chunksize=1)
     return [_quality_job(j) for j in jobs]
 

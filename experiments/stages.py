@@ -9,18 +9,15 @@ one progress bar, keeps what finished in ``<work>/study.json`` and one log per s
 
 ``study.json`` is written before the first task (it marks the folder as a study's, see
 :func:`clear_work`) and after each one. The evaluations share one pool of rollout workers, which
-end by themselves, quietly, when the study process dies (:func:`_init_worker`).
+end by themselves, quietly, when the study process dies (:func:`ocdrive_agents.workers.start_pool`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
-import os
 import shutil
-import signal
 import sys
-import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -31,10 +28,6 @@ from ocdrive_env.errors import OCDriveError
 
 from .study import (DAGGER_MODELS, REFERENCE, STATE_FILE, Scale, StudyError, dagger_dir, data_dir, eval_dir,
                     foreign_entries, offline_dir, run_dir)
-
-PARENT_POLL_S = 0.2
-"""How often a rollout worker checks that the study process is still there (seconds)."""
-
 
 @dataclass
 class Task:
@@ -216,11 +209,9 @@ class Study:
         if self.workers < 2:
             return None
         if getattr(self, "_pool", None) is None:
-            import multiprocessing as mp
+            from ocdrive_agents.workers import start_pool
 
-            _quiet_resource_tracker()
-            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_init_worker,
-                                                      initargs=(os.getpid(),))
+            self._pool = start_pool(self.workers)
         return self._pool
 
     def close(self) -> None:
@@ -259,55 +250,6 @@ class Study:
         paper_report.write(self.s, self.work, self.out, self.state)
         if self.ship:
             ship_checkpoints(self.s, self.work)
-
-
-QUIET_TRACKER = "ignore:resource_tracker:UserWarning"
-"""A warnings filter for multiprocessing's resource tracker: after a kill -9 of the study it
-frees the pool's semaphores and would say so ("leaked semaphore objects") on the terminal."""
-
-
-def _quiet_resource_tracker() -> None:
-    """Add :data:`QUIET_TRACKER` to ``PYTHONWARNINGS`` of the processes this one starts (the
-    resource tracker reads it; nothing else warns that way)."""
-    current = os.environ.get("PYTHONWARNINGS", "")
-    if QUIET_TRACKER not in current.split(","):
-        os.environ["PYTHONWARNINGS"] = f"{current},{QUIET_TRACKER}" if current else QUIET_TRACKER
-
-
-def _init_worker(parent_pid: int) -> None:
-    """Start-up of a rollout worker: Ctrl-C is the study process's to handle (it stops the pool),
-    and a worker whose study process is gone (killed) ends at once and quietly, instead of
-    finishing its rollout and dying on a broken pipe: on Linux the kernel kills it with its
-    parent (:func:`_die_with_parent`), elsewhere a thread watches the parent's pid."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if not _die_with_parent():
-        threading.Thread(target=_exit_with_parent, args=(parent_pid,), name="exit-with-parent", daemon=True).start()
-    if os.getppid() != parent_pid:       # the parent died before the worker got here
-        os._exit(0)
-
-
-PR_SET_PDEATHSIG = 1
-"""Linux ``prctl`` option: the signal this process gets when its parent ends."""
-
-
-def _die_with_parent() -> bool:
-    """Ask Linux to SIGKILL this process when its parent ends; False where that is not available."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        import ctypes
-
-        return ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
-    except (OSError, AttributeError):
-        return False
-
-
-def _exit_with_parent(parent_pid: int) -> None:
-    """Poll the parent's pid every :data:`PARENT_POLL_S`; when it changes (the parent died and the
-    worker was adopted), end the whole process without cleanup or output."""
-    while os.getppid() == parent_pid:
-        time.sleep(PARENT_POLL_S)
-    os._exit(0)
 
 
 def clear_work(work: Path, out: Path | None = None) -> list[str]:

@@ -22,6 +22,7 @@ from ocdrive_agents.evaluation.protocol import Protocol
 from ocdrive_agents.evaluation.records import TIMING_KEYS
 from ocdrive_agents.evaluation.rollout import main
 from ocdrive_env.errors import OCDriveError
+from processes import children, wait_gone  # tests/faults/processes.py
 
 REPO = Path(__file__).resolve().parents[2]
 EVAL = ["--expert-pid", "--locations", "urban/test-4,highway/test-1", "--rollouts", "2", "--minutes", "0.2",
@@ -55,34 +56,6 @@ def metrics(out: Path) -> dict:
 
 def snapshot(folder: Path) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
-def children(pid: int) -> list[int]:
-    """The processes whose parent is ``pid`` (from ``/proc/*/stat``)."""
-    kids = []
-    for p in Path("/proc").iterdir():
-        if p.name.isdigit():
-            try:
-                if int((p / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
-                    kids.append(int(p.name))
-            except (OSError, IndexError, ValueError):
-                pass
-    return kids
-
-
-def alive(pid: int) -> bool:
-    """Running (a zombie, dead but not yet reaped by its new parent, is not)."""
-    try:
-        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
-def wait_gone(pids: list[int], timeout: float) -> list[int]:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end and any(alive(p) for p in pids):
-        time.sleep(0.05)
-    return [p for p in pids if alive(p)]
 
 
 def wait_files(folder: Path, n: int, timeout: float) -> None:

@@ -26,6 +26,7 @@ from experiments import paper
 from experiments.stages import Study
 from experiments.study import SCALES, STATE_FILE
 from ocdrive_agents.evaluation.records import DIGEST_KEY, TIMING_KEYS
+from processes import children, wait_gone  # tests/faults/processes.py
 from ocdrive_agents.policies.checkpoint import file_sha256
 
 REPO = Path(__file__).resolve().parents[2]
@@ -48,36 +49,6 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 # ------------------------------------------------------------------------------ processes
-def children(pid: int) -> list[int]:
-    """The live processes whose parent is ``pid`` (from ``/proc/*/stat``)."""
-    kids = []
-    for p in Path("/proc").iterdir():
-        if p.name.isdigit():
-            try:
-                fields = (p / "stat").read_text().rsplit(")", 1)[1].split()
-            except (OSError, IndexError):
-                continue
-            if int(fields[1]) == pid and fields[0] != "Z":
-                kids.append(int(p.name))
-    return kids
-
-
-def alive(pid: int) -> bool:
-    """Running (a zombie, dead but not yet reaped by its new parent, is not)."""
-    try:
-        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
-def wait_gone(pids: list[int], seconds: float) -> list[int]:
-    """Wait up to ``seconds`` for ``pids`` to end; returns those still running."""
-    t0 = time.monotonic()
-    while any(alive(p) for p in pids) and time.monotonic() - t0 < seconds:
-        time.sleep(0.05)
-    return [p for p in pids if alive(p)]
-
-
 def kill_group(proc: subprocess.Popen) -> None:
     """SIGKILL what is left of a process group this test started (``start_new_session``)."""
     try:
