@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -12,13 +13,35 @@ from gymnasium import spaces
 from .config import WorldConfig
 from .control import N_ACTIONS, PIDController
 from .errors import OCDriveError, check_choice
-from .locations import parse_location
+from .locations import Location, parse_location
 from .sensors import Camera, CameraConfig, DetectorConfig, NoisyDetector, TopDownMap
 from .sensors.overlay import draw_boxes
 from .spec import BOX_STREAMS, FRAME_HZ, IMAGE_SIDE_PX, IMAGE_SIZE, MAX_BOXES, NO_COLLISION
+from .world.scene import KIND_NAMES
 from .world.sim import World
 
-RESET_OPTIONS = ("location", "episode_s")
+ENV_OPTIONS: dict[str, Any] = {
+    "location": "train", "boxes": "gt", "action_mode": "discrete", "image_size": IMAGE_SIZE,
+    "n_vehicles": None, "n_pedestrians": None, "speed_limit_kmh": 20.0, "time_of_day_h": None,
+    "episode_s": 120.0, "terminate_on_collision": False, "render_mode": None, "detector": None,
+    "expert_labels": False,
+}
+"""The environment's options and their defaults: the constructor's keyword arguments, and the keys
+of ``config=``, :meth:`OCDriveEnv.configure` and ``reset(options={"config": ...})``."""
+FIXED_OPTIONS = ("render_mode",)
+"""Options that cannot change after construction (Gymnasium's wrappers read them once)."""
+RESET_OPTIONS = ("location", "episode_s", "config")
+
+
+class _Unset:
+    """The default of a constructor option that was not given (its value comes from ``config=``
+    or :data:`ENV_OPTIONS`)."""
+
+    def __repr__(self) -> str:
+        return "<default>"
+
+
+_UNSET: Any = _Unset()
 ACTION_MODES = ("discrete", "continuous")
 COLLISION_PENALTY = 10.0
 OFFROAD_PENALTY_PER_S = 1.0
@@ -52,8 +75,8 @@ class OCDriveEnv(gym.Env):
     |-------------|--------------------------------|------------------------------------------------|
     | `image`     | Box(0, 255, (H, W, 3), uint8)  | the camera, RGB, default 96 x 160              |
     | `boxes`     | Box(0, [W, H, W, H], (K, 4), float32) | xyxy pixel boxes, zero rows past the last |
-    | `box_mask`  | MultiBinary(K)                 | 1 for a real box                               |
-    | `box_class` | MultiBinary(K)                 | 0 vehicle, 1 pedestrian                        |
+    | `box_mask`  | Box(0, 1, (K,), uint8)         | 1 for a real box                               |
+    | `box_class` | Box(0, 1, (K,), uint8)         | 0 vehicle, 1 pedestrian (0 in padding rows)    |
     | `box_score` | Box(0, 1, (K,), float32)       | 1 for ground truth; the detector's confidence  |
     | `speed`     | Box(0, 50, (1,), float32)      | ego speed, m/s                                 |
 
@@ -92,7 +115,7 @@ class OCDriveEnv(gym.Env):
     gymnasium.make("OCDrive-Urban-v0", location="train", boxes="gt", action_mode="discrete",
                    image_size=(96, 160), n_vehicles=None, n_pedestrians=None, speed_limit_kmh=20.0,
                    time_of_day_h=None, episode_s=120.0, terminate_on_collision=False,
-                   render_mode=None, expert_labels=False)
+                   render_mode=None, detector=None, expert_labels=False, config=None)
     ```
 
     * ``location``: ``"train"`` (a random training location per episode), ``"train-N"``,
@@ -100,6 +123,22 @@ class OCDriveEnv(gym.Env):
       range (a fresh location).
     * ``n_vehicles`` / ``n_pedestrians``: density (defaults: urban 40 / 40, highway 24 / 0).
     * ``render_mode="rgb_array"``: the camera with its boxes beside a top-down map.
+    * ``detector``: a :class:`~ocdrive_env.sensors.detector.DetectorConfig` for ``boxes="noisy"``.
+
+    highway-env's configuration habit works too, with the same keys (:data:`ENV_OPTIONS`):
+
+    ```python
+    env = gymnasium.make("OCDrive-Urban-v0", config={"n_vehicles": 10, "boxes": "noisy"})
+    env.unwrapped.configure({"n_pedestrians": 0})   # checked now, in force from the next reset
+    env.reset(options={"location": "test-1", "episode_s": 30, "config": {"image_size": (48, 80)}})
+    ```
+
+    A key given both as a keyword and in ``config=`` (or both as a reset option and in its
+    ``"config"``) is an error, and so is an unknown key. ``configure`` and the reset options
+    stay in force for later episodes; every key can change except ``render_mode``. A change of
+    ``image_size`` or ``action_mode`` changes ``observation_space`` / ``action_space`` (wrappers
+    and vector envs made before keep the old spaces: change them before wrapping).
+    ``env.unwrapped.config`` is the settings the next episode uses.
 
     ## Version History
 
@@ -108,64 +147,84 @@ class OCDriveEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": FRAME_HZ}
 
-    def __init__(self, scene: str = "urban", location: str | int | None = "train", boxes: str = "gt",
-                 action_mode: str = "discrete", image_size: tuple[int, int] = IMAGE_SIZE,
-                 n_vehicles: int | None = None, n_pedestrians: int | None = None,
-                 speed_limit_kmh: float = 20.0, time_of_day_h: float | None = None,
-                 episode_s: float = 120.0, terminate_on_collision: bool = False,
-                 render_mode: str | None = None, detector: DetectorConfig | None = None,
-                 expert_labels: bool = False) -> None:
-        check_choice("boxes", boxes, BOX_STREAMS)
-        check_choice("action_mode", action_mode, ACTION_MODES)
-        if render_mode is not None:
-            check_choice("render_mode", render_mode, self.metadata["render_modes"])
-        h, w = _check_image_size(image_size)
-        _check_episode_s(episode_s)
-        _check_flag("terminate_on_collision", terminate_on_collision)
-        _check_flag("expert_labels", expert_labels)
-        self.world_config = WorldConfig(scene=scene, n_vehicles=n_vehicles, n_pedestrians=n_pedestrians,
-                                        speed_limit_kmh=speed_limit_kmh, time_of_day_h=time_of_day_h)
-        self.location_spec = parse_location(scene, location)
-        self.camera_config = CameraConfig(height_px=h, width_px=w)
-        self.boxes_mode = boxes
-        self.action_mode = action_mode
-        self.episode_s = float(episode_s)
-        self.terminate_on_collision = bool(terminate_on_collision)
-        self.render_mode = render_mode
-        self.expert_labels = bool(expert_labels)
-        self._expert = None
-        self.world = World(self.world_config, self.location_spec)
-        self.pid = PIDController(self.world_config.speed_limit, self.world_config.dt)
-        self.detector = NoisyDetector(detector or DetectorConfig())
-        self._camera: Camera | None = None
-        self._map: TopDownMap | None = None
-        K = MAX_BOXES
-        self.observation_space = spaces.Dict({
-            "image": spaces.Box(0, 255, (h, w, 3), np.uint8),
-            "boxes": spaces.Box(np.zeros((K, 4), np.float32), np.tile(np.array([w, h, w, h], np.float32), (K, 1)),
-                                dtype=np.float32),
-            "box_mask": spaces.MultiBinary(K),
-            "box_class": spaces.MultiBinary(K),
-            "box_score": spaces.Box(0.0, 1.0, (K,), np.float32),
-            "speed": spaces.Box(0.0, 50.0, (1,), np.float32),
-        })
-        if action_mode == "discrete":
-            self.action_space = spaces.Discrete(N_ACTIONS)
-        else:
-            self.action_space = spaces.Box(np.array([0, -1, 0], np.float32), np.array([1, 1, 1], np.float32),
-                                           dtype=np.float32)
+    def __init__(self, scene: str = "urban", *, location: str | int | None = _UNSET, boxes: str = _UNSET,
+                 action_mode: str = _UNSET, image_size: tuple[int, int] = _UNSET, n_vehicles: int | None = _UNSET,
+                 n_pedestrians: int | None = _UNSET, speed_limit_kmh: float = _UNSET,
+                 time_of_day_h: float | None = _UNSET, episode_s: float = _UNSET,
+                 terminate_on_collision: bool = _UNSET, render_mode: str | None = _UNSET,
+                 detector: DetectorConfig | None = _UNSET, expert_labels: bool = _UNSET,
+                 config: dict[str, Any] | None = None) -> None:
+        """``scene`` is ``"urban"`` or ``"highway"``; every other argument is a key of
+        :data:`ENV_OPTIONS` (defaults there; the class docstring's Arguments), given either as a
+        keyword or in ``config``, not both."""
+        given = dict(location=location, boxes=boxes, action_mode=action_mode, image_size=image_size,
+                     n_vehicles=n_vehicles, n_pedestrians=n_pedestrians, speed_limit_kmh=speed_limit_kmh,
+                     time_of_day_h=time_of_day_h, episode_s=episode_s,
+                     terminate_on_collision=terminate_on_collision, render_mode=render_mode, detector=detector,
+                     expert_labels=expert_labels)
+        assert set(given) == set(ENV_OPTIONS), "the signature and ENV_OPTIONS must name the same options"
+        options = {k: v for k, v in given.items() if v is not _UNSET}
+        config = {} if config is None else _checked_keys("config", config, ENV_OPTIONS)
+        settings = {**ENV_OPTIONS, **_merged(config, options, "in config=", "as keyword arguments")}
+        self.render_mode = settings["render_mode"]
+        self.world_config = self.world = self.camera_config = self.detector = None
+        self.boxes_mode = self.action_mode = None
+        self._expert = self._camera = self._map = None
+        self._pending: _Settings | None = None
+        self._apply(_Settings.check(scene, settings))
         self._last_frame = None
         self._last_boxes = None
         self._noisy = None
         self._needs_reset = True
 
+    @property
+    def config(self) -> dict[str, Any]:
+        """The settings the next episode uses (every key of :data:`ENV_OPTIONS`), a copy."""
+        return dict((self._pending or self._settings).values)
+
+    def configure(self, config: dict[str, Any]) -> None:
+        """Change options (keys of :data:`ENV_OPTIONS`, not ``render_mode``) from the next reset
+        on, highway-env's way. Every key is checked now; if any is bad nothing changes."""
+        config = _checked_keys("config", config, ENV_OPTIONS)
+        fixed = [k for k in FIXED_OPTIONS if k in config and config[k] != self._settings.values[k]]
+        if fixed:
+            raise OCDriveError(f"{fixed} cannot change after construction; make a new env with the value you want")
+        self._pending = _Settings.check(self.world_config.scene, {**self.config, **config})
+
+    def _apply(self, new: "_Settings") -> None:
+        """Put validated settings in force, rebuilding only what changed (world, camera, spaces)."""
+        v = new.values
+        if new.world_config != self.world_config:
+            self.world_config = new.world_config
+            self.world = World(new.world_config, new.location_spec)
+            self.pid = PIDController(new.world_config.speed_limit, new.world_config.dt)
+            self._camera = self._map = None
+        self.location_spec = self.world.location_spec = new.location_spec
+        if new.camera_config != self.camera_config:
+            self.camera_config, self._camera, self._map = new.camera_config, None, None
+            self.observation_space = _observation_space(new.camera_config.height_px, new.camera_config.width_px)
+        if self.detector is None or new.detector_config != self.detector.config:
+            self.detector = NoisyDetector(new.detector_config)
+        if v["action_mode"] != self.action_mode:
+            self.action_space = _action_space(v["action_mode"])
+        self.boxes_mode = v["boxes"]
+        self.action_mode = v["action_mode"]
+        self.episode_s = float(v["episode_s"])
+        self.terminate_on_collision = bool(v["terminate_on_collision"])
+        self.expert_labels = bool(v["expert_labels"])
+        self._settings = new
+
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Start an episode. ``options`` (highway-env's pattern) may hold ``"location"`` (as the
-        constructor's argument) and ``"episode_s"``; both stay in force for later resets, so one
-        env (and its camera caches) can drive a sequence of locations. Unknown keys are refused."""
-        if options:
+        constructor's argument), ``"episode_s"`` and ``"config"`` (a dict as :meth:`configure`
+        takes); all stay in force for later resets, so one env (and its camera caches) can drive a
+        sequence of locations. Unknown keys are refused, and a refused reset changes nothing."""
+        if options is not None:
             self._apply_options(options)
+        if self._pending is not None:
+            self._apply(self._pending)
+            self._pending = None
         super().reset(seed=seed)
         episode_seed = int(self.np_random.integers(2 ** 31 - 1))
         self.world.reset(episode_seed)
@@ -222,19 +281,10 @@ class OCDriveEnv(gym.Env):
             raise OCDriveError(f"{what} before reset(): call reset() first")
 
     def _apply_options(self, options: dict[str, Any]) -> None:
-        if not isinstance(options, dict):
-            raise OCDriveError(f"options={options!r} must be a dict with keys among {list(RESET_OPTIONS)}")
-        unknown = sorted(set(options) - set(RESET_OPTIONS))
-        if unknown:
-            raise OCDriveError(f"reset options {unknown} are not known; give only {list(RESET_OPTIONS)}")
-        # check every option before applying any, so a refused reset changes nothing
-        if "episode_s" in options:
-            _check_episode_s(options["episode_s"])
-        location = parse_location(self.world_config.scene, options["location"]) if "location" in options else None
-        if "episode_s" in options:
-            self.episode_s = float(options["episode_s"])
-        if location is not None:
-            self.location_spec = self.world.location_spec = location
+        options = _checked_keys("reset options", options, RESET_OPTIONS)
+        config = _checked_keys("options['config']", options.get("config", {}), ENV_OPTIONS)
+        top = {k: v for k, v in options.items() if k != "config"}
+        self.configure(_merged(config, top, "in options['config']", "as reset options"))
 
     def _to_command(self, action) -> tuple[float, float, float]:
         if self.action_mode == "discrete":
@@ -254,9 +304,9 @@ class OCDriveEnv(gym.Env):
         n = min(len(frame.boxes), K)
         boxes = np.zeros((K, 4), np.float32)
         boxes[:n] = frame.boxes[:n]
-        mask = np.zeros(K, np.int8)
+        mask = np.zeros(K, np.uint8)
         mask[:n] = 1
-        cls = np.zeros(K, np.int8)
+        cls = np.zeros(K, np.uint8)
         cls[:n] = frame.box_class[:n]
         return boxes, mask, cls, mask.astype(np.float32)
 
@@ -266,7 +316,7 @@ class OCDriveEnv(gym.Env):
             det = self.detector.detect(frame.boxes, frame.box_ids, frame.box_class, frame.visible_fraction,
                                        (self.camera_config.height_px, self.camera_config.width_px))
             p = det.padded(MAX_BOXES)
-            self._noisy = (p["boxes"], p["box_mask"].astype(np.int8), p["box_class"].astype(np.int8),
+            self._noisy = (p["boxes"], p["box_mask"].astype(np.uint8), p["box_class"].astype(np.uint8),
                            p["box_score"].astype(np.float32))
         return self._noisy
 
@@ -333,6 +383,80 @@ class OCDriveEnv(gym.Env):
         txt = f"{self.world.location.name}  {e.speed * 3.6:4.1f} km/h  {self.world.time_of_day_h:4.1f} h"
         cv2.putText(img, txt, (4, H - 6), cv2.FONT_HERSHEY_PLAIN, 0.9, (255, 255, 255), 1)
         return np.concatenate([img, top], axis=1)
+
+
+BOX_CLASS_MAX = len(KIND_NAMES) - 1
+"""The largest box class (:data:`~ocdrive_env.world.scene.KIND_NAMES`: 0 vehicle, 1 pedestrian)."""
+
+
+def _observation_space(h: int, w: int) -> spaces.Dict:
+    """The observation space for an ``h x w`` camera (the table of the class docstring). Every
+    key is a ``Box`` so that wrappers that stack or flatten Boxes (SB3's ``VecFrameStack``) work."""
+    K = MAX_BOXES
+    return spaces.Dict({
+        "image": spaces.Box(0, 255, (h, w, 3), np.uint8),
+        "boxes": spaces.Box(np.zeros((K, 4), np.float32), np.tile(np.array([w, h, w, h], np.float32), (K, 1)),
+                            dtype=np.float32),
+        "box_mask": spaces.Box(0, 1, (K,), np.uint8),
+        "box_class": spaces.Box(0, BOX_CLASS_MAX, (K,), np.uint8),
+        "box_score": spaces.Box(0.0, 1.0, (K,), np.float32),
+        "speed": spaces.Box(0.0, 50.0, (1,), np.float32),
+    })
+
+
+def _action_space(action_mode: str) -> spaces.Space:
+    if action_mode == "discrete":
+        return spaces.Discrete(N_ACTIONS)
+    return spaces.Box(np.array([0, -1, 0], np.float32), np.array([1, 1, 1], np.float32), dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class _Settings:
+    """A full set of option values (every key of :data:`ENV_OPTIONS`), checked, with the
+    configs built from them."""
+
+    values: dict[str, Any]
+    world_config: WorldConfig
+    location_spec: Location
+    camera_config: CameraConfig
+    detector_config: DetectorConfig
+
+    @classmethod
+    def check(cls, scene: str, values: dict[str, Any]) -> "_Settings":
+        """Check every value (raising :class:`OCDriveError` naming the first bad one)."""
+        v = values
+        check_choice("boxes", v["boxes"], BOX_STREAMS)
+        check_choice("action_mode", v["action_mode"], ACTION_MODES)
+        if v["render_mode"] is not None:
+            check_choice("render_mode", v["render_mode"], OCDriveEnv.metadata["render_modes"])
+        h, w = _check_image_size(v["image_size"])
+        _check_episode_s(v["episode_s"])
+        _check_flag("terminate_on_collision", v["terminate_on_collision"])
+        _check_flag("expert_labels", v["expert_labels"])
+        if v["detector"] is not None and not isinstance(v["detector"], DetectorConfig):
+            raise OCDriveError(f"detector={v['detector']!r} must be a DetectorConfig or None")
+        world = WorldConfig(scene=scene, n_vehicles=v["n_vehicles"], n_pedestrians=v["n_pedestrians"],
+                            speed_limit_kmh=v["speed_limit_kmh"], time_of_day_h=v["time_of_day_h"])
+        return cls(dict(v), world, parse_location(scene, v["location"]), CameraConfig(height_px=h, width_px=w),
+                   v["detector"] or DetectorConfig())
+
+
+def _checked_keys(what: str, given: Any, allowed) -> dict[str, Any]:
+    """``given`` as a dict, if it is one whose keys are all in ``allowed``."""
+    if not isinstance(given, dict):
+        raise OCDriveError(f"{what}={given!r} must be a dict with keys among {list(allowed)}")
+    unknown = sorted(map(str, set(given) - set(allowed)))
+    if unknown:
+        raise OCDriveError(f"{what} {unknown} not known; give only keys among {list(allowed)}")
+    return given
+
+
+def _merged(a: dict[str, Any], b: dict[str, Any], a_way: str, b_way: str) -> dict[str, Any]:
+    """``a`` and ``b`` in one dict; a key in both is an error (it was given two ways)."""
+    both = sorted(set(a) & set(b))
+    if both:
+        raise OCDriveError(f"{both} given both {b_way} and {a_way}; give each key one way")
+    return {**a, **b}
 
 
 def _check_image_size(image_size) -> tuple[int, int]:

@@ -20,7 +20,7 @@ SB3 sees the env's ``image`` as an image space (a uint8 ``Box`` with 3 channels)
 channels-last, so ``PPO`` wraps the vectorised env in ``VecTransposeImage``, which transposes that
 key of the Dict to ``(3, H, W)``; the policy's ``preprocess_obs`` then divides it by 255
 (``normalize_images=True``, the default) and turns every other key into float (``box_mask``, a
-``MultiBinary``, arrives as 0.0/1.0). So :meth:`OCDriveExtractor.forward` gets ``image`` as float
+uint8 ``Box`` of 0/1, arrives as 0.0/1.0). So :meth:`OCDriveExtractor.forward` gets ``image`` as float
 ``[B, 3, H, W]`` in [0, 1], ``boxes [B, 32, 4]`` float pixels, ``box_mask [B, 32]`` float and
 ``speed [B, 1]``; :class:`~ocdrive_agents.policies.OCDrivePolicy` accepts exactly that. With
 ``normalize_images=False`` in ``policy_kwargs`` the image arrives as float 0..255: pass

@@ -31,8 +31,10 @@ def test_gymnasium_and_sb3_env_checkers_pass_without_warnings(env_id, boxes):
         warnings.simplefilter("always")
         gym_check(env.unwrapped, skip_render_check=True)
         sb3_check(env.unwrapped, warn=True)
-    # The observation's `boxes` is (K, 4) by design; SB3 flags any 2-D non-image vector, and its
-    # flatten default works on it, so that one warning is expected. Anything else is not.
+    # SB3's checker warns about every Box that is neither 1-D nor an image (len(shape) not in
+    # (1, 3)). `boxes` is (K, 4) xyxy rows by design (the policies, the datasets and SB3's own
+    # flatten default all read it so), so that one warning stays; every other key is a 1-D Box or
+    # the image, and nothing else may warn.
     expected = "Your observation boxes has an unconventional shape"
     ours = [w for w in caught if not str(w.message).startswith(expected)]
     assert not ours, [str(w.message) for w in ours]
@@ -46,6 +48,7 @@ def test_observation_matches_design(env_id):
     assert obs["image"].shape == (96, 160, 3) and obs["image"].dtype == np.uint8
     assert obs["boxes"].shape == (32, 4) and obs["boxes"].dtype == np.float32
     assert obs["box_mask"].shape == (32,) and obs["box_score"].dtype == np.float32
+    assert obs["box_mask"].dtype == obs["box_class"].dtype == np.uint8
     assert obs["speed"].shape == (1,) and obs["speed"].dtype == np.float32
     assert env.observation_space.contains(obs)
     for key in ("gt_boxes", "ego_pose", "speed", "distance_m", "collision", "offroad", "location", "time_of_day_h"):
@@ -151,6 +154,28 @@ def test_ppo_multi_input_policy_constructs_and_steps():
     assert env.action_space.contains(int(action))
 
 
+def test_sb3_vec_frame_stack_stacks_every_key():
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
+
+    def make():
+        return gym.make("OCDrive-Urban-v0", n_vehicles=4, n_pedestrians=2, episode_s=3)
+
+    single = make().observation_space
+    assert all(isinstance(sp, gym.spaces.Box) for sp in single.spaces.values())
+    venv = VecFrameStack(DummyVecEnv([make]), n_stack=2)
+    doubled = {k: sp.shape[:-1] + (2 * sp.shape[-1],) for k, sp in single.spaces.items()}
+    assert {k: sp.shape for k, sp in venv.observation_space.spaces.items()} == doubled
+    obs = venv.reset()
+    assert {k: v.shape[1:] for k, v in obs.items()} == doubled
+    for t in range(frames_for(3)):
+        obs, _, done, _ = venv.step(np.array([3]))
+        assert {k: v.shape[1:] for k, v in obs.items()} == doubled
+        assert venv.observation_space.contains({k: v[0] for k, v in obs.items()})
+    assert done[0]                                     # truncated after 3 s, and reset by the vec env
+    # the vec env reset on truncation: the older half of the stack is zero padding again
+    np.testing.assert_array_equal(obs["box_mask"][0, :32], 0)
+
+
 def test_expert_labels_drive_the_car_like_the_expert():
     env = gym.make("OCDrive-Urban-v0", location="test-1", expert_labels=True, image_size=(48, 80))
     obs, info = env.reset(seed=4)
@@ -246,10 +271,14 @@ def test_reset_options_set_location_and_time_limit_for_this_and_later_episodes()
 
 
 @pytest.mark.parametrize("options,match", [
-    ({"weather": "rain"}, "weather"),
+    ({"weather": "rain"}, r"reset options \['weather'\] not known; give only keys among \['location', 'episode_s', 'config'\]"),
     ({"episode_s": 0.5}, "episode_s=0.5"),
     ({"episode_s": 7.0, "location": "test-9"}, "test-9"),
     ("test-1", "options='test-1'"),
+    ({"location": "test-1", "config": {"location": "test-1"}},
+     r"\['location'\] given both as reset options and in options\['config'\]"),
+    ({"config": {"weather": "rain"}}, r"options\['config'\] \['weather'\] not known"),
+    ({"config": {"n_vehicles": 5, "episode_s": 0.5}}, "episode_s=0.5"),
 ])
 def test_bad_reset_options_are_refused_and_change_nothing(options, match):
     env = gym.make("OCDrive-Urban-v0", location="test-2", episode_s=3.0)
@@ -257,6 +286,7 @@ def test_bad_reset_options_are_refused_and_change_nothing(options, match):
         env.reset(seed=0, options=options)
     _, info = env.reset(seed=0)
     assert info["location"] == "urban/test-2" and env.unwrapped.episode_s == 3.0
+    assert env.unwrapped.world_config.n_vehicles == 40
 
 
 # --------------------------------------------------------------------------- separate_collision
@@ -308,3 +338,109 @@ def test_separate_collision_puts_an_ego_in_a_wall_back_on_its_lane():
     assert info["speed"] == 0.0
     assert not np.array_equal(obs["image"], obs0["image"]) and env.observation_space.contains(obs)
     assert env.unwrapped.separate_collision(observe=False) is None
+
+
+# --------------------------------------------------------------------------- config (highway-env's habit)
+def _first_obs(env, seed=3):
+    obs, info = env.reset(seed=seed)
+    for _ in range(6):
+        obs, _, _, _, info = env.step(3)
+    return obs, info
+
+
+def _same_obs(a, b):
+    assert set(a) == set(b)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_config_in_make_equals_keyword_arguments():
+    opts = {"n_vehicles": 10, "n_pedestrians": 5, "boxes": "noisy", "image_size": (48, 80), "location": "test-1"}
+    by_config = gym.make("OCDrive-Urban-v0", config=opts)
+    by_kwargs = gym.make("OCDrive-Urban-v0", **opts)
+    mixed = gym.make("OCDrive-Urban-v0", config={"n_vehicles": 10, "boxes": "noisy"},
+                     n_pedestrians=5, image_size=(48, 80), location="test-1")
+    ref = _first_obs(by_kwargs)[0]
+    _same_obs(_first_obs(by_config)[0], ref)
+    _same_obs(_first_obs(mixed)[0], ref)
+    assert by_config.unwrapped.config == by_kwargs.unwrapped.config
+    assert by_config.unwrapped.config["n_vehicles"] == 10 and by_config.observation_space == by_kwargs.observation_space
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"config": {"n_vehicles": 3}, "n_vehicles": 3}, r"\['n_vehicles'\] given both as keyword arguments and in config="),
+    ({"config": {"weather": "rain"}}, r"config \['weather'\] not known; give only keys among \['location'"),
+    ({"config": {"scene": "highway"}}, "scene"),
+    ({"config": "n_vehicles=3"}, "config='n_vehicles=3' must be a dict"),
+    ({"config": {"n_vehicles": -1}}, "n_vehicles=-1"),
+])
+def test_bad_config_in_make_is_refused_in_one_line(kwargs, match):
+    with pytest.raises(OCDriveError, match=match) as err:
+        gym.make("OCDrive-Urban-v0", **kwargs)
+    assert "\n" not in str(err.value)
+
+
+def test_an_unknown_keyword_is_pythons_type_error_naming_it():
+    """The constructor's options are typed keyword arguments, so an unknown one is a TypeError."""
+    with pytest.raises(TypeError, match="weather"):
+        gym.make("OCDrive-Urban-v0", weather="rain")
+
+
+def test_configure_applies_at_the_next_reset_like_a_fresh_env():
+    env = gym.make("OCDrive-Urban-v0", location="test-0", image_size=(48, 80))
+    env.reset(seed=0)
+    new = {"n_vehicles": 6, "n_pedestrians": 0, "boxes": "noisy", "image_size": (32, 64), "location": "test-2",
+           "speed_limit_kmh": 30.0, "episode_s": 2.0, "expert_labels": True}
+    env.unwrapped.configure(new)
+    obs, *_ = env.step(3)                              # this episode goes on as it was
+    assert obs["image"].shape == (48, 80, 3)
+    assert env.unwrapped.config["n_vehicles"] == 6
+    fresh = gym.make("OCDrive-Urban-v0", **new)
+    obs, info = _first_obs(env)
+    ref, ref_info = _first_obs(fresh)
+    _same_obs(obs, ref)
+    assert info["location"] == "urban/test-2" and info["expert_action"] == ref_info["expert_action"]
+    assert env.observation_space == fresh.observation_space
+    assert env.observation_space.contains(obs)
+    assert _steps_to_truncation(env) == frames_for(2) - 6
+    _same_obs(_first_obs(env, seed=4)[0], _first_obs(fresh, seed=4)[0])     # and it stays in force
+
+
+def test_configure_can_switch_the_action_mode():
+    env = gym.make("OCDrive-Highway-v0")
+    env.reset(seed=0)
+    env.unwrapped.configure({"action_mode": "continuous"})
+    env.reset(seed=0)
+    assert env.action_space.shape == (3,)
+    _, _, _, _, info = env.step(np.array([0.5, 0.0, 0.0], np.float32))
+    assert info["command"] == (0.5, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("config,match", [
+    ({"n_vehicles": 5, "weather": "rain"}, r"\['weather'\] not known; give only keys among"),
+    ({"n_vehicles": 5, "image_size": (4, 4)}, "image_size"),
+    ({"n_vehicles": 5, "location": "test-9"}, "test-9"),
+    ({"render_mode": "rgb_array"}, r"\['render_mode'\] cannot change after construction"),
+    (["n_vehicles"], "must be a dict"),
+])
+def test_bad_configure_is_refused_at_once_and_changes_nothing(config, match):
+    env = gym.make("OCDrive-Urban-v0", location="test-2", n_vehicles=3)
+    before = env.unwrapped.config
+    with pytest.raises(OCDriveError, match=match):
+        env.unwrapped.configure(config)
+    assert env.unwrapped.config == before
+    _, info = env.reset(seed=0)
+    assert info["location"] == "urban/test-2" and env.unwrapped.world_config.n_vehicles == 3
+    env.unwrapped.configure({"render_mode": None})     # the value it has is not a change
+
+
+def test_reset_option_config_is_configure_then_reset():
+    env = gym.make("OCDrive-Urban-v0", location="test-0")
+    obs, info = env.reset(seed=1, options={"location": "test-3", "episode_s": 4,
+                                           "config": {"n_vehicles": 5, "image_size": (40, 72)}})
+    fresh = gym.make("OCDrive-Urban-v0", location="test-3", episode_s=4, n_vehicles=5, image_size=(40, 72))
+    ref, _ = fresh.reset(seed=1)
+    _same_obs(obs, ref)
+    assert info["location"] == "urban/test-3" and _steps_to_truncation(env) == frames_for(4)
+    assert env.reset(seed=2)[0]["image"].shape == (40, 72, 3)                 # it stays in force
+
