@@ -315,6 +315,6 @@ def ship_checkpoints(scale: Scale, work: Path) -> Path:
         SHIPPED / "README.md",
         f"# Shipped checkpoints\n\nTrained by `python -m experiments.paper --scale {scale.name} --ship` "
         f"({scale.describe()}).\n\n`<scene>-<model>-<boxes>/` holds one model: `model.safetensors` and its "
-        "config, loadable with `ocdrive_agents.models.load_checkpoint(dir)`. `python -m ocdrive_agents.rollout "
-        "--model NAME` uses them when there is no `runs/<scene>-<model>` of your own.\n")
+        "config, loadable with `ocdrive_agents.policies.load_checkpoint(dir)`. `python -m ocdrive_agents.rollout "
+        "--model NAME` uses them when there is no `runs/<scene>-<model>-<boxes>` of your own.\n")
     return SHIPPED

@@ -9,10 +9,10 @@
     env = gymnasium.make("OCDrive-Urban-v0")
     ppo = PPO("MultiInputPolicy", env, policy_kwargs=dict(
         features_extractor_class=OCDriveExtractor,
-        features_extractor_kwargs=dict(model="sparse"),     # or checkpoint="runs/urban-sparse"
+        features_extractor_kwargs=dict(model="sparse"),     # or checkpoint="runs/urban-sparse-gt"
         net_arch=[],                                        # optional: see load_bc_weights
     ))
-    load_bc_weights(ppo, "runs/urban-sparse")               # start from behavioural cloning
+    load_bc_weights(ppo, "runs/urban-sparse-gt")               # start from behavioural cloning
 
 What the extractor receives
 ---------------------------

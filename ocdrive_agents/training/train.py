@@ -1,4 +1,4 @@
-"""Behavioural cloning: ``python -m ocdrive_agents.train --model sparse --data data/urban --out runs/urban-sparse``.
+"""Behavioural cloning: ``python -m ocdrive_agents.train --model sparse --data data/urban --out runs/urban-sparse-gt``.
 
 Trains one policy of :mod:`ocdrive_agents.policies` on a demonstration dataset
 (:mod:`ocdrive_agents.data.dataset`) to predict the expert's discrete action, as the paper does: Adam,
