@@ -16,3 +16,18 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _sb3_logs_under_pytests_temporary_folder(tmp_path_factory):
+    """Stable-Baselines3 makes a log folder even for a silent model (``$SB3_LOGDIR``, else
+    ``/tmp/SB3-<date>``); keep the tests' ones in pytest's own temporary folder."""
+    import os
+
+    before = os.environ.get("SB3_LOGDIR")
+    os.environ["SB3_LOGDIR"] = str(tmp_path_factory.mktemp("sb3-logs"))
+    yield
+    if before is None:
+        os.environ.pop("SB3_LOGDIR", None)
+    else:
+        os.environ["SB3_LOGDIR"] = before
