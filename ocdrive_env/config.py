@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from .errors import OCDriveError, check_choice, check_range
 from .spec import FRAME_HZ, SCENES
 from .world.highway import HighwayLayout
+from .world.signals import LIGHT_MODES, SignalTiming
 from .world.town import TownLayout
 
 
@@ -26,6 +27,9 @@ class WorldConfig:
         physics_substeps: ego integration steps per frame.
         time_of_day_h: fixed hour of the day in [8, 19], or None to sample one per episode.
         midblock_crossing_prob: per sidewalk block walked, chance a pedestrian crosses mid-block.
+        traffic_lights: which town intersections have lights: ``"major"`` (where a major road
+            meets another road), ``"all"`` or ``"none"`` (see :mod:`ocdrive_env.world.signals`).
+        signal_timing: the lights' phase durations.
         town, highway: geometry of the generated scenes.
     """
 
@@ -37,6 +41,8 @@ class WorldConfig:
     physics_substeps: int = 3
     time_of_day_h: float | None = None
     midblock_crossing_prob: float = 0.15
+    traffic_lights: str = "major"
+    signal_timing: SignalTiming = field(default_factory=SignalTiming)
     town: TownLayout = field(default_factory=TownLayout)
     highway: HighwayLayout = field(default_factory=HighwayLayout)
 
@@ -58,6 +64,11 @@ class WorldConfig:
         if self.time_of_day_h is not None:
             check_range("time_of_day_h", self.time_of_day_h, 8.0, 19.0)
         check_range("midblock_crossing_prob", self.midblock_crossing_prob, 0.0, 1.0)
+        check_choice("traffic_lights", self.traffic_lights, LIGHT_MODES)
+        tm = self.signal_timing
+        for name, lo, hi in (("green_s", 1.0, 300.0), ("yellow_s", 0.0, 10.0), ("all_red_s", 0.0, 30.0),
+                             ("walk_clear_s", 0.0, 300.0)):
+            check_range(f"signal_timing.{name}", getattr(tm, name), lo, hi)
         if self.town.nx < 3 or self.town.ny < 3:
             raise OCDriveError(f"town of {self.town.nx}x{self.town.ny} intersections is too small; need at least 3x3")
 

@@ -18,6 +18,7 @@ from .geometry import boxes_overlap, points_in_convex
 from .highway import Highway, HighwayLayout, generate_highway
 from .pedestrians import Pedestrians
 from .scene import AgentArrays, StaticScene, box_corners
+from .signals import NO_LIGHT, Signals
 from .town import Town, TownLayout, generate_town
 from .traffic import Traffic
 
@@ -108,6 +109,11 @@ class World:
     def reset(self, seed: int | None = None) -> None:
         """Start a new episode; the same seed gives the same episode, bit for bit."""
         self.rng = np.random.default_rng(seed)
+        # independent streams for the parts added after the first wave (lights, route, parked
+        # cars), so that each draws the same whatever the others do
+        root = seed if seed is not None else int(self.rng.integers(2 ** 62))
+        self.sub_rngs = {name: np.random.default_rng(np.random.SeedSequence([int(root), k]))
+                         for k, name in enumerate(("signals", "route", "parked", "spare"))}
         loc = self.location_spec.resolve(self.rng)
         self.location = loc
         cfg = self.config
@@ -130,6 +136,9 @@ class World:
             for li in g.lane_info:
                 if li.kind == "connector":
                     self._node_connectors[li.node].append(li.index)
+        self.signals = Signals(g, cfg.traffic_lights, cfg.signal_timing, self.sub_rngs["signals"]) \
+            if self.is_urban else None
+        self.lane_light = self._lane_lights()
         self.traffic = Traffic(g.lanes, g.lane_info, getattr(g, "conflicts", None), self.rng, cfg.speed_limit)
         self.pedestrians = Pedestrians(*self._ped_graph(), rng=self.rng, midblock_prob=cfg.midblock_crossing_prob) \
             if self.is_urban else None
@@ -139,6 +148,27 @@ class World:
         self._in_contact: tuple[int, ...] | str = ()
         self._contact_kind = NO_COLLISION
         self._populate(initial=True)
+
+    def _lane_lights(self) -> np.ndarray:
+        """``int8[n_lanes]``: the light governing each lane now, or ``NO_LIGHT``."""
+        if self.signals is None:
+            return np.full(len(self.lane_info), NO_LIGHT, np.int8)
+        return self.signals.lane_states(self.time_s)
+
+    def governing_signal(self) -> int:
+        """The signal governing the ego now (that of the road lane under it, before the stop
+        line), or -1."""
+        if self.signals is None:
+            return -1
+        near = self.lanes.nearest(self.ego.xy, self.ego.heading, max_heading_diff=np.radians(45))
+        if near is None:
+            return -1
+        lane, s = int(near[0]), float(near[1])
+        sig = int(self.signals.lane_signal[lane])
+        if sig < 0:
+            return -1
+        to_line = self.lanes.length[lane] - self.lane_info[lane].stop_back_m - s - self.ego_params.length_m / 2
+        return sig if to_line > -1.0 else -1
 
     def _ped_graph(self):
         t: Town = self.geometry
@@ -323,6 +353,7 @@ class World:
             peds.step(dt, veh_xy, veh_h, veh_v)
         self.time_s += dt
         self.frame += 1
+        self.lane_light = self._lane_lights()
         self._populate()
         return self._events(x0, y0)
 
