@@ -49,6 +49,7 @@ from ocdrive_agents.drivers import (DEFAULT_IMAGE_SIZE, PolicyDriver, SHIPPED, c
 from ocdrive_agents.evaluation.protocol import (MAX_MINUTES, MAX_ROLLOUTS, MIN_MINUTES, PAPER, Protocol, aggregate,
                                                 protocol_dict, rollout_protocol, run_rollout)
 from ocdrive_agents.evaluation.records import agent_record, rollout_file, seal, survey
+from ocdrive_agents.evaluation.video import H264Writer
 from ocdrive_agents.files import atomic_write, lock_directory, unlock_directory, write_json
 from ocdrive_agents.names import BOX_STREAMS, ENV_SCENES, MODEL_NAMES, REFERENCE_DRIVERS, SCENE_ENV_IDS, SCENES
 
@@ -123,10 +124,9 @@ class _Video:
     MAX_FRAMES = 6
 
     def __init__(self, agent, out: Path, loc: str) -> None:
-        import cv2
         from ocdrive_agents.evaluation.report import draw_attention_frame
 
-        self.cv2, self.draw = cv2, draw_attention_frame
+        self.draw = draw_attention_frame
         self.agent, self.out, self.stem = agent, out, loc.replace("/", "_")
         (out / "videos").mkdir(parents=True, exist_ok=True)
         (out / "frames").mkdir(parents=True, exist_ok=True)
@@ -139,16 +139,13 @@ class _Video:
         return tuple(None if v is None else v[0].numpy() for v in (last.weights, last.kept, last.attention))
 
     def __call__(self, env, obs, action, intervened) -> None:
-        cv2 = self.cv2
         w, kept, a = self._model_view(intervened)
         act = int(action) if isinstance(action, (int, np.integer)) else None
         img = self.draw(obs["image"], obs["boxes"], obs["box_mask"], weights=w, kept=kept, attention=a,
                         action=act, intervened=intervened, speed=float(obs["speed"][0]))
         if self.writer is None:
-            h, wd = img.shape[:2]
-            self.writer = cv2.VideoWriter(str(self.out / "videos" / f"{self.stem}.mp4"),
-                                          cv2.VideoWriter_fourcc(*"mp4v"), FRAME_HZ, (wd, h))
-        self.writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            self.writer = H264Writer(self.out / "videos" / f"{self.stem}.mp4", FRAME_HZ)
+        self.writer.write(img)
         n, self.n = self.n, self.n + 1
         if n % self.FRAME_EVERY == self.FRAME_EVERY // 2 and len(self.saved) < self.MAX_FRAMES:
             d = {"image": obs["image"], "boxes": obs["boxes"], "box_mask": obs["box_mask"],
@@ -160,7 +157,7 @@ class _Video:
 
     def close(self) -> None:
         if self.writer is not None:
-            self.writer.release()
+            self.writer.close()
 
 
 @dataclass(frozen=True)
