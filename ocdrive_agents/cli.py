@@ -216,6 +216,8 @@ def _format(value: Any) -> str:
         return f"{value:g}"
     if isinstance(value, tuple) and len(value) == 2 and all(isinstance(v, int) for v in value):
         return f"{value[0]}x{value[1]}"          # an image size
+    if isinstance(value, list):
+        return " ".join(shlex.quote(str(v)) for v in value)     # a flag of several values
     return shlex.quote(str(value))
 
 

@@ -46,30 +46,33 @@ def shard_entry(path: Path, round_index: int) -> dict:
 
 
 # ------------------------------------------------------------------------------ round 0
-def import_round0(cfg: DaggerConfig, out: Path, data_dir: Path, data: Path | None, src_manifest: dict | None,
-                  progress: bool) -> tuple[list[dict], dict, dict]:
+def import_round0(cfg: DaggerConfig, out: Path, data_dir: Path, data: list[Path] | None,
+                  src_manifests: list[dict] | None, progress: bool) -> tuple[list[dict], dict, dict]:
     """Round 0's expert shards copied into ``data_dir`` with the DAgger columns: those of the
-    dataset ``data`` (with manifest ``src_manifest``; never modified), or, without ``data``,
-    of ``cfg.round0_frames`` frames collected here (into ``out/expert-data``, resumable).
-    Returns ``(entries, source record, stats)``."""
+    datasets ``data`` (with manifests ``src_manifests``; never modified; the episodes of each
+    directory after the last one's), or, without ``data``, of ``cfg.round0_frames`` frames
+    collected here (into ``out/expert-data``, resumable). Returns ``(entries, source record, stats)``."""
     t0 = time.perf_counter()
     if data is None:
         settings = Settings(env_id=cfg.env_id, frames=cfg.round0_frames, seed=cfg.seed, episode_s=cfg.episode_s,
                             image_size=tuple(cfg.image_size))
         staging = out / EXPERT_DIR
         again = staging.is_dir() and any(staging.iterdir())
-        src_manifest = collect(settings, staging, cfg.workers, resume=again, quiet=not progress)
-        src = staging
+        src_manifests = [collect(settings, staging, cfg.workers, resume=again, quiet=not progress)]
+        data = [staging]
         source = {"collected": True, "settings": settings.record(), "command": settings.command(staging)}
     else:
-        src = data
-        source = {"collected": False, "path": str(data.resolve()), "command": src_manifest.get("command"),
-                  "n_frames": src_manifest.get("n_frames")}
+        source = {"collected": False, "command": src_manifests[0].get("command"),
+                  "n_frames": sum(m.get("n_frames", 0) for m in src_manifests)}
+        source["path"] = str(data[0].resolve()) if len(data) == 1 else [str(d.resolve()) for d in data]
     columns = {name: np.array(ROUND0_VALUES[name], dtype) for name, dtype in DAGGER_FIELDS.items()}
-    entries = []
-    for k, e in enumerate(src_manifest["shards"]):
-        dst = copy_shard(src / e["file"], data_dir / shard_name(k), columns, attrs={"round": 0})
-        entries.append(shard_entry(dst, 0))
+    entries, offset = [], 0
+    for src, manifest in zip(data, src_manifests):
+        for e in manifest["shards"]:
+            dst = copy_shard(src / e["file"], data_dir / shard_name(len(entries)), columns, attrs={"round": 0},
+                             episode_offset=offset)
+            entries.append(shard_entry(dst, 0))
+        offset = max(int(x["first_episode"]) + int(x["episodes"]) for x in entries)
     frames = sum(e["frames"] for e in entries)
     stats = {"frames": frames, "episodes": sum(e["episodes"] for e in entries), "learner_frames": 0,
              "collisions": None, "beta": 1.0, "seconds_source": round(time.perf_counter() - t0, 2)}

@@ -51,8 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=cli.seed, default=d.seed, metavar="N", help=f"seed of everything (default: {d.seed})")
     p.add_argument("--resume", action="store_true", help="continue the run in --out at its first unfinished round")
     p.add_argument("--overwrite", action="store_true", help="delete the run in --out and start again")
-    p.add_argument("--data", type=Path, default=None, metavar="DIR",
-                   help="expert dataset for round 0 (default: collect --round0-frames frames)")
+    p.add_argument("--data", type=Path, nargs="+", default=None, metavar="DIR",
+                   help="expert dataset for round 0, or several of the same settings read as one (default: "
+                        "collect --round0-frames frames)")
     p.add_argument("--round0-checkpoint", type=Path, default=None, metavar="DIR",
                    help="a BC run already trained on --data, used as round 0 (copied into --out)")
     p.add_argument("--boxes", choices=BOX_STREAMS, default=d.boxes,

@@ -58,7 +58,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import ocdrive_env
 from ocdrive_env.spec import IMAGE_SIZE
@@ -73,7 +73,8 @@ from ocdrive_agents.evaluation.protocol import Protocol
 from ocdrive_agents.evaluation.rollout import resolve_locations, run_evaluation
 from ocdrive_agents.files import lock_directory, unlock_directory, write_json
 from ocdrive_agents.policies import read_checkpoint_config
-from ocdrive_agents.training.train import RESUME_DIR, STATE_FILE, SUMMARY_FILE, TrainConfig, train
+from ocdrive_agents.training.train import (RESUME_DIR, STATE_FILE, SUMMARY_FILE, TrainConfig, data_paths, data_record,
+                                          train)
 
 SCHEMA_VERSION = 1
 SUMMARY_NAME = "dagger.json"
@@ -86,10 +87,12 @@ renders at the env's default size."""
 
 
 # ------------------------------------------------------------------------------ the inputs
-def _check_data(cfg: DaggerConfig, data: Path) -> dict:
-    """Check that ``data`` is an expert dataset for ``cfg``; returns its manifest."""
-    with open_dataset(data) as src:
+def _check_data(cfg: DaggerConfig, dirs: list[Path]) -> list[dict]:
+    """Check that ``dirs`` are expert datasets for ``cfg`` (read as one); returns their manifests."""
+    with open_dataset(dirs) as src:
         manifest, stored = src.manifest, set(src.field_info)
+        manifests = [s.manifest for s in src.sources]
+    data = " ".join(map(str, dirs))
     if manifest.get("env_id") != cfg.env_id:
         raise DaggerError(f"--data {data} was collected in {manifest.get('env_id')}, not {cfg.env_id}; "
                           "pass the matching --env or another --data")
@@ -100,7 +103,7 @@ def _check_data(cfg: DaggerConfig, data: Path) -> dict:
     if stored & set(DAGGER_FIELDS):
         raise DaggerError(f"--data {data} already has DAgger columns (is it another run's data/?); give an "
                           "expert dataset written by python -m ocdrive_agents.collect")
-    return manifest
+    return manifests
 
 
 def _check_round0_checkpoint(cfg: DaggerConfig, checkpoint: Path) -> None:
@@ -115,8 +118,8 @@ def _check_round0_checkpoint(cfg: DaggerConfig, checkpoint: Path) -> None:
                           f"{cfg.boxes}; pass --boxes {boxes}")
 
 
-def _settings_doc(cfg: DaggerConfig, data: Path | None, round0_checkpoint: Path | None) -> dict:
-    return {**cfg.record(), "data": None if data is None else str(Path(data).resolve()),
+def _settings_doc(cfg: DaggerConfig, data: list[Path] | None, round0_checkpoint: Path | None) -> dict:
+    return {**cfg.record(), "data": None if data is None else data_record(data, resolve=True),
             "round0_checkpoint": None if round0_checkpoint is None else str(Path(round0_checkpoint).resolve())}
 
 
@@ -162,8 +165,8 @@ class _Run:
 
     cfg: DaggerConfig
     out: Path
-    data: Path | None
-    src_manifest: dict | None
+    data: list[Path] | None
+    src_manifests: list[dict] | None
     round0_checkpoint: Path | None
     progress: bool
     echo: Callable[[str], None]
@@ -187,7 +190,7 @@ def _collect(run: _Run, r: int) -> Aggregate:
         shutil.rmtree(run_dir)          # anything there belongs to an attempt before the data
     cfg = run.cfg
     if r == 0:
-        new, agg.source, stats = import_round0(cfg, run.out, run.data_dir, run.data, run.src_manifest, run.progress)
+        new, agg.source, stats = import_round0(cfg, run.out, run.data_dir, run.data, run.src_manifests, run.progress)
         agg.next_shard = len(new)
         agg.next_episode = max(int(e["first_episode"]) + int(e["episodes"]) for e in new)
     else:
@@ -311,7 +314,7 @@ def _start(run: _Run, settings: dict, existing: list[Path], old: dict | None, re
              (f", continuing at round {todo[0]}" if todo else ", nothing to do"))
 
 
-def run_dagger(cfg: DaggerConfig, out: Path, data: Path | None = None, round0_checkpoint: Path | None = None,
+def run_dagger(cfg: DaggerConfig, out: Path, data: Path | Sequence[Path] | None = None, round0_checkpoint: Path | None = None,
                resume: bool = False, overwrite: bool = False, progress: bool = True, echo=print,
                device: str = "cpu") -> dict:
     """Run (or finish, with ``resume``) the DAgger study ``cfg`` into ``out``; returns ``dagger.json``.
@@ -319,8 +322,9 @@ def run_dagger(cfg: DaggerConfig, out: Path, data: Path | None = None, round0_ch
     Args:
         cfg: the settings.
         out: the run directory (layout in the module docstring).
-        data: an expert dataset for round 0 (else ``cfg.round0_frames`` are collected); it is
-            copied into ``out/data`` (with the DAgger columns added), never modified.
+        data: an expert dataset for round 0, or several of the same settings read as one (else
+            ``cfg.round0_frames`` are collected); it is copied into ``out/data`` (with the DAgger
+            columns added), never modified.
         round0_checkpoint: a BC run directory trained on ``data`` (needs ``data``), used as
             round 0 instead of training it again; its files are copied into ``out/round-0``.
         resume, overwrite: continue the run in ``out`` / delete it and start again.
@@ -339,8 +343,8 @@ def run_dagger(cfg: DaggerConfig, out: Path, data: Path | None = None, round0_ch
     if round0_checkpoint is not None and data is None:
         raise DaggerError("--round0-checkpoint needs --data, the dataset it was trained on (round 0's share of the "
                           "aggregate)")
-    data = None if data is None else Path(data)
-    src_manifest = None if data is None else _check_data(cfg, data)
+    data = None if data is None else data_paths(data)
+    src_manifests = None if data is None else _check_data(cfg, data)
     round0_checkpoint = None if round0_checkpoint is None else Path(round0_checkpoint)
     if round0_checkpoint is not None:
         _check_round0_checkpoint(cfg, round0_checkpoint)
@@ -350,9 +354,9 @@ def run_dagger(cfg: DaggerConfig, out: Path, data: Path | None = None, round0_ch
     lock = lock_directory(out / LOCK_NAME, f"another DAgger run is writing to {out} right now; wait for it or "
                           "stop it", DaggerError)
     try:
-        run = _Run(cfg=cfg, out=out, data=data, src_manifest=src_manifest, round0_checkpoint=round0_checkpoint,
+        run = _Run(cfg=cfg, out=out, data=data, src_manifests=src_manifests, round0_checkpoint=round0_checkpoint,
                    progress=progress, echo=echo, device=device, doc={},
-                   command=cfg.command(out, data, round0_checkpoint))
+                   command=cfg.command(out, None if data is None else data_record(data), round0_checkpoint))
         _start(run, settings, existing, old, resume, overwrite)
         locations = resolve_locations("test", cfg.env_id)
         protocol = Protocol(rollouts=max(cfg.eval_rollouts, 1), minutes=float(cfg.eval_minutes))

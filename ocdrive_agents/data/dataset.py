@@ -30,7 +30,7 @@ from __future__ import annotations
 import os
 from collections import OrderedDict
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, NamedTuple, Sequence
 
 import h5py
 import numpy as np
@@ -46,9 +46,9 @@ from ocdrive_agents.data.shards import (EPISODE_COLUMNS, EXTRA_FIELDS, IMAGE_COM
 
 
 # ---------------------------------------------------------------------------------------- reading
-def open_dataset(directory: str | os.PathLike, fields: Iterable[str] | None = None,
+def open_dataset(directory: str | os.PathLike | Sequence[str | os.PathLike], fields: Iterable[str] | None = None,
                  cache_bytes: int = 256 << 20) -> "Dataset":
-    """Open and validate a dataset directory.
+    """Open and validate a dataset directory, or several read as one (:func:`combine_sources`).
 
     Checks the manifest (present, this schema version, ``complete``, its plan and counts) and
     every shard against it (present, opens, marked complete, the entry's frame and episode
@@ -57,12 +57,22 @@ def open_dataset(directory: str | os.PathLike, fields: Iterable[str] | None = No
     episodes tables only, no frame.
 
     Args:
-        directory: the dataset directory (``--out`` of the collection).
+        directory: the dataset directory (``--out`` of the collection), or a list of them
+            (collections of the same settings but another seed, made on other machines).
         fields: the fields ``dataset[i]`` returns (default: all), e.g. leave out ``"image"`` or
             the ``noisy_*`` boxes to train faster.
         cache_bytes: per-process budget for the cached small fields of recently used shards.
     """
-    directory = Path(directory)
+    if not isinstance(directory, (str, os.PathLike)):
+        dirs = [Path(d) for d in directory]
+        if len(dirs) != 1:
+            return combine_sources([_open_source(d) for d in _distinct(dirs)], fields, cache_bytes)
+        directory = dirs[0]
+    return Dataset.from_sources([_open_source(Path(directory))], fields=fields, cache_bytes=cache_bytes)
+
+
+def _open_source(directory: Path) -> "Source":
+    """One dataset directory, checked whole (manifest, plan, every shard's header)."""
     manifest = read_manifest(directory)
     shards = manifest["shards"]
     if not manifest["complete"]:
@@ -73,7 +83,75 @@ def open_dataset(directory: str | os.PathLike, fields: Iterable[str] | None = No
     if kind == KIND_COLLECTION:
         _check_unlisted(directory, manifest)
     infos = _check_shards(directory, manifest, kind, check_shard)
-    return Dataset(directory, manifest, infos, infos[0]["layout"], fields=fields, cache_bytes=cache_bytes)
+    return Source(directory, manifest, infos)
+
+
+class Source(NamedTuple):
+    """One dataset directory of a :class:`Dataset`: where, its manifest, its shards' infos."""
+
+    directory: Path
+    manifest: dict
+    infos: list[dict]
+
+
+SHARED_SETTINGS: tuple[str, ...] = ("kind", "env_id", "scene", "episode_s", "episode_frames", "image_size",
+                                    "driver", "noise", "expert")
+"""What datasets read as one must share (their seeds, sizes and locations may differ)."""
+
+
+def _distinct(dirs: list[Path]) -> list[Path]:
+    if not dirs:
+        raise DatasetError("no dataset directory given; name at least one")
+    seen: dict[Path, Path] = {}
+    for d in dirs:
+        r = d.resolve()
+        if r in seen:
+            raise DatasetError(f"dataset {d} is given twice (also as {seen[r]}); name each directory once")
+        seen[r] = d
+    return dirs
+
+
+def combine_sources(sources: list[Source], fields: Iterable[str] | None = None,
+                    cache_bytes: int = 256 << 20) -> "Dataset":
+    """Several dataset directories as one :class:`Dataset`, rows source after source.
+
+    They must share :data:`SHARED_SETTINGS` and the shards' fields and shapes, and not be the
+    same collection twice (same settings digest: the same episodes); each failure is one
+    :class:`DatasetError` line naming both directories and what differs.
+    """
+    first = sources[0]
+    digests: dict[str, Path] = {}
+    for src in sources:
+        for key in SHARED_SETTINGS:
+            a, b = first.manifest.get(key), src.manifest.get(key)
+            if a != b:
+                raise DatasetError(f"datasets {first.directory} and {src.directory} differ in {key} ({a!r} there, "
+                                   f"{b!r} here); only collections of the same settings (another --seed) combine")
+        if src.infos[0]["layout"] != first.infos[0]["layout"]:
+            raise DatasetError(f"datasets {first.directory} and {src.directory} store other fields or shapes; "
+                               "collect them with the same version and options")
+        digest = src.manifest.get(SETTINGS_DIGEST)
+        if digest is not None and digest in digests:
+            raise DatasetError(f"datasets {digests[digest]} and {src.directory} are the same collection (same settings "
+                               "and seed: the same episodes); collect the second with another --seed")
+        if digest is not None:
+            digests[digest] = src.directory
+    return Dataset.from_sources(sources, fields=fields, cache_bytes=cache_bytes)
+
+
+def _merged_manifest(sources: list[Source]) -> dict:
+    """The manifest of several sources read as one: the first's settings, the counts summed, and
+    ``sources`` (each directory with its seed, locations and counts)."""
+    if len(sources) == 1:
+        return sources[0].manifest
+    m = dict(sources[0].manifest)
+    for key in ("n_frames", "n_episodes", "n_shards"):
+        m[key] = sum(int(s.manifest.get(key, 0)) for s in sources)
+    m["shards"] = [e for s in sources for e in s.manifest["shards"]]
+    m["sources"] = [{"directory": str(s.directory), "seed": s.manifest.get("seed"),
+                     "locations": s.manifest.get("locations"), "n_frames": s.manifest.get("n_frames"),
+                     "n_episodes": s.manifest.get("n_episodes")} for s in sources]
+    return m
 
 
 def _check_unlisted(directory: Path, manifest: dict) -> None:
@@ -110,13 +188,12 @@ def _check_shards(directory: Path, manifest: dict, kind: str, check) -> list[dic
     return infos
 
 
-def verify_dataset(directory: str | os.PathLike, fields: Iterable[str] | None = None) -> "Dataset":
+def verify_dataset(directory: str | os.PathLike | Sequence[str | os.PathLike], fields: Iterable[str] | None = None) -> "Dataset":
     """:func:`open_dataset`, reading besides every frame of every shard through its checksums
     (:func:`verify_shard`): the full check, as long as reading the whole dataset once."""
-    directory = Path(directory)
-    manifest = read_manifest(directory)
     dataset = open_dataset(directory, fields)
-    _check_shards(directory, manifest, check_manifest(directory, manifest), verify_shard)
+    for src in dataset.sources:
+        _check_shards(src.directory, src.manifest, check_manifest(src.directory, src.manifest), verify_shard)
     return dataset
 
 
@@ -128,19 +205,25 @@ class Dataset:
     for scalar fields); :meth:`get` reads many rows at once.
 
     Attributes:
-        directory, manifest: where it is and what ``manifest.json`` says.
+        directory, manifest: where it is and what ``manifest.json`` says (of several directories
+            read as one: the first, and their merged manifest with a ``sources`` list).
+        sources: each directory's :class:`Source`.
         fields: the fields ``dataset[i]`` returns.
         field_info: ``{name: (dtype, per-frame shape)}`` of every stored field.
         episodes: structured array, one row per episode: ``index``, ``shard``, ``start`` (global
-            row), ``length``, ``seed``, ``location``, ``location_seed``, ``time_of_day_h``, ``driver``.
+            row), ``length``, ``seed``, ``location``, ``location_seed``, ``time_of_day_h``, ``driver``,
+            ``source`` (index into ``sources``).
     """
 
     def __init__(self, directory: Path, manifest: dict, infos: list[dict], layout: dict,
-                 fields: Iterable[str] | None = None, cache_bytes: int = 256 << 20) -> None:
+                 fields: Iterable[str] | None = None, cache_bytes: int = 256 << 20,
+                 sources: list[Source] | None = None) -> None:
+        self.sources = list(sources) if sources else [Source(Path(directory), manifest, infos)]
         self.directory = Path(directory)
         self.manifest = manifest
         self.field_info: dict[str, tuple[np.dtype, tuple]] = {k: (np.dtype(d), tuple(s)) for k, (d, s) in layout.items()}
-        self._files = [self.directory / s["file"] for s in manifest["shards"]]
+        self._files = [src.directory / e["file"] for src in self.sources for e in src.manifest["shards"]]
+        self._source_of = np.array([j for j, src in enumerate(self.sources) for _ in src.manifest["shards"]], np.int64)
         counts = np.array([i["n_frames"] for i in infos], dtype=np.int64)
         self._offsets = np.concatenate([[0], np.cumsum(counts)])
         self._large = {name for name, (dt, shape) in self.field_info.items()
@@ -152,15 +235,28 @@ class Dataset:
             for j in range(len(e["index"])):
                 rows.append((int(e["index"][j]), k, int(self._offsets[k] + e["start"][j]), int(e["length"][j]),
                              int(e["seed"][j]), str(e["location"][j]), int(e["location_seed"][j]),
-                             float(e["time_of_day_h"][j]), str(e["driver"][j])))
+                             float(e["time_of_day_h"][j]), str(e["driver"][j]), int(self._source_of[k])))
         width = max([len(r[5]) for r in rows] + [1])
         dwidth = max([len(r[8]) for r in rows] + [1])
         self.episodes = np.array(rows, dtype=[("index", np.int64), ("shard", np.int32), ("start", np.int64),
                                               ("length", np.int64), ("seed", np.int64), ("location", f"U{width}"),
                                               ("location_seed", np.int64), ("time_of_day_h", np.float64),
-                                              ("driver", f"U{dwidth}")])
+                                              ("driver", f"U{dwidth}"), ("source", np.int32)])
         self.fields = self._check_fields(fields)
         self._reset_handles()
+
+    @classmethod
+    def from_sources(cls, sources: list[Source], fields: Iterable[str] | None = None,
+                     cache_bytes: int = 256 << 20) -> "Dataset":
+        """The dataset of one or more checked :class:`Source` directories."""
+        infos = [i for src in sources for i in src.infos]
+        return cls(sources[0].directory, _merged_manifest(sources), infos, infos[0]["layout"], fields=fields,
+                   cache_bytes=cache_bytes, sources=sources)
+
+    def _hint(self, k: int) -> str:
+        """How to recollect the directory of shard ``k``."""
+        src = self.sources[int(self._source_of[k])]
+        return resume_hint(src.manifest, src.directory)
 
     # -- per-process state (never pickled, dropped after fork)
     def _reset_handles(self) -> None:
@@ -189,7 +285,7 @@ class Dataset:
                 f = h5py.File(self._files[k], "r", locking=False, rdcc_nbytes=1 << 20)
             except OSError as exc:
                 raise DatasetError(f"shard {self._files[k]} cannot be opened ({str(exc).splitlines()[0]}); "
-                                   f"recollect it with: {resume_hint(self.manifest, self.directory)}") from None
+                                   f"recollect it with: {self._hint(k)}") from None
             self._handles[k] = f
         return f
 
@@ -246,7 +342,7 @@ class Dataset:
 
     def _read_error(self, k: int, exc: Exception) -> DatasetError:
         return DatasetError(f"shard {self._files[k]} is corrupt ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__}); "
-                            f"delete it and recollect with: {resume_hint(self.manifest, self.directory)}")
+                            f"delete it and recollect with: {self._hint(k)}")
 
     def _column(self, k: int, name: str) -> np.ndarray:
         """A small field of shard ``k``, read whole and cached (LRU within ``cache_bytes``)."""
@@ -330,6 +426,13 @@ class Dataset:
         return np.concatenate([self._column(k, name) if name not in self._large else self._file(k)["frames"][name][()]
                                for k in range(len(self._files))])
 
+    @property
+    def has_commands(self) -> bool:
+        """Whether the frames carry the route ``command`` (an index of
+        :data:`~ocdrive_env.spec.COMMANDS`). Datasets collected before route commands existed do
+        not: the field is absent, never invented."""
+        return "command" in self.field_info
+
     # -- selections
     def flagged(self) -> np.ndarray:
         """``bool[len(self)]``: frames under injected noise or within the frames after it."""
@@ -369,11 +472,12 @@ class Dataset:
         return (np.flatnonzero(keep & ~is_val).astype(np.int64), np.flatnonzero(keep & is_val).astype(np.int64))
 
     def __repr__(self) -> str:
-        return (f"Dataset({str(self.directory)!r}, {len(self)} frames, {len(self.episodes)} episodes, "
+        where = str(self.directory) if len(self.sources) == 1 else [str(src.directory) for src in self.sources]
+        return (f"Dataset({where!r}, {len(self)} frames, {len(self.episodes)} episodes, "
                 f"{len(self._files)} shards, env={self.manifest.get('env_id')!r})")
 
 
 __all__ = ["SCHEMA_VERSION", "MANIFEST_NAME", "DatasetError", "ShardWriter", "write_manifest", "read_manifest",
-           "open_dataset", "verify_dataset", "Dataset", "check_shard", "verify_shard", "shard_name", "EXTRA_FIELDS",
+           "open_dataset", "combine_sources", "Source", "SHARED_SETTINGS", "verify_dataset", "Dataset", "check_shard", "verify_shard", "shard_name", "EXTRA_FIELDS",
            "EPISODE_COLUMNS", "dataset_files", "add_columns", "copy_shard", "rewrite_shard", "lock_directory",
            "resume_hint", "KIND_COLLECTION", "KIND_DAGGER"]

@@ -467,16 +467,29 @@ def _replace_column(frames: h5py.Group, name: str, arr: np.ndarray) -> None:
 
 
 def copy_shard(src: str | os.PathLike, dst: str | os.PathLike, columns: Mapping[str, np.ndarray] | None = None,
-               attrs: Mapping | None = None) -> Path:
+               attrs: Mapping | None = None, episode_offset: int = 0) -> Path:
     """Copy the shard ``src`` to ``dst`` with ``columns`` and root ``attrs`` added (see
-    :func:`add_columns`); ``src`` is never modified. Written to ``dst.tmp`` and renamed once
-    done, so ``dst`` is never a partial file. Returns ``dst``."""
+    :func:`add_columns`) and ``episode_offset`` added to its episode indices (datasets of
+    several directories, whose episodes all count from 0, combined in one aggregate); ``src`` is
+    never modified. Written to ``dst.tmp`` and renamed once done, so ``dst`` is never a partial
+    file. Returns ``dst``."""
     def write(tmp: Path) -> None:
         shutil.copyfile(src, tmp)
         if columns or attrs:
             add_columns(tmp, columns or {}, attrs)
+        if episode_offset:
+            _shift_episodes(tmp, int(episode_offset))
 
     return files.atomic_write(dst, write)
+
+
+def _shift_episodes(path: Path, offset: int) -> None:
+    """Add ``offset`` to the episode indices of the shard ``path`` (in place), checksum renewed."""
+    with h5py.File(path, "a", locking=False) as f:
+        ds = f["episodes"]["index"]
+        values = ds[()] + offset
+        ds[...] = values
+        ds.attrs[CHECKSUM_ATTR] = column_digest("index", values, EPISODE_COLUMNS["index"])
 
 
 def rewrite_shard(src: str | os.PathLike, dst: str | os.PathLike, keep_frames: Mapping[int, int]) -> Path | None:

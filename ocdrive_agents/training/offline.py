@@ -42,7 +42,7 @@ from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES
 from ocdrive_agents.policies import load_checkpoint
 from ocdrive_agents.training.frames import InMemoryFrames, select_frames
 from ocdrive_agents.training.speedbins import SpeedBins
-from ocdrive_agents.training.train import SUMMARY_FILE, TrainConfig, evaluate, train
+from ocdrive_agents.training.train import SUMMARY_FILE, TrainConfig, data_paths, evaluate, train
 
 FRACTIONS = (0.05, 0.1, 0.25, 0.5, 1.0)
 RESULTS_FILE = "offline.json"
@@ -63,20 +63,25 @@ def parse_models(text: str) -> tuple[str, ...]:
 
 def _check_targets(ds, what: str) -> None:
     if "future_speed" not in ds.fields:
-        raise OCDriveError(f"{what} {ds.directory} has no future_speed targets; collect it with "
+        raise OCDriveError(f"{what} {_names([src.directory for src in ds.sources])} has no future_speed targets; collect it with "
                            "python -m ocdrive_agents.collect (or add the field, see --help)")
 
 
-def _test_store(ds, val_idx: np.ndarray, data: Path, test_data: Path | None, boxes: str) -> tuple[InMemoryFrames, str]:
+def _names(data) -> str:
+    """``--data`` for a table: the directory, or the directories joined by ``+``."""
+    return " + ".join(str(d) for d in data_paths(data))
+
+
+def _test_store(ds, val_idx: np.ndarray, data, test_data, boxes: str) -> tuple[InMemoryFrames, str]:
     """The frames every model is scored on, and how the table names them."""
     if test_data is not None:
         tds = open_dataset(test_data)
         _check_targets(tds, "test dataset")
         store = InMemoryFrames(tds, tds.indices(drop_flagged=True), boxes, target="future")
-        name = f"held-out locations ({test_data})"
+        name = f"held-out locations ({_names(test_data)})"
     else:
         store = InMemoryFrames(ds, val_idx, boxes, target="future")
-        name = f"validation episodes of {data} (training towns)"
+        name = f"validation episodes of {_names(data)} (training towns)"
     if store.n == 0:
         raise OCDriveError("the test set has no frames")
     return store, name
@@ -93,7 +98,7 @@ def _train_and_score(cfg: TrainConfig, data: Path, run_dir: Path, test_store: In
     return {"test_loss": r["loss"], "test_accuracy": r["accuracy"], "train_frames": summary["split"]["train_frames"]}
 
 
-def run(models, data: Path, out: Path, fractions=FRACTIONS, test_data: Path | None = None, boxes: str = "gt",
+def run(models, data, out: Path, fractions=FRACTIONS, test_data=None, boxes: str = "gt",
         epochs: int = 3, seed: int = 0, progress: bool = True, device: str = "cpu") -> dict:
     """Train and score every model on every fraction; write the results, tables and plot to ``out``."""
     ds = open_dataset(data)
@@ -189,8 +194,9 @@ def build_parser() -> cli.Parser:
                 epilog="Exit codes: 0 done, 1 error (one line), 2 bad arguments, 130 interrupted (rerun to go on).")
     ap.add_argument("--model", type=parse_models, default="all",
                     help="a model, a comma-separated list, or all (default: all)")
-    ap.add_argument("--data", required=True, type=Path, help="training dataset (ocdrive_agents.collect)")
-    ap.add_argument("--test-data", type=Path, default=None,
+    ap.add_argument("--data", required=True, type=Path, nargs="+", metavar="DIR",
+                    help="training dataset (ocdrive_agents.collect); several of the same settings are read as one")
+    ap.add_argument("--test-data", type=Path, nargs="+", default=None, metavar="DIR",
                     help="held-out dataset (collect --locations test); default: the validation episodes of --data")
     ap.add_argument("--fractions", type=cli.fractions, default="0.05,0.1,0.25,0.5,1",
                     help="shares of the training episodes, each in (0, 1] (default: 0.05,0.1,0.25,0.5,1)")

@@ -36,7 +36,7 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -99,9 +99,20 @@ def evaluate(model: OCDrivePolicy, store, batch_size: int = 256, bins: SpeedBins
 
 
 # --------------------------------------------------------------------------- setting a run up
-def _settings(cfg: TrainConfig, ds, data: Path, init_from: str | os.PathLike | None) -> dict[str, Any]:
+def data_paths(data: str | os.PathLike | Sequence[str | os.PathLike]) -> list[Path]:
+    """The dataset directories of ``--data`` (one path, or several read as one)."""
+    return [Path(data)] if isinstance(data, (str, os.PathLike)) else [Path(d) for d in data]
+
+
+def data_record(data: list[Path], resolve: bool = False) -> str | list[str]:
+    """``--data`` as runs record it: the directory, or the list of directories."""
+    names = [str(d.resolve() if resolve else d) for d in data]
+    return names[0] if len(names) == 1 else names
+
+
+def _settings(cfg: TrainConfig, ds, data: list[Path], init_from: str | os.PathLike | None) -> dict[str, Any]:
     """What ``--resume`` compares: the config, the data and the starting weights."""
-    return {"config": json.loads(json.dumps(asdict(cfg))), "data": str(data.resolve()), "dataset_frames": len(ds),
+    return {"config": json.loads(json.dumps(asdict(cfg))), "data": data_record(data, resolve=True), "dataset_frames": len(ds),
             "dataset_env": ds.manifest.get("env_id"),
             "init_from": None if init_from is None else str(Path(init_from).resolve())}
 
@@ -174,7 +185,7 @@ class _Run:
 
     cfg: TrainConfig
     out: Path
-    data: Path
+    data: list[Path]
     settings: dict[str, Any]
     model: OCDrivePolicy
     opt: torch.optim.Optimizer
@@ -277,7 +288,7 @@ def _end_epoch(run: _Run, epoch: int, val_store) -> None:
         run.log.row(epoch + 1, run.step, "val", v, elapsed=time.perf_counter() - run.t_start)
     run.history.append(metrics)
     save_checkpoint(run.out, run.model, extra={"epoch": epoch + 1, "step": run.step, "train": asdict(run.cfg),
-                                               "data": str(run.data), "val": metrics.get("val")})
+                                               "data": data_record(run.data), "val": metrics.get("val")})
     save_resume(run.out, run.model, run.opt, run.position(epoch + 1, 0))
     if run.bar is not None and "val" in metrics:
         run.bar.write(f"epoch {epoch + 1}: val loss {metrics['val']['loss']:.4f}, "
@@ -294,7 +305,7 @@ def _chance_loss(ds, train_idx: np.ndarray, val_idx: np.ndarray, bins: SpeedBins
     return {"uniform": float(np.log(n)), "label_prior": float(-np.log(p[v]).mean())}
 
 
-def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
+def train(cfg: TrainConfig, data: str | os.PathLike | Sequence[str | os.PathLike], out: str | os.PathLike, resume: bool = False,
           overwrite: bool = False, log_every: int = 50, save_every: int = 200, cache_gb: float = 8.0,
           progress: bool = True, echo: Callable[[str], Any] = print, stop_after_steps: int | None = None,
           init_from: str | os.PathLike | None = None, device: str = "cpu") -> dict:
@@ -315,7 +326,7 @@ def train(cfg: TrainConfig, data: str | os.PathLike, out: str | os.PathLike, res
     its model must have the same architecture. It is recorded in ``train.json`` settings (so a
     ``resume`` with another one is refused); the optimizer starts fresh.
     """
-    out, data = Path(out), Path(data)
+    out, data = Path(out), data_paths(data)
     ds = open_dataset(data)
     existing = check_out(out, resume, overwrite)
     make_out(out)
@@ -345,7 +356,7 @@ class _Split(NamedTuple):
     info: dict
 
 
-def _set_up(cfg: TrainConfig, ds, data: Path, out: Path, resume: bool, init_from: str | os.PathLike | None,
+def _set_up(cfg: TrainConfig, ds, data: list[Path], out: Path, resume: bool, init_from: str | os.PathLike | None,
             device: str, cache_gb: float, progress: bool, echo: Callable[[str], Any],
             pace: dict[str, Any]) -> tuple[_Run, Any, _Split]:
     """The run in the locked ``out``: the model (fresh, or where the resume state left it), the
@@ -397,7 +408,9 @@ def build_parser() -> Parser:
                        "Exit codes: 0 done, 1 error (one line on stderr), 2 bad arguments, "
                        "130 interrupted (rerun with --resume).")
     ap.add_argument("--model", required=True, help=f"policy to train: one of {', '.join(MODEL_NAMES)}")
-    ap.add_argument("--data", required=True, type=Path, help="dataset directory written by ocdrive_agents.collect")
+    ap.add_argument("--data", required=True, type=Path, nargs="+", metavar="DIR",
+                    help="dataset directory written by ocdrive_agents.collect; several (collections of the same "
+                         "settings with other seeds, e.g. from several machines) are read as one")
     ap.add_argument("--out", required=True, type=Path,
                     help=f"run directory, created if missing; empty unless --resume or --overwrite. Train writes "
                          f"only {', '.join(RUN_FILES)} there")
