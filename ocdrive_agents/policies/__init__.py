@@ -18,6 +18,9 @@ The room, one module per part:
 * :mod:`~ocdrive_agents.policies.checkpoint`: :func:`save_checkpoint` / :func:`load_checkpoint`
   (``model.safetensors`` + ``config.json``, no pickle);
 * :mod:`~ocdrive_agents.policies.bench`: synthetic batches and the speed benchmark;
+* :mod:`~ocdrive_agents.policies.export`: :class:`FixedShapePolicy` (the same logits with no
+  data-dependent shape) and :func:`export_policy`, a policy as a TorchScript or ``torch.export``
+  file that needs only torch and torchvision (``python -m ocdrive_agents.export_policy``);
 * :mod:`~ocdrive_agents.policies.sb3`: the family as a Stable-Baselines3 features extractor
   (imported on its own: it needs ``stable_baselines3``).
 """
@@ -29,6 +32,7 @@ from ocdrive_agents.policies.checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_VE
                                                 load_checkpoint, load_weights_into, read_checkpoint_config,
                                                 read_checkpoint_weights, save_checkpoint)
 from ocdrive_agents.policies.config import SPEED_SCALE_MPS, CheckpointError, ModelConfig, ModelError
+from ocdrive_agents.policies.export import ExportError, FixedShapePolicy, export_policy, load_exported
 from ocdrive_agents.policies.heads import HEADS, Head, HeadOutput, build_head
 from ocdrive_agents.policies.ops import box_areas, fast_roi_align, masked_softmax, top_k_mask
 from ocdrive_agents.policies.policy import OCDrivePolicy, PolicyOutput, build_model
@@ -38,4 +42,5 @@ __all__ = ["MODEL_NAMES", "OBJECT_MODELS", "SELECTOR_MODELS", "TOPK_MODELS", "Mo
            "HEADS", "build_head", "SmallBackbone", "TimmBackbone", "build_backbone", "fast_roi_align", "masked_softmax",
            "top_k_mask", "box_areas", "WEIGHTS_FILE", "CONFIG_FILE", "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION",
            "save_checkpoint", "load_checkpoint", "read_checkpoint_config", "read_checkpoint_weights",
-           "load_weights_into", "synthetic_batch", "benchmark", "format_benchmark"]
+           "load_weights_into", "synthetic_batch", "benchmark", "format_benchmark", "FixedShapePolicy", "ExportError",
+           "export_policy", "load_exported"]

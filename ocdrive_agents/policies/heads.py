@@ -96,6 +96,10 @@ class Head:
     name: ClassVar[str]
     LAYERS: ClassVar[tuple[str, ...]] = ()
     """the attributes holding the head's layers, which the policy registers under these names"""
+    fixed_shape: bool = False
+    """True: no tensor's shape depends on how many boxes are real (padded rows are computed and
+    masked instead of gathered), so that ``torch.jit.trace`` records a graph valid for any
+    frame; the same numbers, slower to train (:mod:`ocdrive_agents.policies.export`)"""
 
     def __init__(self, config: ModelConfig, channels: int, stride: int) -> None:
         self.config = config
@@ -167,19 +171,40 @@ class ObjectHead(Head):
         """f_i for the boxes where ``mask`` is true: ``Tensor[B, K, D]``, zeros elsewhere.
 
         Only the real boxes go through RoIAlign (a batch holds ~16 of 32 rows); the empty case
-        (no real box at all) is an RoIAlign over zero regions, handled by shape.
+        (no real box at all) is an RoIAlign over zero regions, handled by shape. With
+        :attr:`~Head.fixed_shape` all ``B * K`` rows do (:meth:`padded_box_features`).
         """
+        if self.fixed_shape:
+            return self.padded_box_features(fmap, boxes, mask, image_hw)
         B, K = mask.shape
-        H, W = image_hw
         idx = mask.nonzero(as_tuple=True)
-        real = boxes[idx]                                               # [N, 4], clipped to the image
-        real = torch.minimum(torch.maximum(real, real.new_zeros(4)), real.new_tensor([W, H, W, H]))
-        rois = torch.cat([idx[0].to(real.dtype)[:, None], real], dim=1).to(fmap.dtype)
-        pooled = fast_roi_align(fmap, rois, self.config.roi_size, 1.0 / self.stride,
-                                self.config.roi_sampling_ratio)          # [N, C, r, r]
-        f = F.relu(self.roi_proj(pooled.flatten(1)))                     # [N, D]
+        f = self.roi_features(fmap, idx[0], boxes[idx], image_hw)        # [N, D]
         out = f.new_zeros(B, K, f.shape[1])
         return out.index_put(idx, f)
+
+    def padded_box_features(self, fmap: torch.Tensor, boxes: torch.Tensor, mask: torch.Tensor,
+                            image_hw: tuple[int, int]) -> torch.Tensor:
+        """:meth:`box_features` with no shape that depends on the box count: every one of the
+        ``B * K`` rows goes through RoIAlign (padding rows as an empty box at the origin, whatever
+        they hold) and the padding's features are set to zero afterwards. Same numbers (to float
+        rounding), what tracing needs; slower to train (by about 22 % for the selector heads, 30-40 %
+        for ``heuristic``, whose normal path aligns only its k boxes; batch 128, one CPU thread)."""
+        B, K = mask.shape
+        frame = torch.arange(B, device=boxes.device)[:, None].expand(B, K).reshape(-1)
+        rows = boxes.masked_fill(~mask[:, :, None], 0.0).reshape(-1, 4)
+        f = self.roi_features(fmap, frame, rows, image_hw)               # [B*K, D]
+        return f.view(B, K, -1).masked_fill(~mask[:, :, None], 0.0)
+
+    def roi_features(self, fmap: torch.Tensor, frame: torch.Tensor, rows: torch.Tensor,
+                     image_hw: tuple[int, int]) -> torch.Tensor:
+        """``ReLU(Linear(flatten(RoIAlign(F, o))))`` of ``N`` boxes ``rows [N, 4]`` (xyxy pixels,
+        clipped to the image here) of the frames ``frame [N]`` (int): ``Tensor[N, D]``."""
+        H, W = image_hw
+        rows = torch.minimum(torch.maximum(rows, rows.new_zeros(4)), rows.new_tensor([W, H, W, H]))
+        rois = torch.cat([frame.to(rows.dtype)[:, None], rows], dim=1).to(fmap.dtype)
+        pooled = fast_roi_align(fmap, rois, self.config.roi_size, 1.0 / self.stride,
+                                self.config.roi_sampling_ratio, traceable=self.fixed_shape)  # [N, C, r, r]
+        return F.relu(self.roi_proj(pooled.flatten(1)))
 
 
 def weighted_sum(w: torch.Tensor, f: torch.Tensor) -> torch.Tensor:

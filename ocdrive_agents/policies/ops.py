@@ -63,7 +63,7 @@ def _roi_axis(lo: torch.Tensor, hi: torch.Tensor, size: int, bins: int, samples:
 
 
 def fast_roi_align(fmap: torch.Tensor, rois: torch.Tensor, output_size: int, spatial_scale: float,
-                   sampling_ratio: int) -> torch.Tensor:
+                   sampling_ratio: int, traceable: bool = False) -> torch.Tensor:
     """``torchvision.ops.roi_align(fmap, rois, output_size, spatial_scale, sampling_ratio, aligned=True)``,
     fast on a CPU in both directions.
 
@@ -71,6 +71,9 @@ def fast_roi_align(fmap: torch.Tensor, rois: torch.Tensor, output_size: int, spa
       x2, y2)`` in input pixels; ``spatial_scale`` = feature-map size / input size (1 / stride).
     * Returns ``Tensor[N, C, output_size, output_size]``, the same numbers as torchvision's op
       (tests check forward and gradient to 1e-5).
+    * ``traceable=True`` always runs torchvision's op: a registered operator (``torchvision::roi_align``)
+      that ``torch.jit.trace`` records and a TorchScript file replays wherever torchvision is
+      imported, where the sparse matrix below is not (see :mod:`ocdrive_agents.policies.export`).
 
     On CUDA this *is* ``torchvision.ops.roi_align``. On a CPU torchvision's backward is a serial
     loop that recomputes the bilinear weights for every channel: at batch 128 with ~16 boxes
@@ -81,7 +84,7 @@ def fast_roi_align(fmap: torch.Tensor, rois: torch.Tensor, output_size: int, spa
     feature map ``[B*h*w, C]``; the backward is ``M^T`` times the gradient, a sparse product
     too: 30 ms and 72 ms for the same two cases.
     """
-    if fmap.is_cuda or sampling_ratio <= 0:
+    if fmap.is_cuda or sampling_ratio <= 0 or traceable:
         return roi_align(fmap, rois, output_size=output_size, spatial_scale=spatial_scale,
                          sampling_ratio=sampling_ratio, aligned=True)
     B, C, h, w = fmap.shape

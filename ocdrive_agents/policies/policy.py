@@ -16,7 +16,7 @@ import torch.nn as nn
 
 from ocdrive_agents.policies.backbones import build_backbone
 from ocdrive_agents.policies.config import SPEED_SCALE_MPS, ModelConfig, ModelError, check_fields
-from ocdrive_agents.policies.heads import HeadOutput, build_head
+from ocdrive_agents.policies.heads import Head, HeadOutput, build_head
 
 
 class PolicyOutput(NamedTuple):
@@ -119,14 +119,18 @@ class OCDrivePolicy(nn.Module):
     # -- the forward pass ----------------------------------------------------------------------
 
     def encode(self, image: torch.Tensor, boxes: torch.Tensor | None = None, box_mask: torch.Tensor | None = None,
-               speed: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadOutput]:
-        """The final layer's input ``x [B, feature_size]`` and what the head computed."""
+               speed: torch.Tensor | None = None, head: Head | None = None) -> tuple[torch.Tensor, HeadOutput]:
+        """The final layer's input ``x [B, feature_size]`` and what the head computed.
+
+        ``head``: a copy of :attr:`head` sharing its layers to run instead (the fixed-shape one of
+        :class:`~ocdrive_agents.policies.export.FixedShapePolicy`); default :attr:`head`.
+        """
         x = self.normalize_image(image)
         B = x.shape[0]
         boxes, mask = self._prepare_boxes(boxes, box_mask, B, x.device)
         fmap = self.backbone(x)                                            # F [B, C, h, w]
         G = fmap.mean(dim=(2, 3))                                          # [B, C]
-        head = self.head(fmap, G, boxes, mask, x.shape[2:])
+        head = (self.head if head is None else head)(fmap, G, boxes, mask, x.shape[2:])
         parts = [head.representation, G]
         if self.config.use_speed:
             if speed is None:
