@@ -3,9 +3,10 @@ how they are held (in memory, :class:`InMemoryFrames`, or streamed from disk,
 :class:`StreamedFrames`; :func:`open_stores` picks) and the tensors of one batch (:func:`to_tensors`).
 
 A store has ``n`` (its frame count), ``boxes`` (the box stream it holds) and
-``batches(order, batch_size, start=0)``, which yields dicts of numpy arrays (``image [b, H, W, 3]``
-uint8, ``<boxes>_boxes [b, K, 4]``, ``<boxes>_box_mask [b, K]``, ``speed [b]`` and ``label [b]``
-or ``future_speed [b, 2]``) for the positions ``order[start * batch_size:]``, batch by batch.
+``batches(order, batch_size, start=0, shard=None)``, which yields dicts of numpy arrays (``image
+[b, H, W, 3]`` uint8, ``<boxes>_boxes [b, K, 4]``, ``<boxes>_box_mask [b, K]``, ``speed [b]`` and
+``label [b]`` or ``future_speed [b, 2]``) for the positions ``order[start * batch_size:]``, batch by
+batch; with ``shard=(rank, world)`` only that rank's rows of each batch (:func:`shard_rows`).
 """
 
 from __future__ import annotations
@@ -53,6 +54,18 @@ def select_frames(ds, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, dict]:
         raise TrainError(f"{ds.directory} has no usable training frames (after dropping the noise-flagged ones and "
                          "the validation episodes); collect more frames or pass --keep-flagged")
     return train, val, info
+
+
+def shard_rows(positions: np.ndarray, shard: tuple[int, int] | None) -> np.ndarray:
+    """Rank ``r``'s rows ``positions[r::W]`` of one global batch (``shard=(r, W)``; all of them for
+    None). A rank with none (a last batch of under ``W`` rows) gets the batch's first row, to
+    keep in step with the others; its loss counts zero
+    (:func:`~ocdrive_agents.training.distributed.shard_loss`)."""
+    if shard is None:
+        return positions
+    rank, world = shard
+    mine = positions[rank::world]
+    return mine if len(mine) else positions[:1]
 
 
 def _read_images(ds, indices: np.ndarray, out: np.ndarray, lo: int = 0, hi: int | None = None,
@@ -114,10 +127,12 @@ class InMemoryFrames:
                 _read_images(ds, indices, image)
         self.arrays["image"] = image
 
-    def batches(self, order: np.ndarray, batch_size: int, start: int = 0) -> Iterator[dict[str, np.ndarray]]:
-        """Yield batches of positions ``order[start*bs:]`` (positions into this store)."""
+    def batches(self, order: np.ndarray, batch_size: int, start: int = 0,
+                shard: tuple[int, int] | None = None) -> Iterator[dict[str, np.ndarray]]:
+        """Yield batches of positions ``order[start*bs:]`` (positions into this store); ``shard``:
+        this rank's rows of each (:func:`shard_rows`)."""
         for b in range(start, int(math.ceil(len(order) / batch_size))):
-            sel = np.sort(order[b * batch_size:(b + 1) * batch_size])
+            sel = shard_rows(np.sort(order[b * batch_size:(b + 1) * batch_size]), shard)
             yield {k: v[sel] for k, v in self.arrays.items()}
 
 
@@ -142,8 +157,10 @@ class StreamedFrames:
             order.append(rng.permutation(pos))
         return np.concatenate(order) if order else np.zeros(0, np.int64)
 
-    def batches(self, order: np.ndarray, batch_size: int, start: int = 0) -> Iterator[dict[str, np.ndarray]]:
-        """Yield batches of positions ``order[start*bs:]``, read ahead by a thread."""
+    def batches(self, order: np.ndarray, batch_size: int, start: int = 0,
+                shard: tuple[int, int] | None = None) -> Iterator[dict[str, np.ndarray]]:
+        """Yield batches of positions ``order[start*bs:]``, read ahead by a thread; ``shard``:
+        only this rank's rows of each are read (:func:`shard_rows`)."""
         names = frame_fields(self.boxes, self.target)
         nb = int(math.ceil(len(order) / batch_size))
         q: queue.Queue = queue.Queue(maxsize=4)
@@ -154,7 +171,7 @@ class StreamedFrames:
                 for b in range(start, nb):
                     if stop.is_set():
                         return
-                    pos = order[b * batch_size:(b + 1) * batch_size]
+                    pos = shard_rows(order[b * batch_size:(b + 1) * batch_size], shard)
                     q.put(self.ds.get(self.indices[pos], fields=names))
                 q.put(None)
             except BaseException as exc:  # hand the error to the consumer
@@ -189,10 +206,13 @@ class Stores(NamedTuple):
 
 
 def open_stores(ds, train_idx: np.ndarray, val_idx: np.ndarray, cfg: TrainConfig, image_size: tuple[int, int],
-                cache_gb: float, progress: bool = False) -> Stores:
-    """Read the frames into memory when they fit in ``cache_gb`` GiB, else stream them."""
+                cache_gb: float, progress: bool = False, validate: bool = True) -> Stores:
+    """Read the frames into memory when they fit in ``cache_gb`` GiB, else stream them.
+    ``validate=False``: no validation store (a torchrun rank other than 0), the same choice."""
     bytes_per = int(np.prod(image_size)) * 3 + MAX_BOXES * 4 * 4 + 64
     fits = (len(train_idx) + len(val_idx)) * bytes_per < cache_gb * 2 ** 30
+    if not validate:
+        val_idx = val_idx[:0]
     if not fits:
         return Stores(StreamedFrames(ds, train_idx, cfg.boxes, target=cfg.target),
                       StreamedFrames(ds, val_idx, cfg.boxes, target=cfg.target) if len(val_idx) else None, 0.0, False)
@@ -217,5 +237,5 @@ def to_tensors(batch: dict[str, np.ndarray], boxes: str,
     return image, b, m, speed, label
 
 
-__all__ = ["frame_fields", "select_frames", "InMemoryFrames", "StreamedFrames", "epoch_order", "Stores", "open_stores",
+__all__ = ["frame_fields", "select_frames", "shard_rows", "InMemoryFrames", "StreamedFrames", "epoch_order", "Stores", "open_stores",
            "to_tensors"]

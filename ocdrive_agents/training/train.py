@@ -19,9 +19,16 @@ learning rate 1e-3, weight decay 1e-4, batch 128, 3 epochs, softmax cross-entrop
   keeps a second run out of the same ``<out>`` (:mod:`~ocdrive_agents.training.rundir`).
 * The frames are read into memory once when they fit in ``--cache-gb``; otherwise they are
   streamed in shuffled blocks of consecutive frames, read ahead by a background thread.
+* ``torchrun --standalone --nproc_per_node=N -m ocdrive_agents.train ...`` trains on N processes
+  with DistributedDataParallel (gloo on the CPU, nccl with ``--device cuda``): ``--batch-size``
+  is the global batch, each process takes its rows of the batches a single process takes, and
+  rank 0 alone validates and writes (:mod:`~ocdrive_agents.training.distributed`). Without
+  torchrun's environment a run is the single-process one.
 
 The parts: :mod:`~ocdrive_agents.training.config` (:class:`TrainConfig`),
 :mod:`~ocdrive_agents.training.frames` (which frames, held how),
+:mod:`~ocdrive_agents.training.validation` (a model's figures on held-out frames),
+:mod:`~ocdrive_agents.training.distributed` (torchrun),
 :mod:`~ocdrive_agents.training.resume` (``<out>/resume/``), :mod:`~ocdrive_agents.training.log`
 (``metrics.csv`` and TensorBoard), :mod:`~ocdrive_agents.training.rundir` (``<out>``); this
 module runs the loop and the command.
@@ -42,60 +49,28 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ocdrive_env.control import ACTION_NAMES, N_ACTIONS
-
 from ocdrive_agents.cli import (EXIT_OK, Parser, UsageError, fraction, nonneg_int, number, positive_int, run_main,
                                 seed)
 from ocdrive_agents.data.dataset import open_dataset
 from ocdrive_agents.files import write_json
 from ocdrive_agents.names import BOX_STREAMS, MODEL_NAMES
-from ocdrive_agents.policies import (CONFIG_FILE, CheckpointError, OCDrivePolicy, PolicyOutput, build_model,
+from ocdrive_agents.policies import (CONFIG_FILE, CheckpointError, OCDrivePolicy, build_model,
                                      load_weights_into, read_checkpoint_config, read_checkpoint_weights,
                                      save_checkpoint)
 from ocdrive_agents.training.config import TrainConfig, TrainError
+from ocdrive_agents.training.distributed import (DEFAULT_TIMEOUT_S, World, check_batch_size, check_same, env_rank, joined,
+                                                 on_main,
+                                                 quiet_unless_main, shard_loss, silence_usage_errors, world_from_env,
+                                                 wrap)
 from ocdrive_agents.training.frames import (InMemoryFrames, StreamedFrames, epoch_order, open_stores, select_frames,
                                            to_tensors)
 from ocdrive_agents.training.log import METRICS_FILE, TrainLog
-from ocdrive_agents.training.resume import (OPTIMIZER_FILE, RESUME_DIR, STATE_FILE, has_resume, load_resume, restore,
-                                            save_resume, settings_differences)
+from ocdrive_agents.training.resume import (OPTIMIZER_FILE, RESUME_DIR, STATE_FILE, Saved, has_resume, load_resume,
+                                            restore, save_resume, settings_differences)
 from ocdrive_agents.training.rundir import (LOCK_FILE, RUN_FILES, SUMMARY_FILE, check_out, lock_run, make_out,
                                             remove_run, unlock_run)
 from ocdrive_agents.training.speedbins import SpeedBins
-
-
-# --------------------------------------------------------------------------- evaluation
-def target_logits(out: PolicyOutput, bins: SpeedBins | None) -> torch.Tensor:
-    """The logits a run learns: the actions', or the future-speed head's with ``bins``."""
-    return out.logits if bins is None else out.offline_logits
-
-
-@torch.no_grad()
-def evaluate(model: OCDrivePolicy, store, batch_size: int = 256, bins: SpeedBins | None = None) -> dict:
-    """Loss, accuracy and per-action accuracy (recall) of ``model`` on every frame of ``store``;
-    with ``bins`` (:class:`~ocdrive_agents.training.speedbins.SpeedBins`) the 900-way future-speed
-    head instead (and no per-action figures)."""
-    model.eval()
-    dev = next(model.parameters()).device
-    total, loss_sum, hits = 0, 0.0, 0
-    correct, count = np.zeros(N_ACTIONS), np.zeros(N_ACTIONS)
-    for batch in store.batches(np.arange(store.n), batch_size):
-        image, boxes, mask, speed, label = (t.to(dev) for t in to_tensors(batch, store.boxes, bins))
-        logits = target_logits(model(image, boxes, mask, speed=speed), bins)
-        loss_sum += float(F.cross_entropy(logits, label, reduction="sum"))
-        right = logits.argmax(1) == label
-        hits += int(right.sum())
-        total += len(label)
-        if bins is None:
-            np.add.at(count, label.cpu().numpy(), 1)
-            np.add.at(correct, label.cpu().numpy(), right.cpu().numpy().astype(float))
-    model.train()
-    per_action = {}
-    if bins is None:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            per = correct / count
-        per_action = {ACTION_NAMES[a]: (None if count[a] == 0 else float(per[a])) for a in range(N_ACTIONS)}
-    return {"loss": loss_sum / max(total, 1), "accuracy": hits / max(total, 1), "per_action": per_action,
-            "frames": int(total)}
+from ocdrive_agents.training.validation import chance_loss, evaluate, target_logits
 
 
 # --------------------------------------------------------------------------- setting a run up
@@ -156,26 +131,36 @@ class _Start(NamedTuple):
 
 
 def _start(out: Path, model: OCDrivePolicy, opt: torch.optim.Optimizer, settings: dict[str, Any], resume: bool,
-           echo: Callable[[str], Any]) -> _Start:
-    """The beginning, or with ``resume`` the saved position (model, optimizer and RNG restored).
+           echo: Callable[[str], Any], world: World | None = None) -> _Start:
+    """The beginning, or with ``resume`` the saved position (model, optimizer and RNG restored;
+    under torchrun rank 0 reads the state and every rank restores it).
     A run cut off before its first save (logs, no resume state, no checkpoint) starts again."""
     if not resume:
         return _Start(0, 0, 0, [])
-    if not has_resume(out):
-        if (out / SUMMARY_FILE).exists() or (out / CONFIG_FILE).exists():
-            raise TrainError(f"{out} has no {RESUME_DIR}/{STATE_FILE} to resume from; start again with --overwrite")
-        echo(f"{out} has no resume state yet (cut off before its first save); starting from the beginning")
+    saved = on_main(world, lambda: _read_resume(out, settings, echo))
+    if saved is None:
         return _Start(0, 0, 0, [])
-    saved = load_resume(out)
-    diff = settings_differences(saved.doc.get("settings", {}), settings)
-    if diff:
-        raise TrainError(f"--resume with other settings than {out} was started with ({'; '.join(diff)}); "
-                         "use the same flags or --overwrite")
     restore(saved, model, opt, f"the resume state of {out}")
     doc = saved.doc
     start = _Start(doc["epoch"], doc["batch"], doc["step"], doc.get("history", []), doc.get("window"))
     echo(f"resuming {out} at epoch {start.epoch + 1}, batch {start.batch} (step {start.step})")
     return start
+
+
+def _read_resume(out: Path, settings: dict[str, Any], echo: Callable[[str], Any]) -> Saved | None:
+    """The resume state of ``out`` if it was started with ``settings`` (None: cut off before its
+    first save, so the run starts again); :class:`TrainError` otherwise."""
+    if not has_resume(out):
+        if (out / SUMMARY_FILE).exists() or (out / CONFIG_FILE).exists():
+            raise TrainError(f"{out} has no {RESUME_DIR}/{STATE_FILE} to resume from; start again with --overwrite")
+        echo(f"{out} has no resume state yet (cut off before its first save); starting from the beginning")
+        return None
+    saved = load_resume(out)
+    diff = settings_differences(saved.doc.get("settings", {}), settings)
+    if diff:
+        raise TrainError(f"--resume with other settings than {out} was started with ({'; '.join(diff)}); "
+                         "use the same flags or --overwrite")
+    return saved
 
 
 # --------------------------------------------------------------------------- the loop
@@ -204,6 +189,12 @@ class _Run:
     steps_here: int = 0              # steps taken in this call
     loop_s: float = 0.0              # seconds in the epochs' batch loops
     t_start: float = field(default_factory=time.perf_counter)
+    world: World | None = None       # under torchrun: this process's place (None: a single process)
+    net: Any = None                  # what the steps call: ``model`` in DDP under torchrun, else ``model``
+
+    def __post_init__(self) -> None:
+        if self.net is None:
+            self.net = self.model
 
     def position(self, epoch: int, batch: int, window: "_Window | None" = None) -> dict[str, Any]:
         """The resume state of the run at ``batch`` of ``epoch`` (both 0-based), with the log's
@@ -224,36 +215,45 @@ class _Window:
         """What a resumed run needs to log the same rows: the sums since the last row."""
         return {"loss": self.loss, "correct": self.correct, "n": self.n}
 
-    def add(self, loss: torch.Tensor, logits: torch.Tensor, label: torch.Tensor) -> None:
-        self.loss += loss.item() * len(label)
-        self.correct += int((logits.argmax(1) == label).sum())
-        self.n += len(label)
+    def add(self, loss_sum: float, correct: int, n: int) -> None:
+        """One step's batch: the sum of its losses, its right guesses and its frames."""
+        self.loss += loss_sum
+        self.correct += correct
+        self.n += n
 
     def metrics(self) -> dict[str, float]:
         return {"loss": self.loss / self.n, "accuracy": self.correct / self.n}
 
 
-def _step(run: _Run, batch: dict, epoch: int, b: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One optimiser step on ``batch``: ``(loss, logits, label)``. Raises ``KeyboardInterrupt``
-    after ``stop_after_steps`` steps of this call, as Ctrl-C would."""
+def _step(run: _Run, batch: dict, epoch: int, b: int, rows: int) -> tuple[float, int, int]:
+    """One optimiser step on ``batch`` (this rank's share of a global batch of ``rows`` frames):
+    the global batch's ``(loss sum, correct, frames)``. Raises ``KeyboardInterrupt`` after
+    ``stop_after_steps`` steps of this call, as Ctrl-C would."""
     cfg = run.cfg
     image, boxes, mask, speed, label = (t.to(run.device, non_blocking=True)
                                         for t in to_tensors(batch, cfg.boxes, run.bins))
-    logits = target_logits(run.model(image, boxes, mask, speed=speed), run.bins)
-    loss = F.cross_entropy(logits, label)
-    if not torch.isfinite(loss):
-        raise TrainError(f"the loss became {float(loss)} at epoch {epoch + 1}, batch {b}: training "
+    logits = target_logits(run.net(image, boxes, mask, speed=speed), run.bins)
+    if run.world is None:
+        loss = F.cross_entropy(logits, label)
+        mean = loss
+    else:
+        loss, sums = shard_loss(run.world, logits, label, rows)
+        mean = torch.tensor(sums[0] / sums[2])
+    if not torch.isfinite(mean):
+        raise TrainError(f"the loss became {float(mean)} at epoch {epoch + 1}, batch {b}: training "
                          f"diverged; lower --lr (now {cfg.lr:g}) or check the dataset; the last good "
                          f"checkpoint is in {run.out / RESUME_DIR}")
     run.opt.zero_grad(set_to_none=True)
     loss.backward()
     run.opt.step()
+    if run.world is None:
+        sums = (loss.item() * len(label), int((logits.argmax(1) == label).sum()), len(label))
     run.step += 1
-    run.frames_done += len(label)
+    run.frames_done += sums[2]
     run.steps_here += 1
     if run.stop_after_steps is not None and run.steps_here >= run.stop_after_steps:
         raise KeyboardInterrupt
-    return loss, logits, label
+    return sums
 
 
 def _train_epoch(run: _Run, store, epoch: int, first: int, n_batches: int, window: dict | None = None) -> None:
@@ -263,8 +263,9 @@ def _train_epoch(run: _Run, store, epoch: int, first: int, n_batches: int, windo
     order = epoch_order(store, np.random.default_rng([cfg.seed, epoch]))
     window = _Window(window)
     t_epoch = time.perf_counter()
-    for b, batch in enumerate(store.batches(order, cfg.batch_size, start=first), start=first):
-        window.add(*_step(run, batch, epoch, b))
+    shard = None if run.world is None else run.world.shard()
+    for b, batch in enumerate(store.batches(order, cfg.batch_size, start=first, shard=shard), start=first):
+        window.add(*_step(run, batch, epoch, b, min(cfg.batch_size, store.n - b * cfg.batch_size)))
         if run.bar is not None:
             run.bar.update(1)
             m = window.metrics()
@@ -275,40 +276,44 @@ def _train_epoch(run: _Run, store, epoch: int, first: int, n_batches: int, windo
                         elapsed=time.perf_counter() - run.t_start)
             window = _Window()
         if run.step % run.save_every == 0 and b + 1 < n_batches:
-            save_resume(run.out, run.model, run.opt, run.position(epoch, b + 1, window))
+            on_main(run.world, lambda: save_resume(run.out, run.model, run.opt, run.position(epoch, b + 1, window)))
     run.loop_s += time.perf_counter() - t_epoch
 
 
 def _end_epoch(run: _Run, epoch: int, val_store) -> None:
-    """Validate, log, and save the checkpoint and the resume state of a finished ``epoch``."""
-    metrics: dict[str, Any] = {"epoch": epoch + 1, "step": run.step}
-    if val_store is not None:
-        v = evaluate(run.model, val_store, bins=run.bins)
-        metrics["val"] = v
-        run.log.row(epoch + 1, run.step, "val", v, elapsed=time.perf_counter() - run.t_start)
+    """Validate, log, and save the checkpoint and the resume state of a finished ``epoch`` (rank
+    0 alone under torchrun: every rank gets its figures)."""
+    metrics = on_main(run.world, lambda: _validate(run, epoch, val_store))
     run.history.append(metrics)
-    save_checkpoint(run.out, run.model, extra={"epoch": epoch + 1, "step": run.step, "train": asdict(run.cfg),
-                                               "data": data_record(run.data), "val": metrics.get("val")})
-    save_resume(run.out, run.model, run.opt, run.position(epoch + 1, 0))
+    on_main(run.world, lambda: _save_epoch(run, epoch, metrics))
     if run.bar is not None and "val" in metrics:
         run.bar.write(f"epoch {epoch + 1}: val loss {metrics['val']['loss']:.4f}, "
                       f"accuracy {metrics['val']['accuracy']:.3f}")
 
 
-def _chance_loss(ds, train_idx: np.ndarray, val_idx: np.ndarray, bins: SpeedBins | None = None) -> dict[str, float]:
-    """Cross-entropy of uniform guessing and of the training label frequencies on validation."""
-    n = N_ACTIONS if bins is None else bins.n_classes
-    labels = ds.column("label") if bins is None else bins.encode(ds.column("future_speed"))
-    p = np.bincount(labels[train_idx], minlength=n).astype(float) + 1.0
-    p /= p.sum()
-    v = labels[val_idx] if len(val_idx) else labels[train_idx]
-    return {"uniform": float(np.log(n)), "label_prior": float(-np.log(p[v]).mean())}
+def _validate(run: _Run, epoch: int, val_store) -> dict[str, Any]:
+    """The figures of a finished ``epoch``: its step and, with validation frames, their loss and
+    accuracy (logged)."""
+    metrics: dict[str, Any] = {"epoch": epoch + 1, "step": run.step}
+    if val_store is not None:
+        v = evaluate(run.model, val_store, bins=run.bins)
+        metrics["val"] = v
+        run.log.row(epoch + 1, run.step, "val", v, elapsed=time.perf_counter() - run.t_start)
+    return metrics
+
+
+def _save_epoch(run: _Run, epoch: int, metrics: dict[str, Any]) -> None:
+    """The checkpoint and the resume state at the end of ``epoch``."""
+    save_checkpoint(run.out, run.model, extra={"epoch": epoch + 1, "step": run.step, "train": asdict(run.cfg),
+                                               "data": data_record(run.data), "val": metrics.get("val")})
+    save_resume(run.out, run.model, run.opt, run.position(epoch + 1, 0))
 
 
 def train(cfg: TrainConfig, data: str | os.PathLike | Sequence[str | os.PathLike], out: str | os.PathLike, resume: bool = False,
           overwrite: bool = False, log_every: int = 50, save_every: int = 200, cache_gb: float = 8.0,
           progress: bool = True, echo: Callable[[str], Any] = print, stop_after_steps: int | None = None,
-          init_from: str | os.PathLike | None = None, device: str = "cpu") -> dict:
+          init_from: str | os.PathLike | None = None, device: str = "cpu", world: World | None = None,
+          dist_timeout_s: float = DEFAULT_TIMEOUT_S) -> dict:
     """Train and return the summary written to ``<out>/train.json``.
 
     ``resume`` goes on from ``<out>``'s resume state; ``overwrite`` first deletes the run in
@@ -325,27 +330,59 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Sequence[str | os.PathLike
     weights the model starts from instead of a fresh initialisation (DAgger's "continue" rounds);
     its model must have the same architecture. It is recorded in ``train.json`` settings (so a
     ``resume`` with another one is refused); the optimizer starts fresh.
+
+    ``world``: this process's place under torchrun (:func:`~ocdrive_agents.training.distributed.world_from_env`;
+    ``device`` is then the world's): the run is one of ``world.size`` processes in a process
+    group whose collectives time out after ``dist_timeout_s``; ``cfg.batch_size`` is the global
+    batch; only rank 0 writes in ``<out>`` (:mod:`~ocdrive_agents.training.distributed`).
     """
     out, data = Path(out), data_paths(data)
+    if world is not None:
+        check_batch_size(cfg.batch_size, world)
+        device = world.device
+        if not world.is_main:
+            progress, echo = False, (lambda *a: None)
     ds = open_dataset(data)
+    with joined(world, dist_timeout_s):
+        lock = on_main(world, lambda: _claim(out, resume, overwrite, echo))
+        try:
+            pace = dict(log_every=log_every, save_every=save_every, stop_after_steps=stop_after_steps)
+            run, stores, split = _set_up(cfg, ds, data, out, resume, init_from, device, cache_gb, progress, echo,
+                                         pace, world)
+            _loop(run, stores)
+            summary = _summary(run, stores, split, ds)
+            on_main(world, lambda: write_json(out / SUMMARY_FILE, summary))
+            return summary
+        finally:
+            if world is None or world.is_main:
+                unlock_run(out, lock)
+
+
+def _claim(out: Path, resume: bool, overwrite: bool, echo: Callable[[str], Any]) -> Any:
+    """Check ``out`` for this run, create and lock it (the lock is returned for
+    :func:`~ocdrive_agents.training.rundir.unlock_run`) and with ``overwrite`` delete the run there."""
     existing = check_out(out, resume, overwrite)
     make_out(out)
     lock = lock_run(out)
     try:
         if overwrite and existing:
             remove_run(out, existing, echo)
-        pace = dict(log_every=log_every, save_every=save_every, stop_after_steps=stop_after_steps)
-        run, stores, split = _set_up(cfg, ds, data, out, resume, init_from, device, cache_gb, progress, echo, pace)
-        _loop(run, stores)
-        elapsed = time.perf_counter() - run.t_start
-        summary = {"settings": run.settings, "split": split.info, "history": run.history, "train_seconds": elapsed,
-                   "load_seconds": stores.load_seconds, "frames_per_s": run.frames_done / max(elapsed, 1e-9),
-                   "step_frames_per_s": run.frames_done / max(run.loop_s, 1e-9),
-                   "chance_loss": _chance_loss(ds, split.train, split.val, run.bins), "in_memory": stores.in_memory}
-        write_json(out / SUMMARY_FILE, summary)
-        return summary
-    finally:
+    except BaseException:
         unlock_run(out, lock)
+        raise
+    return lock
+
+
+def _summary(run: _Run, stores, split: "_Split", ds) -> dict[str, Any]:
+    """What ``train.json`` holds (and :func:`train` returns)."""
+    elapsed = time.perf_counter() - run.t_start
+    summary = {"settings": run.settings, "split": split.info, "history": run.history, "train_seconds": elapsed,
+               "load_seconds": stores.load_seconds, "frames_per_s": run.frames_done / max(elapsed, 1e-9),
+               "step_frames_per_s": run.frames_done / max(run.loop_s, 1e-9),
+               "chance_loss": chance_loss(ds, split.train, split.val, run.bins), "in_memory": stores.in_memory}
+    if run.world is not None:
+        summary["distributed"] = {"world_size": run.world.size, "backend": run.world.backend}
+    return summary
 
 
 class _Split(NamedTuple):
@@ -356,12 +393,23 @@ class _Split(NamedTuple):
     info: dict
 
 
+class _NoLog:
+    """The training log of a rank other than 0: it writes nothing."""
+
+    def row(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 def _set_up(cfg: TrainConfig, ds, data: list[Path], out: Path, resume: bool, init_from: str | os.PathLike | None,
             device: str, cache_gb: float, progress: bool, echo: Callable[[str], Any],
-            pace: dict[str, Any]) -> tuple[_Run, Any, _Split]:
+            pace: dict[str, Any], world: World | None = None) -> tuple[_Run, Any, _Split]:
     """The run in the locked ``out``: the model (fresh, or where the resume state left it), the
     frames and the logs (gone on from the resumed step); ``pace``: :class:`_Run`'s
-    ``log_every``, ``save_every`` and ``stop_after_steps``."""
+    ``log_every``, ``save_every`` and ``stop_after_steps``. Under torchrun (``world``) only rank 0
+    validates and logs."""
     manifest = ds.manifest
     image_size = manifest.get("image_size") or manifest.get("settings", {}).get("image_size")  # None: the default
     torch.manual_seed(cfg.seed)
@@ -369,17 +417,22 @@ def _set_up(cfg: TrainConfig, ds, data: list[Path], out: Path, resume: bool, ini
     settings = _settings(cfg, ds, data, init_from)
     model, dev = _build_model(cfg, image_size, init_from, device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    start = _start(out, model, opt, settings, resume, echo)
-    stores = open_stores(ds, split.train, split.val, cfg, model.config.image_size, cache_gb, progress)
+    start = _start(out, model, opt, settings, resume, echo, world)
+    stores = open_stores(ds, split.train, split.val, cfg, model.config.image_size, cache_gb, progress,
+                         validate=world is None or world.is_main)
+    check_same(world, {"config": settings["config"], "dataset": [settings["dataset_frames"], settings["dataset_env"]],
+                       "split": split.info, "in memory": stores.in_memory})
     n_batches = int(math.ceil(stores.train.n / cfg.batch_size))
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=cfg.epochs * n_batches, initial=start.epoch * n_batches + start.batch,
                    desc=f"train {cfg.model}", unit="batch", dynamic_ncols=True)
-    log = TrainLog(out, resume_step=start.step if resume else None)
+    log = on_main(world, lambda: TrainLog(out, resume_step=start.step if resume else None), share=False) or _NoLog()
+    net = wrap(model, world, find_unused=cfg.target != "action")
     run = _Run(cfg=cfg, out=out, data=data, settings=settings, model=model, opt=opt, device=dev, bins=cfg.speed_bins(),
-               log=log, bar=bar, start=start, n_batches=n_batches, step=start.step, history=start.history, **pace)
+               log=log, bar=bar, start=start, n_batches=n_batches, step=start.step, history=start.history, world=world,
+               net=net, **pace)
     return run, stores, split
 
 
@@ -439,7 +492,12 @@ def build_parser() -> Parser:
     ap.add_argument("--cache-gb", type=number(0.0, math.inf, "GiB"), default=8.0,
                     help="read the frames into memory when they fit in this many GiB, else stream them (default: 8)")
     ap.add_argument("--threads", type=nonneg_int, default=0, help="torch CPU threads (default: 0 = torch's choice)")
-    ap.add_argument("--device", default="cpu", help="torch device, e.g. cuda (default: cpu)")
+    ap.add_argument("--device", default="cpu",
+                    help="torch device, e.g. cuda (default: cpu); under torchrun cpu (gloo) or cuda (nccl, each "
+                         "process on cuda:LOCAL_RANK)")
+    ap.add_argument("--dist-timeout", type=number(0.0, math.inf, "seconds", low_open=True), default=DEFAULT_TIMEOUT_S,
+                    metavar="SECONDS", help="under torchrun: how long a process waits for the others before the "
+                                            f"run fails (default: {DEFAULT_TIMEOUT_S:g})")
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true",
                    help="continue the interrupted (or killed) run in --out from its last save, to the weights an "
@@ -464,12 +522,20 @@ def _config(args: argparse.Namespace) -> TrainConfig:
 
 
 def _run(args: argparse.Namespace) -> int:
+    return quiet_unless_main(lambda: _train_command(args))
+
+
+def _train_command(args: argparse.Namespace) -> int:
     cfg = _config(args)
+    world = world_from_env(args.device)      # None: a plain single-process run
+    check_batch_size(cfg.batch_size, world)
     if args.threads:
         torch.set_num_threads(args.threads)
     summary = train(cfg, args.data, args.out, resume=args.resume, overwrite=args.overwrite,
                     log_every=args.log_every, save_every=args.save_every, cache_gb=args.cache_gb,
-                    progress=not args.quiet, device=args.device)
+                    progress=not args.quiet, device=args.device, world=world, dist_timeout_s=args.dist_timeout)
+    if world is not None and not world.is_main:
+        return EXIT_OK
     last = summary["history"][-1] if summary["history"] else {}
     val = last.get("val")
     msg = f"trained {cfg.model} for {cfg.epochs} epochs in {summary['train_seconds']:.0f} s " \
@@ -488,7 +554,10 @@ def _interrupted(args: argparse.Namespace) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m ocdrive_agents.train``: exit code 0, 1 (an error), 2 (bad flags) or 130 (interrupted)."""
-    return run_main(build_parser(), argv, _run, interrupted=_interrupted)
+    parser = build_parser()
+    if env_rank() not in (None, 0):          # torchrun's other ranks: rank 0 says what is wrong
+        silence_usage_errors(parser)
+    return run_main(parser, argv, _run, interrupted=_interrupted)
 
 
 __all__ = ["TrainConfig", "TrainError", "InMemoryFrames", "StreamedFrames", "select_frames", "to_tensors", "evaluate",
