@@ -2,6 +2,8 @@
 privileged expert's driving quality.
 
 Run ``python -m experiments.bench`` (the speed sections) or ``--only world,detector``;
+``--only boxes --locations 6 --frames 600`` prints the histogram of ground-truth boxes per frame
+with the expert driving fresh towns and circuits;
 ``--only expert --minutes 20 --workers 2`` drives the expert, the expert through the PID and a
 constant straight-fast driver for 20 simulated minutes each on urban and highway training
 locations (:mod:`ocdrive_agents.quality`). Everything runs
@@ -23,6 +25,7 @@ import numpy as np
 from ocdrive_agents.cli import Parser, number, positive_int, run_main
 from ocdrive_agents.files import atomic_write_text
 from ocdrive_agents.names import BOX_STREAMS, REFERENCE_DRIVERS, SCENE_ENV_IDS, SCENES
+from ocdrive_env.spec import MAX_BOXES
 
 
 def _pin_one_core() -> None:
@@ -147,12 +150,51 @@ def bench_detector_on_env(frames: int) -> dict:
         det = NoisyDetector(seed=0)
         env.reset(seed=1)
         for t in range(frames):
-            _, _, _, _, info = env.step(3 if t % 30 else 4)
-            g = info["gt_boxes"]
+            env.step(3 if t % 30 else 4)
+            g = env.unwrapped.ground_truth()
             dets.append(det.detect(g["boxes"], g["ids"], g["class"], g["visible_fraction"], (96, 160)))
             gts.append({"boxes": g["boxes"], "box_class": g["class"], "visible_fraction": g["visible_fraction"]})
     res = evaluate(gts, dets)
     return {"table": format_table(res), "result": res}
+
+
+FRESH_SEED_BASE = 50_000
+"""The boxes section drives fresh towns and circuits ``FRESH_SEED_BASE + k`` (outside the training
+and test seeds)."""
+BOX_BINS = 16
+"""Histogram bins of the boxes section: 0, 1, ..., 15 boxes, and 16 or more."""
+
+
+def bench_boxes(scene: str, locations: int, frames: int) -> dict:
+    """Ground-truth boxes per frame (every box of the camera, not only the first ``MAX_BOXES``) of
+    the expert driving ``locations`` fresh locations for ``frames`` frames each, through the env
+    with the camera. Returns the histogram ``counts`` (``BOX_BINS`` + 1 bins, the last one
+    open), the ``median``, the share of frames with more than 10 boxes and the mean boxes per
+    class."""
+    import gymnasium as gym
+    import ocdrive_env  # noqa: F401
+    from ocdrive_env.expert import Expert
+
+    per_frame, per_class = [], []
+    for k in range(locations):
+        env = gym.make(SCENE_ENV_IDS[scene], location=FRESH_SEED_BASE + k, episode_s=3600)
+        expert = Expert()
+        env.reset(seed=k)
+        expert.reset(env, k)
+        for _ in range(frames):
+            _, _, term, trunc, info = env.step(expert.label(env))
+            g = info["gt_boxes"]
+            cls = np.asarray(g["class"][g["mask"]], np.int64)
+            per_frame.append(len(cls))
+            per_class.append(np.bincount(cls, minlength=3)[:3])
+            if term or trunc:
+                break
+        env.close()
+    n = np.array(per_frame)
+    counts = np.bincount(np.minimum(n, BOX_BINS), minlength=BOX_BINS + 1)
+    return {"frames": int(len(n)), "counts": counts.tolist(), "median": float(np.median(n)),
+            "share_over_10": float(np.mean(n > 10)), "mean": float(n.mean()),
+            "mean_per_class": np.mean(per_class, axis=0).tolist()}
 
 
 def _quality_job(job):
@@ -284,6 +326,20 @@ def _env_section(args, results: dict) -> None:
         print(f"  {k:<30}{v:>10.0f}{v / ref['fps']:>20.1f}x")
 
 
+def _boxes_section(args, results: dict) -> None:
+    results["boxes"] = {}
+    print(f"\nGround-truth boxes per frame, the expert on {args.locations} fresh locations x "
+          f"{args.frames} frames (all boxes; the observation keeps the first {MAX_BOXES})")
+    print("  " + " " * 9 + "".join(f"{k:>5d}" for k in range(BOX_BINS)) + f"{str(BOX_BINS) + '+':>5}"
+          + f"{'median':>8}{'>10':>7}{'veh/ped/light':>16}")
+    for scene in SCENES:
+        r = bench_boxes(scene, args.locations, args.frames)
+        results["boxes"][scene] = r
+        share = [100.0 * c / max(r["frames"], 1) for c in r["counts"]]
+        print(f"  {scene:<9}" + "".join(f"{s:>4.0f}%" for s in share) + f"{r['median']:>8.1f}"
+              f"{100 * r['share_over_10']:>6.0f}%" + "{:>16}".format("/".join(f"{m:.1f}" for m in r["mean_per_class"])))
+
+
 def _detector_section(args, results: dict) -> None:
     r = bench_detector_on_env(min(args.frames, 600))
     results["detector"] = r["result"]
@@ -322,7 +378,8 @@ def _rollout_section(args, results: dict) -> None:
         print(f"  {name:<10}{v['fps']:>8.0f} frames/s")
 
 
-SECTIONS = {"world": _world_section, "render": _render_section, "env": _env_section, "detector": _detector_section,
+SECTIONS = {"world": _world_section, "render": _render_section, "env": _env_section, "boxes": _boxes_section,
+            "detector": _detector_section,
             "expert": _expert_section, "train": _train_section, "rollout": _rollout_section}
 """The sections, in the order they run; each adds its figures to the results and prints them."""
 
@@ -332,7 +389,7 @@ def build_parser() -> Parser:
     ap = Parser(prog="python -m experiments.bench", description=__doc__,
                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", default="world,render,env,detector",
-                    help="comma-separated sections among world, render, env, detector, expert, train, rollout "
+                    help="comma-separated sections among world, render, env, boxes, detector, expert, train, rollout "
                          "(default: the four world speed sections)")
     ap.add_argument("--checkpoint", type=Path, default=None,
                     help="rollout section: a sparse checkpoint to drive (default: fresh weights)")
@@ -342,6 +399,8 @@ def build_parser() -> Parser:
                     help="expert section: simulated minutes per driver and scene (default 20)")
     ap.add_argument("--workers", type=positive_int, default=1,
                     help="expert section: processes driving in parallel (default 1)")
+    ap.add_argument("--locations", type=positive_int, default=6,
+                    help="boxes section: fresh locations per scene, each driven for --frames frames (default 6)")
     ap.add_argument("--frames", type=positive_int, default=600, help="frames per timed run (default 600)")
     ap.add_argument("--repeats", type=positive_int, default=3,
                     help="timed runs per figure; the median is reported (default 3)")

@@ -55,7 +55,7 @@ def _run(args) -> int:
         best = None
         for t in range(frames):
             obs, _, _, _, info = env.step(_keep_lane(env.unwrapped.world))
-            g = info["gt_boxes"]
+            g = env.unwrapped.ground_truth()
             d = det.detect(g["boxes"], g["ids"], g["class"], g["visible_fraction"], obs["image"].shape[:2])
             if best is None or len(g["boxes"]) > len(best[1]["boxes"]):   # the busiest frame
                 best = (obs, g, d, env.render())

@@ -27,6 +27,10 @@ class WorldConfig:
         physics_substeps: ego integration steps per frame.
         time_of_day_h: fixed hour of the day in [8, 19], or None to sample one per episode.
         midblock_crossing_prob: per sidewalk block walked, chance a pedestrian crosses mid-block.
+        parked_fraction: share of the kerb slots (driveways aside) holding a parked car, drawn
+            per episode (urban only; see :mod:`ocdrive_env.world.parked`).
+        corner_pedestrian_share: share of the pedestrians spawned near a crossing's corner
+            (the rest anywhere along the sidewalks), so that groups gather at crossings.
         traffic_lights: which town intersections have lights: ``"major"`` (where a major road
             meets another road), ``"all"`` or ``"none"`` (see :mod:`ocdrive_env.world.signals`).
         signal_timing: the lights' phase durations.
@@ -41,6 +45,8 @@ class WorldConfig:
     physics_substeps: int = 3
     time_of_day_h: float | None = None
     midblock_crossing_prob: float = 0.15
+    parked_fraction: float = 0.9
+    corner_pedestrian_share: float = 0.5
     traffic_lights: str = "major"
     signal_timing: SignalTiming = field(default_factory=SignalTiming)
     town: TownLayout = field(default_factory=TownLayout)
@@ -49,9 +55,9 @@ class WorldConfig:
     def __post_init__(self) -> None:
         check_choice("scene", self.scene, SCENES)
         if self.n_vehicles is None:
-            object.__setattr__(self, "n_vehicles", 40 if self.scene == "urban" else 24)
+            object.__setattr__(self, "n_vehicles", 40 if self.scene == "urban" else 40)
         if self.n_pedestrians is None:
-            object.__setattr__(self, "n_pedestrians", 40 if self.scene == "urban" else 0)
+            object.__setattr__(self, "n_pedestrians", 100 if self.scene == "urban" else 0)
         for name, hi in (("n_vehicles", 200), ("n_pedestrians", 300)):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool):
@@ -64,6 +70,8 @@ class WorldConfig:
         if self.time_of_day_h is not None:
             check_range("time_of_day_h", self.time_of_day_h, 8.0, 19.0)
         check_range("midblock_crossing_prob", self.midblock_crossing_prob, 0.0, 1.0)
+        check_range("parked_fraction", self.parked_fraction, 0.0, 1.0)
+        check_range("corner_pedestrian_share", self.corner_pedestrian_share, 0.0, 1.0)
         check_choice("traffic_lights", self.traffic_lights, LIGHT_MODES)
         tm = self.signal_timing
         for name, lo, hi in (("green_s", 1.0, 300.0), ("yellow_s", 0.0, 10.0), ("all_red_s", 0.0, 30.0),

@@ -16,8 +16,10 @@ from .errors import OCDriveError, check_choice
 from .locations import Location, parse_location
 from .sensors import Camera, CameraConfig, DetectorConfig, NoisyDetector, TopDownMap
 from .sensors.overlay import draw_boxes
-from .spec import BOX_STREAMS, FRAME_HZ, IMAGE_SIDE_PX, IMAGE_SIZE, MAX_BOXES, NO_COLLISION
+from .spec import BOX_STREAMS, COMMANDS, FRAME_HZ, IMAGE_SIDE_PX, IMAGE_SIZE, MAX_BOXES, NO_COLLISION
+from .world.infractions import light_info
 from .world.scene import KIND_NAMES
+from .world.signal_heads import signal_bars
 from .world.sim import World
 
 ENV_OPTIONS: dict[str, Any] = {
@@ -31,6 +33,14 @@ of ``config=``, :meth:`OCDriveEnv.configure` and ``reset(options={"config": ...}
 FIXED_OPTIONS = ("render_mode",)
 """Options that cannot change after construction (Gymnasium's wrappers read them once)."""
 RESET_OPTIONS = ("location", "episode_s", "config")
+
+
+def step_reward(progress_m: float, new_collision: bool, offroad: bool, dt: float) -> float:
+    """The reward of one step: metres of progress along the road, minus ``COLLISION_PENALTY`` when
+    a collision begins and ``OFFROAD_PENALTY_PER_S`` per second off the road (``info`` carries
+    the three: ``distance_m``, ``new_collision``, ``offroad``)."""
+    return float(progress_m - (COLLISION_PENALTY if new_collision else 0.0)
+                 - (OFFROAD_PENALTY_PER_S * dt if offroad else 0.0))
 
 
 class _Unset:
@@ -76,9 +86,17 @@ class OCDriveEnv(gym.Env):
     | `image`     | Box(0, 255, (H, W, 3), uint8)  | the camera, RGB, default 96 x 160              |
     | `boxes`     | Box(0, [W, H, W, H], (K, 4), float32) | xyxy pixel boxes, zero rows past the last |
     | `box_mask`  | Box(0, 1, (K,), uint8)         | 1 for a real box                               |
-    | `box_class` | Box(0, 1, (K,), uint8)         | 0 vehicle, 1 pedestrian (0 in padding rows)    |
+    | `box_class` | Box(0, 2, (K,), uint8)         | 0 vehicle, 1 pedestrian, 2 traffic light (see ocdrive_env.world.scene.KIND_NAMES; 0 in padding rows) |
     | `box_score` | Box(0, 1, (K,), float32)       | 1 for ground truth; the detector's confidence  |
     | `speed`     | Box(0, 50, (1,), float32)      | ego speed, m/s                                 |
+    | `command`   | Box(0, 3, (1,), uint8)         | route command: 0 follow, 1 left, 2 straight, 3 right |
+
+    ``command`` is the turn the episode's planned route takes at the next intersection, from
+    :data:`~ocdrive_env.spec.COMMAND_DISTANCE_M` (30 m) before its stop line and through the box,
+    ``follow`` elsewhere and always on the highway (:mod:`ocdrive_env.world.route_plan`; names in
+    :data:`~ocdrive_env.spec.COMMANDS`). A uint8 ``Box``, not a ``Discrete``, so that wrappers that
+    stack Boxes (SB3's ``VecFrameStack``) keep working; SB3 hands it to a features extractor as a
+    float ``[B, 1]``.
 
     ``boxes="gt"`` gives the tight boxes of the visible pixels of each object (nearest first);
     ``boxes="noisy"`` the output of :class:`~ocdrive_env.sensors.detector.NoisyDetector` (by score).
@@ -101,11 +119,23 @@ class OCDriveEnv(gym.Env):
 
     ## Info
 
-    Every step (and reset): ``gt_boxes`` (dict of ``boxes``, ``ids``, ``class``,
-    ``visible_fraction``), ``ego_pose`` (x, y, heading), ``speed`` (m/s), ``distance_m`` (progress
+    Every entry has a fixed shape, so Gymnasium's vector envs (``gymnasium.make_vec``,
+    ``SyncVectorEnv``, ``AsyncVectorEnv``) stack ``info`` as they stack observations. Every step
+    (and reset): ``gt_boxes`` (dict of ``boxes`` ``float32[K, 4]``, ``ids`` and ``class``
+    ``int64[K]`` (-1 in padding rows), ``visible_fraction``, ``mask`` and ``count``, the number
+    of boxes in view, which may exceed K; :meth:`ground_truth` gives them all, unpadded),
+    ``collided_ids`` (``int64[8]``, padded with -1), ``ego_pose`` (x, y, heading), ``speed`` (m/s), ``distance_m`` (progress
     this frame), ``collision`` (``"none"``, ``"vehicle"``, ``"pedestrian"``, ``"static"``),
     ``new_collision``, ``offroad``, ``location``, ``time_of_day_h``, ``time_s``, ``command``
-    (the executed throttle, steer, brake). With ``expert_labels=True`` also ``expert_action`` (the
+    (the executed throttle, steer, brake), ``route`` (``int64[8]``,
+    :data:`~ocdrive_env.spec.ROUTE_INFO_LANES`: the planned lanes from the current one on, padded
+    with -1), ``route_command`` (the ``command`` observation as an int),
+    ``intersection_m`` (metres from the ego's front to the next stop line on the route, negative
+    in the box, ``inf`` on the highway), ``route_deviations`` (times the ego left the plan this
+    episode), ``light_signal`` (the traffic light governing the ego,
+    or -1), ``light_state`` (``"green"``, ``"yellow"``, ``"red"`` or ``"none"``) and ``red_light``
+    (the signal whose red the ego ran this frame, or -1; :mod:`ocdrive_env.world.infractions`).
+    With ``expert_labels=True`` also ``expert_action`` (the
     privileged expert's discrete action for the current state, :mod:`ocdrive_env.expert`; what
     DAgger labels with) and ``expert_command`` (its continuous command); about 1.5 ms a frame.
 
@@ -249,8 +279,7 @@ class OCDriveEnv(gym.Env):
         throttle, steer, brake = self._command = self._to_command(action)
         ev = self._events = self.world.step(throttle, steer, brake)
         obs = self._observe()
-        reward = ev.progress_m - (COLLISION_PENALTY if ev.new_collision else 0.0) \
-            - (OFFROAD_PENALTY_PER_S * self.world_config.dt if ev.offroad else 0.0)
+        reward = step_reward(ev.progress_m, ev.new_collision, ev.offroad, self.world_config.dt)
         terminated = self.terminate_on_collision and ev.collision != NO_COLLISION
         truncated = self.world.time_s >= self.episode_s - 1e-9
         return obs, float(reward), bool(terminated), bool(truncated), self._info()
@@ -339,27 +368,49 @@ class OCDriveEnv(gym.Env):
         self._noisy = None
         boxes, mask, cls, score = self._gt_boxes() if self.boxes_mode == "gt" else self._noisy_boxes()
         self._last_boxes = (boxes, mask, cls, score)
+        front = w.ego_params.length_m / 2
+        self._to_line = w.route_plan.to_stop_line_m(e.xy, front)
+        self._route_command = w.route_plan.command(e.xy, front, self._to_line)
         return {"image": self._last_frame.image, "boxes": boxes, "box_mask": mask, "box_class": cls,
-                "box_score": score.astype(np.float32), "speed": np.array([min(e.speed, 50.0)], np.float32)}
+                "box_score": score.astype(np.float32), "speed": np.array([min(e.speed, 50.0)], np.float32),
+                "command": np.array([self._route_command], np.uint8)}
 
     def _info(self) -> dict[str, Any]:
         w, f, ev = self.world, self._last_frame, self._events
         e = w.ego
         return {
-            "gt_boxes": {"boxes": f.boxes, "ids": f.box_ids, "class": f.box_class, "visible_fraction": f.visible_fraction},
+            "gt_boxes": _padded_boxes(f),
             "ego_pose": np.array([e.x, e.y, e.heading]),
             "speed": float(e.speed),
             "distance_m": 0.0 if ev is None else ev.progress_m,
             "collision": NO_COLLISION if ev is None else ev.collision,
             "new_collision": False if ev is None else ev.new_collision,
-            "collided_ids": () if ev is None else ev.collided_ids,
+            "collided_ids": _padded_ids(() if ev is None else ev.collided_ids),
             "offroad": False if ev is None else ev.offroad,
             "location": w.location.name,
             "time_of_day_h": float(w.time_of_day_h),
             "time_s": float(w.time_s),
             "command": tuple(float(c) for c in self._command),
+            **self._route_info(),
+            **light_info(w, -1 if ev is None else ev.red_light),
             **(self._expert_info() if self.expert_labels else {}),
         }
+
+    def ground_truth(self) -> dict[str, np.ndarray]:
+        """Every ground-truth box of the current frame, unpadded (``info["gt_boxes"]`` holds the
+        nearest ``MAX_BOXES`` padded to a fixed shape): ``boxes`` ``float32[M, 4]``, ``ids``,
+        ``class`` ``int64[M]``, ``visible_fraction`` ``float32[M]``, nearest first."""
+        self._require_reset("ground_truth()")
+        f = self._last_frame
+        return {"boxes": f.boxes, "ids": f.box_ids, "class": f.box_class, "visible_fraction": f.visible_fraction}
+
+    def _route_info(self) -> dict[str, Any]:
+        """The planned route's entries of ``info`` (fixed shapes; see the class docstring)."""
+        w = self.world
+        plan = w.route_plan
+        return {"route": plan.ahead(), "route_command": int(self._route_command),
+                "intersection_m": float(self._to_line),
+                "route_deviations": int(plan.deviations)}
 
     def _expert_info(self) -> dict[str, Any]:
         from .expert import discretise
@@ -378,7 +429,8 @@ class OCDriveEnv(gym.Env):
         img = draw_boxes(self._last_frame.image, boxes[real], cls[real],
                          score[real] if self.boxes_mode == "noisy" else None, scale=scale)
         H = img.shape[0]
-        top = self._map.draw(self.world.agents(), self.world.ego_corners(), center=self.world.ego.xy, size_px=(H, H))
+        top = self._map.draw(self.world.agents(), self.world.ego_corners(), center=self.world.ego.xy, size_px=(H, H),
+                             stop_lines=signal_bars(self.world))
         e = self.world.ego
         txt = f"{self.world.location.name}  {e.speed * 3.6:4.1f} km/h  {self.world.time_of_day_h:4.1f} h"
         cv2.putText(img, txt, (4, H - 6), cv2.FONT_HERSHEY_PLAIN, 0.9, (255, 255, 255), 1)
@@ -386,7 +438,34 @@ class OCDriveEnv(gym.Env):
 
 
 BOX_CLASS_MAX = len(KIND_NAMES) - 1
-"""The largest box class (:data:`~ocdrive_env.world.scene.KIND_NAMES`: 0 vehicle, 1 pedestrian)."""
+"""The largest box class (:data:`~ocdrive_env.world.scene.KIND_NAMES`)."""
+
+
+MAX_CONTACTS = 8
+"""Slots of ``info["collided_ids"]`` (padded with -1)."""
+
+
+def _padded_boxes(f) -> dict[str, np.ndarray]:
+    """``info["gt_boxes"]``: the frame's nearest :data:`MAX_BOXES` ground-truth boxes in fixed
+    shapes (so Gymnasium's vector envs can stack ``info``), with ``mask`` and the full ``count``."""
+    n = min(len(f.boxes), MAX_BOXES)
+    out = {"boxes": np.zeros((MAX_BOXES, 4), np.float32), "ids": np.full(MAX_BOXES, -1, np.int64),
+           "class": np.full(MAX_BOXES, -1, np.int64), "visible_fraction": np.zeros(MAX_BOXES, np.float32),
+           "mask": np.zeros(MAX_BOXES, bool), "count": int(len(f.boxes))}
+    out["boxes"][:n] = f.boxes[:n]
+    out["ids"][:n] = f.box_ids[:n]
+    out["class"][:n] = f.box_class[:n]
+    out["visible_fraction"][:n] = f.visible_fraction[:n]
+    out["mask"][:n] = True
+    return out
+
+
+def _padded_ids(ids) -> np.ndarray:
+    """``info["collided_ids"]``: ``int64[MAX_CONTACTS]``, the ids in contact then -1."""
+    out = np.full(MAX_CONTACTS, -1, np.int64)
+    ids = list(ids)[:MAX_CONTACTS]
+    out[:len(ids)] = ids
+    return out
 
 
 def _observation_space(h: int, w: int) -> spaces.Dict:
@@ -401,6 +480,7 @@ def _observation_space(h: int, w: int) -> spaces.Dict:
         "box_class": spaces.Box(0, BOX_CLASS_MAX, (K,), np.uint8),
         "box_score": spaces.Box(0.0, 1.0, (K,), np.float32),
         "speed": spaces.Box(0.0, 50.0, (1,), np.float32),
+        "command": spaces.Box(0, len(COMMANDS) - 1, (1,), np.uint8),
     })
 
 

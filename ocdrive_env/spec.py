@@ -47,3 +47,26 @@ def seconds_for(frames: int, hz: float = FRAME_HZ) -> float:
 
 NO_COLLISION: str = "none"
 """``info["collision"]`` (and ``FrameEvents.collision``) when the ego touches nothing."""
+
+COMMANDS: tuple[str, ...] = ("follow", "left", "straight", "right")
+"""Route commands (conditional imitation learning, Codevilla et al. 2018); the ``command``
+observation is the index: 0 follow the lane, 1 turn left, 2 go straight, 3 turn right at the next
+intersection (:mod:`ocdrive_env.world.route_plan`)."""
+
+FOLLOW: int = 0
+"""``COMMANDS.index("follow")``: no intersection within :data:`COMMAND_DISTANCE_M` (and the highway)."""
+
+COMMAND_DISTANCE_M: float = 30.0
+"""The turn at the next intersection is commanded once the ego's front is this close to its stop
+line (and holds through the box). 30 m because that is what the camera sees of an intersection:
+the approach over which the governing traffic light must be legible (issue 15: from the stop line
+and from 30 m before it); at 30 m the 60 degree, 160 px wide camera shows the crossing road's
+mouth (7 m of road is about 30 px wide) and the box ahead, while from farther off the far side
+of a 60-110 m block's intersection is a few pixels. At the 20 km/h limit it is 5 s of driving,
+room to slow for a turn (a stop from 5.6 m/s takes 5 m) and to be in the turning lane. The
+shortest approach of the default towns is about 37 m, so every road lane starts with a stretch
+of ``follow`` after the box it leaves."""
+
+ROUTE_INFO_LANES: int = 8
+"""Lanes of the planned route in ``info["route"]`` (the current lane first, then connectors and
+road lanes in driving order: about the next four intersections), padded with -1."""

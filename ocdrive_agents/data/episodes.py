@@ -3,8 +3,12 @@
 An episode starts at a random training location (``location="train"``), is driven by the
 privileged expert (:mod:`ocdrive_env.expert`) with periodic noise injection
 (:mod:`ocdrive_agents.data.noise`), and records per frame the camera, both box streams, the
-speed, the expert's label and commands, the noise flags, the pose, the time, collisions and the
-future speeds (:data:`FRAME_FIELDS`). The expert's *clean* command is what is labelled; the
+speed, the route command the frame's observation carried (``command``, an index of
+:data:`~ocdrive_env.spec.COMMANDS`), the expert's label and commands, the noise flags, the pose,
+the time, collisions, the env's reward of the step that led to the frame (``reward``, 0 at the
+first frame) and the future speeds (:data:`FRAME_FIELDS`). Datasets collected before
+route commands existed have no ``command`` column; they still open, and say so
+(:attr:`~ocdrive_agents.data.dataset.Dataset.has_commands`). The expert's *clean* command is what is labelled; the
 executed command carries the noise.
 
 The episode is the one driving loop (:func:`ocdrive_agents.driving.drive`) with the
@@ -22,7 +26,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ocdrive_env.control import N_ACTIONS
-from ocdrive_env.envs import OCDriveEnv
+from ocdrive_env.envs import OCDriveEnv, step_reward
 from ocdrive_env.expert import Expert, ExpertConfig, discretise, world_of
 from ocdrive_env.spec import ENV_SCENES, IMAGE_SIZE, MAX_BOXES, seconds_for
 
@@ -45,6 +49,7 @@ FRAME_FIELDS: dict[str, tuple[str, tuple]] = {
     "noisy_box_class": ("uint8", ("K",)),
     "noisy_box_score": ("float32", ("K",)),
     "speed": ("float32", ()),
+    "command": ("uint8", ()),
     "label": ("uint8", ()),
     "expert_command": ("float32", (3,)),
     "executed_command": ("float32", (3,)),
@@ -53,6 +58,7 @@ FRAME_FIELDS: dict[str, tuple[str, tuple]] = {
     "pose": ("float64", (3,)),
     "time_s": ("float32", ()),
     "collision": ("bool", ()),
+    "reward": ("float32", ()),
     "future_speed": ("float32", (2,)),
 }
 
@@ -146,8 +152,8 @@ def new_frames(env: OCDriveEnv, T: int, fields: dict | None = None) -> dict[str,
 
 
 def record_frame(out: dict, t: int, env: OCDriveEnv, obs: dict, info: dict, pose) -> None:
-    """Store what frame ``t`` shows: the image, both box streams, the speed, pose, time and
-    whether the ego is in a collision (the driver's fields are the caller's)."""
+    """Store what frame ``t`` shows: the image, both box streams, the speed, the route command,
+    pose, time and whether the ego is in a collision (the driver's fields are the caller's)."""
     world = env.world
     out["image"][t] = obs["image"]
     for prefix, st in env.box_streams().items():
@@ -156,9 +162,11 @@ def record_frame(out: dict, t: int, env: OCDriveEnv, obs: dict, info: dict, pose
         out[f"{prefix}_box_class"][t] = st["box_class"]
         out[f"{prefix}_box_score"][t] = st["box_score"]
     out["speed"][t] = world.ego.speed
+    out["command"][t] = obs["command"][0]
     out["pose"][t] = pose
     out["time_s"][t] = world.time_s
     out["collision"][t] = info["collision"] != "none"
+    out["reward"][t] = step_reward(info["distance_m"], info["new_collision"], info["offroad"], env.world_config.dt)
 
 
 class EpisodeRecorder(Hooks):

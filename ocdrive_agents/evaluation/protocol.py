@@ -7,7 +7,26 @@ driver's command is executed as it is. An **incident** is
 * ``collision``: the ego comes into contact with a vehicle, a pedestrian or a static object
   (counted by what was hit);
 * ``offroad``: the ego's centre leaves the drivable surface;
-* ``stuck``: no progress (1 m along the road) for ``stuck_s`` seconds.
+* ``stuck``: no progress (1 m along the road) for ``stuck_s`` seconds *while nothing legitimately
+  holds the ego*, or for ``hard_stuck_s`` seconds whatever holds it.
+
+**Waiting is not being stuck.** Every agent frame without progress, the world is asked what holds
+the ego (:func:`ocdrive_env.world.infractions.ego_held`: a red or yellow light governing it
+within 40 m of its stop line, a pedestrian in its path or on a crosswalk just ahead, a stopped or
+slow vehicle within 12 m bumper to bumper ahead, or traffic it must yield to at the stop line it
+waits at; that module documents the distances). The ``stuck_s`` clock *pauses* while the ego is
+held (held time does not count, the time before and after a hold does: a car that waits at a red
+light and then stands 15 s before the empty green intersection is stuck) and restarts from zero
+after each metre of progress. A second clock counts every second without progress, held or not:
+at ``hard_stuck_s`` (60 s, longer than a whole light cycle) the ego is stuck anyway (a deadlock,
+or a hold that never ends). A ``stuck`` incident records which clock fired (``limit``:
+``"stuck_s"`` or ``"hard_stuck_s"``) and what held the ego then (``held``).
+
+**Red lights run** are infractions, not incidents: the frame the ego's front crosses the stop line
+of a lane whose light is red (:class:`ocdrive_env.world.infractions.RedLightWatch`) is recorded
+(time, place, signal index, distance so far) and the agent drives on; no intervention. Only the
+agent's own frames count (as incidents, a red light run by the expert during a take-over is not
+the agent's).
 
 Each incident is recorded (cause, kind, time, place, distance so far) and the privileged expert
 takes over: the bodies in contact are separated (``env.separate_collision``, which also puts a car
@@ -23,13 +42,15 @@ mean over rollouts with a 95% percentile-bootstrap interval over rollouts. Rates
 (total events / total distance of the resampled rollouts), so a short rollout does not weigh as
 much as a long one. ``distance_between_interventions_m`` is the distance driven per
 intervention (total distance / number of interventions, or the whole distance when there were
-none); its list holds the completed stretches between consecutive interventions. With a
+none); its list holds the completed stretches between consecutive interventions.
+``red_lights`` and ``red_lights_per_100m`` count the red lights run like collisions. With a
 single rollout the interval is the point itself (there is nothing to resample).
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Sequence
 
 import numpy as np
 
@@ -55,11 +76,17 @@ MAX_MINUTES = 24 * 60.0
 
 @dataclass(frozen=True)
 class Protocol:
-    """How rollouts are run. ``PAPER`` is the paper's (10 rollouts of 10 minutes per location)."""
+    """How rollouts are run. ``PAPER`` is the paper's (10 rollouts of 10 minutes per location).
+
+    ``stuck_s``: seconds without progress while nothing holds the ego before it is stuck;
+    ``hard_stuck_s``: seconds without progress, held or not, before it is stuck anyway (at least
+    ``stuck_s``); see the module docstring.
+    """
 
     rollouts: int = 3
     minutes: float = 2.0
     stuck_s: float = 15.0
+    hard_stuck_s: float = 60.0
     takeover_min_s: float = 15.0
     recovered_lateral_m: float = 1.0
     recovered_speed: float = 1.0
@@ -69,6 +96,7 @@ class Protocol:
         check_whole("rollouts", self.rollouts, 1, MAX_ROLLOUTS)
         check_range("minutes", self.minutes, MIN_MINUTES, MAX_MINUTES)
         check_range("stuck_s", self.stuck_s, 0.0, 3600.0, low_open=True)
+        check_range("hard_stuck_s", self.hard_stuck_s, self.stuck_s, 3600.0)
         check_range("takeover_min_s", self.takeover_min_s, 0.0, 3600.0)
 
 
@@ -77,8 +105,9 @@ PAPER = Protocol(rollouts=10, minutes=10.0)
 
 class RolloutLog(Hooks):
     """What a rollout records: the distance the agent drove, its incidents (counted by cause and
-    by what was hit), the stretches between them, the frames under intervention and every
-    ``trajectory_every``-th position (after the step, flagged when the expert drove)."""
+    by what was hit), the stretches between them, the red lights it ran, the frames under
+    intervention and every ``trajectory_every``-th position (after the step, flagged when the
+    expert drove)."""
 
     def __init__(self, env: OCDriveEnv, protocol: Protocol) -> None:
         self.env, self.every = env, protocol.trajectory_every
@@ -86,6 +115,7 @@ class RolloutLog(Hooks):
         self.collisions = {k: 0 for k in COLLISION_KINDS}
         self.causes = {c: 0 for c in INCIDENT_CAUSES}
         self.incidents: list[dict] = []
+        self.red_lights: list[dict] = []
         self.stretches: list[float] = []
         self.last_incident_m = 0.0
         self.frames_intervened = 0
@@ -104,24 +134,33 @@ class RolloutLog(Hooks):
             self.trajectory["intervened"].append(int(self._intervened))
         return obs, info
 
-    def incident(self, cause: str, kind: str | None) -> None:
-        """Count an incident of ``cause`` (``kind``: what was hit, for a collision) here and now."""
+    def _here(self) -> dict:
+        """When and where the ego is now, and the agent's distance so far."""
         w = world_of(self.env)
+        return {"time_s": round(float(w.time_s), 3), "x": round(float(w.ego.x), 2), "y": round(float(w.ego.y), 2),
+                "distance_m": round(self.distance_m, 2)}
+
+    def incident(self, cause: str, kind: str | None, **detail) -> None:
+        """Count an incident of ``cause`` (``kind``: what was hit, for a collision) here and now;
+        ``detail`` (a stuck incident's ``limit`` and ``held``) is recorded with it."""
         self.causes[cause] += 1
         if kind is not None:
             self.collisions[kind] += 1
-        self.incidents.append({"cause": cause, "kind": kind, "time_s": round(float(w.time_s), 3),
-                               "x": round(float(w.ego.x), 2), "y": round(float(w.ego.y), 2),
-                               "distance_m": round(self.distance_m, 2)})
+        self.incidents.append({"cause": cause, "kind": kind, **self._here(), **detail})
         self.stretches.append(round(self.distance_m - self.last_incident_m, 2))
         self.last_incident_m = self.distance_m
+
+    def red_light(self, signal: int) -> None:
+        """Record the red light of ``signal`` run here and now (an infraction, not an incident)."""
+        self.red_lights.append({**self._here(), "signal": int(signal)})
 
     def to_record(self, scene: str, boxes: str, seed: int, minutes: float, frames: int) -> dict:
         """The rollout's record (the schema of ``rollouts/*.json``)."""
         return {"location": world_of(self.env).location.name, "scene": scene, "boxes": boxes, "seed": int(seed),
                 "minutes": minutes, "frames": frames, "frames_intervened": self.frames_intervened,
                 "distance_m": round(self.distance_m, 3), "collisions": self.collisions, "interventions": self.causes,
-                "incidents": self.incidents, "distance_between_interventions_m": self.stretches,
+                "incidents": self.incidents, "red_lights": self.red_lights,
+                "distance_between_interventions_m": self.stretches,
                 "trajectory": self.trajectory}
 
 
@@ -139,7 +178,9 @@ class Intervener(Hooks):
         self.dt = world_of(env).config.dt
         self.active = False
         self.since = 0.0
-        self.no_progress_s = 0.0
+        self.no_progress_s = 0.0     # seconds without progress, held or not (the hard limit's clock)
+        self.idle_s = 0.0            # of those, the seconds nothing held the ego (the stuck_s clock)
+        self.held = ""
         self.moved = 0.0
         self.was_off = bool(offroad)
         self.intervened = False
@@ -165,7 +206,7 @@ class Intervener(Hooks):
         self.env.pid.reset()
         if hasattr(self.agent, "resume"):
             self.agent.resume(self.env)
-        self.no_progress_s, self.moved = 0.0, 0.0
+        self.no_progress_s, self.idle_s, self.moved = 0.0, 0.0, 0.0
 
     def choose(self, t, obs, info):
         self.intervened = self.active
@@ -190,22 +231,34 @@ class Intervener(Hooks):
     def _agent_frame(self, info: dict) -> None:
         progress = max(float(info["distance_m"]), 0.0)
         self.log.distance_m += progress
-        self.moved += progress
-        if self.moved >= 1.0:
-            self.moved, self.no_progress_s = 0.0, 0.0
-        else:
-            self.no_progress_s += self.dt
+        if info.get("red_light", -1) >= 0:
+            self.log.red_light(int(info["red_light"]))
+        self._clocks(progress)
         cause, kind = self._incident(info)
         if cause is not None:
-            self.log.incident(cause, kind)
+            detail = {"limit": "stuck_s" if self.idle_s >= self.p.stuck_s else "hard_stuck_s", "held": self.held} \
+                if cause == "stuck" else {}
+            self.log.incident(cause, kind, **detail)
             self.start()
+
+    def _clocks(self, progress: float) -> None:
+        """Advance the two stuck clocks (see the module docstring): both restart after a metre of
+        progress; ``idle_s`` pauses while the world holds the ego."""
+        self.moved += progress
+        if self.moved >= 1.0:
+            self.moved, self.no_progress_s, self.idle_s, self.held = 0.0, 0.0, 0.0, ""
+            return
+        self.no_progress_s += self.dt
+        self.held = world_of(self.env).ego_held()
+        if not self.held:
+            self.idle_s += self.dt
 
     def _incident(self, info: dict) -> tuple[str | None, str | None]:
         if info["new_collision"]:
             return "collision", info["collision"]
         if info["offroad"] and not self.was_off:
             return "offroad", None
-        if self.no_progress_s >= self.p.stuck_s:
+        if self.idle_s >= self.p.stuck_s or self.no_progress_s >= self.p.hard_stuck_s:
             return "stuck", None
         return None, None
 
@@ -231,13 +284,29 @@ def run_rollout(agent, scene: str, location: str, boxes: str, seed: int, protoco
                      image_size=image_size, episode_s=p.minutes * 60.0 + 1.0)
     obs, info = env.reset(seed=int(seed))
     agent.reset(env, seed=int(seed))
+    log = drive_rollout(env, agent, seed, p, obs, info, on_frame)
+    return log.to_record(scene, boxes, seed, p.minutes, rollout_frames(env, p))
+
+
+def rollout_frames(env, protocol: Protocol) -> int:
+    """How many frames a rollout of ``protocol`` drives in ``env``."""
+    return frames_for(protocol.minutes * 60.0, world_of(env).config.frame_hz)
+
+
+def drive_rollout(env, agent, seed: int, protocol: Protocol, obs, info: dict, on_frame=None,
+                  step=None, hooks: Sequence[Hooks] = ()) -> RolloutLog:
+    """The driving of one rollout, from ``(obs, info)`` of a fresh ``env.reset`` (and
+    ``agent.reset``): the agent drives :func:`rollout_frames` frames under the :class:`Intervener`;
+    returns the :class:`RolloutLog`. ``step``: as :func:`~ocdrive_agents.driving.drive`'s (a
+    camera-less car's own, :class:`~ocdrive_agents.evaluation.quality.BareWorld`); ``hooks``
+    run after the protocol's own."""
+    p = protocol
     log = RolloutLog(env, p)
-    hooks: list[Hooks] = [log, Intervener(env, p, seed=int(seed) ^ 0x1E5, agent=agent, log=log, offroad=info["offroad"])]
+    own: list[Hooks] = [log, Intervener(env, p, seed=int(seed) ^ 0x1E5, agent=agent, log=log, offroad=info["offroad"])]
     if on_frame is not None:
-        hooks.append(FrameCallback(env, on_frame))
-    n_frames = frames_for(p.minutes * 60.0, world_of(env).config.frame_hz)
-    drive(env, agent, n_frames, obs, info, hooks)
-    return log.to_record(scene, boxes, seed, p.minutes, n_frames)
+        own.append(FrameCallback(env, on_frame))
+    drive(env, agent, rollout_frames(env, p), obs, info, own + list(hooks), step=step)
+    return log
 
 
 # --------------------------------------------------------------------------- metrics
@@ -256,6 +325,7 @@ def summarize(rollouts: list[dict], n_boot: int = 2000, seed: int = 0) -> dict:
     dist = np.array([r["distance_m"] for r in rollouts], float)
     ncol = np.array([sum(r["collisions"].values()) for r in rollouts], float)
     niv = np.array([sum(r["interventions"].values()) for r in rollouts], float)
+    nred = np.array([len(r.get("red_lights") or ()) for r in rollouts], float)   # records before lights: none
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, n, size=(n_boot, n)) if n > 1 else np.zeros((0, 1), int)
 
@@ -276,7 +346,9 @@ def summarize(rollouts: list[dict], n_boot: int = 2000, seed: int = 0) -> dict:
         "distance_m": _stat(dist.mean(), dist[idx].mean(1)),
         "collisions": _stat(ncol.mean(), ncol[idx].mean(1)),
         "interventions": _stat(niv.mean(), niv[idx].mean(1)),
+        "red_lights": _stat(nred.mean(), nred[idx].mean(1)),
         "collisions_per_100m": _stat(pooled(ncol, dist), pooled_boot(ncol, dist)),
+        "red_lights_per_100m": _stat(pooled(nred, dist), pooled_boot(nred, dist)),
         "interventions_per_100m": _stat(pooled(niv, dist), pooled_boot(niv, dist)),
         "distance_between_interventions_m": _stat(dbi(dist, niv), dbi_boot(dist, niv)),
         "collisions_by_kind": {k: int(sum(r["collisions"][k] for r in rollouts)) for k in COLLISION_KINDS},

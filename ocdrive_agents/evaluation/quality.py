@@ -2,8 +2,8 @@
 
 Drives a driver (the expert, the expert through the shared PID, or a constant action) on training
 locations without the camera, for a given number of simulated minutes, in episodes of
-``episode_s``, and counts distance along the road, collisions by kind, off-road events, times
-stuck (no progress for ``stuck_s``) and times stuck for good (no progress for ``stuck_for_good_s``).
+``episode_s``, and counts distance along the road, collisions by kind, off-road events, red lights
+run (:class:`ocdrive_env.world.infractions.RedLightWatch`), times stuck (no progress for ``stuck_s``) and times stuck for good (no progress for ``stuck_for_good_s``).
 After a collision the bodies are separated (``World.clear_collision``) and driving goes on; after
 ``offroad_reset_s`` off the road the car is put back on its lane, so one bad moment does not end a
 run. The drive is the one driving loop (:func:`ocdrive_agents.driving.drive`) on a camera-less
@@ -38,6 +38,7 @@ class Quality:
     distance_m: float = 0.0
     collisions: dict = field(default_factory=dict)
     offroad_events: int = 0
+    red_lights: int = 0
     stuck_events: int = 0
     stuck_for_good: int = 0
     episodes: int = 0
@@ -60,10 +61,11 @@ class Quality:
 
 
 class BareWorld:
-    """A bare ``World`` on training locations, with no camera, as the car of
-    :func:`~ocdrive_agents.driving.drive`: it has the shared PID (``pid``), a ``world``, and
+    """A bare ``World`` (on training locations unless ``location`` says otherwise; ``config``:
+    its :class:`~ocdrive_env.config.WorldConfig`, default the scene's), with no camera, as the car
+    of :func:`~ocdrive_agents.driving.drive`: it has the shared PID (``pid``), a ``world``, and
     :meth:`step` returns ``(None, info)`` with the env's ``distance_m``, ``collision``,
-    ``new_collision`` and ``offroad``.
+    ``new_collision``, ``offroad`` and ``red_light``.
 
     The benchmark drives a bare world rather than a camera-less env because rendering is most of
     a frame's time, and because the env draws each episode's world seed from its own generator
@@ -71,9 +73,9 @@ class BareWorld:
     Commands are executed in ``float64``, as given (the env's action space is ``float32``).
     """
 
-    def __init__(self, scene: str) -> None:
-        cfg = WorldConfig(scene=scene)
-        self.world = World(cfg, parse_location(scene, "train"))
+    def __init__(self, scene: str, config: WorldConfig | None = None, location: str | int = "train") -> None:
+        cfg = config if config is not None else WorldConfig(scene=scene)
+        self.world = World(cfg, parse_location(scene, location))
         self.pid = PIDController(cfg.speed_limit, cfg.dt)
 
     def reset(self, seed: int) -> None:
@@ -83,7 +85,7 @@ class BareWorld:
     def step(self, command: np.ndarray) -> tuple[None, dict]:
         ev = self.world.step(*command)
         return None, {"distance_m": ev.progress_m, "collision": ev.collision, "new_collision": ev.new_collision,
-                      "offroad": ev.offroad}
+                      "offroad": ev.offroad, "red_light": ev.red_light}
 
     def separate_collision(self, observe: bool = False) -> None:
         """Separate the bodies in contact with the ego (and put it back on its lane if off it)."""
@@ -129,6 +131,8 @@ class _Counter(Hooks):
             self.car.separate_collision()
         if info["offroad"] and not self.was_off:
             q.offroad_events += 1
+        if info["red_light"] >= 0:
+            q.red_lights += 1
         self.was_off = info["offroad"]
         self.off_for = self.off_for + self.dt if info["offroad"] else 0.0
         if self.off_for > self.offroad_reset_s:
@@ -188,10 +192,10 @@ def measure(scene: str, driver: str, minutes: float, seed: int = 0, episode_s: f
 
 def format_quality(rows: list[Quality]) -> str:
     lines = [f"{'scene':8s} {'driver':14s} {'min':>5s} {'km':>6s} {'coll':>5s} {'/100m':>7s} "
-             f"{'by kind':24s} {'offroad':>7s} {'stuck15s':>8s} {'stuck60s':>8s}"]
+             f"{'by kind':24s} {'offroad':>7s} {'red':>4s} {'stuck15s':>8s} {'stuck60s':>8s}"]
     for q in rows:
         kinds = ", ".join(f"{k} {v}" for k, v in sorted(q.collisions.items())) or "-"
         lines.append(f"{q.scene:8s} {q.driver:14s} {q.minutes:5g} {q.distance_m / 1000:6.2f} {q.n_collisions:5d} "
-                     f"{q.collisions_per_100m:7.3f} {kinds:24s} {q.offroad_events:7d} {q.stuck_events:8d} "
+                     f"{q.collisions_per_100m:7.3f} {kinds:24s} {q.offroad_events:7d} {q.red_lights:4d} {q.stuck_events:8d} "
                      f"{q.stuck_for_good:8d}")
     return "\n".join(lines)

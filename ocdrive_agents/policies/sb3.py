@@ -22,7 +22,8 @@ key of the Dict to ``(3, H, W)``; the policy's ``preprocess_obs`` then divides i
 (``normalize_images=True``, the default) and turns every other key into float (``box_mask``, a
 uint8 ``Box`` of 0/1, arrives as 0.0/1.0). So :meth:`OCDriveExtractor.forward` gets ``image`` as float
 ``[B, 3, H, W]`` in [0, 1], ``boxes [B, 32, 4]`` float pixels, ``box_mask [B, 32]`` float and
-``speed [B, 1]``; :class:`~ocdrive_agents.policies.OCDrivePolicy` accepts exactly that. With
+``speed [B, 1]`` (and ``command [B, 1]`` float, unused for now);
+:class:`~ocdrive_agents.policies.OCDrivePolicy` accepts exactly that. With
 ``normalize_images=False`` in ``policy_kwargs`` the image arrives as float 0..255: pass
 ``normalized_images=False`` to the extractor too (it then divides by 255 itself). If the image
 space is left channels-last (a user's own VecEnv without the transpose), the extractor reads
@@ -56,7 +57,8 @@ class OCDriveExtractor(BaseFeaturesExtractor):
 
     :param observation_space: the (possibly ``VecTransposeImage``-d) Dict space with keys
         ``image``, ``boxes``, ``box_mask`` (and ``speed`` if the model uses it); other keys
-        (``box_class``, ``box_score``) are ignored.
+        (``box_class``, ``box_score``, the route ``command``) are ignored: the policies are not
+        command-conditioned yet, and an observation without ``command`` (an older env) works too.
     :param model: a model name (:data:`~ocdrive_agents.policies.MODEL_NAMES`) or a
         :class:`~ocdrive_agents.policies.ModelConfig`; default ``"sparse"``, or the checkpoint's.
     :param checkpoint: a :func:`~ocdrive_agents.policies.save_checkpoint` directory to start from.

@@ -10,7 +10,8 @@ must be able to start from any state (mid-intersection, off the lane, just after
 How it drives, each frame (:meth:`Expert.act`, :mod:`.driver`):
 
 1. **Route** (:mod:`.route`). It keeps a list of lanes ahead (the lane under the car first) and
-   extends it with a random successor at each intersection, so it follows a random path. It
+   extends it at each intersection with the turn of the world's planned route (a seeded random
+   path, :mod:`ocdrive_env.world.route_plan`, the one the ``command`` observation announces). It
    re-localises on the route every frame, and re-plans from the nearest lane running its way
    when it is more than a few metres off the route (after noise, a crash or a take-over).
 2. **Steering.** Pure pursuit on the route's centre line: the curvature of the circle through

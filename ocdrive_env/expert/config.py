@@ -26,7 +26,10 @@ class ExpertConfig:
         corridor_margin_m: extra half-width of the ego's corridor when looking for obstacles.
         horizon_s: how far ahead other road users' motion is predicted.
         yield_time_s: a higher-priority vehicle this many seconds from its stop line has the way.
-        max_wait_s: after waiting this long at a stop line, stop yielding to approaching traffic.
+        max_wait_s: after waiting this long at a stop line (not counting red or yellow lights),
+            stop yielding to approaching traffic; it never overrides a light.
+        decel_red_mps2: hardest braking the expert uses to stop for a light that turned red after
+            it committed to the intersection (it goes on if it cannot stop so).
         replan_distance_m: re-plan from the nearest lane when this far off the route.
     Discretisation (:func:`discretise`):
         curvature_threshold: |path curvature| (1/m) above which the label is left or right
@@ -50,6 +53,7 @@ class ExpertConfig:
     horizon_s: float = 3.0
     yield_time_s: float = 4.0
     max_wait_s: float = 5.0
+    decel_red_mps2: float = 6.0
     replan_distance_m: float = 4.0
     curvature_threshold: float = 0.04
     fast_fraction: float = 0.75
@@ -64,7 +68,7 @@ class ExpertState:
     curvature: float = 0.0
     target_speed: float = 0.0
     accel: float = 0.0
-    reason: str = "free"        # what limits the speed: free, curve, leader, stop-line, crosswalk, ...
+    reason: str = "free"        # what limits the speed: free, curve, leader, stop-line, red-light, ...
     lane: int = -1
     committed: int = -1         # connector it is committed to, or -1
     waited_s: float = 0.0

@@ -117,11 +117,19 @@ def _in_corridor(cfg: ExpertConfig, kind: str, fut: np.ndarray, vel: np.ndarray,
 
 def traffic_future(w, rows: np.ndarray, times: np.ndarray) -> np.ndarray:
     """Poses ``[n, T, 3]`` of traffic vehicles ``rows`` at ``times``, along their routes at their
-    current speed (stopped vehicles stay put)."""
+    current speed (stopped vehicles stay put; those their light holds stop at their stop line)."""
     tr, L = w.traffic, w.lanes
     n, T = len(rows), len(times)
     lane = np.repeat(tr.lane[rows], T)
     s = np.repeat(tr.s[rows], T) + np.outer(tr.v[rows], times).reshape(-1)
+    lane_light = getattr(w, "lane_light", None)
+    if lane_light is not None:
+        held = tr.held_by_light(lane_light)[rows]
+        if held.any():
+            # traffic never enters on a light that holds it (see ocdrive_env.world.traffic)
+            line = tr.s[rows] + tr.to_stop_line()[rows]
+            cap = np.repeat(np.where(held, np.maximum(line, tr.s[rows]), np.inf), T)
+            s = np.minimum(s, cap)
     routes = [tr.routes[r] for r in rows]
     step = np.zeros(n * T, np.int64)
     for _ in range(3):

@@ -1,15 +1,19 @@
 """The expert's route: the lanes ahead of the car, re-localised every frame, and the path along them.
 
-The route is a list of lanes, the lane under the car first, extended with a random successor at
-each intersection so the expert follows a random path. Every frame it advances to the lane
-under the car, and re-plans from the nearest lane running the car's way when the car is more
-than ``replan_distance_m`` off the route (after noise, a crash or a take-over).
+The route is a list of lanes, the lane under the car first, extended at each intersection with
+the connector the world's planned route takes there (:class:`~ocdrive_env.world.route_plan.RoutePlan`,
+``world.route_plan``: a seeded random path every driver of the world shares; a bare world without
+a plan falls back on the route's own seeded draws). Every frame it advances to the lane under the
+car, drops what no longer agrees with the plan (the plan moved on after the car left it), and
+re-plans from the nearest lane running the car's way when the car is more than
+``replan_distance_m`` off the route (after noise, a crash or a take-over).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from ocdrive_env.world.route_plan import project_on_lane
 from .config import ExpertConfig
 
 LONG_LANE_POINTS = 160
@@ -48,35 +52,48 @@ class Route:
                 hint = o0 + int(np.argmin(d))
             lo, hi = max(o0, hint - 40), min(o1, hint + 60)
             base, o1 = lo, hi
-        a, b = L.points[base:o1 - 1], L.points[base + 1:o1]
-        ab = b - a
-        l2 = np.maximum((ab * ab).sum(1), 1e-12)
-        t = np.clip(((xy - a) * ab).sum(1) / l2, 0.0, 1.0)
-        d = xy - (a + ab * t[:, None])
-        dist = np.hypot(d[:, 0], d[:, 1])
-        i = int(np.argmin(dist))
-        if base != o0 and (i == 0 or i == len(dist) - 1) and lane in self._hint:
+        s, dist, heading, k = project_on_lane(L, lane, xy, base, o1)
+        if base != o0 and (k == base or k == o1 - 2) and lane in self._hint:
             del self._hint[lane]   # walked off the window (or wrapped round the loop): search it all
             return self.project(w, lane, xy)
         if o1 - o0 > LONG_LANE_POINTS:
-            self._hint[lane] = base + i
-        s = float(L.cum[base + i] - L.start_s[lane] + t[i] * np.sqrt(l2[i]))
-        return s, float(dist[i]), float(L.seg_heading[base + i])
+            self._hint[lane] = k
+        return s, dist, heading
 
     def extend(self, w, min_m: float = ROUTE_AHEAD_M) -> None:
-        """Append random successors until the route holds ``min_m`` metres beyond its first lane."""
-        info, L = w.lane_info, w.lanes
+        """Append the planned successors until the route holds ``min_m`` metres beyond its first lane."""
+        L = w.lanes
         total = sum(L.length[ln] for ln in self.lanes[1:])
         while total < min_m:
             last = self.lanes[-1]
             if L.closed[last]:
                 break
-            succ = info[last].successors
-            if not succ:
+            nxt = self._next(w, last)
+            if nxt < 0:
                 break
-            nxt = int(succ[self.rng.integers(len(succ))]) if len(succ) > 1 else int(succ[0])
             self.lanes.append(nxt)
             total += L.length[nxt]
+
+    def _next(self, w, lane: int) -> int:
+        """The successor of ``lane`` on the route: the world's plan's choice, or (a bare world
+        without a plan) a draw of the route's own rng; -1 when it has none."""
+        plan = getattr(w, "route_plan", None)
+        if plan is not None:
+            return plan.choice(lane)
+        succ = w.lane_info[lane].successors
+        if not succ:
+            return -1
+        return int(succ[self.rng.integers(len(succ))]) if len(succ) > 1 else int(succ[0])
+
+    def agree(self, w) -> None:
+        """Cut the route after the first lane whose successor on it is no longer the plan's (the
+        plan draws afresh once the car has left its route); :meth:`extend` refills it."""
+        if getattr(w, "route_plan", None) is None:
+            return
+        for k in range(len(self.lanes) - 1):
+            if self.lanes[k + 1] != w.route_plan.choice(self.lanes[k]):
+                del self.lanes[k + 1:]
+                return
 
     def replan(self, w) -> None:
         """A new route from the nearest lane running the car's way."""
@@ -106,6 +123,7 @@ class Route:
                 self.replan(w)
                 continue
             break
+        self.agree(w)
         if self.committed >= 0 and self.committed not in self.lanes:
             self.committed = -1
         self.extend(w)

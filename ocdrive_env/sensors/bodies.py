@@ -1,33 +1,79 @@
-"""How the camera builds road users out of boxes (prisms), with a level of detail.
+"""How the camera builds road users and traffic lights out of boxes (prisms), with a level of detail.
 
 A vehicle is a body plus a narrower glass cabin (a long window band for vehicles over 2.4 m
-high), a pedestrian is legs, torso and head; an agent less than ``detail_px`` pixels high on
-screen is one box. Each box is a row of a template (:data:`TEMPLATES`) scaled by the agent's
-length, width and height, and coloured from the agent's body colour.
+high), a pedestrian is legs, torso and head, a traffic light head (kind ``TRAFFIC_LIGHT``) is a
+pole from the ground, a dark housing and three lamps standing out of its front (red top,
+yellow, green bottom; the proportions of :mod:`ocdrive_env.world.signal_heads`); an agent less
+than ``detail_px`` pixels high on screen is one box (a far traffic light: its housing alone,
+in the lit lamp's colour). Each box is a row of a template (:data:`TEMPLATES`) scaled by the
+agent's length, width and height, and coloured from the agent's body colour.
+
+Every box also gets a *role* (:data:`BODY`, :data:`POLE`, :data:`DARK_LAMP`, :data:`LIT_LAMP`):
+a pole is drawn but belongs to no box (a traffic light's box is its head, as a detector's is);
+lamps are painted after their housing when the camera faces it (before it otherwise); a lit
+lamp is *emissive* (its colour is not shaded, not scaled by the light of the time of day and
+only lightly fogged) and marks the camera's ``lit_lamp`` buffer.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ocdrive_env.world.scene import PEDESTRIAN, AgentArrays
+from ocdrive_env.world.scene import PEDESTRIAN, TRAFFIC_LIGHT, AgentArrays
+from ocdrive_env.world.signal_heads import HEAD_SIZE_M, HEAD_HEIGHT_M, LAMP_DEPTH_M, LAMP_SIZE_M, POLE_WIDTH_M
+from ocdrive_env.world.signals import GREEN, RED, YELLOW
 
 from .raster import EX, EY, footprint_corners, prism_points
 
 TALL_VEHICLE_M = 2.4
 """Vehicles higher than this (trucks, buses) get a long window band instead of a cabin."""
 
+BODY, POLE, DARK_LAMP, LIT_LAMP = 0, 1, 2, 3
+"""Roles of a box (see the module docstring)."""
+LIT_RGB = {GREEN: (40, 235, 110), YELLOW: (255, 196, 24), RED: (255, 36, 24)}
+"""Emissive colour of a lit lamp, per light state."""
+DARK_RGB = {GREEN: (20, 48, 30), YELLOW: (58, 50, 20), RED: (60, 22, 20)}
+"""Colour of an unlit lamp (lit by the sun like any surface)."""
+POLE_RGB = (92, 94, 98)
+DARK_LAMP_PX = 20.0
+"""Unlit lamps are drawn only on heads at least this many pixels high on screen (pole
+included); smaller, they would be a pixel of nearly the housing's colour."""
+
 _GLASS = np.array([40.0, 48.0, 60.0])
 _TROUSERS = np.array([46.0, 48.0, 64.0])
 _SKIN = np.array([[224.0, 184.0, 152.0], [176, 126, 92], [122, 84, 60]])
-# Colour modes of an agent's boxes: colour = A * body colour + B (mode 3, skin, set per agent).
-_MIX_A = np.array([1.0, 0.25, 0.35, 0.0])
-_MIX_B = np.array([[0.0, 0.0, 0.0], 0.75 * _GLASS, 0.65 * _TROUSERS, [0.0, 0.0, 0.0]])
-_SKIN_MODE = 3
+# Colour modes of an agent's boxes: colour = A * body colour + B (mode 3, skin, set per agent;
+# modes 5 + state, a lamp of that state; mode 8, a far head's housing in its lit colour).
+_MIX_A = np.array([1.0, 0.25, 0.35, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+_MIX_B = np.array([[0.0, 0.0, 0.0], 0.75 * _GLASS, 0.65 * _TROUSERS, [0.0, 0.0, 0.0], POLE_RGB,
+                   DARK_RGB[GREEN], DARK_RGB[YELLOW], DARK_RGB[RED], [0.0, 0.0, 0.0]])
+_SKIN_MODE, _POLE_MODE, _LAMP_MODE, _FAR_LIGHT_MODE = 3, 4, 5, 8
+_LIT = np.array([LIT_RGB[k] for k in (GREEN, YELLOW, RED)], np.float64)   # indexed by state
+
+
+def _light_templates() -> tuple[list, list]:
+    """Template rows of a detailed and a far traffic light head (metres from
+    :mod:`~ocdrive_env.world.signal_heads`, as fractions of the head's depth, width, height)."""
+    d, w, h = HEAD_SIZE_M
+    top = HEAD_HEIGHT_M + h / 2
+    bottom = (HEAD_HEIGHT_M - h / 2) / top
+    ld = LAMP_DEPTH_M / d
+    housing = (-ld / 2, 1.0 - ld, 1.0, bottom, 1.0, 0, 0)
+    pole = (-ld / 2, POLE_WIDTH_M / d, POLE_WIDTH_M / w, 0.0, bottom, _POLE_MODE, _POLE_MODE)
+    lamps = []
+    for k, state in enumerate((RED, YELLOW, GREEN)):        # top to bottom
+        zc = top - h / 6 - k * h / 3
+        lamps.append((0.5 - ld / 2, ld, LAMP_SIZE_M / w, (zc - LAMP_SIZE_M / 2) / top,
+                      (zc + LAMP_SIZE_M / 2) / top, _LAMP_MODE + state, _LAMP_MODE + state))
+    far = (-ld / 2, 1.0 - ld, 1.0, bottom, 1.0, _FAR_LIGHT_MODE, _FAR_LIGHT_MODE)
+    return [pole, housing, *lamps], [far]
+
+
 # Box templates per agent type: (offset along heading / L, length / L, width / W, z0 / H,
 # z1 / H, side colour mode, top colour mode). Types: 0 far away (one box), 1 car (body and a
-# glass cabin), 2 tall vehicle (truck, bus: long window band), 3 pedestrian (legs, torso, head).
-FAR, CAR, TALL, WALKER = 0, 1, 2, 3
+# glass cabin), 2 tall vehicle (truck, bus: long window band), 3 pedestrian (legs, torso, head),
+# 4 traffic light (pole, housing, three lamps), 5 far traffic light (its housing).
+FAR, CAR, TALL, WALKER, LIGHT, FAR_LIGHT = 0, 1, 2, 3, 4, 5
 TEMPLATES = {
     FAR: [(0.0, 1.0, 1.0, 0.0, 1.0, 0, 0)],
     CAR: [(0.0, 1.0, 1.0, 0.0, 0.52, 0, 0), (-0.08, 0.52, 0.84, 0.52, 1.0, 1, 0)],
@@ -35,40 +81,54 @@ TEMPLATES = {
     WALKER: [(0.0, 0.7, 0.7, 0.0, 0.47, 2, 2), (0.0, 1.0, 1.0, 0.47, 0.84, 0, 0),
              (0.0, 0.6, 0.45, 0.84, 1.0, 3, 3)],
 }
-_TPL = np.array([r for k in range(4) for r in TEMPLATES[k]], np.float64)
-_TPL_COUNT = np.array([len(TEMPLATES[k]) for k in range(4)])
+TEMPLATES[LIGHT], TEMPLATES[FAR_LIGHT] = _light_templates()
+_TPL = np.array([r for k in range(len(TEMPLATES)) for r in TEMPLATES[k]], np.float64)
+_TPL_COUNT = np.array([len(TEMPLATES[k]) for k in range(len(TEMPLATES))])
 _TPL_START = np.cumsum(_TPL_COUNT) - _TPL_COUNT
 
 
 def _template_rows(agents: AgentArrays, sel: np.ndarray, pc: np.ndarray, fy: float, near_m: float,
-                   detail_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """Template rows ``float64[P, 7]`` of the boxes of the selected agents and the index ``[P]``
-    (into ``sel``) of the agent each box belongs to. An agent's on-screen height decides its
-    level of detail (``fy * height / depth`` against ``detail_px``)."""
+                   detail_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Template rows ``float64[P, 7]`` of the boxes of the selected agents, the index ``[P]``
+    (into ``sel``) of the agent each box belongs to and each agent's on-screen height ``[n]``
+    (px). That height decides its level of detail (``fy * height / depth`` against ``detail_px``)."""
     kind = np.asarray(agents.kind)[sel]
     Hh = np.asarray(agents.height, np.float64)[sel]
     depth = np.maximum(pc[:, :, 2].sum(1) * 0.125, near_m)
-    detailed = fy * Hh / depth >= detail_px
+    screen_px = fy * Hh / depth
+    detailed = screen_px >= detail_px
     typ = np.where(~detailed, FAR, np.where(kind == PEDESTRIAN, WALKER, np.where(Hh > TALL_VEHICLE_M, TALL, CAR)))
+    typ = np.where(kind == TRAFFIC_LIGHT, np.where(detailed, LIGHT, FAR_LIGHT), typ)
     cnt = _TPL_COUNT[typ]
     rep = np.repeat(np.arange(len(sel)), cnt)
     first = np.cumsum(cnt) - cnt
     row = _TPL_START[typ][rep] + np.arange(len(rep)) - first[rep]
-    return _TPL[row], rep
+    return _TPL[row], rep, screen_px
 
 
-def _box_colours(agents: AgentArrays, ag: np.ndarray, tpl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Side and top colours ``float64[P, 3]`` of boxes of agents ``ag`` made from template rows ``tpl``."""
+def _box_colours(agents: AgentArrays, ag: np.ndarray, tpl: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Side and top colours ``float64[P, 3]`` and roles ``int8[P]`` of boxes of agents ``ag``
+    made from template rows ``tpl``."""
     col = np.asarray(agents.color, np.float64)[ag]
     ms, mt = tpl[:, 5].astype(np.intp), tpl[:, 6].astype(np.intp)
     side = _MIX_A[ms, None] * col + _MIX_B[ms]
     top = _MIX_A[mt, None] * col + _MIX_B[mt]
+    role = np.zeros(len(ag), np.int8)
     skin = ms == _SKIN_MODE
     if skin.any():
         sk = _SKIN[np.asarray(agents.ids)[ag[skin]] % len(_SKIN)]
         side[skin] = sk
         top[skin] = sk
-    return side, top
+    if ms.max(initial=0) >= _POLE_MODE:
+        role[ms == _POLE_MODE] = POLE
+        state = agents.lights()[ag]
+        lamp = (ms >= _LAMP_MODE) & (ms < _FAR_LIGHT_MODE)
+        role[lamp] = DARK_LAMP
+        lit = (lamp & (ms - _LAMP_MODE == state)) | ((ms == _FAR_LIGHT_MODE) & (state >= 0))
+        role[lit] = LIT_LAMP
+        side[lit] = top[lit] = _LIT[state[lit]]
+    return side, top, role
 
 
 def agent_parts(agents: AgentArrays, sel: np.ndarray, pc: np.ndarray, R: np.ndarray, tvec: np.ndarray,
@@ -82,9 +142,13 @@ def agent_parts(agents: AgentArrays, sel: np.ndarray, pc: np.ndarray, R: np.ndar
             threshold.
     Returns:
         footprints ``[P, 4, 2]``, camera corners ``[P, 8, 3]``, z0, z1 ``[P]``, side and
-        top colours ``[P, 3]``, object index ``[P]``.
+        top colours ``[P, 3]``, object index ``[P]``, roles ``int8[P]`` (:data:`BODY` ...).
     """
-    tpl, rep = _template_rows(agents, sel, pc, fy, near_m, detail_px)
+    tpl, rep, screen_px = _template_rows(agents, sel, pc, fy, near_m, detail_px)
+    side, top, role = _box_colours(agents, sel[rep], tpl)
+    if (role == DARK_LAMP).any():
+        keep = (role != DARK_LAMP) | (screen_px[rep] >= DARK_LAMP_PX)
+        tpl, rep, side, top, role = tpl[keep], rep[keep], side[keep], top[keep], role[keep]
     ag = sel[rep]
     hd = np.asarray(agents.heading, np.float64)[ag]
     L = np.asarray(agents.length, np.float64)[ag]
@@ -96,6 +160,5 @@ def agent_parts(agents: AgentArrays, sel: np.ndarray, pc: np.ndarray, R: np.ndar
     fp = footprint_corners(xy[:, 0], xy[:, 1], c, s, tpl[:, 1] * L,
                            tpl[:, 2] * np.asarray(agents.width, np.float64)[ag])
     z0, z1 = tpl[:, 3] * h, tpl[:, 4] * h
-    side, top = _box_colours(agents, ag, tpl)
     pcs = prism_points(fp, z0, z1) @ R.T + tvec
-    return fp, pcs, z0, z1, side, top, first_obj + rep
+    return fp, pcs, z0, z1, side, top, first_obj + rep, role

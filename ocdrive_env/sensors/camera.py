@@ -78,7 +78,7 @@ from ocdrive_env.errors import OCDriveError
 from ocdrive_env.spec import IMAGE_SIDE_PX
 from ocdrive_env.world.scene import AgentArrays, StaticScene
 
-from .bodies import agent_parts
+from .bodies import DARK_LAMP, LIT_LAMP, agent_parts
 from .frame import CameraFrame, Paint, finish_frame
 from .ground import GroundView
 from .lighting import GROUND_COLORS, Light, sun_light
@@ -89,6 +89,8 @@ __all__ = ["CameraConfig", "CameraFrame", "Camera", "GROUND_COLORS"]
 
 MAX_AGENT_ID = 2 ** 31 - 1
 """Agent ids must fit the ``int32`` instance buffer (1 .. this)."""
+EMISSIVE_FOG = 0.3
+"""A lit lamp takes this share of the fog of other surfaces at the same distance."""
 
 
 def _check(name: str, value: float, ok: bool, accepted: str) -> None:
@@ -191,7 +193,8 @@ class _Parts:
     """The boxes (parts) of the objects in view: buildings first, then the agents' boxes.
 
     Per part ``[P]``: footprint ``fp [P, 4, 2]``, camera corners ``pc [P, 8, 3]``, ``z0``,
-    ``z1``, object index ``obj``; the agents' part colours ``a_side``, ``a_top`` ``[P - nb, 3]``.
+    ``z1``, object index ``obj``, ``role`` (:data:`~ocdrive_env.sensors.bodies.BODY` for
+    buildings); the agents' part colours ``a_side``, ``a_top`` ``[P - nb, 3]``.
     Per object ``[nb + na]``: footprint ``obj_fp``, horizontal distance ``obj_dist`` from the
     camera and bounding radius ``obj_rad``; ``bsel`` the building rows."""
 
@@ -200,6 +203,7 @@ class _Parts:
     z0: np.ndarray
     z1: np.ndarray
     obj: np.ndarray
+    role: np.ndarray
     a_side: np.ndarray | None
     a_top: np.ndarray | None
     obj_fp: np.ndarray
@@ -442,7 +446,7 @@ class Camera:
         """The boxes of the objects in view: one per building, then the agents' boxes."""
         bsel, asel = view.bsel, view.asel
         nb, na = len(bsel), len(asel)
-        fps, pcs, z0s, z1s, objs = [], [], [], [], []
+        fps, pcs, z0s, z1s, objs, roles = [], [], [], [], [], []
         a_side = a_top = None
         if nb:
             fps.append(self._b_fp[bsel])
@@ -450,6 +454,7 @@ class Camera:
             z0s.append(np.zeros(nb))
             z1s.append(self._b_h[bsel])
             objs.append(np.arange(nb))
+            roles.append(np.zeros(nb, np.int8))
         if na:
             cfg = self.config
             pa = agent_parts(agents, asel, view.a_pc, R, tvec, nb, self.fy, cfg.near_m, cfg.detail_px)
@@ -457,12 +462,13 @@ class Camera:
                 lst.append(arr)
             a_side, a_top = pa[4], pa[5]
             objs.append(pa[6])
+            roles.append(pa[7])
         obj_fp = np.concatenate([self._b_fp[bsel], view.a_fp]) if na else self._b_fp[bsel]
         obj_ctr = (obj_fp[:, 0] + obj_fp[:, 1] + obj_fp[:, 2] + obj_fp[:, 3]) * 0.25
         obj_dist = np.hypot(obj_ctr[:, 0] - cam[0], obj_ctr[:, 1] - cam[1])
         obj_rad = np.concatenate([self._b_rad[bsel], view.a_rad[asel]]) if na else self._b_rad[bsel]
         return _Parts(fp=_cat(fps), pc=_cat(pcs), z0=_cat(z0s), z1=_cat(z1s), obj=_cat(objs),
-                      a_side=a_side, a_top=a_top, obj_fp=obj_fp, obj_dist=obj_dist, obj_rad=obj_rad,
+                      role=_cat(roles), a_side=a_side, a_top=a_top, obj_fp=obj_fp, obj_dist=obj_dist, obj_rad=obj_rad,
                       nb=nb, na=na, bsel=bsel)
 
     def _face_colours(self, parts: _Parts, cam: np.ndarray, light: Light) -> tuple[np.ndarray, np.ndarray]:
@@ -475,6 +481,9 @@ class Camera:
         rel = cam[:2] - p_fp
         vis[:, :4] = rel[..., 0] * nrm[..., 0] + rel[..., 1] * nrm[..., 1] > 1e-9
         vis[:, 4] = cam[2] > parts.z1
+        if na:
+            lamp = nb + (parts.role[nb:] >= DARK_LAMP).nonzero()[0]
+            vis[lamp, 1:] = False      # a lamp is its front face, seen only from the front
         fcol = np.empty((P, 5, 3))
         if nb:
             fcol[:nb] = light.b_fcol[parts.bsel]
@@ -487,6 +496,11 @@ class Camera:
             fcol[nb:] *= light.gain
         pctr = (p_fp[:, 0] + p_fp[:, 1] + p_fp[:, 2] + p_fp[:, 3]) * 0.25
         fog = np.minimum(np.hypot(pctr[:, 0] - cam[0], pctr[:, 1] - cam[1]) / self.config.far_m, 1.0) ** 2
+        if na:
+            lit = (parts.role[nb:] == LIT_LAMP).nonzero()[0]
+            if len(lit):      # emissive: neither shaded nor lit by the time of day, lightly fogged
+                fcol[nb + lit] = parts.a_side[lit, None]
+                fog[nb + lit] *= EMISSIVE_FOG
         fcol += fog[:, None, None] * (light.haze - fcol)
         np.minimum(fcol, 255.0, out=fcol)          # colours and haze are >= 0
         return vis, fcol.astype(np.uint8)
@@ -507,7 +521,7 @@ class Camera:
         for i, poly in enumerate(polys, 1):
             fill(fb, poly, i, cv2.LINE_8, SHIFT)
         return Paint(fb=fb, polys=polys, f_part=f_part, f_col=fcol[f_part, f_k], p_obj=parts.obj,
-                     nb=parts.nb, na=parts.na, rank=rank, over=over, obj_dist=parts.obj_dist, obj_box=ob)
+                     p_role=parts.role, nb=parts.nb, na=parts.na, rank=rank, over=over, obj_dist=parts.obj_dist, obj_box=ob)
 
     def _screen(self, pc: np.ndarray, behind: np.ndarray, straddle: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -530,8 +544,12 @@ class Camera:
     def _faces_in_order(self, parts: _Parts, vis: np.ndarray, straddle: np.ndarray, uvi: np.ndarray,
                         rank: np.ndarray, cam: np.ndarray) -> tuple[list, np.ndarray, np.ndarray]:
         """The visible faces in painting order: objects by ``rank``, the boxes of an object by
-        height distance to the camera. Returns the screen polygons, their part and face index."""
+        height distance to the camera, a traffic light's lamps (front faces, drawn only when the
+        camera is in front of them) after its housing. Returns the screen polygons, their part
+        and face index."""
         zkey = np.maximum(parts.z0 - cam[2], 0.0) + np.maximum(cam[2] - parts.z1, 0.0)
+        if parts.na:
+            zkey[parts.role >= DARK_LAMP] = -1.0
         part_order = np.lexsort((-zkey, rank[parts.obj]))
         sel = vis[part_order]
         sel[straddle[part_order]] = False

@@ -3,7 +3,7 @@
 The camera gives, each frame, the exact boxes of the visible objects. A policy trained on those
 learns to trust them completely, which a policy fed by a real detector cannot do. This module
 turns the ground truth into what a COCO-trained two-stage detector (Faster R-CNN / Detectron,
-vehicle and person classes) would plausibly output on our small synthetic frames, with every
+vehicle, person and traffic light classes) would plausibly output on our small synthetic frames, with every
 failure mode such a detector has: misses that depend on object size and occlusion, frame to
 frame flicker, localisation jitter, background false positives, duplicate boxes and confidence
 scores. It is made from the ground truth, not learned, so it is cheap (well under a
@@ -41,6 +41,9 @@ The model, step by step (defaults in brackets, all in :class:`DetectorConfig`)
    by ``visible_fraction ** 1.0`` [occlusion_exponent 1], so a half-hidden object is found half
    as often (pedestrian benchmarks report miss rates rising sharply with occlusion);
    pedestrians are a little harder than vehicles [x 0.9] (thin, articulated, fewer pixels).
+   Traffic lights (class 2) follow the same size curve with no extra factor: their heads are
+   small boxes (a few pixels wide until close), so the curve alone makes them the most often
+   missed and flickering class, as COCO detectors' traffic-light AP is among their lowest.
 
 2. **Flicker** (temporal correlation of misses). A detector run on consecutive, nearly
    identical video frames makes nearly the same mistakes, so misses come in runs, not i.i.d.
@@ -76,7 +79,8 @@ The model, step by step (defaults in brackets, all in :class:`DetectorConfig`)
    U[1, 2] for a "vehicle", U[0.3, 0.6] for a "pedestrian", [30 %] pedestrians) with centres
    uniform over the image below its top [30 %] (the sky rarely fires), low scores
    (logit-normal, median [0.25], logit sigma [0.6]); about 34 % of them survive the default
-   threshold, i.e. ~0.34 false positives per frame. ``source_id`` is -1.
+   threshold, i.e. ~0.34 false positives per frame. ``source_id`` is -1. (None is labelled
+   traffic light: they would mostly land in the sky, which this model keeps clear.)
 
 7. **Output**: every box clipped to the image and made at least 1 px wide and high, scores
    below ``score_threshold`` [0.3, the usual visualisation/deployment threshold of Detectron
@@ -287,7 +291,7 @@ class Detections:
     """One frame of detector output, sorted by score, highest first (D <= max_detections).
 
     ``boxes`` float32[D, 4] xyxy px inside the image, each at least 1 px wide and high;
-    ``box_class`` int64[D] (0 vehicle, 1 pedestrian); ``box_score`` float32[D] in [0, 1];
+    ``box_class`` int64[D] (:data:`~ocdrive_env.world.scene.KIND_NAMES`); ``box_score`` float32[D] in [0, 1];
     ``source_id`` int64[D], the ground-truth id a detection came from or -1 for a false positive
     (duplicates carry their source's id); ``is_duplicate`` bool[D].
     """
@@ -433,7 +437,7 @@ class NoisyDetector:
         image_hw: tuple[int, int],
     ) -> Detections:
         """One frame: ground truth ``boxes`` float[M, 4] xyxy px, ``box_ids`` int[M] (stable,
-        unique within a frame), ``box_class`` int[M] (0 vehicle, 1 pedestrian),
+        unique within a frame), ``box_class`` int[M] (:data:`~ocdrive_env.world.scene.KIND_NAMES`),
         ``visible_fraction`` float[M] in [0, 1], ``image_hw = (H, W)`` px -> :class:`Detections`.
         M may be 0."""
         H, W = float(image_hw[0]), float(image_hw[1])

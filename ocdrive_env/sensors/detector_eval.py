@@ -109,8 +109,9 @@ def evaluate(
     bucket ``recall = tp / n_gt`` and ``precision = tp / (tp + fp)`` (NaN when undefined).
 
     Returns a dict: ``"small"``, ``"medium"``, ``"large"``, ``"all"``: each ``{"n_gt", "n_det",
-    "tp", "fp", "recall", "precision"}``; ``"by_class"``: ``{"vehicle"|"pedestrian": {"n_gt",
-    "tp", "recall"}}``; ``"by_visibility"`` (only when the GT frames carry ``visible_fraction``):
+    "tp", "fp", "recall", "precision"}``; ``"by_class"``: per name of
+    :data:`~ocdrive_env.world.scene.KIND_NAMES` (``"vehicle"``, ``"pedestrian"``,
+    ``"traffic_light"``) ``{"n_gt", "tp", "recall"}``; ``"by_visibility"`` (only when the GT frames carry ``visible_fraction``):
     ``{"full" (>= 0.95) | "partial" ([0.5, 0.95)) | "heavy" (< 0.5): {"n_gt", "tp", "recall",
     "recall_small", "recall_medium", "recall_large"}}``; ``"mean_iou_tp"``, ``"fp_per_frame"``,
     ``"n_frames"``, ``"iou"``, ``"size_edges_px"``.

@@ -6,6 +6,11 @@ pixels of its unoccluded silhouette (the same faces rasterised alone, clipped to
 exactly 1 when nothing painted after it overlaps it). An agent gets a box iff the box is at
 least ``min_box_px`` pixels wide *and* high and its visible fraction is ``>= min_visible_fraction``.
 Boxes are sorted nearest first (horizontal distance from the camera to the agent centre, ties by id).
+
+A traffic light's pole is drawn but carries no instance id (0, like static geometry): the box
+of a traffic light is its head (housing and lamps), as a detector's would be. The pixels of
+lit lamps are marked in :attr:`CameraFrame.lit_lamp` with their head's id (in the instance
+buffer they carry the head's id like the rest of the head).
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import numpy as np
 
 from ocdrive_env.world.scene import AgentArrays
 
+from .bodies import LIT_LAMP, POLE
 from .raster import SHIFT
 
 if TYPE_CHECKING:
@@ -38,6 +44,9 @@ class CameraFrame:
             (:data:`~ocdrive_env.world.scene.VEHICLE` or ``PEDESTRIAN``). visible_fraction:
             ``float32[M]`` in (0, 1].
         box_distance: ``float32[M]`` horizontal distance camera -> agent centre, metres.
+        lit_lamp: ``int32[H, W]`` the id of the traffic light head whose lit lamp (or, far away,
+            whose housing drawn in the lit colour) covers the pixel, 0 elsewhere; a subset of
+            the pixels where ``instance`` holds that id.
     """
 
     image: np.ndarray
@@ -47,6 +56,7 @@ class CameraFrame:
     box_class: np.ndarray
     visible_fraction: np.ndarray
     box_distance: np.ndarray
+    lit_lamp: np.ndarray
 
     @staticmethod
     def empty(image: np.ndarray) -> "CameraFrame":
@@ -55,7 +65,7 @@ class CameraFrame:
         return CameraFrame(image=image, instance=np.zeros((H, W), np.int32),
                            boxes=np.zeros((0, 4), np.float32), box_ids=np.zeros(0, np.int64),
                            box_class=np.zeros(0, np.int64), visible_fraction=np.zeros(0, np.float32),
-                           box_distance=np.zeros(0, np.float32))
+                           box_distance=np.zeros(0, np.float32), lit_lamp=np.zeros((H, W), np.int32))
 
 
 @dataclass
@@ -66,7 +76,8 @@ class Paint:
         fb: ``int32[H, W]`` face buffer, 1-based index into ``polys`` (0 where no face).
         polys: screen polygons of the faces in painting order. f_part: ``[F]`` part of each face;
         f_col: ``uint8[F, 3]`` its colour. p_obj: ``[P]`` object of each part (buildings
-        ``0 .. nb-1``, then agents). nb, na: numbers of buildings and agents drawn.
+        ``0 .. nb-1``, then agents). p_role: ``int8[P]`` role of each part
+        (:data:`~ocdrive_env.sensors.bodies.BODY` ...). nb, na: numbers of buildings and agents drawn.
         rank: ``[nb + na]`` painting rank. over: ``bool[n, n]`` screen-box overlaps.
         obj_dist: ``[n]`` horizontal distances. obj_box: ``[n, 4]`` screen boxes.
     """
@@ -76,6 +87,7 @@ class Paint:
     f_part: np.ndarray
     f_col: np.ndarray
     p_obj: np.ndarray
+    p_role: np.ndarray
     nb: int
     na: int
     rank: np.ndarray
@@ -101,11 +113,20 @@ def finish_frame(img: np.ndarray, paint: Paint | None, agents: AgentArrays, asel
         return frame
     f_obj = paint.p_obj[paint.f_part]
     nb, na = paint.nb, paint.na
+    f_role = paint.p_role[paint.f_part]
+    if (f_role == POLE).any():                              # poles belong to no box
+        f_obj = np.where(f_role == POLE, -1, f_obj)
     slot_lut = np.zeros(len(paint.polys) + 1, np.int32)     # face -> agent slot 1..na (0: none)
     slot_lut[1:] = np.where(f_obj >= nb, f_obj - nb + 1, 0)
     ids = np.zeros(na + 1, np.int32)
     ids[1:] = np.asarray(agents.ids)[asel]
-    frame.instance = np.take(ids[slot_lut], paint.fb)
+    id_lut = ids[slot_lut]
+    frame.instance = np.take(id_lut, paint.fb)
+    lit = f_role == LIT_LAMP
+    if lit.any():
+        lamp_lut = np.zeros_like(id_lut)
+        lamp_lut[1:][lit] = id_lut[1:][lit]
+        frame.lit_lamp = np.take(lamp_lut, paint.fb)
     boxes = _tight_boxes(frame.instance, paint.fb, slot_lut, na, config.min_box_px)
     if boxes is None:
         return frame

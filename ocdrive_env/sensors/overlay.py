@@ -5,10 +5,12 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ocdrive_env.world.scene import PEDESTRIAN, VEHICLE
+from ocdrive_env.world.scene import PEDESTRIAN, TRAFFIC_LIGHT, VEHICLE
 
-BOX_RGB: dict[int, tuple[int, int, int]] = {VEHICLE: (255, 60, 200), PEDESTRIAN: (60, 255, 60)}
-"""Outline colour per box class: vehicles magenta, pedestrians green."""
+BOX_RGB: dict[int, tuple[int, int, int]] = {VEHICLE: (255, 60, 200), PEDESTRIAN: (60, 255, 60),
+                                            TRAFFIC_LIGHT: (60, 220, 255)}
+"""Outline colour per box class (:data:`~ocdrive_env.world.scene.KIND_NAMES`): vehicles magenta,
+pedestrians green, traffic lights cyan."""
 
 
 def draw_boxes(image: np.ndarray, boxes: np.ndarray, classes: np.ndarray, scores: np.ndarray | None = None,
@@ -18,7 +20,7 @@ def draw_boxes(image: np.ndarray, boxes: np.ndarray, classes: np.ndarray, scores
     written above it when ``scores`` (``float[N]``) is given. Returns ``uint8[H*scale, W*scale, 3]``."""
     img = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
     for i, b in enumerate(boxes):
-        col = BOX_RGB[VEHICLE] if classes[i] == VEHICLE else BOX_RGB[PEDESTRIAN]
+        col = BOX_RGB.get(int(classes[i]), BOX_RGB[VEHICLE])
         x0, y0, x1, y1 = (int(round(v * scale)) for v in b)
         cv2.rectangle(img, (x0, y0), (x1 - 1, y1 - 1), col, 1)
         if scores is not None:

@@ -210,7 +210,12 @@ def painter_order(fp: np.ndarray, dist: np.ndarray, rad: np.ndarray, ob: np.ndar
     front, back = sat_front(fp, I[amb], J[amb], dist, cam)
     if len(front) == 0 or (rank[back] < rank[front]).all():
         return rank, over
-    front, back = sat_front(fp, I, J, dist, cam)
+    # the other overlapping pairs keep the distance order (the nearer object is nearer along
+    # every ray: what sat_front would find for them)
+    Ic, Jc = I[~amb], J[~amb]
+    near_i = dist[Ic] <= dist[Jc]
+    front = np.concatenate([front, np.where(near_i, Ic, Jc)])
+    back = np.concatenate([back, np.where(near_i, Jc, Ic)])
     _topological_rank(rank, front, back, dist)
     return rank, over
 

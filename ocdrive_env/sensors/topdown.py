@@ -1,11 +1,18 @@
-"""Top-down map of a scene (OpenCV, headless): the debug view beside the camera."""
+"""Top-down map of a scene (OpenCV, headless): the debug view beside the camera.
+
+Vehicles are drawn as their footprints, pedestrians as orange dots, traffic light heads as small
+squares in their lit colour, and (when given) each signal's stop line as a bar in its state's
+colour.
+"""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from ocdrive_env.world.scene import PEDESTRIAN, AgentArrays, StaticScene
+from ocdrive_env.world.scene import PEDESTRIAN, TRAFFIC_LIGHT, AgentArrays, StaticScene
+
+from .bodies import LIT_RGB
 
 GROUND_RGB = {
     "grass": (96, 128, 80),
@@ -55,8 +62,10 @@ class TopDownMap:
 
     def draw(self, agents: AgentArrays, ego_corners: np.ndarray | None = None,
              center: np.ndarray | None = None, size_px: tuple[int, int] | None = None,
-             path: np.ndarray | None = None) -> np.ndarray:
-        """The map with agents (vehicles as boxes, pedestrians as dots) and the ego in red.
+             path: np.ndarray | None = None,
+             stop_lines: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """The map with agents (vehicles as boxes, pedestrians as dots, traffic light heads as
+        squares in their lit colour) and the ego in red.
 
         Args:
             agents: road users to draw.
@@ -64,16 +73,31 @@ class TopDownMap:
             center, size_px: crop a window of ``size_px`` (H, W) pixels centred on ``center``;
                 the whole map when None.
             path: optional ``float[T, 2]`` polyline drawn in yellow.
+            stop_lines: optional ``(float[S, 2, 2] segments, int[S] states)``: each signal's stop
+                line (:func:`~ocdrive_env.world.signal_heads.stop_lines`) and its light state,
+                drawn as a bar in the state's colour.
         Returns:
             ``uint8[H, W, 3]`` RGB.
         """
         img = self.base.copy()
         if path is not None and len(path) > 1:
             cv2.polylines(img, [self.to_px(path)], False, (250, 210, 0), 2)
+        if stop_lines is not None:
+            for seg, state in zip(*stop_lines):
+                a, b = self.to_px(seg)
+                cv2.line(img, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), _light_rgb(state),
+                         max(2, int(round(0.6 * self.k))))
         if len(agents):
             corners = agents.corners()
-            for kind, cs, col in zip(agents.kind, corners, agents.color):
-                if kind == PEDESTRIAN:
+            for kind, cs, col, state in zip(agents.kind, corners, agents.color, agents.lights()):
+                if kind == TRAFFIC_LIGHT:
+                    c = self.to_px(cs.mean(0))
+                    r = max(2, int(round(0.6 * self.k)))
+                    cv2.rectangle(img, (int(c[0]) - r, int(c[1]) - r), (int(c[0]) + r, int(c[1]) + r),
+                                  _light_rgb(state), -1)
+                    cv2.rectangle(img, (int(c[0]) - r, int(c[1]) - r), (int(c[0]) + r, int(c[1]) + r),
+                                  (20, 20, 20), 1)
+                elif kind == PEDESTRIAN:
                     c = self.to_px(cs.mean(0))
                     cv2.circle(img, (int(c[0]), int(c[1])), max(2, int(0.5 * self.k)), (255, 140, 0), -1)
                 else:
@@ -94,3 +118,8 @@ class TopDownMap:
         y0 = int(np.clip(y0, 0, padded.shape[0] - H))
         x0 = int(np.clip(x0, 0, padded.shape[1] - W))
         return padded[y0:y0 + H, x0:x0 + W].copy()
+
+
+def _light_rgb(state: int) -> tuple[int, int, int]:
+    """The map colour of a light state (dark grey when none)."""
+    return LIT_RGB.get(int(state), (40, 40, 40))

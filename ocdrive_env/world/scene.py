@@ -16,8 +16,20 @@ import numpy as np
 # Agent kinds (also the box classes of the observation).
 VEHICLE = 0
 PEDESTRIAN = 1
-KIND_NAMES: tuple[str, ...] = ("vehicle", "pedestrian")
-"""Name of each agent kind, indexed by kind (``KIND_NAMES[VEHICLE] == "vehicle"``)."""
+TRAFFIC_LIGHT = 2
+KIND_NAMES: tuple[str, ...] = ("vehicle", "pedestrian", "traffic_light")
+"""Name of each agent kind, indexed by kind (``KIND_NAMES[VEHICLE] == "vehicle"``).
+
+This is THE list of box classes (``box_class`` of the observation, both box streams; the
+detector's classes; the recall-by-class of :mod:`ocdrive_env.sensors.detector_eval`):
+
+====  =================  ===================================================================
+ 0    ``vehicle``        cars, vans, trucks and buses, moving or parked
+ 1    ``pedestrian``     people on sidewalks and crosswalks
+ 2    ``traffic_light``  the head (housing and lamps, not the pole) of a traffic signal
+                         (:mod:`ocdrive_env.world.signal_heads`); static, ``speed`` 0
+====  =================  ===================================================================
+"""
 
 # Ground layers, painted in this order (later on top).
 GROUND_GRASS = 0
@@ -72,12 +84,16 @@ class AgentArrays:
 
     Attributes:
         ids: ``int64[N]`` stable object ids (unique within an episode, never reused; > 0).
-        kind: ``int64[N]`` ``VEHICLE`` or ``PEDESTRIAN``.
+        kind: ``int64[N]`` one of :data:`KIND_NAMES` (``VEHICLE``, ``PEDESTRIAN``, ``TRAFFIC_LIGHT``).
         xy: ``float64[N, 2]`` centre of the footprint on the ground.
-        heading: ``float64[N]`` radians.
-        length, width, height: ``float64[N]`` metres (footprint length along heading).
+        heading: ``float64[N]`` radians (a traffic light head: the direction it faces).
+        length, width, height: ``float64[N]`` metres (footprint length along heading; a traffic
+            light: the head's depth and width, and the height of its top above the ground).
         color: ``uint8[N, 3]`` RGB body colour.
         speed: ``float64[N]`` m/s along heading.
+        light: optional ``int8[N]``: the lit lamp of a traffic light head
+            (:data:`~ocdrive_env.world.signals.GREEN`, ``YELLOW``, ``RED``), -1 for every
+            other agent or a dark head; None (no traffic lights) is the same as all -1.
     """
 
     ids: np.ndarray
@@ -89,9 +105,27 @@ class AgentArrays:
     height: np.ndarray
     color: np.ndarray
     speed: np.ndarray
+    light: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
+
+    def lights(self) -> np.ndarray:
+        """``int8[N]`` :attr:`light`, with -1 everywhere when it is None."""
+        if self.light is None:
+            return np.full(len(self), -1, np.int8)
+        return np.asarray(self.light, np.int8)
+
+    @staticmethod
+    def concat(parts: "list[AgentArrays]") -> "AgentArrays":
+        """The rows of ``parts``, in order (``light`` stays None unless a part has one)."""
+        parts = [p for p in parts if len(p)] or parts[:1]
+        if len(parts) == 1:
+            return parts[0]
+        cols = {f: np.concatenate([getattr(p, f) for p in parts]) for f in _ROW_FIELDS}
+        if any(p.light is not None for p in parts):
+            cols["light"] = np.concatenate([p.lights() for p in parts])
+        return AgentArrays(**cols)
 
     @staticmethod
     def empty() -> "AgentArrays":
@@ -104,6 +138,10 @@ class AgentArrays:
     def corners(self) -> np.ndarray:
         """``float64[N, 4, 2]`` footprint corners, counter-clockwise from front-right."""
         return box_corners(self.xy, self.heading, self.length, self.width)
+
+
+_ROW_FIELDS = ("ids", "kind", "xy", "heading", "length", "width", "height", "color", "speed")
+"""The fields of :class:`AgentArrays` every agent has (``light`` is optional)."""
 
 
 def box_corners(xy: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:

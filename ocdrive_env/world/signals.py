@@ -18,6 +18,12 @@ or south arm (it crosses the north-south road) walks with the east-west green, a
 round. They may *start* crossing only while their group is green with at least
 ``walk_clear_s`` of green left.
 
+Who obeys (:func:`held_by_light`, the one rule for traffic and the expert): a vehicle before its
+stop line does not enter the intersection on red, nor on yellow while it can still stop
+comfortably before the line (``v^2 / (2 decel) < distance``); one that already holds its path
+(traffic's reservation) goes on. On green, priority rules apply only among vehicles the lights
+let go (a car facing red is not yielded to).
+
 Which nodes get lights (``WorldConfig.traffic_lights``): ``"major"`` (default) every node of
 three or more arms where a major road meets another road; ``"all"`` every node of three or
 more arms; ``"none"`` no lights (priority rules only, as before lights existed).
@@ -37,6 +43,22 @@ NO_LIGHT = -1
 """The state of a lane (or an ego) that no light governs."""
 LIGHT_MODES: tuple[str, ...] = ("none", "major", "all")
 """Accepted values of ``WorldConfig.traffic_lights``."""
+
+
+def held_by_light(light: np.ndarray, speed: np.ndarray, to_line: np.ndarray, decel: float) -> np.ndarray:
+    """``bool[n]``: vehicles that must stop at their stop line for the light.
+
+    Args:
+        light: ``int[n]`` the light governing each vehicle's lane (:data:`NO_LIGHT` where none).
+        speed: ``float[n]`` m/s. to_line: ``float[n]`` metres from the front bumper to the stop
+            line (negative once past it). decel: the comfortable deceleration, m/s^2.
+
+    Red holds a vehicle that has not passed its line; yellow holds one that can still stop
+    comfortably before it (``speed^2 / (2 decel) < to_line``).
+    """
+    light, speed, to_line = np.asarray(light), np.asarray(speed), np.asarray(to_line)
+    before = to_line > -0.3
+    return before & ((light == RED) | ((light == YELLOW) & (speed * speed / (2.0 * decel) < to_line)))
 
 
 @dataclass(frozen=True)
@@ -149,7 +171,10 @@ class Signals:
             if cw.node in signalised:
                 d = [k for k, v in town.arms[cw.node].items() if v == cw.arm][0]
                 self.crosswalk_group[ci] = 0 if d in (1, 3) else 1
-        self._crosswalk_node = np.array([cw.node for cw in town.crosswalks], np.int64)
+        lit = self.crosswalk_group >= 0
+        self._crosswalk_lit = lit
+        self._crosswalk_offset = np.array([self.offset_s[cw.node] if ok else 0.0
+                                           for cw, ok in zip(town.crosswalks, lit)], np.float64)
         self._node_of = np.array([s.node for s in self.signals], np.int64)
         self._group_of = np.array([s.group for s in self.signals], np.int64)
         self._offset_of = np.array([self.offset_s[s.node] for s in self.signals], np.float64)
@@ -192,14 +217,6 @@ class Signals:
         """``bool[C]`` per crosswalk: pedestrians may start crossing now (always true at a
         crosswalk without lights)."""
         tm = self.timing
-        out = np.ones(len(self.crosswalk_group), bool)
-        lit = self.crosswalk_group >= 0
-        if not lit.any() or not len(self.signals):
-            return out
         half = tm.green_s + tm.yellow_s + tm.all_red_s
-        node_tau = {c: (t + off) % tm.cycle_s for c, off in self.offset_s.items()}
-        for ci in np.nonzero(lit)[0]:
-            g = int(self.crosswalk_group[ci])
-            tau = (node_tau[self._crosswalk_node[ci]] - g * half) % tm.cycle_s
-            out[ci] = tau < tm.green_s - tm.walk_clear_s
-        return out
+        tau = (t + self._crosswalk_offset - np.maximum(self.crosswalk_group, 0) * half) % tm.cycle_s
+        return ~self._crosswalk_lit | (tau < tm.green_s - tm.walk_clear_s)

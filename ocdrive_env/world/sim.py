@@ -16,9 +16,13 @@ from ..spec import COLLISION_KINDS, NO_COLLISION, frames_for
 from .ego import Ego, EgoParams
 from .geometry import boxes_overlap, points_in_convex
 from .highway import Highway, HighwayLayout, generate_highway
+from .infractions import RedLightWatch, ego_held
+from .parked import ParkedCars
 from .pedestrians import Pedestrians
+from .route_plan import RoutePlan
 from .scene import AgentArrays, StaticScene, box_corners
-from .signals import NO_LIGHT, Signals
+from .signal_heads import head_agents
+from .signals import GREEN, NO_LIGHT, Signals
 from .town import Town, TownLayout, generate_town
 from .traffic import Traffic
 
@@ -27,6 +31,8 @@ if TYPE_CHECKING:
     from ..locations import Location
 
 VEHICLE_COLLISION, PEDESTRIAN_COLLISION, STATIC_COLLISION = COLLISION_KINDS
+CROSSING_PEDESTRIAN_R = 1.6
+"""Half size (m) a pedestrian on the road counts for in traffic's corridors."""
 
 
 @lru_cache(maxsize=8)
@@ -54,6 +60,8 @@ class FrameEvents:
         progress_m: metres driven along the road this frame (the displacement projected on the
             direction of the lane under the ego; 0 when no lane runs the ego's way).
         x, y, heading, speed: ego pose and speed after the frame.
+        red_light: the signal whose red light the ego ran this frame, or -1
+            (:class:`~ocdrive_env.world.infractions.RedLightWatch`).
     """
 
     collision: str
@@ -65,6 +73,7 @@ class FrameEvents:
     y: float
     heading: float
     speed: float
+    red_light: int = -1
 
 
 class World:
@@ -140,14 +149,21 @@ class World:
             if self.is_urban else None
         self.lane_light = self._lane_lights()
         self.traffic = Traffic(g.lanes, g.lane_info, getattr(g, "conflicts", None), self.rng, cfg.speed_limit)
-        self.pedestrians = Pedestrians(*self._ped_graph(), rng=self.rng, midblock_prob=cfg.midblock_crossing_prob) \
-            if self.is_urban else None
+        self.parked = ParkedCars.place(g.parking, cfg.parked_fraction, self.sub_rngs["parked"]) \
+            if self.is_urban else ParkedCars.empty()
+        self.pedestrians = Pedestrians(*self._ped_graph(), rng=self.rng, midblock_prob=cfg.midblock_crossing_prob,
+                                       lit_crosswalks=self.signals.crosswalk_group >= 0) if self.is_urban else None
         self._place_ego()
+        self.route_plan = RoutePlan(g.lanes, g.lane_info, self.sub_rngs["route"], self.is_urban)
+        self.route_plan.start(self.ego.xy, self.ego.heading)
         self._claim: frozenset[int] = frozenset()
         self._ego_wait_s = 0.0
+        self._ego_light_held = False   # standing before a red or yellow stop line (pedestrians walk past)
         self._in_contact: tuple[int, ...] | str = ()
         self._contact_kind = NO_COLLISION
         self._populate(initial=True)
+        self._red_watch = RedLightWatch()
+        self._red_watch.arm(self)
 
     def _lane_lights(self) -> np.ndarray:
         """``int8[n_lanes]``: the light governing each lane now, or ``NO_LIGHT``."""
@@ -258,7 +274,10 @@ class World:
             a, b, _ = edges[rng.integers(len(edges))]
             if rng.random() < 0.5:
                 a, b = b, a
-            frac = float(rng.uniform(0.05, 0.95))
+            # a share start a few metres before the crossing at the end of their block: groups
+            # gather at the corners
+            corner = rng.random() < cfg.corner_pedestrian_share
+            frac = float(rng.uniform(0.88, 0.98) if corner else rng.uniform(0.05, 0.95))
             p = g.ped_nodes[a] + frac * (g.ped_nodes[b] - g.ped_nodes[a])
             if np.hypot(*(p - ego)) < (8.0 if initial else 40.0):
                 continue
@@ -305,13 +324,16 @@ class World:
 
     # ------------------------------------------------------------------ stepping
     def agents(self) -> AgentArrays:
-        """Every road user but the ego (vehicles first, then pedestrians)."""
-        a = self.traffic.arrays()
-        if self.pedestrians is None or len(self.pedestrians) == 0:
-            return a
-        b = self.pedestrians.arrays()
-        return AgentArrays(*[np.concatenate([getattr(a, f), getattr(b, f)]) for f in
-                             ("ids", "kind", "xy", "heading", "length", "width", "height", "color", "speed")])
+        """Every road user but the ego (vehicles first: traffic, then parked cars; then pedestrians),
+        then the traffic light heads in their current state (:func:`.signal_heads.head_agents`)."""
+        parts = [self.traffic.arrays()]
+        if len(self.parked):
+            parts.append(self.parked.arrays())
+        if self.pedestrians is not None and len(self.pedestrians):
+            parts.append(self.pedestrians.arrays())
+        if self.signals is not None and len(self.signals):
+            parts.append(head_agents(self.signals, self.time_s))
+        return AgentArrays.concat(parts)
 
     def ego_corners(self) -> np.ndarray:
         e, p = self.ego, self.ego_params
@@ -333,9 +355,10 @@ class World:
         if peds is not None and len(peds):
             crossing = peds.crossing_mask()
             obs_xy = np.vstack([ego_xy[None], peds.xy[crossing]])
-            # a crossing pedestrian counts a step wider than its body, so that a car sees it before it
-            # steps in front of the bumper
-            obs_r = np.concatenate([[ego_r], np.full(int(crossing.sum()), 0.9)])
+            # a crossing pedestrian counts wider than its body, so that a car sees it before it steps
+            # in front of the bumper: from the kerb it walks the parking strip first (a car slows
+            # for someone stepping off the kerb between parked cars, as drivers do)
+            obs_r = np.concatenate([[ego_r], np.full(int(crossing.sum()), CROSSING_PEDESTRIAN_R)])
             busy = peds.crosswalk_busy(len(self.geometry.crosswalks))
         else:
             obs_xy, obs_r = ego_xy[None], np.array([ego_r])
@@ -345,17 +368,29 @@ class World:
             self._update_claim(dt)
         tr.step(dt, obs_xy, obs_r, busy, ego_xy if self.is_urban else None,
                 ego_claim=self._claim,
-                ego_pose=None if self.is_urban else (e.x, e.y, e.heading))
+                ego_pose=None if self.is_urban else (e.x, e.y, e.heading), lane_light=self.lane_light,
+                band_busy=tr.bands.busy(*peds.on_crossings()) if peds is not None else None)
         if peds is not None:
             veh_xy = np.vstack([tr.xy, ego_xy[None]])
             veh_h = np.concatenate([tr.heading, [self.ego.heading]])
             veh_v = np.concatenate([tr.v, [self.ego.speed]])
-            peds.step(dt, veh_xy, veh_h, veh_v)
+            p = self.ego_params
+            peds.step(dt, veh_xy, veh_h, veh_v, walk=self.signals.walk(self.time_s),
+                      veh_held=np.append(tr.held, self._ego_light_held),
+                      veh_size=(np.append(tr.length, p.length_m), np.append(tr.width, p.width_m)))
         self.time_s += dt
         self.frame += 1
         self.lane_light = self._lane_lights()
+        self.route_plan.update(self.ego.xy, self.ego.heading)
         self._populate()
-        return self._events(x0, y0)
+        red = self._red_watch.crossed(self)
+        self._red_watch.arm(self)
+        return self._events(x0, y0, red)
+
+    def ego_held(self) -> str:
+        """Why the ego may legitimately stand still now (``"red-light"``, ``"queue"``, ...), or
+        ``""`` (:func:`~ocdrive_env.world.infractions.ego_held`)."""
+        return ego_held(self)
 
     def ego_claim(self) -> frozenset[int]:
         """Intersection paths the ego holds, as traffic sees it (computed once per frame):
@@ -366,13 +401,16 @@ class World:
         * when it has waited at a stop line for ``EGO_TURN_AFTER_S`` seconds, every connector
           leaving its lane for the next ``EGO_TURN_FOR_S`` seconds: it gets its turn, as a car that
           has waited long does (then the claim lapses, so a car that never moves cannot block the
-          intersection for good).
+          intersection for good). Time before a red or yellow light does not count, and on a
+          green light the turn comes after ``EGO_TURN_AFTER_GREEN_S`` (only oncoming traffic of
+          the same green is then held, as a left-turner goes first when the light turns green).
 
         Traffic treats them as reserved, whoever drives the ego.
         """
         return self._claim
 
     EGO_TURN_AFTER_S = 5.0
+    EGO_TURN_AFTER_GREEN_S = 2.0
     EGO_TURN_FOR_S = 10.0
 
     def _update_claim(self, dt: float) -> None:
@@ -391,6 +429,7 @@ class World:
                 if dist[i] < 2.5 and abs((hd - e.heading + np.pi) % (2 * np.pi) - np.pi) < np.radians(60):
                     claim.add(c)
         waiting = False
+        self._ego_light_held = False
         near = self.lanes.nearest(e.xy, e.heading, max_heading_diff=np.radians(45))
         if near is not None and self.lane_info[near[0]].kind == "road" and abs(near[2]) < 2.5:
             lane, s = near[0], near[1]
@@ -399,18 +438,22 @@ class World:
             leaving = [c for c in info.successors if self.lane_info[c].kind == "connector"]
             if e.speed > 0.5 and to_line < e.speed ** 2 / (2 * 3.0) + 3.0:
                 claim.update(leaving)
-            if leaving and e.speed < 0.5 and to_line < 4.0:
+            # waiting at a red or yellow light is not waiting for a turn
+            light_held = self.lane_light[lane] not in (NO_LIGHT, GREEN)
+            self._ego_light_held = bool(light_held and e.speed < 0.5 and to_line > 0.0)
+            if leaving and e.speed < 0.5 and to_line < 4.0 and not light_held:
                 waiting = True
                 self._ego_wait_s += dt
-                if self._ego_wait_s > self.EGO_TURN_AFTER_S + self.EGO_TURN_FOR_S:
+                after = self.EGO_TURN_AFTER_GREEN_S if self.lane_light[lane] == GREEN else self.EGO_TURN_AFTER_S
+                if self._ego_wait_s > after + self.EGO_TURN_FOR_S:
                     self._ego_wait_s = 0.0
-                elif self._ego_wait_s > self.EGO_TURN_AFTER_S:
+                elif self._ego_wait_s > after:
                     claim.update(leaving)
         if not waiting:
             self._ego_wait_s = 0.0
         self._claim = frozenset(claim)
 
-    def _events(self, x0: float, y0: float) -> FrameEvents:
+    def _events(self, x0: float, y0: float, red_light: int = -1) -> FrameEvents:
         e = self.ego
         corners = self.ego_corners()
         kind, ids = self._contacts(corners)
@@ -425,13 +468,15 @@ class World:
         else:
             progress = 0.0
         return FrameEvents(collision=kind, new_collision=bool(new), collided_ids=ids, offroad=offroad,
-                           progress_m=float(progress), x=e.x, y=e.y, heading=e.heading, speed=e.speed)
+                           progress_m=float(progress), x=e.x, y=e.y, heading=e.heading, speed=e.speed,
+                           red_light=int(red_light))
 
     def _contacts(self, corners: np.ndarray) -> tuple[str, tuple[int, ...]]:
         e = self.ego
         reach = np.hypot(self.ego_params.length_m, self.ego_params.width_m) / 2
         hits: dict[str, list[int]] = {PEDESTRIAN_COLLISION: [], VEHICLE_COLLISION: []}
-        for kind, group in ((VEHICLE_COLLISION, self.traffic), (PEDESTRIAN_COLLISION, self.pedestrians)):
+        for kind, group in ((VEHICLE_COLLISION, self.traffic), (VEHICLE_COLLISION, self.parked),
+                            (PEDESTRIAN_COLLISION, self.pedestrians)):
             if group is None or len(group) == 0:
                 continue
             d = np.hypot(group.xy[:, 0] - e.x, group.xy[:, 1] - e.y)
@@ -440,7 +485,7 @@ class World:
                 near = np.nonzero(d < reach + r)[0]
                 if len(near):
                     bc = box_corners(group.xy[near], group.heading[near], group.length[near], group.width[near])
-                    hits[kind] = [int(group.ids[i]) for i in near[boxes_overlap(corners, bc)]]
+                    hits[kind] += [int(group.ids[i]) for i in near[boxes_overlap(corners, bc)]]
             else:
                 near = np.nonzero(d < reach + 0.5)[0]
                 if len(near):
@@ -482,8 +527,9 @@ class World:
         """Separate the ego from whatever it touches so that driving can continue.
 
         Road users in contact are removed (respawned elsewhere later, keeping the density); if the
-        ego touches a static object or is off the road, it is put back on the centre of the
-        nearest lane running its way, a few metres back, at rest.
+        ego touches a static object or a parked car (parked cars stay) or is off the road, it is put
+        back on the centre of the nearest lane running its way, a few metres back, at rest (no
+        parked car reaches into a lane).
         """
         kind, ids = self._contacts(self.ego_corners())
         if ids:
@@ -495,12 +541,13 @@ class World:
                 for r in sorted(prow, reverse=True):
                     self._remove_pedestrian(int(r))
         offroad = not bool(points_in_convex(self.ego.xy[None], self._drivable).any())
-        if self._contacts(self.ego_corners())[0] == STATIC_COLLISION or offroad:
+        if self._contacts(self.ego_corners())[0] != NO_COLLISION or offroad:   # static or parked
             lane, s, _, _ = self.nearest_lane()
             s = max(0.0, s - 3.0)
             xy, h = self.lanes.pose(np.array([lane]), np.array([s]))
             self.ego.x, self.ego.y, self.ego.heading = float(xy[0, 0]), float(xy[0, 1]), float(h[0])
             self.ego.speed, self.ego.steer_angle = 0.0, 0.0
+            self.route_plan.update(self.ego.xy, self.ego.heading)
         self._contact_kind, self._in_contact = NO_COLLISION, ()
 
     def _remove_pedestrian(self, row: int) -> None:

@@ -10,7 +10,9 @@ A town is generated from one integer seed, deterministically. The layout:
   a minor/minor crossing the east-west road has the right of way. Left turns yield to oncoming
   traffic of the same road.
 * Every approach has a zebra crossing and a stop line just before the intersection box.
-  Sidewalks run along both sides of every road; buildings stand back from the sidewalks.
+  Between the outer driving lane and the kerb runs a parking strip (``parking_lane_m``, part of
+  the drivable asphalt; :mod:`.parked` puts the parked cars there). Sidewalks run along both
+  sides of every road; buildings stand back from the sidewalks.
 
 The lanes are registered in a highway-env :class:`~highway_env.road.road.RoadNetwork` (so the
 usual highway-env tools work on ``town.network``) and compiled into a :class:`LaneTable` for the
@@ -31,6 +33,7 @@ import numpy as np
 from highway_env.road.road import RoadNetwork
 
 from .lanes import LaneInfo, LaneTable
+from .parked import KerbSlots, kerb_slots
 from .scene import StaticScene
 from .town_grid import DIRS, TownGrid, TownLayout, build_grid
 from .town_lanes import Crosswalk, add_crosswalks, build_lanes
@@ -61,11 +64,17 @@ class Town:
     drivable: list[np.ndarray]             # convex quads of the asphalt
     scene: StaticScene
     network: RoadNetwork
+    parking: KerbSlots                     # where cars may park (:mod:`.parked`)
 
-    def road_half_width(self, p: int, q: int) -> float:
+    def road_lanes_each_way(self, p: int, q: int) -> int:
+        """Driving lanes each way of the road between neighbours ``p`` and ``q``."""
         i = 0 if self.grid_index[p][1] == self.grid_index[q][1] else 1
         major = (self.grid_index[p][1] in self.major_x) if i == 0 else (self.grid_index[p][0] in self.major_y)
-        return (2 if major else 1) * self.layout.lane_width_m
+        return 2 if major else 1
+
+    def road_half_width(self, p: int, q: int) -> float:
+        """Centre line to kerb of the road between ``p`` and ``q`` (driving lanes and parking strip)."""
+        return self.road_lanes_each_way(p, q) * self.layout.lane_width_m + self.layout.parking_lane_m
 
 
 def generate_town(seed: int, layout: TownLayout = TownLayout()) -> Town:
@@ -85,6 +94,7 @@ def generate_town(seed: int, layout: TownLayout = TownLayout()) -> Town:
         lane_info=lanes.infos, conflicts=lanes.conflicts, crosswalks=crosswalks,
         ped_nodes=np.array(peds.points), ped_edges=peds.edges, ped_sidewalk_edges=peds.sidewalk_edges,
         drivable=ground.drivable, scene=scene, network=lanes.net,
+        parking=kerb_slots(seed, layout, lanes.table, lanes.infos),
     )
 
 

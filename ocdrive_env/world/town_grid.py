@@ -31,6 +31,11 @@ class TownLayout:
     box_margin_m: float = 4.0
     removed_links: int = 1
     building_setback_m: float = 1.5
+    parking_lane_m: float = 2.4
+    """Width of the parking strip between the outer driving lane and the kerb, on both sides of
+    every road (0: none). Driving lanes keep their place relative to the centre line; the
+    kerbs, sidewalks, crosswalks, node boxes and buildings stand this much further out. 2.4 m
+    holds a 2.1 m wide van with 0.1 m to the kerb and 0.2 m to the lane."""
 
 
 @dataclass
@@ -60,6 +65,11 @@ class TownGrid:
         """Lanes each way of the road leaving node ``p`` in direction ``d``."""
         i, j = self.grid_index[p]
         return (2 if j in self.major_x else 1) if d in (0, 2) else (2 if i in self.major_y else 1)
+
+    def half_width(self, p: int, d: int) -> float:
+        """Centre line to kerb of the road leaving node ``p`` in direction ``d``: its driving
+        lanes and the parking strip."""
+        return self.n_lanes(p, d) * self.layout.lane_width_m + self.layout.parking_lane_m
 
     def ext(self, p: int, d: int) -> float:
         """Half-size of node ``p``'s box along direction ``d``."""
@@ -122,11 +132,11 @@ def _arms(rng: np.random.Generator, layout: TownLayout, grid_index: list[tuple[i
 
 
 def _extents(grid: TownGrid) -> np.ndarray:
-    """Half-size of each node's box: the half width of the crossing road plus a margin."""
-    w, margin = grid.layout.lane_width_m, grid.layout.box_margin_m
+    """Half-size of each node's box: the half width (kerb to kerb) of the crossing road plus a margin."""
+    margin = grid.layout.box_margin_m
     extent = np.zeros((len(grid.grid_index), 2))
     for k in range(len(grid.grid_index)):
-        hx = max([grid.n_lanes(k, d) * w for d in (1, 3) if d in grid.arms[k]], default=0.0)
-        hy = max([grid.n_lanes(k, d) * w for d in (0, 2) if d in grid.arms[k]], default=0.0)
+        hx = max([grid.half_width(k, d) for d in (1, 3) if d in grid.arms[k]], default=0.0)
+        hy = max([grid.half_width(k, d) for d in (0, 2) if d in grid.arms[k]], default=0.0)
         extent[k] = (hx + margin, hy + margin)
     return extent

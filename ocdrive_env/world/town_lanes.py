@@ -206,14 +206,14 @@ def _conflicts(table: LaneTable, infos: list[LaneInfo]) -> list[set[int]]:
 def add_crosswalks(grid: TownGrid, lg: LaneGraph) -> list[Crosswalk]:
     """A zebra crossing on every arm, just outside the box, with a stop line before it: the
     lanes crossing it learn where it is (``LaneInfo.crosswalks``, ``stop_back_m``)."""
-    sw, cwl, w = grid.layout.sidewalk_width_m, grid.layout.crosswalk_length_m, lg.width
+    sw, cwl = grid.layout.sidewalk_width_m, grid.layout.crosswalk_length_m
     infos = lg.infos
     crosswalks: list[Crosswalk] = []
     for c in range(len(grid.grid_index)):
         for d, q in sorted(grid.arms[c].items()):
             u = DIRS[d]
             r = np.array([u[1], -u[0]])
-            hw = grid.n_lanes(c, d) * w
+            hw = grid.half_width(c, d)          # kerb to kerb, over the parking strips too
             mid = grid.nodes[c] + u * (grid.ext(c, d) + cwl / 2)
             quad = oriented_rect(mid, u, cwl / 2, hw)
             ends = np.array([mid + r * (hw + sw / 2), mid - r * (hw + sw / 2)])

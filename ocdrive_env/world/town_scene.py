@@ -75,7 +75,8 @@ def _road(grid: TownGrid, ground: Ground, c: int, q: int) -> None:
     d = grid.direction(c, q)
     u = DIRS[d]
     r = np.array([u[1], -u[0]])
-    hw = grid.n_lanes(c, d) * w
+    hw = grid.half_width(c, d)        # centre line to kerb (the parking strip is asphalt too)
+    dw = grid.n_lanes(c, d) * w       # centre line to the outer edge of the driving lanes
     a = grid.nodes[c] + u * grid.extent[c][0 if d == 0 else 1]
     b = grid.nodes[q] - u * grid.extent[q][0 if d == 0 else 1]
     L = float(np.linalg.norm(b - a))
@@ -95,7 +96,7 @@ def _road(grid: TownGrid, ground: Ground, c: int, q: int) -> None:
         ground.yellow.append(oriented_rect(midm + r * 0.12, u, Lm / 2, 0.06))
         ground.yellow.append(oriented_rect(midm - r * 0.12, u, Lm / 2, 0.06))
         for s_ in (1, -1):
-            ground.white.append(oriented_rect(midm + r * s_ * (hw - 0.25), u, Lm / 2, 0.08))
+            ground.white.append(oriented_rect(midm + r * s_ * (dw - 0.25), u, Lm / 2, 0.08))
             if grid.n_lanes(c, d) == 2:
                 ground.white += dashes(a_m + r * s_ * w, b_m + r * s_ * w, 0.14, 3.0, 6.0)
     # stop lines across the approach lanes at both ends
@@ -104,16 +105,16 @@ def _road(grid: TownGrid, ground: Ground, c: int, q: int) -> None:
         uu = u * sgn
         rr_ = np.array([uu[1], -uu[0]])
         sl = end_pt - uu * (cwl + 0.5)
-        ground.white.append(oriented_rect(sl + rr_ * hw / 2, uu, 0.2, hw / 2 - 0.1))
+        ground.white.append(oriented_rect(sl + rr_ * dw / 2, uu, 0.2, dw / 2 - 0.1))
 
 
 def _zebra_stripes(grid: TownGrid, ground: Ground, crosswalks: list[Crosswalk]) -> None:
-    cwl, w = grid.layout.crosswalk_length_m, grid.layout.lane_width_m
+    cwl = grid.layout.crosswalk_length_m
     for cw in crosswalks:
         d = grid.direction(cw.node, cw.arm)
         u = DIRS[d]
         r = np.array([u[1], -u[0]])
-        hw = grid.n_lanes(cw.node, d) * w
+        hw = grid.half_width(cw.node, d)
         mid = cw.quad.mean(axis=0)
         n_str = int(hw * 2 / 1.0)
         for t in np.linspace(-hw + 0.5, hw - 0.5, n_str):
@@ -151,7 +152,7 @@ def build_buildings(rng: np.random.Generator, grid: TownGrid, ground: Ground
     """A row of buildings along each of the four sides of every block, standing back from the
     roads and sidewalks: footprints ``float[4, 2]``, heights and colours, drawn from ``rng``."""
     w, sw = grid.layout.lane_width_m, grid.layout.sidewalk_width_m
-    margin = 2 * w + sw + grid.layout.building_setback_m
+    margin = 2 * w + grid.layout.parking_lane_m + sw + grid.layout.building_setback_m
     road_rects = ground.roads + ground.sidewalks
     fps, hts, cols = [], [], []
     for x0, x1, y0, y1 in _blocks(grid):

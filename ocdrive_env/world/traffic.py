@@ -9,7 +9,10 @@ or anything standing in its corridor (the ego, a pedestrian crossing mid-block).
 Right of way at intersections is a reservation: a vehicle may enter a connector (a path
 through an intersection box) only when it is first in its lane, no conflicting connector is
 reserved or occupied, no vehicle with higher priority is about to enter a conflicting one, its
-exit crosswalk is clear and its exit lane has room. highway-env's ``RegulatedRoad`` instead
+exit crosswalk is clear and its exit lane has room. At a signalised intersection it also needs
+its light (:func:`~ocdrive_env.world.signals.held_by_light`: not red, not a yellow it can still
+stop for), and it yields only to vehicles whose light lets them go; a vehicle that reserved its
+path before the light changed goes on. highway-env's ``RegulatedRoad`` instead
 deep-copies vehicles to predict pairwise conflicts every tick; reservations are O(vehicles) and
 cannot deadlock, because a reservation is only taken when the whole path is free.
 
@@ -23,8 +26,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .crossings import CrosswalkBands
 from .lanes import LaneInfo, LaneTable
 from .scene import VEHICLE, AgentArrays
+from .signals import held_by_light
 
 CAR_COLORS = np.array([
     [200, 30, 30], [30, 60, 170], [230, 230, 230], [25, 25, 25], [150, 150, 155], [200, 170, 20],
@@ -47,6 +52,16 @@ class DriverParams:
     yield_time_s: float = 4.0        # a lower-priority vehicle waits for one this close (time)
     max_wait_s: float = 8.0          # after waiting this long at a stop line, go when paths are free
     lane_change_duration_s: float = 2.5
+
+
+def vehicle_dims(rng: np.random.Generator) -> tuple[float, float, float]:
+    """Length, width and height (m) of a new vehicle: 80 % cars, 15 % vans, 5 % trucks."""
+    kind = rng.random()
+    if kind < 0.8:
+        return rng.uniform(4.0, 4.8), rng.uniform(1.7, 1.9), rng.uniform(1.4, 1.6)
+    if kind < 0.95:
+        return rng.uniform(5.0, 5.6), rng.uniform(1.9, 2.1), rng.uniform(1.9, 2.3)
+    return rng.uniform(7.0, 9.0), rng.uniform(2.3, 2.5), rng.uniform(2.8, 3.3)
 
 
 def idm(v: np.ndarray, v0: np.ndarray, gap: np.ndarray, dv: np.ndarray, p: DriverParams) -> np.ndarray:
@@ -82,12 +97,17 @@ class Traffic:
         self.prev: list[int] = []           # lane before the current one
         self.lc_timer = np.zeros(0)
         self.held_stopped = np.zeros(0)  # seconds standing still while holding a reservation not yet entered
+        self.waited_go = np.zeros(0)     # seconds at standstill that no light explains (patience)
+        self.held = np.zeros(0, bool)    # held by its light at the last tick
         self.xy = np.zeros((0, 2))
         self.heading = np.zeros(0)
         self.accel = np.zeros(0)
         self.is_connector = np.array([li.kind == "connector" for li in info])
         self.is_turn = np.array([li.turn != "straight" for li in info])
         self.road_lanes = np.array([li.index for li in info if li.kind != "connector"])
+        self.stop_back = np.array([li.stop_back_m for li in info])
+        self.bands = CrosswalkBands(lanes, info)
+        self._band_busy: np.ndarray | None = None
         # connectors leaving the same approach lane share their first metres
         self.siblings: list[list[int]] = [[] for _ in info]
         for li in info:
@@ -112,13 +132,7 @@ class Traffic:
     def add(self, vid: int, lane: int, s: float, v: float | None = None) -> None:
         """Place a new vehicle (random size and colour) at ``s`` on ``lane``."""
         rng = self.rng
-        kind = rng.random()
-        if kind < 0.8:
-            L, W, H = rng.uniform(4.0, 4.8), rng.uniform(1.7, 1.9), rng.uniform(1.4, 1.6)
-        elif kind < 0.95:
-            L, W, H = rng.uniform(5.0, 5.6), rng.uniform(1.9, 2.1), rng.uniform(1.9, 2.3)
-        else:
-            L, W, H = rng.uniform(7.0, 9.0), rng.uniform(2.3, 2.5), rng.uniform(2.8, 3.3)
+        L, W, H = vehicle_dims(rng)
         v0 = self.speed_limit * rng.uniform(0.8, 1.0)
         self.ids = np.append(self.ids, vid)
         self.lane = np.append(self.lane, lane)
@@ -133,6 +147,8 @@ class Traffic:
         self.stopped_for = np.append(self.stopped_for, 0.0)
         self.lc_timer = np.append(self.lc_timer, rng.uniform(0, 2))
         self.held_stopped = np.append(self.held_stopped, 0.0)
+        self.waited_go = np.append(self.waited_go, 0.0)
+        self.held = np.append(self.held, False)
         self.accel = np.append(self.accel, 0.0)
         self.routes.append([])
         self.reserved.append(-1)
@@ -145,7 +161,7 @@ class Traffic:
         keep = np.ones(len(self.ids), bool)
         keep[np.asarray(rows, dtype=np.int64)] = False
         for name in ("ids", "lane", "s", "v", "v0", "length", "width", "height", "color", "lat",
-                     "stopped_for", "lc_timer", "held_stopped", "accel", "xy", "heading"):
+                     "stopped_for", "lc_timer", "held_stopped", "waited_go", "held", "accel", "xy", "heading"):
             setattr(self, name, getattr(self, name)[keep])
         self.routes = [r for r, k in zip(self.routes, keep) if k]
         self.reserved = [r for r, k in zip(self.reserved, keep) if k]
@@ -173,7 +189,8 @@ class Traffic:
     # ------------------------------------------------------------------ one tick
     def step(self, dt: float, obstacles_xy: np.ndarray, obstacles_radius: np.ndarray,
              crosswalk_busy: np.ndarray, ego_xy: np.ndarray | None, ego_claim: frozenset[int] = frozenset(),
-             ego_pose: tuple[float, float, float] | None = None) -> None:
+             ego_pose: tuple[float, float, float] | None = None, lane_light: np.ndarray | None = None,
+             band_busy: np.ndarray | None = None) -> None:
         """Advance every vehicle by ``dt`` seconds.
 
         Args:
@@ -185,10 +202,17 @@ class Traffic:
             ego_claim: connectors the ego is on or is committed to (too close to stop): treated as
                 reserved, so no vehicle enters a path that conflicts with them.
             ego_pose: ``(x, y, heading)`` of the ego; no vehicle changes lanes into the ego's flank.
+            lane_light: ``int8[n_lanes]`` the light governing each lane
+                (:mod:`~ocdrive_env.world.signals` states, -1 where none), or None (no lights).
+            band_busy: ``bool[B]`` per lane stretch of a crosswalk (:attr:`bands`), whether a
+                pedestrian is in it or about to be; when given, a vehicle waits only for its own
+                lane's stretch instead of the whole ``crosswalk_busy`` crosswalk.
         """
         n = len(self.ids)
         if n == 0:
             return
+        self.held = self.held_by_light(lane_light)
+        self._band_busy = band_busy
         by_lane = self._by_lane()
         reserved = set(r for r in self.reserved if r >= 0) | self._occupied() | set(ego_claim)
         approaching: list[tuple[int, int, float]] = []   # (vehicle, connector, time to stop line)
@@ -202,6 +226,23 @@ class Traffic:
         self._lane_transitions()
         self._lane_changes(dt, by_lane, ego_pose)
         self._update_pose()
+
+    def to_stop_line(self) -> np.ndarray:
+        """``float[n]`` metres from each vehicle's front bumper to the stop line at the end of
+        its lane (meaningful on road lanes that end at an intersection)."""
+        L = self.lanes.length
+        return L[self.lane] - self.s - self.length / 2 - self.stop_back[self.lane]
+
+    def held_by_light(self, lane_light: np.ndarray | None) -> np.ndarray:
+        """``bool[n]``: vehicles their light holds at the stop line now (none when
+        ``lane_light`` is None); a vehicle holding a reservation is not held."""
+        if lane_light is None or len(self.ids) == 0:
+            return np.zeros(len(self.ids), bool)
+        held = held_by_light(lane_light[self.lane], self.v, self.to_stop_line(), self.p.decel_comfort)
+        if held.any():
+            nxt = np.array([r[0] if r else -1 for r in self.routes])
+            held &= np.asarray(self.reserved) != nxt
+        return held
 
     def _by_lane(self) -> dict[int, list[int]]:
         """Vehicles on each lane, sorted by s; half-way through a lane change, a body still
@@ -250,8 +291,8 @@ class Traffic:
         for ln in path:
             if base > p.lookahead_m:
                 break
-            for cw, a, b in self.info[ln].crosswalks:
-                if crosswalk_busy[cw]:
+            for j, (cw, a, b) in enumerate(self.info[ln].crosswalks):
+                if self._crossing_busy(ln, j, cw, crosswalk_busy):
                     d_front = base + a - half
                     d_back = base + b + half
                     if d_back > 0 and d_front > -0.5:   # not yet on it
@@ -260,6 +301,12 @@ class Traffic:
                             gap, lead_v = max(g, 0.0), 0.0
             base += L[ln]
         return gap, lead_v
+
+    def _crossing_busy(self, lane: int, j: int, cw: int, crosswalk_busy: np.ndarray) -> bool:
+        """Whether the ``j``-th crosswalk stretch of ``lane`` (crosswalk ``cw``) is busy this tick."""
+        if self._band_busy is not None:
+            return bool(self._band_busy[self.bands.of_lane[lane][j]])
+        return bool(crosswalk_busy[cw])
 
     def _leader(self, k: int, path: list[int], by_lane: dict[int, list[int]]) -> tuple[float, float] | None:
         """Gap to and speed of the first vehicle ahead of ``k`` along ``path`` (its lane, then
@@ -275,6 +322,10 @@ class Traffic:
             cand = by_lane.get(ln, [])
             if depth == 0:
                 cand = ks[pos + 1:]
+                if self.siblings[ln]:   # on a connector: a sibling's vehicle still in the shared metres
+                    cand = cand + [j for o in self.siblings[ln] for j in by_lane.get(o, [])
+                                   if self.s[k] < self.s[j] < self.length[j] + 8.0]
+                    cand.sort(key=lambda j: self.s[j])
             elif self.siblings[ln]:
                 cand = cand + [j for o in self.siblings[ln] for j in by_lane.get(o, [])
                                if self.s[j] < self.length[j] + 8.0]
@@ -311,6 +362,8 @@ class Traffic:
                 continue
             if ttl * max(self.v[k], 0.5) > max(self.v[k] ** 2 / (2 * p.decel_comfort) + 6.0, 8.0):
                 continue  # not close enough to decide yet
+            if self.held[k]:
+                continue  # red, or a yellow it can still stop for
             if self._may_enter(k, con, reserved, approaching, crosswalk_busy, by_lane, ego_xy):
                 self.reserved[k] = con
                 self.held_stopped[k] = 0.0
@@ -335,6 +388,7 @@ class Traffic:
         self.v = np.maximum(self.v + a * dt, 0.0)
         self.s = self.s + self.v * dt
         self.stopped_for = np.where(self.v < 0.1, self.stopped_for + dt, 0.0)
+        self.waited_go = np.where((self.v < 0.1) & ~self.held, self.waited_go + dt, 0.0)
         for k in range(n):
             if self.reserved[k] >= 0 and self.lane[k] != self.reserved[k] and self.v[k] < 0.3:
                 self.held_stopped[k] += dt
@@ -368,16 +422,17 @@ class Traffic:
         if any(c in reserved for c in self.conflicts[con]):
             return False
         prio = self.info[con].priority
-        # a vehicle that has waited long at the line stops yielding to approaching traffic (it
-        # still needs every conflicting path free): no one starves on a minor road
-        patient = self.stopped_for[k] > self.p.max_wait_s
+        # a vehicle that has waited long at the line (not counting red lights) stops yielding to
+        # approaching traffic (it still needs every conflicting path free): no one starves on a
+        # minor road; a vehicle held by its light is not yielded to
+        patient = self.waited_go[k] > self.p.max_wait_s
         for j, cj, ttl in ([] if patient else approaching):
             if j != k and cj in self.conflicts[con] and self.info[cj].priority > prio and ttl < self.p.yield_time_s \
-                    and by_lane[int(self.lane[j])][-1] == j:
+                    and not self.held[j] and by_lane[int(self.lane[j])][-1] == j:
                 return False
         exit_lane = self.info[con].successors[0]
-        for cw, a, b in self.info[exit_lane].crosswalks:
-            if crosswalk_busy[cw]:
+        for j, (cw, a, b) in enumerate(self.info[exit_lane].crosswalks):
+            if self._crossing_busy(exit_lane, j, cw, crosswalk_busy):
                 return False
         on_exit = by_lane.get(exit_lane, [])
         if on_exit and self.s[on_exit[0]] - self.length[on_exit[0]] / 2 < self.length[k] + 3.0:

@@ -426,7 +426,7 @@ def aggregate(baseline, tmp_path_factory):
     out = tmp_path_factory.mktemp("faults-dagger")
     data_dir = out / "data"
     data_dir.mkdir()
-    entries, source, stats = import_round0(cfg, out, data_dir, baseline, read_manifest(baseline), progress=False)
+    entries, source, stats = import_round0(cfg, out, data_dir, [baseline], [read_manifest(baseline)], progress=False)
     agg = Aggregate(source=source, next_shard=len(entries),
                     next_episode=max(e["first_episode"] + e["episodes"] for e in entries))
     agg.add_round(0, entries, stats, data_dir, cfg.max_frames, cfg.seed, started=time.perf_counter())

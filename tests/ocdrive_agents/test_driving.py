@@ -103,6 +103,6 @@ def test_the_loop_drives_a_bare_world_without_camera():
     driver.reset(car, seed=1)
     log = Log()
     obs, info = drive(car, driver, 30, None, None, [log, SeparateCollisions(car, observe=False)], step=car.step)
-    assert obs is None and set(info) == {"distance_m", "collision", "new_collision", "offroad"}
+    assert obs is None and set(info) == {"distance_m", "collision", "new_collision", "offroad", "red_light"}
     assert len([c for c in log.calls if c[0] == "stepped"]) == 30
     assert car.world.time_s == pytest.approx(30 * car.world.config.dt)

@@ -121,7 +121,9 @@ def test_expert_recovers_from_off_the_lane():
 
 
 def test_expert_drives_on_after_a_crash():
-    w = _world("urban", seed=6, n_pedestrians=0)
+    # no lights: this episode's first light is red for most of the 30 s (obeying lights:
+    # tests/ocdrive_env/test_signals.py)
+    w = _world("urban", seed=6, n_pedestrians=0, traffic_lights="none")
     ex = Expert()
     ex.reset(w, seed=0)
     # put a car right on the ego's nose: contact, cleared, then the expert must go on

@@ -234,7 +234,7 @@ def test_collisions_with_each_kind_of_object_are_reported_and_can_be_cleared():
     assert target not in set(hit[0].collided_ids) or target not in w.traffic.ids.tolist()
     assert w.step(0, 0, 1).collision == "none"
 
-    w = _world("urban", location="test-1", seed=0, n_vehicles=0)
+    w = _world("urban", location="test-1", seed=0, n_vehicles=0, parked_fraction=0.0)   # nothing parked in the way
     p = w.pedestrians
     k = int(np.argmin(np.hypot(*(p.xy - w.ego.xy).T)))
     p.plan[k] = []
@@ -242,7 +242,7 @@ def test_collisions_with_each_kind_of_object_are_reported_and_can_be_cleared():
     ev = _drive_into(w, p.xy[k].copy(), frames=600)
     assert ev[-1].collision == "pedestrian"
 
-    w = _world("urban", location="test-1", seed=0, n_vehicles=0, n_pedestrians=0)
+    w = _world("urban", location="test-1", seed=0, n_vehicles=0, n_pedestrians=0, parked_fraction=0.0)
     fp = w.scene.building_footprints
     k = int(np.argmin(np.hypot(*(fp.mean(1) - w.ego.xy).T)))
     ev = _drive_into(w, fp[k].mean(0), frames=900)

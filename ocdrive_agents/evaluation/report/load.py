@@ -22,6 +22,9 @@ SCHEMA_VERSION = 1
 STATS = ("distance_m", "collisions", "interventions", "collisions_per_100m", "interventions_per_100m",
          "distance_between_interventions_m")
 """The statistics every scope of ``metrics.json`` holds, each ``{"mean", "ci_low", "ci_high"}``."""
+OPTIONAL_STATS = ("red_lights", "red_lights_per_100m")
+"""Statistics added later (red lights run, since the towns have lights): an older ``metrics.json``
+without them still loads, and they read as NaN ("n/a" in the tables)."""
 
 _BOX_SUFFIX = re.compile(r"\s*\((" + "|".join(map(re.escape, BOX_STREAMS)) + r")\)\s*$")
 _HINT = "give a directory written by python -m ocdrive_agents.rollout --out DIR"
@@ -97,6 +100,12 @@ def _check_m(src: Path, where: str, m) -> dict:
             raise ReportError(f"{src}: {where}.{key} is missing or has no 'mean'; expected "
                               f'{{"mean": x, "ci_low": x, "ci_high": x}} (schema_version {SCHEMA_VERSION}); '
                               "rerun python -m ocdrive_agents.rollout to rewrite it")
+        for part in ("mean", "ci_low", "ci_high"):
+            st[part] = _number(f"{src}: {where}.{key}.{part}", st.get(part))
+    for key in OPTIONAL_STATS:
+        st = m.get(key)
+        if not isinstance(st, dict):
+            st = m[key] = {}
         for part in ("mean", "ci_low", "ci_high"):
             st[part] = _number(f"{src}: {where}.{key}.{part}", st.get(part))
     m["n_rollouts"] = int(_number(f"{src}: {where}.n_rollouts", m.get("n_rollouts", 0)) or 0)

@@ -16,12 +16,16 @@ from .style import fmt
 TABLE_COLUMNS = (
     ("distance_m", "distance (m)"),
     ("collisions", "collisions"),
+    ("red_lights", "red lights run"),
     ("interventions", "interventions"),
     ("collisions_per_100m", "collisions / 100 m"),
+    ("red_lights_per_100m", "red lights run / 100 m"),
     ("interventions_per_100m", "interventions / 100 m"),
     ("distance_between_interventions_m", "distance between interventions (m)"),
 )
-"""The statistics of the tables, in column order: key, column title."""
+"""The statistics of the tables, in column order: key, column title. Red lights run are
+infractions beside the collisions, not interventions ("n/a" for an evaluation from before the
+towns had lights)."""
 
 
 def metrics_rows(evals: list[Evaluation]) -> list[dict]:
