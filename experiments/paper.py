@@ -41,10 +41,13 @@ import sys
 import time
 from pathlib import Path
 
+from ocdrive_agents import console
 from ocdrive_agents.cli import EXIT_USAGE, Parser, UsageError, positive_int, run_main, seed
 
 from .stages import Study, clear_work
 from .study import ROOT, SCALES, STAGES, StudyError
+
+log = console.get_logger("paper")
 
 
 def _stages(text: str) -> set[str]:
@@ -84,6 +87,7 @@ def build_parser() -> Parser:
                     help="also write the results into README.md's Results section (between its markers)")
     ap.add_argument("--ship", action="store_true",
                     help="copy the trained models into ocdrive_agents/checkpoints (what rollout uses by default)")
+    console.add_verbosity(ap, "warnings only, no progress bar")
     return ap
 
 
@@ -137,9 +141,9 @@ def _update_readme(out: Path) -> None:
     from experiments.paper_report import update_readme
 
     if update_readme(ROOT / "README.md", out):
-        print(f"README.md's Results section now shows {out / 'results.md'}", file=sys.stderr)
+        log.info(f"README.md's Results section now shows {out / 'results.md'}")
     else:
-        print("README.md has no results markers; left it alone", file=sys.stderr)
+        log.warning("README.md has no results markers; left it alone")
 
 
 def _run(args) -> int:
@@ -152,15 +156,14 @@ def _run(args) -> int:
     except StudyError as exc:          # a work folder that cannot be used: nothing was run
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    study.progress = console.progress_enabled(args)
     study.prepare()                    # the work folder and its study.json, before the first line of output
     t0 = time.perf_counter()
-    print(f"study {args.scale}: {study.s.describe()}\nwork in {work}, logs in {work / 'logs'}, results in {out}",
-          file=sys.stderr)
+    log.info(f"study {args.scale}: {study.s.describe()}\nwork in {work}, logs in {work / 'logs'}, results in {out}")
     study.run(args.only)
     if args.readme and (out / "results.md").exists():
         _update_readme(out)
-    print(f"done in {time.perf_counter() - t0:.0f} s; results in {out / 'results.md'}, figures in {out}",
-          file=sys.stderr)
+    log.info(f"done in {time.perf_counter() - t0:.0f} s; results in {out / 'results.md'}, figures in {out}")
     return 0
 
 

@@ -46,6 +46,7 @@ class Study:
                  ship: bool = False) -> None:
         self.s, self.work, self.out = scale, Path(work), Path(out)
         self.workers, self.device, self.seed, self.ship = workers, device, seed, ship
+        self.progress = True              # the study's progress bar (off with --quiet)
         self.state_path = self.work / STATE_FILE
         self.state = self._load_state()
 
@@ -122,7 +123,7 @@ class Study:
         total = sum(x.cost for x in todo)
         # one bar for the whole study, weighted by each task's estimated seconds
         bar = tqdm(total=max(round(total), 1), unit="s (est.)", desc=f"study {self.s.name}", dynamic_ncols=True,
-                   file=sys.stderr)
+                   file=sys.stderr, disable=not self.progress)
         try:
             for task in todo:
                 bar.set_description(f"{self.s.name}: {task.key}")

@@ -190,6 +190,9 @@ def run_main(parser: argparse.ArgumentParser, argv: list[str] | None, run: Calla
         args = parser.parse_args(argv)
     except SystemExit as exc:            # --help (0) or a usage error (2, already printed)
         return int(exc.code or 0)
+    from ocdrive_agents import console
+
+    console.configure(args)              # -q / -v (see ocdrive_agents.console)
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         return int(run(args) or 0)

@@ -15,7 +15,7 @@ from pathlib import Path
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.spec import BOX_STREAMS, ENV_SCENES
 
-from ocdrive_agents import cli
+from ocdrive_agents import cli, console
 from ocdrive_agents.dagger.config import CONFIG_FLAGS, PROG, RETRAIN, DaggerConfig, default_workers
 from ocdrive_agents.dagger.report import CSV_NAME, PLOT_NAME
 from ocdrive_agents.dagger.rounds import SUMMARY_NAME, run_dagger
@@ -79,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=cli.positive_int, default=cores, metavar="N",
                    help=f"worker processes (default: the number of CPU cores, {cores} here)")
     p.add_argument("--device", default="cpu", help="torch device for training, e.g. cuda (default: cpu)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    console.add_verbosity(p, "no progress bars, warnings only (the per-round lines still print)")
     return p
 
 

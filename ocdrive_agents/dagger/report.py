@@ -12,6 +12,8 @@ from ocdrive_agents.files import atomic_write
 
 CSV_NAME = "dagger.csv"
 PLOT_NAME = "dagger.png"
+TENSORBOARD_DIR = "tb"
+"""TensorBoard scalars of the rounds (:func:`write_tensorboard`)."""
 
 METRICS = ("interventions_per_100m", "collisions_per_100m", "distance_between_interventions_m")
 """The closed-loop metrics of a round's row, each ``{"mean", "ci_low", "ci_high"}`` (95%)."""
@@ -83,6 +85,31 @@ def write_table(out: Path, doc: dict) -> None:
 
     atomic_write(out / CSV_NAME, write)
     plot(out / PLOT_NAME, doc)
+    write_tensorboard(out / TENSORBOARD_DIR, doc)
+
+
+def write_tensorboard(tb: Path, doc: dict) -> None:
+    """The rounds as TensorBoard scalars in ``tb`` (step = round): beta, the learner's share,
+    the aggregate's size, validation loss and accuracy and the closed-loop metrics (means and
+    interval ends). Rewritten whole from ``doc`` each time (a resumed run logs each round once)."""
+    import shutil
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    shutil.rmtree(tb, ignore_errors=True)
+    w = SummaryWriter(str(tb))
+    try:
+        for r in doc["rounds"]:
+            i = int(r["round"])
+            for key in ("beta", "learner_share", "aggregate_frames", "val_loss", "val_accuracy"):
+                if r.get(key) is not None:
+                    w.add_scalar(f"dagger/{key}", float(r[key]), i)
+            for m in METRICS:
+                if r.get(m):
+                    for k in _STATS:
+                        w.add_scalar(f"closed_loop/{m}/{k}", float(r[m][k]), i)
+    finally:
+        w.close()
 
 
 def plot(path: Path, doc: dict) -> None:

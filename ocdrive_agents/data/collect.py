@@ -42,7 +42,7 @@ from ocdrive_env.expert import ExpertConfig
 from ocdrive_env.locations import N_TEST
 from ocdrive_env.spec import ENV_SCENES, FRAME_HZ, IMAGE_SIZE, frames_for
 
-from ocdrive_agents import cli, workers
+from ocdrive_agents import cli, console, workers
 from ocdrive_agents.data.dataset import (KIND_COLLECTION, MANIFEST_NAME, SETTINGS_DIGEST, TMP_SUFFIX, DatasetError,
                                          ShardWriter, dataset_files, lock_directory, read_manifest, shard_name,
                                          unlock_directory, verify_shard, write_manifest)
@@ -273,6 +273,8 @@ def _run_workers(todo: list[ShardPlan], out: Path, settings: Settings, n_workers
                 bar.update(msg[1])
             elif kind == "done":
                 remaining.discard(msg[1])
+                console.get_logger("collect").debug(f"shard {msg[1]} complete ({len(todo) - len(remaining)} of "
+                                                    f"{len(todo)})")
                 bar.set_postfix_str(f"{len(todo) - len(remaining)}/{len(todo)} shards", refresh=False)
             elif kind == "error":
                 _, k, line, tb, user_error = msg
@@ -351,7 +353,7 @@ def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: 
     :class:`KeyboardInterrupt` when interrupted (complete shards are kept).
     """
     out = Path(out)
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr))
+    say = console.get_logger("collect").info
     plans = plan_shards(settings)
     existing, old = _check_out(out, settings, plans, resume, overwrite)
     out.mkdir(parents=True, exist_ok=True)
@@ -480,7 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--locations", choices=LOCATIONS, default="train",
                    help="train: a random training location per episode (default); test: the held-out locations in "
                         "turn, for evaluation data (the offline study's test set; never train on it)")
-    p.add_argument("--quiet", action="store_true", help="print only the final line: no plan, no progress bar")
+    console.add_verbosity(p, "print only the final line: no plan, no progress bar")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true",
                       help="continue an interrupted collection in --out (same settings required): keep its complete "

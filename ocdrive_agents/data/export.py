@@ -38,6 +38,7 @@ import numpy as np
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.spec import BOX_STREAMS
 
+from ocdrive_agents import console
 from ocdrive_agents.data.dataset import Dataset, open_dataset
 
 FORMATS = ("minari",)
@@ -99,6 +100,8 @@ def export_minari(data: str | os.PathLike | Sequence[str | os.PathLike], dataset
     import minari
     from minari.dataset.minari_dataset import parse_dataset_id
 
+    log = console.get_logger("export")
+
     if boxes not in BOX_STREAMS:
         raise ExportError(f"--boxes {boxes!r} is not a box stream; choose one of {', '.join(BOX_STREAMS)}")
     if not re.fullmatch(r"([\w.-]+/)*[\w.-]+-v\d+", dataset_id):
@@ -133,7 +136,7 @@ def export_minari(data: str | os.PathLike | Sequence[str | os.PathLike], dataset
         for k, buf in enumerate(buffers, start=1):
             dataset.storage.update_episodes([buf])
             if progress and k % 20 == 0:
-                print(f"exported {k + 1} of {len(ds.episodes)} episodes", flush=True)
+                log.info(f"exported {k + 1} of {len(ds.episodes)} episodes")
         _move_into_place(tmp_root / dataset_id, final, root, namespace)
     finally:
         if before is None:
@@ -185,7 +188,7 @@ def build_parser():
     p.add_argument("--root", type=Path, default=None, metavar="DIR",
                    help="Minari datasets folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)")
     p.add_argument("--overwrite", action="store_true", help="replace a dataset of that id")
-    p.add_argument("--quiet", action="store_true", help="print only the final line")
+    console.add_verbosity(p, "print only the final line")
     return p
 
 

@@ -41,7 +41,7 @@ from ocdrive_env.errors import OCDriveError
 from ocdrive_env.locations import held_out_locations, parse_location
 from ocdrive_env.spec import FRAME_HZ, frames_for
 
-from ocdrive_agents import workers as worker_pool
+from ocdrive_agents import console, workers as worker_pool
 from ocdrive_agents.cli import Parser, UsageError, bounded_int, number, run_main, seed as seed_arg
 from ocdrive_agents.drivers import (DEFAULT_IMAGE_SIZE, PolicyDriver, SHIPPED, camera_size,  # noqa: F401
                                     checkpoint_path, default_checkpoint, load_agent, shipped_checkpoint,
@@ -261,9 +261,11 @@ def _plan(model: str, locations: list[tuple[str, str]], boxes: str, protocol: Pr
 
 
 def _collect(results, done: dict, bar) -> None:
+    log = console.get_logger("rollout")
     for name, rec in results:
         done[name] = rec
         bar.update(1)
+        log.debug(f"{name}: {rec.get('distance_m', 0.0):.0f} m, {len(rec.get('incidents', []))} incident(s)")
 
 
 def _n_workers(workers: int, n_jobs: int, pool) -> int:
@@ -418,6 +420,7 @@ def _parser() -> Parser:
                     help="delete the rollouts of another evaluation found in --out (another model, checkpoint, box "
                          "stream, protocol or seed) and drive them again; nothing else is deleted")
     ap.add_argument("--video", action="store_true", help="also write a video and frames of each location's first rollout")
+    console.add_verbosity(ap)
     ap.add_argument("--no-report", dest="report", action="store_false",
                     help="do not draw the figures (default: Figs. 5-7 shapes and the table in OUT/report)")
     return ap
@@ -459,7 +462,8 @@ def _run(args) -> int:
     out = _out(args)
     doc = run_evaluation(model, locations, args.boxes, protocol, out, checkpoint=args.checkpoint, seed=args.seed,
                          workers=args.workers, video=args.video, allow_other_boxes=args.any_boxes,
-                         overwrite=args.overwrite, echo=lambda line: print(line, flush=True))
+                         overwrite=args.overwrite, echo=console.get_logger("rollout").info,
+                         progress=console.progress_enabled(args))
     print(format_table(doc))
     fps = [r.get("frames_per_s") for r in doc["rollouts"] if r.get("frames_per_s")]
     print(f"metrics in {out / 'metrics.json'}" + (f"; {np.median(fps):.0f} frames/s per worker" if fps else ""))

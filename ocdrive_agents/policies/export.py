@@ -50,6 +50,7 @@ import torchvision
 from ocdrive_env.control import ACTION_NAMES
 from ocdrive_env.spec import MAX_BOXES
 
+from ocdrive_agents import console
 from ocdrive_agents.cli import EXIT_OK, Parser, UsageError, run_main
 from ocdrive_agents.files import atomic_write
 from ocdrive_agents.policies.bench import synthetic_batch
@@ -298,6 +299,7 @@ def build_parser() -> Parser:
     ap.add_argument("--image", default="hwc", choices=tuple(IMAGE_LAYOUTS),
                     help="image input: hwc = the env's uint8 [B, H, W, 3] (default), "
                          "chw = float [B, 3, H, W] in [0, 1]")
+    console.add_verbosity(ap)
     return ap
 
 

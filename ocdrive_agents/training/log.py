@@ -21,6 +21,8 @@ from ocdrive_agents.files import TMP_SUFFIX, atomic_write, atomic_write_text
 
 METRICS_FILE = "metrics.csv"
 TENSORBOARD_DIR = "tb"
+HPARAMS_RUN = "hparams"
+"""Sub-folder of ``tb/`` that holds the hyperparameters and final metrics (``add_hparams``)."""
 COLUMNS = (["epoch", "step", "split", "loss", "accuracy"] + [f"acc_{n}" for n in ACTION_NAMES]
            + ["frames_per_s", "elapsed_s"])
 """The columns of ``metrics.csv``: ``acc_<action>`` is the recall of that action (blank when absent)."""
@@ -99,8 +101,9 @@ class TrainLog:
             self.tb = SummaryWriter(str(out / TENSORBOARD_DIR))
 
     def row(self, epoch: int, step: int, split: str, metrics: dict[str, Any], fps: float = float("nan"),
-            elapsed: float = float("nan")) -> None:
-        """One row: ``metrics`` has ``loss``, ``accuracy`` and optionally ``per_action`` (name -> recall or None)."""
+            elapsed: float = float("nan"), lr: float | None = None) -> None:
+        """One row: ``metrics`` has ``loss``, ``accuracy`` and optionally ``per_action`` (name -> recall
+        or None); ``lr``, the learning rate, goes to TensorBoard (``lr``)."""
         per = metrics.get("per_action", {})
         self.w.writerow([epoch, step, split, f"{metrics['loss']:.6f}", f"{metrics['accuracy']:.6f}"] +
                         ["" if per.get(n) is None else f"{per[n]:.4f}" for n in ACTION_NAMES] +
@@ -112,7 +115,18 @@ class TrainLog:
             for n, v in per.items():
                 if v is not None:
                     self.tb.add_scalar(f"{split}/accuracy_{n}", v, step)
+            if lr is not None:
+                self.tb.add_scalar("lr", lr, step)
             self.tb.flush()
+
+    def hparams(self, config: dict[str, Any], metrics: dict[str, float | None]) -> None:
+        """The run's hyperparameters beside its final metrics, for TensorBoard's HParams tab
+        (``<out>/tb/hparams``; values that are not numbers, strings or booleans are written as text)."""
+        if self.tb is None:
+            return
+        hp = {k: v if isinstance(v, (bool, int, float, str)) else str(v) for k, v in config.items()}
+        self.tb.add_hparams(hp, {k: float(v) for k, v in metrics.items() if v is not None}, run_name=HPARAMS_RUN)
+        self.tb.flush()
 
     def close(self) -> None:
         self.fh.close()

@@ -28,14 +28,13 @@ import argparse
 import csv
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from ocdrive_env.errors import OCDriveError
 
-from ocdrive_agents import cli
+from ocdrive_agents import cli, console
 from ocdrive_agents.data.dataset import open_dataset
 from ocdrive_agents.files import atomic_write, atomic_write_text, write_json
 from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES
@@ -117,7 +116,7 @@ def run(models, data, out: Path, fractions=FRACTIONS, test_data=None, boxes: str
             r = _train_and_score(cfg, data, out / f"{name}-{frac:g}", test_store, bins, device)
             results.setdefault(name, {})[f"{frac:g}"] = r
             if progress:
-                print(f"{name:<15} {frac:>5.0%}  test cross-entropy {r['test_loss']:.3f}", file=sys.stderr)
+                console.get_logger("offline").info(f"{name:<15} {frac:>5.0%}  test cross-entropy {r['test_loss']:.3f}")
     prior = np.bincount(bins.encode(train_speeds), minlength=bins.n_classes).astype(float) + 1.0
     prior /= prior.sum()
     test_labels = bins.encode(test_store.arrays["future_speed"])
@@ -204,7 +203,7 @@ def build_parser() -> cli.Parser:
     ap.add_argument("--epochs", type=cli.positive_int, default=3, help="epochs per training (default: 3, the paper's)")
     ap.add_argument("--seed", type=cli.seed, default=0, help="seed (default: 0)")
     ap.add_argument("--out", type=Path, default=Path("runs/offline"), help="output directory (default: runs/offline)")
-    ap.add_argument("--quiet", action="store_true", help="no progress output")
+    console.add_verbosity(ap, "no progress output")
     return ap
 
 

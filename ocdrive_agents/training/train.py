@@ -49,6 +49,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ocdrive_agents import console
 from ocdrive_agents.cli import (EXIT_OK, Parser, UsageError, fraction, nonneg_int, number, positive_int, run_main,
                                 seed)
 from ocdrive_agents.data.dataset import open_dataset
@@ -273,7 +274,7 @@ def _train_epoch(run: _Run, store, epoch: int, first: int, n_batches: int, windo
         if run.step % run.log_every == 0:
             run.log.row(epoch + 1, run.step, "train", window.metrics(),
                         fps=window.n / max(time.perf_counter() - window.t, 1e-9),
-                        elapsed=time.perf_counter() - run.t_start)
+                        elapsed=time.perf_counter() - run.t_start, lr=run.opt.param_groups[0]["lr"])
             window = _Window()
         if run.step % run.save_every == 0 and b + 1 < n_batches:
             on_main(run.world, lambda: save_resume(run.out, run.model, run.opt, run.position(epoch, b + 1, window)))
@@ -399,6 +400,9 @@ class _NoLog:
     def row(self, *args: Any, **kwargs: Any) -> None:
         pass
 
+    def hparams(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
     def close(self) -> None:
         pass
 
@@ -445,6 +449,8 @@ def _loop(run: _Run, stores) -> None:
             first = start.batch if epoch == start.epoch else 0
             _train_epoch(run, stores.train, epoch, first, run.n_batches, start.window if first else None)
             _end_epoch(run, epoch, stores.val)
+        final = (run.history[-1].get("val") or {}) if run.history else {}
+        run.log.hparams(asdict(run.cfg), {"val/loss": final.get("loss"), "val/accuracy": final.get("accuracy")})
     finally:
         if run.bar is not None:
             run.bar.close()
@@ -507,7 +513,7 @@ def build_parser() -> Parser:
                         f"holding {SUMMARY_FILE}, a checkpoint's {CONFIG_FILE}, {RESUME_DIR}/ or train's "
                         f"{METRICS_FILE}; only the files train writes are deleted, any other file is kept; "
                         f"any other directory is refused, untouched")
-    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    console.add_verbosity(ap, "no progress bar, warnings only")
     return ap
 
 
@@ -533,7 +539,8 @@ def _train_command(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     summary = train(cfg, args.data, args.out, resume=args.resume, overwrite=args.overwrite,
                     log_every=args.log_every, save_every=args.save_every, cache_gb=args.cache_gb,
-                    progress=not args.quiet, device=args.device, world=world, dist_timeout_s=args.dist_timeout)
+                    progress=not args.quiet, device=args.device, world=world, dist_timeout_s=args.dist_timeout,
+                    echo=console.get_logger("train").info)
     if world is not None and not world.is_main:
         return EXIT_OK
     last = summary["history"][-1] if summary["history"] else {}

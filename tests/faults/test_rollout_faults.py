@@ -230,7 +230,7 @@ def test_a_rollout_missing_before_finished_ones_resumes_to_the_same_metrics(full
     (out / "rollouts" / "urban_test-4_r0.json").unlink()
     (out / "metrics.json").unlink()
     assert main(EVAL + ["--workers", "1", "--out", str(out)]) == 0
-    assert "3 finished, 1 to drive" in capsys.readouterr().out
+    assert "3 finished, 1 to drive" in capsys.readouterr().err
     assert untimed(metrics(out)) == untimed(metrics(ref))
 
 
@@ -247,7 +247,7 @@ def test_damaged_rollout_records_are_driven_again_to_the_same_metrics(full, tmp_
     r1.write_bytes(r1.read_bytes()[:100])                                       # a torn file
     (out / "metrics.json").unlink()
     rc = main(EVAL + ["--workers", "1", "--out", str(out)])
-    printed = capsys.readouterr().out
+    printed = capsys.readouterr().err
     assert rc == 0 and "2 finished, 2 to drive" in printed and "2 damaged to drive again" in printed
     assert untimed(metrics(out)) == untimed(metrics(ref))
 

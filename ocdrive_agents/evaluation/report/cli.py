@@ -26,6 +26,7 @@ import argparse
 import re
 from pathlib import Path
 
+from ocdrive_agents import console
 from ocdrive_agents.cli import Parser, bounded_int, positive_int, run_main
 
 from .figures import plot_interventions, plot_performance
@@ -95,6 +96,7 @@ def build_parser() -> Parser:
                     help="most frames per contact sheet, evenly spaced over the saved ones (default: 12)")
     ap.add_argument("--dpi", type=bounded_int(*DPI_RANGE), default=150,
                     help="resolution of the PNG figures in dots per inch (default: 150)")
+    console.add_verbosity(ap)
     return ap
 
 

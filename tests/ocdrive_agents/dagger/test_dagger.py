@@ -304,6 +304,13 @@ def test_end_to_end_command(tmp_path, capsys):
     assert summary == ["round 0", "round 1", "round 2"]
     doc = json.loads((out / "dagger.json").read_text())
     assert doc["complete"] and [r["round"] for r in doc["rounds"]] == [0, 1, 2]
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tb = EventAccumulator(str(out / "tb")).Reload()
+    iv = tb.Scalars("closed_loop/interventions_per_100m/mean")
+    assert [e.step for e in iv] == [0, 1, 2]
+    assert [e.value for e in iv] == pytest.approx([r["interventions_per_100m"]["mean"] for r in doc["rounds"]])
+    assert [e.value for e in tb.Scalars("dagger/beta")] == pytest.approx([1.0, 0.5, 0.25])
     assert [r["beta"] for r in doc["rounds"]] == [1.0, 0.5, 0.25]
     assert doc["round0"]["data"] == "collected" and not (out / "expert-data").exists()
     for r in doc["rounds"]:

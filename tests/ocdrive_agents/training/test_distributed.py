@@ -162,9 +162,9 @@ def test_killed_run_resumes_to_the_weights_of_an_uninterrupted_one(data, ddp_run
     assert not (out / "train.json").exists(), "the run finished before it was killed"
     done = _run(*args, "--resume")
     assert done.returncode == 0, done.stderr[-3000:]
-    said = re.search(r"resuming .* \(step (\d+)\)", done.stdout)
-    assert said and 0 < int(said.group(1)) < 54, done.stdout
-    assert done.stdout.count("resuming") == 1 and done.stdout.count("trained sparse") == 1
+    said = re.search(r"resuming .* \(step (\d+)\)", done.stderr)
+    assert said and 0 < int(said.group(1)) < 54, done.stderr
+    assert done.stderr.count("resuming") == 1 and done.stdout.count("trained sparse") == 1
     assert _rows(out) == _rows(full)                  # every step once, as uninterrupted
     a, _ = load_checkpoint(full)
     b, _ = load_checkpoint(out)

@@ -46,7 +46,7 @@ def test_every_model_learns_well_below_chance(data, tmp_path, model):
 
 def test_checkpoint_reloads_to_the_same_validation_loss(data, tmp_path):
     cfg = TrainConfig(model="sparse", epochs=1, batch_size=64)
-    s = train(cfg, data, tmp_path / "r", progress=False, echo=lambda *a: None)
+    s = train(cfg, data, tmp_path / "r", progress=False, echo=lambda *a: None, log_every=5)
     model, extra = load_checkpoint(tmp_path / "r")
     assert extra["epoch"] == 1 and extra["train"]["model"] == "sparse"
     ds = open_dataset(data)
@@ -57,6 +57,18 @@ def test_checkpoint_reloads_to_the_same_validation_loss(data, tmp_path):
     assert rows[0].startswith("epoch,step,split,loss,accuracy,acc_left-fast")
     assert any(",val," in r for r in rows[1:])
     assert list((tmp_path / "r" / "tb").glob("events.out.tfevents.*"))
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    scalars = EventAccumulator(str(tmp_path / "r" / "tb")).Reload().Tags()["scalars"]
+    assert {"lr", "train/loss", "val/loss"} <= set(scalars)
+    hp = EventAccumulator(str(tmp_path / "r" / "tb" / "hparams")).Reload()
+    assert hp.Scalars("val/loss")[0].value == pytest.approx(s["history"][-1]["val"]["loss"], rel=1e-6)
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+    (events,) = (tmp_path / "r" / "tb" / "hparams").glob("events.out.tfevents.*")
+    plugins = {v.metadata.plugin_data.plugin_name for e in EventFileLoader(str(events)).Load()
+               if e.HasField("summary") for v in e.summary.value}
+    assert "hparams" in plugins                       # TensorBoard's HParams tab has the run
     summary = json.loads((tmp_path / "r" / "train.json").read_text())
     assert summary["split"]["train_frames"] == s["split"]["train_frames"]
 
