@@ -43,7 +43,9 @@ mean over rollouts with a 95% percentile-bootstrap interval over rollouts. Rates
 much as a long one. ``distance_between_interventions_m`` is the distance driven per
 intervention (total distance / number of interventions, or the whole distance when there were
 none); its list holds the completed stretches between consecutive interventions.
-``red_lights`` and ``red_lights_per_100m`` count the red lights run like collisions. With a
+``red_lights`` and ``red_lights_per_100m`` count the red lights run like collisions.
+``driving_score``, ``route_completion`` and ``infraction_penalty`` are a leaderboard-style score
+beside the paper's metrics (:mod:`ocdrive_agents.evaluation.score`). With a
 single rollout the interval is the point itself (there is nothing to resample).
 """
 
@@ -61,6 +63,7 @@ from ocdrive_env.spec import COLLISION_KINDS, frames_for, seconds_for
 
 from ocdrive_agents.cli import check_whole
 from ocdrive_agents.driving import Hooks, drive
+from ocdrive_agents.evaluation.score import summarize_scores
 from ocdrive_agents.names import INCIDENT_CAUSES
 
 SCHEMA_VERSION = 1
@@ -355,6 +358,7 @@ def summarize(rollouts: list[dict], n_boot: int = 2000, seed: int = 0) -> dict:
         "interventions_by_cause": {c: int(sum(r["interventions"][c] for r in rollouts)) for c in INCIDENT_CAUSES},
         "distance_between_interventions_list": [s for r in rollouts for s in r["distance_between_interventions_m"]],
     }
+    out.update(summarize_scores(rollouts, idx, _stat))     # the leaderboard-style driving score
     return out
 
 

@@ -58,7 +58,8 @@ MAX_WORKERS = 256
 LOCK_FILE = ".rollout.lock"
 """Held while an evaluation writes its folder: two evaluations never write one folder at once."""
 STAT_KEYS = ("distance_m", "collisions", "interventions", "collisions_per_100m", "interventions_per_100m",
-             "distance_between_interventions_m", "red_lights", "red_lights_per_100m")
+             "distance_between_interventions_m", "red_lights", "red_lights_per_100m", "driving_score",
+             "route_completion", "infraction_penalty")
 """The metrics of ``metrics.csv`` (each as mean, ci_low, ci_high)."""
 
 
@@ -374,14 +375,15 @@ def format_table(doc: dict) -> str:
         return f"{s['mean']:.{p}f} [{s['ci_low']:.{p}f}, {s['ci_high']:.{p}f}]"
 
     lines = [f"{'':16s} {'n':>3s} {'km':>6s}  {'collisions/100m':>22s}  {'red lights/100m':>22s}  "
-             f"{'interventions/100m':>22s}  {'m between interventions':>26s}  by cause (collision/stuck/offroad)"]
+             f"{'interventions/100m':>22s}  {'m between interventions':>26s}  {'driving score':>20s}  "
+             "by cause (collision/stuck/offroad)"]
     rows = [("overall", doc["overall"])] + list(doc["per_scene"].items()) + list(doc["per_location"].items())
     for name, m in rows:
         c = m["interventions_by_cause"]
         lines.append(f"{name:16s} {m['n_rollouts']:3d} {m['distance_m']['mean'] * m['n_rollouts'] / 1000:6.2f}  "
                      f"{f(m['collisions_per_100m'], 3):>22s}  {f(m['red_lights_per_100m'], 3):>22s}  "
                      f"{f(m['interventions_per_100m'], 3):>22s}  "
-                     f"{f(m['distance_between_interventions_m'], 0):>26s}  "
+                     f"{f(m['distance_between_interventions_m'], 0):>26s}  {f(m['driving_score'], 2):>20s}  "
                      f"{c['collision']}/{c['stuck']}/{c['offroad']}")
     return "\n".join(lines)
 

@@ -22,7 +22,7 @@ SCHEMA_VERSION = 1
 STATS = ("distance_m", "collisions", "interventions", "collisions_per_100m", "interventions_per_100m",
          "distance_between_interventions_m")
 """The statistics every scope of ``metrics.json`` holds, each ``{"mean", "ci_low", "ci_high"}``."""
-OPTIONAL_STATS = ("red_lights", "red_lights_per_100m")
+OPTIONAL_STATS = ("red_lights", "red_lights_per_100m", "driving_score", "route_completion", "infraction_penalty")
 """Statistics added later (red lights run, since the towns have lights): an older ``metrics.json``
 without them still loads, and they read as NaN ("n/a" in the tables)."""
 

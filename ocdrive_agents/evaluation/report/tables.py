@@ -22,6 +22,8 @@ TABLE_COLUMNS = (
     ("red_lights_per_100m", "red lights run / 100 m"),
     ("interventions_per_100m", "interventions / 100 m"),
     ("distance_between_interventions_m", "distance between interventions (m)"),
+    ("driving_score", "driving score"),
+    ("route_completion", "route completion"),
 )
 """The statistics of the tables, in column order: key, column title. Red lights run are
 infractions beside the collisions, not interventions ("n/a" for an evaluation from before the
