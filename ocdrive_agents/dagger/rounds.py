@@ -69,6 +69,7 @@ from ocdrive_agents.dagger.config import FLAGS, DaggerConfig
 from ocdrive_agents.dagger.mixture import DAGGER_FIELDS, DaggerError
 from ocdrive_agents.dagger.report import evaluation_columns, summary_line, training_columns, write_table
 from ocdrive_agents.data.dataset import TMP_SUFFIX, open_dataset, write_manifest
+from ocdrive_agents.data.episodes import FRAME_FIELDS
 from ocdrive_agents.evaluation.protocol import Protocol
 from ocdrive_agents.evaluation.rollout import resolve_locations, run_evaluation
 from ocdrive_agents.files import lock_directory, unlock_directory, write_json
@@ -100,6 +101,11 @@ def _check_data(cfg: DaggerConfig, dirs: list[Path]) -> list[dict]:
     if size != tuple(cfg.image_size):
         raise DaggerError(f"--data {data} has images of {size}, the run is set to {tuple(cfg.image_size)}; pass "
                           f"--image-size {size[0]}x{size[1]}" if len(size) == 2 else f"--data {data} has no image size")
+    missing = sorted(set(FRAME_FIELDS) - stored)
+    if missing:
+        raise DaggerError(f"--data {data} was collected by an older version (no {', '.join(missing)}), so its "
+                          "frames cannot share an aggregate with this version's rounds; collect it again with "
+                          "python -m ocdrive_agents.collect")
     if stored & set(DAGGER_FIELDS):
         raise DaggerError(f"--data {data} already has DAgger columns (is it another run's data/?); give an "
                           "expert dataset written by python -m ocdrive_agents.collect")

@@ -333,3 +333,21 @@ def test_end_to_end_command(tmp_path, capsys):
                  "--epochs", "1", "--eval-rollouts", "1", "--eval-minutes", "0.1", "--workers", "1", "--quiet",
                  "--beta", "exponential", "--resume"]) == 0
     assert json.loads((out / "dagger.json").read_text())["rounds"] == doc["rounds"]
+
+
+def test_a_dataset_of_an_older_version_is_refused_in_one_line(round0, tmp_path):
+    """Shards without the columns this version records (the route command, the reward) open,
+    but cannot share an aggregate with new rounds: refused before anything is written."""
+    import shutil
+
+    import h5py
+
+    old = tmp_path / "old"
+    shutil.copytree(round0, old)
+    for shard in sorted(old.glob("shard-*.h5")):
+        with h5py.File(shard, "a") as f:
+            del f["frames"]["command"], f["frames"]["reward"]
+    assert not open_dataset(old).has_commands
+    with pytest.raises(DaggerError, match="older version") as exc:
+        run_dagger(small_cfg(), tmp_path / "run", data=old, **QUIET)
+    assert "\n" not in str(exc.value) and not (tmp_path / "run").exists()
