@@ -115,7 +115,43 @@ def bench_render(frames: int, repeats: int) -> dict:
             w.step(0.0, 0.0, 1.0)
     ms = synth["median_ms"] if isinstance(synth, dict) and "median_ms" in synth else float("nan")
     return {"synthetic_40_agents_ms": ms, "urban_ms": 1e3 * statistics.median(times),
-            "urban_mean_boxes": float(np.mean(in_view))}
+            "urban_mean_boxes": float(np.mean(in_view)), **bench_render_dense(frames, repeats)}
+
+
+DENSE_LOCATION = "test-2"
+"""The town of the dense render figure (a busy centre: many parked cars, crowds, lights)."""
+
+
+def bench_render_dense(frames: int, repeats: int) -> dict:
+    """Camera render time of dense urban frames: the default world (every parked car, pedestrian
+    and light) at :data:`DENSE_LOCATION`, the expert driving; each of ``frames`` recorded frames
+    is rendered ``repeats`` times, CPU time (``time.process_time``, so that a loaded machine
+    does not count). Returns the median and 90th percentile ms and the mean boxes per frame."""
+    from ocdrive_env.config import WorldConfig
+    from ocdrive_env.expert import Expert
+    from ocdrive_env.locations import parse_location
+    from ocdrive_env.sensors.camera import Camera
+    from ocdrive_env.world.sim import World
+
+    w = World(WorldConfig(scene="urban"), parse_location("urban", DENSE_LOCATION))
+    w.reset(seed=0)
+    expert = Expert()
+    expert.reset(w, 0)
+    states = []
+    for _ in range(frames):
+        w.step(*expert.command(w))
+        states.append((w.ego.x, w.ego.y, w.ego.heading, w.agents(), w.time_of_day_h))
+    cam = Camera(w.scene)
+    cam.render(*states[0])          # the ground textures of the first pose
+    times, boxes = [], []
+    for _ in range(repeats):
+        for st in states:
+            t = time.process_time()
+            f = cam.render(*st)
+            times.append(time.process_time() - t)
+            boxes.append(len(f.boxes))
+    return {"dense_ms": 1e3 * statistics.median(times), "dense_p90_ms": 1e3 * float(np.percentile(times, 90)),
+            "dense_mean_boxes": float(np.mean(boxes)), "dense_agents": len(states[-1][3])}
 
 
 def bench_env(frames: int, repeats: int) -> dict:
@@ -134,6 +170,34 @@ def bench_env(frames: int, repeats: int) -> dict:
                     env.step(int(rng.choice([3, 3, 3, 4, 0, 6])))
 
             out[f"{env_id}/{boxes}"] = _median_rate(run, frames, repeats)
+    return out
+
+
+def bench_env_town(frames: int, repeats: int) -> dict:
+    """Frames/s of the urban env's ``step`` alone (gt and noisy boxes) with the expert driving
+    test-0, so that every timed frame is a town frame (the random actions of :func:`bench_env`
+    leave the town within a minute, after which frames show nothing); the expert's own time is
+    not counted. Per run: ``frames`` steps; the median of ``repeats`` runs."""
+    import gymnasium as gym
+    import ocdrive_env  # noqa: F401
+    from ocdrive_env.expert import Expert
+
+    out = {}
+    for boxes in BOX_STREAMS:
+        env = gym.make(SCENE_ENV_IDS["urban"], boxes=boxes, location="test-0", episode_s=3600)
+        env.reset(seed=0)
+        expert = Expert()
+        expert.reset(env, 0)
+        rates = []
+        for _ in range(repeats):
+            spent = 0.0
+            for _ in range(frames):
+                action = expert.label(env)
+                t = time.perf_counter()
+                env.step(action)
+                spent += time.perf_counter() - t
+            rates.append(frames / spent)
+        out[f"{SCENE_ENV_IDS['urban']}/{boxes}, expert"] = statistics.median(rates)
     return out
 
 
@@ -313,17 +377,22 @@ def _render_section(args, results: dict) -> None:
     print(f"  synthetic scene, 40 agents in view: {r['synthetic_40_agents_ms']:.2f} ms")
     print(f"  urban test-0, 60 vehicles + 60 pedestrians ({r['urban_mean_boxes']:.1f} boxes/frame): "
           f"{r['urban_ms']:.2f} ms")
+    print(f"  dense urban {DENSE_LOCATION}, default world ({r['dense_agents']} agents, expert driving, "
+          f"{r['dense_mean_boxes']:.1f} boxes/frame): {r['dense_ms']:.2f} ms CPU (90th percentile "
+          f"{r['dense_p90_ms']:.2f} ms)")
 
 
 def _env_section(args, results: dict) -> None:
     ref = results.get("world", {}).get("intersection-v0") or bench_intersection_v0(min(args.frames, 300), args.repeats)
-    r = bench_env(args.frames, args.repeats)
+    r = {**bench_env(args.frames, args.repeats), **bench_env_town(args.frames, args.repeats)}
     results["env"] = {"intersection-v0": ref["fps"], **r}
     print("\nFull env.step with camera and boxes, one core (median frames/s)")
-    print(f"  {'env':<30}{'frames/s':>10}{'vs intersection-v0':>21}")
-    print(f"  {'intersection-v0 (Kinematics)':<30}{ref['fps']:>10.0f}{1.0:>20.1f}x")
+    print(f"  {'env':<38}{'frames/s':>10}{'vs intersection-v0':>21}")
+    print(f"  {'intersection-v0 (Kinematics)':<38}{ref['fps']:>10.0f}{1.0:>20.1f}x")
     for k, v in r.items():
-        print(f"  {k:<30}{v:>10.0f}{v / ref['fps']:>20.1f}x")
+        print(f"  {k:<38}{v:>10.0f}{v / ref['fps']:>20.1f}x")
+    print("  (the rows without 'expert' drive random actions that leave the town within a minute;"
+          " the expert rows time town frames only)")
 
 
 def _boxes_section(args, results: dict) -> None:

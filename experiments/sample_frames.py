@@ -2,7 +2,7 @@
 
 ``python -m experiments.sample_frames --out docs/frames`` writes one PNG per scene and time of
 day: the camera (scaled x3) with GT boxes on the left, the same frame with the noisy detector's
-boxes (and scores) on the right. Vehicles magenta, pedestrians green.
+boxes (and scores) on the right. Vehicles magenta, pedestrians green, traffic lights cyan.
 """
 
 from __future__ import annotations

@@ -117,7 +117,10 @@ class CameraConfig:
         near_m, far_m: near clipping plane and view distance, 0 < near < far <= 10000.
             Objects farther than ``far_m`` are not drawn; the ground fades into haze at it.
         min_box_px: an agent gets a box only if its visible-pixel box is at least this many
-            pixels wide *and* high (1..512).
+            pixels wide *and* high (1..512). 3 boxes what these frames show legibly: a light
+            head whose lit lamp covers 2x2 pixels (about 48 m away) is 3 pixels wide, as is a
+            pedestrian 30 to 40 m away (with 4 it lost its box between 20 and 30 m, by where it
+            fell on the pixel grid); the detector misses small boxes often (``detector``).
         min_visible_fraction: ... and at least this fraction of its silhouette is visible [0, 1].
         ground_res_m: finest ground texture resolution, metres per texel, [0.02, 2].
         texture_window_px: side of each clipmap level's texture, 256..4096.
@@ -134,7 +137,7 @@ class CameraConfig:
     pitch_deg: float = 0.0
     near_m: float = 0.3
     far_m: float = 150.0
-    min_box_px: int = 4
+    min_box_px: int = 3
     min_visible_fraction: float = 0.15
     ground_res_m: float = 0.1
     texture_window_px: int = 1024
@@ -237,6 +240,7 @@ class Camera:
         self.cx, self.cy = W / 2.0, H / 2.0
         self._K = np.array([[fx, 0.0, self.cx], [0.0, fx, self.cy], [0.0, 0.0, 1.0]])
         self._tan_x = (W / 2.0) / fx
+        self._side_norm = math.hypot(1.0, self._tan_x)   # |gradient| of x - z tan_x (camera frame)
         self._tan_y = (H / 2.0) / fx
         p = math.radians(cfg.pitch_deg)
         self._sp, self._cp = math.sin(p), math.cos(p)
@@ -409,6 +413,7 @@ class Camera:
         if len(self._b_fp):
             bd = np.hypot(self._b_ctr[:, 0] - cam[0], self._b_ctr[:, 1] - cam[1]) - self._b_rad
             bidx = (bd <= cfg.far_m).nonzero()[0]
+            bidx = bidx[self._beside_view(self._b_ctr[bidx], self._b_h[bidx], self._b_rad[bidx], cam, c, s)]
         else:
             bidx = np.zeros(0, np.intp)
         pre, a_fp, a_pts, a_rad = self._agents_ahead(agents, cam, c, s)
@@ -435,11 +440,25 @@ class Camera:
         margin = a_rad + (cam[2] + a_h) * self._tan_p
         pre = ((dx * c + dy * s > -margin)
                & (dx * dx + dy * dy <= (self.config.far_m + a_rad) ** 2)).nonzero()[0]
+        pre = pre[self._beside_view(axy[pre], a_h[pre], a_rad[pre], cam, c, s)]
         ah = np.asarray(agents.heading, np.float64)[pre]
         a_fp = footprint_corners(axy[pre, 0], axy[pre, 1], np.cos(ah), np.sin(ah),
                                  np.asarray(agents.length, np.float64)[pre],
                                  np.asarray(agents.width, np.float64)[pre])
         return pre, a_fp, prism_points(a_fp, np.zeros(len(pre)), a_h[pre]), a_rad
+
+    def _beside_view(self, ctr: np.ndarray, height: np.ndarray, rad: np.ndarray, cam: np.ndarray, c: float,
+                     s: float) -> np.ndarray:
+        """``bool[n]``: prisms (footprint centre ``ctr [n, 2]``, bounding radius ``rad``,
+        ``height``, standing on the ground) not wholly beyond the left or right plane of the view
+        frustum, by their bounding spheres. Conservative: a prism it rejects has every corner
+        outside that plane, so :func:`~ocdrive_env.sensors.raster.frustum_cull` would cull it
+        too; it only spares computing the corners of objects beside the view."""
+        dx, dy, dz = ctr[:, 0] - cam[0], ctr[:, 1] - cam[1], 0.5 * height - cam[2]
+        x = s * dx - c * dy                                       # camera frame, x right
+        z = self._cp * (c * dx + s * dy) - self._sp * dz          # forward
+        reach = (np.sqrt(rad * rad + 0.25 * height * height) + 1e-3) * self._side_norm
+        return np.abs(x) - self._tan_x * z <= reach
 
     def _parts(self, agents: AgentArrays, view: _InView, cam: np.ndarray, R: np.ndarray,
                tvec: np.ndarray) -> _Parts:

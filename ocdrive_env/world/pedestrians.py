@@ -130,52 +130,52 @@ class Pedestrians:
                ignore: np.ndarray | None = None) -> bool:
         """Whether no vehicle is coming at ``point`` soon (3.5 s plus a margin) or standing close
         to it; ``ignore`` (``bool[n]``, optional): vehicles that do not count (held by their light)."""
-        if len(veh_xy) == 0:
-            return True
-        d = point[None, :] - veh_xy
-        dist = np.hypot(d[:, 0], d[:, 1])
-        toward = d[:, 0] * np.cos(veh_heading) + d[:, 1] * np.sin(veh_heading) > -2.5
-        # a standing car may pull away: keep 6 m from it too
-        reach = np.where(veh_v > 0.5, veh_v * 3.5 + 6.0, 6.0)
-        near = toward & (dist < reach)
-        if ignore is not None:
-            near &= ~ignore
-        return not bool(np.any(near))
+        return bool(gaps_ok(np.asarray(point, np.float64)[None], veh_xy, veh_heading, veh_v, ignore)[0])
 
-    def _at_kerb(self, k: int, dt: float, goal: np.ndarray, mode: int, cw: int, reach_node: int,
-                 vehicles: tuple, walk: np.ndarray | None) -> bool:
-        """Pedestrian ``k`` waits at the kerb before crossing (``mode`` CROSS at crosswalk ``cw``,
-        or CROSS_MID); returns whether it starts crossing now. ``vehicles``: ``(xy, heading,
-        speed, held)`` of :meth:`step`."""
+    def _at_kerb(self, rows: np.ndarray, dt: float, legs: tuple, vehicles: tuple,
+                 walk: np.ndarray | None) -> np.ndarray:
+        """Pedestrians ``rows`` wait at the kerb before crossing (their leg's mode CROSS at its
+        crosswalk, or CROSS_MID); returns ``bool[len(rows)]``: whether each starts crossing now.
+        ``legs``: ``(goal, mode, crosswalk, graph point)`` of their current legs; ``vehicles``:
+        ``(xy, heading, speed, held)`` of :meth:`step`."""
+        goal, mode, cw, reach_node = legs
         veh_xy, veh_heading, veh_v, veh_held = vehicles
-        self.state[k] = WAIT if mode == CROSS else WAIT_MID
-        self.crosswalk[k] = cw
-        self.v[k] = 0.0
-        point = self.cw_centres[cw] if mode == CROSS else (self.xy[k] + goal) / 2
-        d = goal - self.xy[k]
-        self.heading[k] = np.arctan2(d[1], d[0])
-        lit = mode == CROSS and bool(self.lit[cw])
-        if lit:
+        at_zebra = mode == CROSS
+        self.state[rows] = np.where(at_zebra, WAIT, WAIT_MID)
+        self.crosswalk[rows] = cw
+        self.v[rows] = 0.0
+        xy = self.xy[rows]
+        centre = self.cw_centres[np.maximum(cw, 0)] if len(self.cw_centres) else np.zeros_like(xy)
+        point = np.where(at_zebra[:, None], centre, (xy + goal) / 2)
+        d = goal - xy
+        self.heading[rows] = np.arctan2(d[:, 1], d[:, 0])
+        lit = at_zebra & _per_crosswalk(self.lit, cw)
+        go = np.zeros(len(rows), bool)
+        if lit.any():
             # the lights share the crossing out: walk phase, and no car moving onto it
-            go = walk is not None and bool(walk[cw]) and self.gap_ok(point, veh_xy, veh_heading, veh_v, veh_held)
-        else:
+            walking = lit & (np.zeros(len(rows), bool) if walk is None else _per_crosswalk(np.asarray(walk, bool), cw))
+            go[walking] = gaps_ok(point[walking], veh_xy, veh_heading, veh_v, veh_held)
+        unlit = ~lit
+        if unlit.any():
             # walkers may join others already crossing, for a while
-            closed = mode == CROSS and ((self.closed_for[cw] > 0 and not self._busy_before[cw])
-                                        or self.busy_for[cw] > 10.0)
-            go = not closed and self.gap_ok(point, veh_xy, veh_heading, veh_v)
-        if go:
-            self.state[k] = mode
-            self.waited[k] = 0.0
-            return True
-        self.waited[k] += dt
-        if mode == CROSS and self.waited[k] > (self.GIVE_UP_LIT_S if lit else self.GIVE_UP_S):
+            closed = at_zebra & ((_per_crosswalk(self.closed_for > 0, cw) & ~_per_crosswalk(self._busy_before, cw))
+                                 | _per_crosswalk(self.busy_for > 10.0, cw))
+            free = unlit & ~closed
+            go[free] = gaps_ok(point[free], veh_xy, veh_heading, veh_v)
+        self.state[rows[go]] = mode[go]
+        self.waited[rows[go]] = 0.0
+        wait = rows[~go]
+        self.waited[wait] += dt
+        patience = np.where(lit, self.GIVE_UP_LIT_S, self.GIVE_UP_S)
+        give_up = ~go & at_zebra & (self.waited[rows] > patience)
+        for k, back in zip(rows[give_up].tolist(), reach_node[give_up].tolist()):
             # give up: walk back the way it came
             self.plan[k] = []
             self.state[k] = WALK
             self.crosswalk[k] = -1
             self.waited[k] = 0.0
-            self.prev_node[k] = reach_node
-        return False
+            self.prev_node[k] = back
+        return go
 
     def _plan_next(self, k: int) -> None:
         rng = self.rng
@@ -209,55 +209,107 @@ class Pedestrians:
         at a lit crosswalk do not wait for them), or None. ``veh_size``: ``(length, width)`` of
         the vehicles: a pedestrian on the road does not walk into one (it waits while one stands
         in its next step), or None.
+
+        Every pedestrian moves on its own (they do not see each other), so the step is done for
+        all at once; the only random draws, new legs, come first in pedestrian order.
         """
         busy = self.crosswalk_busy(len(self.closed_for))
         self.closed_for = np.maximum(self.closed_for - dt, 0.0)
         self.closed_for[self._busy_before & ~busy] = self.cooldown_s
         self._busy_before = busy
         self.busy_for = np.where(busy, self.busy_for + dt, 0.0)
-        for k in range(len(self.ids)):
-            if not self.plan[k]:
+        if not len(self.ids):
+            return
+        for k, legs in enumerate(self.plan):
+            if not legs:
                 self._plan_next(k)
-            goal, mode, cw, reach_node = self.plan[k][0]
-            st = self.state[k]
-            if mode in (CROSS, CROSS_MID) and st not in (CROSS, CROSS_MID):
-                if not self._at_kerb(k, dt, goal, mode, cw, reach_node, (veh_xy, veh_heading, veh_v, veh_held), walk):
-                    continue
-            d = goal - self.xy[k]
-            dist = float(np.hypot(d[0], d[1]))
-            step = self.speed[k] * dt * (CROSSING_PACE if mode != WALK else 1.0)
-            if dist > 1e-6:
-                self.heading[k] = np.arctan2(d[1], d[0])
-            if mode != WALK and veh_size is not None and dist > 1e-6 and \
-                    _blocked(self.xy[k] + d / dist * min(step + BODY_CLEARANCE_M, dist), veh_xy, veh_heading, veh_size):
-                self.v[k] = 0.0          # a car stands in the way: wait on the road until it moves
-                continue
-            if dist > step:
-                self.xy[k] += d / dist * step
-                self.v[k] = step / dt
-                continue
-            self.xy[k] = goal.copy()
-            self.v[k] = dist / dt
-            self.plan[k].pop(0)
-            self.state[k] = WALK
-            self.crosswalk[k] = -1
-            if reach_node >= 0:
-                self.prev_node[k] = self.node[k]
-                self.node[k] = reach_node
+        legs = self._current_legs()
+        moving = np.ones(len(self.ids), bool)
+        on_road = (legs[1] == CROSS) | (legs[1] == CROSS_MID)
+        kerb = np.nonzero(on_road & ~self.crossing_mask())[0]
+        if len(kerb):
+            moving[kerb] = self._at_kerb(kerb, dt, tuple(a[kerb] for a in legs),
+                                         (veh_xy, veh_heading, veh_v, veh_held), walk)
+        rows = np.nonzero(moving)[0]
+        self._walk(rows, dt, tuple(a[rows] for a in legs), veh_xy, veh_heading, veh_size)
+
+    def _current_legs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The first leg of every plan: ``(goal [N, 2], mode [N], crosswalk [N], graph point [N])``."""
+        goal, mode, cw, reach = zip(*(legs[0] for legs in self.plan))
+        return (np.array(goal, np.float64).reshape(-1, 2), np.array(mode, np.int64), np.array(cw, np.int64),
+                np.array(reach, np.int64))
+
+    def _walk(self, rows: np.ndarray, dt: float, legs: tuple, veh_xy: np.ndarray, veh_heading: np.ndarray,
+              veh_size: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """Pedestrians ``rows`` walk their current legs ``(goal, mode, crosswalk, graph point)``
+        for ``dt``; those that reach their goal go on to their next leg."""
+        goal, mode, _, reach_node = legs
+        d = goal - self.xy[rows]
+        dist = np.hypot(d[:, 0], d[:, 1])
+        step = self.speed[rows] * dt * np.where(mode != WALK, CROSSING_PACE, 1.0)
+        turn = dist > 1e-6
+        self.heading[rows[turn]] = np.arctan2(d[turn, 1], d[turn, 0])
+        dirn = d / np.where(dist > 0, dist, 1.0)[:, None]
+        stop = np.zeros(len(rows), bool)
+        check = turn & (mode != WALK) if veh_size is not None else np.zeros(len(rows), bool)
+        if check.any():
+            ahead = self.xy[rows[check]] + dirn[check] * np.minimum(step[check] + BODY_CLEARANCE_M, dist[check])[:, None]
+            stop[check] = _blocked(ahead, veh_xy, veh_heading, veh_size)
+        self.v[rows[stop]] = 0.0          # a car stands in the way: wait on the road until it moves
+        far = ~stop & (dist > step)
+        self.xy[rows[far]] += dirn[far] * step[far, None]
+        self.v[rows[far]] = step[far] / dt
+        there = ~stop & ~far
+        k = rows[there]
+        self.xy[k] = goal[there]
+        self.v[k] = dist[there] / dt
+        self.state[k] = WALK
+        self.crosswalk[k] = -1
+        for kk, node in zip(k.tolist(), reach_node[there].tolist()):
+            self.plan[kk].pop(0)
+            if node >= 0:
+                self.prev_node[kk] = self.node[kk]
+                self.node[kk] = node
 
 
 BODY_CLEARANCE_M = 0.5
 """A crossing pedestrian keeps this far from the body of a vehicle in its way."""
 
 
-def _blocked(point: np.ndarray, veh_xy: np.ndarray, veh_heading: np.ndarray,
-             veh_size: tuple[np.ndarray, np.ndarray]) -> bool:
-    """Whether ``point`` lies inside a vehicle's body grown by the pedestrian's half size."""
+def gaps_ok(points: np.ndarray, veh_xy: np.ndarray, veh_heading: np.ndarray, veh_v: np.ndarray,
+            ignore: np.ndarray | None = None) -> np.ndarray:
+    """``bool[m]``: per point (``float[m, 2]``), whether no vehicle (``veh_* [n]``) is coming at
+    it soon (3.5 s plus a margin) or standing close to it; ``ignore`` (``bool[n]``, optional):
+    vehicles that do not count (held by their light)."""
+    if len(veh_xy) == 0 or len(points) == 0:
+        return np.ones(len(points), bool)
+    d = points[:, None, :] - veh_xy[None]
+    dist = np.hypot(d[..., 0], d[..., 1])
+    toward = d[..., 0] * np.cos(veh_heading) + d[..., 1] * np.sin(veh_heading) > -2.5
+    # a standing car may pull away: keep 6 m from it too
+    reach = np.where(veh_v > 0.5, veh_v * 3.5 + 6.0, 6.0)
+    near = toward & (dist < reach)
+    if ignore is not None:
+        near &= ~np.asarray(ignore, bool)
+    return ~near.any(axis=1)
+
+
+def _blocked(points: np.ndarray, veh_xy: np.ndarray, veh_heading: np.ndarray,
+             veh_size: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """``bool[m]``: whether each point (``float[m, 2]``) lies inside a vehicle's body grown by
+    the pedestrian's half size."""
     if len(veh_xy) == 0:
-        return False
-    d = point[None, :] - veh_xy
+        return np.zeros(len(points), bool)
+    d = points[:, None, :] - veh_xy[None]
     c, s_ = np.cos(veh_heading), np.sin(veh_heading)
-    lon = d[:, 0] * c + d[:, 1] * s_
-    lat = -d[:, 0] * s_ + d[:, 1] * c
+    lon = d[..., 0] * c + d[..., 1] * s_
+    lat = -d[..., 0] * s_ + d[..., 1] * c
     length, width = veh_size
-    return bool(np.any((np.abs(lon) < length / 2 + 0.3) & (np.abs(lat) < width / 2 + 0.3)))
+    return ((np.abs(lon) < length / 2 + 0.3) & (np.abs(lat) < width / 2 + 0.3)).any(axis=1)
+
+
+def _per_crosswalk(values: np.ndarray, cw: np.ndarray) -> np.ndarray:
+    """``bool[m]``: ``values`` (``bool[C]``) at crosswalks ``cw`` (``int[m]``; False where -1)."""
+    if not len(values):
+        return np.zeros(len(cw), bool)
+    return np.where(cw >= 0, values[np.maximum(cw, 0)], False)
