@@ -3,7 +3,10 @@
 Drives a driver (the expert, the expert through the shared PID, or a constant action) on training
 locations without the camera, for a given number of simulated minutes, in episodes of
 ``episode_s``, and counts distance along the road, collisions by kind, off-road events, red lights
-run (:class:`ocdrive_env.world.infractions.RedLightWatch`), times stuck (no progress for ``stuck_s``) and times stuck for good (no progress for ``stuck_for_good_s``).
+run (:class:`ocdrive_env.world.infractions.RedLightWatch`), and times stuck by the closed-loop
+protocol's honest rule (:class:`ocdrive_env.world.infractions.StuckClock`: no progress for
+``stuck_s`` while nothing legitimately holds the ego, a red light or a queue pauses that clock;
+or for ``stuck_for_good_s`` whatever holds it), of which ``stuck_for_good`` by that hard limit.
 After a collision the bodies are separated (``World.clear_collision``) and driving goes on; after
 ``offroad_reset_s`` off the road the car is put back on its lane, so one bad moment does not end a
 run. The drive is the one driving loop (:func:`ocdrive_agents.driving.drive`) on a camera-less
@@ -23,6 +26,7 @@ from ocdrive_env.control import PIDController
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.locations import parse_location
 from ocdrive_env.spec import frames_for
+from ocdrive_env.world.infractions import HARD_STUCK_S, STUCK_S, StuckClock
 from ocdrive_env.world.sim import World
 
 from ocdrive_agents.drivers import load_agent
@@ -32,6 +36,11 @@ from ocdrive_agents.names import REFERENCE_DRIVERS
 
 @dataclass
 class Quality:
+    """What :func:`measure` counts for one driver on one scene. ``stuck_events``: times stuck by
+    the honest rule (either clock of :class:`~ocdrive_env.world.infractions.StuckClock`), of which
+    ``stuck_for_good`` reached the hard limit; ``stuck_held``: those events by what held the ego
+    when one fired (``"none"``: nothing did, the ``stuck_s`` clock)."""
+
     scene: str
     driver: str
     minutes: float
@@ -41,6 +50,7 @@ class Quality:
     red_lights: int = 0
     stuck_events: int = 0
     stuck_for_good: int = 0
+    stuck_held: dict = field(default_factory=dict)
     episodes: int = 0
     frames_per_s: float = 0.0
     driver_ms_per_frame: float = 0.0
@@ -115,13 +125,16 @@ class _Counter(Hooks):
     def __init__(self, q: "Quality", car: BareWorld, stuck_s: float, stuck_for_good_s: float,
                  offroad_reset_s: float, progress) -> None:
         self.q, self.car, self.progress = q, car, progress
-        self.stuck_s, self.stuck_for_good_s, self.offroad_reset_s = stuck_s, stuck_for_good_s, offroad_reset_s
+        self.clock = StuckClock(stuck_s, stuck_for_good_s)
+        self.offroad_reset_s = offroad_reset_s
         self.dt = car.world.config.dt
         self.collisions: Counter = Counter()
+        self.stuck_held: Counter = Counter()
         self.new_episode()
 
     def new_episode(self) -> None:
-        self.since_progress, self.moved, self.off_for, self.was_off, self.stuck_counted = 0.0, 0.0, 0.0, False, 0
+        self.off_for, self.was_off = 0.0, False
+        self.clock.reset()
 
     def stepped(self, t, obs, info):
         q = self.q
@@ -144,21 +157,16 @@ class _Counter(Hooks):
         return obs, info
 
     def _progress(self, metres: float) -> None:
-        self.moved += metres
-        if self.moved > 1.0:
-            self.moved, self.since_progress, self.stuck_counted = 0.0, 0.0, 0
-            return
-        self.since_progress += self.dt
-        if self.since_progress >= self.stuck_s and self.stuck_counted == 0:
+        stuck, hard = self.clock.tick(self.car.world, metres, self.dt)
+        if stuck:
             self.q.stuck_events += 1
-            self.stuck_counted = 1
-        if self.since_progress >= self.stuck_for_good_s and self.stuck_counted == 1:
+            self.stuck_held[self.clock.held or "none"] += 1
+        if hard:
             self.q.stuck_for_good += 1
-            self.stuck_counted = 2
 
 
 def measure(scene: str, driver: str, minutes: float, seed: int = 0, episode_s: float = 120.0,
-            stuck_s: float = 15.0, stuck_for_good_s: float = 60.0, offroad_reset_s: float = 2.0,
+            stuck_s: float = STUCK_S, stuck_for_good_s: float = HARD_STUCK_S, offroad_reset_s: float = 2.0,
             progress=None) -> Quality:
     """Drive ``driver`` (one of :data:`~ocdrive_agents.names.REFERENCE_DRIVERS`) for ``minutes``
     of simulated time on ``scene`` training locations; ``progress`` (optional) is called with 1
@@ -185,6 +193,7 @@ def measure(scene: str, driver: str, minutes: float, seed: int = 0, episode_s: f
         done += frames
     el = time.perf_counter() - t0
     q.collisions = dict(counter.collisions)
+    q.stuck_held = dict(counter.stuck_held)
     q.frames_per_s = done / el
     q.driver_ms_per_frame = 1e3 * d.seconds / max(done, 1)
     return q
@@ -192,10 +201,11 @@ def measure(scene: str, driver: str, minutes: float, seed: int = 0, episode_s: f
 
 def format_quality(rows: list[Quality]) -> str:
     lines = [f"{'scene':8s} {'driver':14s} {'min':>5s} {'km':>6s} {'coll':>5s} {'/100m':>7s} "
-             f"{'by kind':24s} {'offroad':>7s} {'red':>4s} {'stuck15s':>8s} {'stuck60s':>8s}"]
+             f"{'by kind':24s} {'offroad':>7s} {'red':>4s} {'stuck':>6s} {'hard60s':>7s}  held when stuck"]
     for q in rows:
         kinds = ", ".join(f"{k} {v}" for k, v in sorted(q.collisions.items())) or "-"
+        held = ", ".join(f"{k} {v}" for k, v in sorted(q.stuck_held.items())) or "-"
         lines.append(f"{q.scene:8s} {q.driver:14s} {q.minutes:5g} {q.distance_m / 1000:6.2f} {q.n_collisions:5d} "
-                     f"{q.collisions_per_100m:7.3f} {kinds:24s} {q.offroad_events:7d} {q.red_lights:4d} {q.stuck_events:8d} "
-                     f"{q.stuck_for_good:8d}")
+                     f"{q.collisions_per_100m:7.3f} {kinds:24s} {q.offroad_events:7d} {q.red_lights:4d} {q.stuck_events:6d} "
+                     f"{q.stuck_for_good:7d}  {held}")
     return "\n".join(lines)

@@ -31,6 +31,9 @@ class ExpertConfig:
         decel_red_mps2: hardest braking the expert uses to stop for a light that turned red after
             it committed to the intersection (it goes on if it cannot stop so).
         replan_distance_m: re-plan from the nearest lane when this far off the route.
+        clear_after_s: after waiting this long at a stop line on green (for a gap, for the
+            crossing pedestrians), the expert may still take its turn on the yellow, as traffic
+            does (:meth:`~ocdrive_env.world.traffic.Traffic.clearing`); never on red.
     Discretisation (:func:`discretise`):
         curvature_threshold: |path curvature| (1/m) above which the label is left or right
             (0.04 = a 25 m radius; the PID turns at 1/5.5 m).
@@ -55,6 +58,7 @@ class ExpertConfig:
     max_wait_s: float = 5.0
     decel_red_mps2: float = 6.0
     replan_distance_m: float = 4.0
+    clear_after_s: float = 1.0
     curvature_threshold: float = 0.04
     fast_fraction: float = 0.75
     stop_fraction: float = 0.2

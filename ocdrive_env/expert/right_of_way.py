@@ -4,6 +4,9 @@ At a signalised stop line it first obeys the light (:func:`~ocdrive_env.world.si
 the rule traffic obeys): it stops on red (reason ``"red-light"``), and on yellow while it can
 still stop comfortably (``"yellow-light"``); committed before the light changed, it stops on
 yellow if it still can comfortably and on red if it can at ``decel_red_mps2``, else goes on.
+Having waited at the line on green for ``clear_after_s`` (a left turn waiting for a gap and for
+the crossing pedestrians), it may still take its turn on the yellow (never on red), as traffic
+does: the yellow stops the oncoming traffic.
 Then, as at every stop line, it enters only when no traffic holds or occupies a conflicting
 path, no vehicle with higher priority is about to (vehicles their own light holds do not count:
 on green it yields only to the oncoming traffic of its own green), the exit crosswalk is clear
@@ -16,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ocdrive_env.world.signals import NO_LIGHT, RED, YELLOW, held_by_light
+from ocdrive_env.world.signals import GREEN, NO_LIGHT, RED, YELLOW, held_by_light
 
 from .config import ExpertConfig
 from .obstacles import Constraint
@@ -31,16 +34,19 @@ when traffic decides at the same instant) still yields to a path taken in the sa
 
 
 class RightOfWay:
-    """The expert's right-of-way state: seconds ``waited`` at the current stop line and why the
-    last check said no (``block``, for debugging and logs)."""
+    """The expert's right-of-way state: seconds ``waited`` at the current stop line (``waited_green``:
+    of them, standing at the line on green, kept through the yellow) and why the last check said
+    no (``block``, for debugging and logs)."""
 
     def __init__(self, config: ExpertConfig) -> None:
         self.cfg = config
         self.waited = 0.0
+        self.waited_green = 0.0
         self.block = ""
 
     def reset(self) -> None:
         self.waited = 0.0
+        self.waited_green = 0.0
 
     def rules(self, w, route: Route, s0: float, v: float, dt: float) -> list[Constraint]:
         """Stops before busy crosswalks and before the stop line of a connector the ego may not
@@ -82,11 +88,13 @@ class RightOfWay:
         if not (info[cur].kind == "road" and len(route.lanes) > 1 and info[route.lanes[1]].kind == "connector"):
             if info[cur].kind == "connector":
                 self.waited = 0.0
+            self.waited_green = 0.0
             return []
         front = w.ego_params.length_m / 2
         con = route.lanes[1]
         to_line = L.length[cur] - s0 - info[cur].stop_back_m
         gap = to_line + cfg.min_gap_m - cfg.stop_margin_m
+        self._count_green_wait(w, cur, v, to_line - front, dt)
         light = self.light_hold(w, cur, v, to_line - front, route.committed == con)
         if light:
             route.committed = -1
@@ -107,6 +115,16 @@ class RightOfWay:
             out.append(stop)
         return out
 
+    def _count_green_wait(self, w, lane: int, v: float, to_front: float, dt: float) -> None:
+        """Advance ``waited_green``: seconds stopped at the line of road ``lane`` (front
+        ``to_front`` m before it) on green; kept on yellow, reset on red or no light."""
+        lane_light = getattr(w, "lane_light", None)
+        light = int(lane_light[lane]) if lane_light is not None else NO_LIGHT
+        if light == GREEN and v < 0.3 and to_front < 3.0:
+            self.waited_green += dt
+        elif light != YELLOW:
+            self.waited_green = 0.0
+
     def light_hold(self, w, lane: int, v: float, to_front: float, committed: bool) -> str:
         """``"red-light"`` or ``"yellow-light"`` when the light of road ``lane`` holds the ego
         (front bumper ``to_front`` m before its stop line, at ``v`` m/s; ``committed``: it had
@@ -115,6 +133,8 @@ class RightOfWay:
         light = int(lane_light[lane]) if lane_light is not None else NO_LIGHT
         if light not in (RED, YELLOW):
             return ""
+        if light == YELLOW and self.waited_green >= self.cfg.clear_after_s:
+            return ""   # waited at the line through the green: take the turn on the yellow
         # not committed, a car that nosed over the line still waits for green
         d = to_front if committed else max(to_front, 0.0)
         if not held_by_light(light, v, d, self.cfg.decel_comfort):

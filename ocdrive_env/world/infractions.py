@@ -36,6 +36,11 @@ Two questions the closed-loop evaluation asks of the world every frame:
       has no room for the ego (the tail of a vehicle on it within the ego's length plus 3 m of
       its start).
 
+* **Is the ego stuck?** (:class:`StuckClock`) The honest rule of the closed-loop evaluation and
+  of the expert benchmark: no progress (:data:`PROGRESS_M` along the road) for ``stuck_s``
+  seconds *while nothing holds it* (held time pauses that clock), or for ``hard_stuck_s``
+  seconds whatever holds it (a deadlock, or a hold that never ends).
+
 All of it is a few vectorised distance tests on the vehicles and pedestrians near the ego, and a
 walk of at most a few lanes: cheap enough for every frame.
 """
@@ -330,6 +335,54 @@ def _yield_hold(w: World, here: tuple[int, float]) -> str:
     return "yield" if _priority_coming(w, exits) else ""
 
 
+PROGRESS_M = 1.0
+"""Metres of progress along the road that restart both stuck clocks."""
+STUCK_S = 15.0
+"""Seconds without progress, nothing holding the ego, before it is stuck."""
+HARD_STUCK_S = 60.0
+"""Seconds without progress, held or not, before it is stuck anyway (longer than a light cycle)."""
+
+
+class StuckClock:
+    """The two stuck clocks (see the module docstring), advanced once per frame by :meth:`tick`.
+
+    Attributes:
+        no_progress_s: seconds without progress, held or not. idle_s: of those, the seconds
+            nothing held the ego. held: what held it at the last tick (:func:`ego_held`), or ``""``.
+        limit: the clock that made the ego stuck in this standstill (``"stuck_s"`` or
+            ``"hard_stuck_s"``), or ``""``. hard: whether the hard clock has fired in it.
+    """
+
+    def __init__(self, stuck_s: float = STUCK_S, hard_stuck_s: float = HARD_STUCK_S) -> None:
+        self.stuck_s, self.hard_stuck_s = float(stuck_s), float(hard_stuck_s)
+        self.reset()
+
+    def reset(self) -> None:
+        """Both clocks from zero (after progress, a take-over, a new episode)."""
+        self.moved, self.no_progress_s, self.idle_s, self.held = 0.0, 0.0, 0.0, ""
+        self.limit, self.hard = "", False
+
+    def tick(self, w: World, progress_m: float, dt: float) -> tuple[bool, bool]:
+        """Advance by one frame of ``dt`` seconds in which the ego made ``progress_m`` metres;
+        returns ``(stuck, hard)``: whether the ego became stuck on this frame (once per
+        standstill, by either clock) and whether the hard clock fired on it (once)."""
+        self.moved += max(float(progress_m), 0.0)
+        if self.moved >= PROGRESS_M:
+            self.reset()
+            return False, False
+        self.no_progress_s += dt
+        self.held = ego_held(w)
+        if not self.held:
+            self.idle_s += dt
+        stuck = hard = False
+        if not self.limit and (self.idle_s >= self.stuck_s or self.no_progress_s >= self.hard_stuck_s):
+            self.limit = "stuck_s" if self.idle_s >= self.stuck_s else "hard_stuck_s"
+            stuck = True
+        if not self.hard and self.no_progress_s >= self.hard_stuck_s:
+            self.hard = hard = True
+        return stuck, hard
+
+
 def ego_held(w: World) -> str:
     """Why the ego may stand still now (one of :data:`HOLD_REASONS`), or ``""`` when nothing
     legitimately holds it (see the module docstring for the rules and distances)."""
@@ -348,4 +401,4 @@ def ego_held(w: World) -> str:
 
 __all__ = ["HOLD_REASONS", "LIGHT_HOLD_M", "QUEUE_GAP_M", "SLOW_MPS", "PEDESTRIAN_AHEAD_M", "PEDESTRIAN_LATERAL_M",
            "CROSSWALK_AHEAD_M", "YIELD_LINE_M", "YIELD_TIME_S", "ARM_M", "CROSSING_LATERAL_M", "light_state_name", "light_info", "ego_lane",
-           "path_ahead", "governing", "RedLightWatch", "ego_held"]
+           "path_ahead", "governing", "RedLightWatch", "ego_held", "PROGRESS_M", "STUCK_S", "HARD_STUCK_S", "StuckClock"]

@@ -15,8 +15,11 @@ oncoming traffic (the priority rules of :mod:`.town_lanes` still apply within a 
 
 Pedestrians on a crosswalk walk parallel to the traffic of one group: a crosswalk over a north
 or south arm (it crosses the north-south road) walks with the east-west green, and the other way
-round. They may *start* crossing only while their group is green with at least
-``walk_clear_s`` of green left.
+round. They may *start* crossing only while their group is green with enough green left to
+cross: the *flashing don't-walk* of a crosswalk lasts the time to cross it at the slowest
+crossing pace (:data:`CLEAR_PACE_MPS`) less the yellow, at least ``walk_clear_s``, and leaves
+at least :data:`MIN_WALK_S` of walk (:attr:`Signals.clear_s`). So the last walkers are off
+before the yellow ends, and a turning car waiting for them can take its turn on the yellow.
 
 Who obeys (:func:`held_by_light`, the one rule for traffic and the expert): a vehicle before its
 stop line does not enter the intersection on red, nor on yellow while it can still stop
@@ -43,6 +46,10 @@ NO_LIGHT = -1
 """The state of a lane (or an ego) that no light governs."""
 LIGHT_MODES: tuple[str, ...] = ("none", "major", "all")
 """Accepted values of ``WorldConfig.traffic_lights``."""
+CLEAR_PACE_MPS = 1.25
+"""The slowest pedestrian crossing pace (m/s) the flashing don't-walk is timed for."""
+MIN_WALK_S = 4.0
+"""Every green leaves pedestrians at least this long to start crossing."""
 
 
 def held_by_light(light: np.ndarray, speed: np.ndarray, to_line: np.ndarray, decel: float) -> np.ndarray:
@@ -68,7 +75,8 @@ class SignalTiming:
     Attributes:
         green_s: green time of each group. yellow_s: yellow after it. all_red_s: all-red
             clearance before the other group's green. walk_clear_s: pedestrians do not start
-            crossing with less green than this left.
+            crossing with less green than this left (the shortest flashing don't-walk; longer
+            crosswalks get longer, :func:`clearance_s`).
     """
 
     green_s: float = 14.0
@@ -141,6 +149,8 @@ class Signals:
         lane_signal: ``int64[n_lanes]`` the signal governing each lane, or -1.
         crosswalk_group: ``int64[n_crosswalks]`` the group a crosswalk walks with, or -1 when it
             is not at a signalised node.
+        clear_s: ``float64[n_crosswalks]`` the flashing don't-walk of each crosswalk: seconds
+            before the end of the green when pedestrians stop starting (see the module docstring).
     """
 
     def __init__(self, town, mode: str, timing: SignalTiming, rng: np.random.Generator) -> None:
@@ -173,6 +183,8 @@ class Signals:
                 self.crosswalk_group[ci] = 0 if d in (1, 3) else 1
         lit = self.crosswalk_group >= 0
         self._crosswalk_lit = lit
+        self.clear_s = np.array([clearance_s(float(np.hypot(*(cw.ends[1] - cw.ends[0]))), timing)
+                                 for cw in town.crosswalks], np.float64).reshape(-1)
         self._crosswalk_offset = np.array([self.offset_s[cw.node] if ok else 0.0
                                            for cw, ok in zip(town.crosswalks, lit)], np.float64)
         self._node_of = np.array([s.node for s in self.signals], np.int64)
@@ -219,4 +231,12 @@ class Signals:
         tm = self.timing
         half = tm.green_s + tm.yellow_s + tm.all_red_s
         tau = (t + self._crosswalk_offset - np.maximum(self.crosswalk_group, 0) * half) % tm.cycle_s
-        return ~self._crosswalk_lit | (tau < tm.green_s - tm.walk_clear_s)
+        return ~self._crosswalk_lit | (tau < tm.green_s - self.clear_s)
+
+
+def clearance_s(length_m: float, timing: SignalTiming) -> float:
+    """The flashing don't-walk (seconds) of a crosswalk ``length_m`` long: the crossing time at
+    :data:`CLEAR_PACE_MPS` less the yellow, within ``[walk_clear_s, green_s - MIN_WALK_S]``
+    (the lower bound wins a conflict)."""
+    need = length_m / CLEAR_PACE_MPS - timing.yellow_s
+    return float(max(timing.walk_clear_s, min(need, timing.green_s - MIN_WALK_S)))

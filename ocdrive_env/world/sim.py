@@ -24,7 +24,7 @@ from .scene import AgentArrays, StaticScene, box_corners
 from .signal_heads import head_agents
 from .signals import GREEN, NO_LIGHT, Signals
 from .town import Town, TownLayout, generate_town
-from .traffic import Traffic
+from .traffic import Traffic, params_for_lights
 
 if TYPE_CHECKING:
     from ..config import WorldConfig
@@ -148,7 +148,8 @@ class World:
         self.signals = Signals(g, cfg.traffic_lights, cfg.signal_timing, self.sub_rngs["signals"]) \
             if self.is_urban else None
         self.lane_light = self._lane_lights()
-        self.traffic = Traffic(g.lanes, g.lane_info, getattr(g, "conflicts", None), self.rng, cfg.speed_limit)
+        self.traffic = Traffic(g.lanes, g.lane_info, getattr(g, "conflicts", None), self.rng, cfg.speed_limit,
+                               params_for_lights(cfg.signal_timing))
         self.parked = ParkedCars.place(g.parking, cfg.parked_fraction, self.sub_rngs["parked"]) \
             if self.is_urban else ParkedCars.empty()
         self.pedestrians = Pedestrians(*self._ped_graph(), rng=self.rng, midblock_prob=cfg.midblock_crossing_prob,

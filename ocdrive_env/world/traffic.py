@@ -12,7 +12,11 @@ reserved or occupied, no vehicle with higher priority is about to enter a confli
 exit crosswalk is clear and its exit lane has room. At a signalised intersection it also needs
 its light (:func:`~ocdrive_env.world.signals.held_by_light`: not red, not a yellow it can still
 stop for), and it yields only to vehicles whose light lets them go; a vehicle that reserved its
-path before the light changed goes on. highway-env's ``RegulatedRoad`` instead
+path before the light changed goes on. A vehicle that stood waiting at its stop line on green
+(a left-turner waiting for a gap in the oncoming traffic and for the crossing pedestrians) takes
+its turn on the yellow or the all-red after it (:meth:`Traffic.clearing`), as real drivers
+waiting in the box clear it at the end of the green: the yellow stops the oncoming traffic, so
+every waiting turner gets through once a cycle. highway-env's ``RegulatedRoad`` instead
 deep-copies vehicles to predict pairwise conflicts every tick; reservations are O(vehicles) and
 cannot deadlock, because a reservation is only taken when the whole path is free.
 
@@ -22,14 +26,14 @@ rule: a slower leader, a bigger gap next door, and a safe gap behind.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .crossings import CrosswalkBands
 from .lanes import LaneInfo, LaneTable
 from .scene import VEHICLE, AgentArrays
-from .signals import held_by_light
+from .signals import GREEN, RED, YELLOW, held_by_light
 
 CAR_COLORS = np.array([
     [200, 30, 30], [30, 60, 170], [230, 230, 230], [25, 25, 25], [150, 150, 155], [200, 170, 20],
@@ -52,6 +56,15 @@ class DriverParams:
     yield_time_s: float = 4.0        # a lower-priority vehicle waits for one this close (time)
     max_wait_s: float = 8.0          # after waiting this long at a stop line, go when paths are free
     lane_change_duration_s: float = 2.5
+    clear_after_s: float = 1.0       # waited this long at its line on green: it may still go on the yellow
+    clear_window_s: float = 5.0      # ... or the all-red, up to this long after the green (yellow + all-red)
+    at_line_m: float = 4.0           # front this close to the stop line: waiting at it (IDM stops min_gap_m before)
+
+
+def params_for_lights(timing, params: DriverParams = DriverParams()) -> DriverParams:
+    """``params`` with ``clear_window_s`` set to the yellow plus the all-red of ``timing`` (a
+    :class:`~ocdrive_env.world.signals.SignalTiming`)."""
+    return replace(params, clear_window_s=float(timing.yellow_s + timing.all_red_s))
 
 
 def vehicle_dims(rng: np.random.Generator) -> tuple[float, float, float]:
@@ -99,6 +112,9 @@ class Traffic:
         self.held_stopped = np.zeros(0)  # seconds standing still while holding a reservation not yet entered
         self.waited_go = np.zeros(0)     # seconds at standstill that no light explains (patience)
         self.held = np.zeros(0, bool)    # held by its light at the last tick
+        self.waited_green = np.zeros(0)  # seconds standing at its stop line while its light was green
+        self.since_green = np.zeros(0)   # seconds since its light was last green
+        self._lane_light: np.ndarray | None = None
         self.xy = np.zeros((0, 2))
         self.heading = np.zeros(0)
         self.accel = np.zeros(0)
@@ -149,6 +165,8 @@ class Traffic:
         self.held_stopped = np.append(self.held_stopped, 0.0)
         self.waited_go = np.append(self.waited_go, 0.0)
         self.held = np.append(self.held, False)
+        self.waited_green = np.append(self.waited_green, 0.0)
+        self.since_green = np.append(self.since_green, 0.0)
         self.accel = np.append(self.accel, 0.0)
         self.routes.append([])
         self.reserved.append(-1)
@@ -161,7 +179,9 @@ class Traffic:
         keep = np.ones(len(self.ids), bool)
         keep[np.asarray(rows, dtype=np.int64)] = False
         for name in ("ids", "lane", "s", "v", "v0", "length", "width", "height", "color", "lat",
-                     "stopped_for", "lc_timer", "held_stopped", "waited_go", "held", "accel", "xy", "heading"):
+                     "stopped_for", "lc_timer", "held_stopped", "waited_go", "held", "waited_green", "since_green", "accel",
+                     "xy",
+                     "heading"):
             setattr(self, name, getattr(self, name)[keep])
         self.routes = [r for r, k in zip(self.routes, keep) if k]
         self.reserved = [r for r, k in zip(self.reserved, keep) if k]
@@ -211,6 +231,7 @@ class Traffic:
         n = len(self.ids)
         if n == 0:
             return
+        self._lane_light = lane_light
         self.held = self.held_by_light(lane_light)
         self._band_busy = band_busy
         by_lane = self._by_lane()
@@ -235,14 +256,41 @@ class Traffic:
 
     def held_by_light(self, lane_light: np.ndarray | None) -> np.ndarray:
         """``bool[n]``: vehicles their light holds at the stop line now (none when
-        ``lane_light`` is None); a vehicle holding a reservation is not held."""
+        ``lane_light`` is None); a vehicle holding a reservation is not held, nor, on yellow, one
+        that waited at its line on green (:meth:`clearing`)."""
         if lane_light is None or len(self.ids) == 0:
             return np.zeros(len(self.ids), bool)
-        held = held_by_light(lane_light[self.lane], self.v, self.to_stop_line(), self.p.decel_comfort)
+        light = lane_light[self.lane]
+        held = held_by_light(light, self.v, self.to_stop_line(), self.p.decel_comfort)
+        held &= ~self.clearing(light)
         if held.any():
             nxt = np.array([r[0] if r else -1 for r in self.routes])
             held &= np.asarray(self.reserved) != nxt
         return held
+
+    def clearing(self, light: np.ndarray) -> np.ndarray:
+        """``bool[n]``: vehicles that may still take their turn now, on the yellow or the
+        all-red after it (within ``clear_window_s`` of the end of the green): each waited at
+        least ``clear_after_s`` at its stop line while the light (``light``, ``int[n]`` per
+        vehicle) was green (it was in the box, as far as the lights go)."""
+        light = np.asarray(light)
+        return (((light == YELLOW) | (light == RED)) & (self.waited_green >= self.p.clear_after_s)
+                & (self.since_green < self.p.clear_window_s))
+
+    def _count_green_wait(self, dt: float) -> None:
+        """Advance :attr:`waited_green` (seconds at the stop line, stopped, on green; kept
+        through the clearing window after the green, reset after it, on a connector, and when not
+        waiting at the line on green) and :attr:`since_green`."""
+        if self._lane_light is None:
+            return
+        light = self._lane_light[self.lane]
+        green = light == GREEN
+        self.since_green = np.where(green, 0.0, self.since_green + dt)
+        road = ~self.is_connector[self.lane]
+        at_line = (self.v < 0.1) & (self.to_stop_line() < self.p.at_line_m) & road
+        keep = ~green & road & (self.since_green < self.p.clear_window_s)
+        self.waited_green = np.where(green & at_line, self.waited_green + dt,
+                                     np.where(keep, self.waited_green, 0.0))
 
     def _by_lane(self) -> dict[int, list[int]]:
         """Vehicles on each lane, sorted by s; half-way through a lane change, a body still
@@ -389,6 +437,7 @@ class Traffic:
         self.s = self.s + self.v * dt
         self.stopped_for = np.where(self.v < 0.1, self.stopped_for + dt, 0.0)
         self.waited_go = np.where((self.v < 0.1) & ~self.held, self.waited_go + dt, 0.0)
+        self._count_green_wait(dt)
         for k in range(n):
             if self.reserved[k] >= 0 and self.lane[k] != self.reserved[k] and self.v[k] < 0.3:
                 self.held_stopped[k] += dt

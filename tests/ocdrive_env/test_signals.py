@@ -9,7 +9,8 @@ from ocdrive_env.expert import Expert
 from ocdrive_env.locations import parse_location
 from ocdrive_env.spec import frames_for
 from ocdrive_env.world.pedestrians import CROSS, WAIT
-from ocdrive_env.world.signals import GREEN, NO_LIGHT, RED, YELLOW, SignalTiming, Signals, held_by_light
+from ocdrive_env.world.signals import (CLEAR_PACE_MPS, GREEN, MIN_WALK_S, NO_LIGHT, RED, YELLOW, SignalTiming, Signals,
+                                       held_by_light)
 from ocdrive_env.world.sim import World, cached_town
 
 TIMING = SignalTiming()
@@ -95,7 +96,12 @@ def test_walk_phase_follows_the_crosswalks_group():
             cw = w.geometry.crosswalks[ci]
             g = sig.crosswalk_group[ci]
             k = [s.index for s in sig.signals if s.node == cw.node and s.group == g][0]
-            assert walk[ci] == (st[k] == GREEN and rem[k] > TIMING.walk_clear_s)
+            assert walk[ci] == (st[k] == GREEN and rem[k] > sig.clear_s[ci])
+    # the flashing don't-walk lasts the crossing at the slowest pace (less the yellow), bounded
+    ends = np.array([cw.ends for cw in w.geometry.crosswalks])
+    need = np.hypot(*(ends[:, 1] - ends[:, 0]).T) / CLEAR_PACE_MPS - TIMING.yellow_s
+    assert np.allclose(sig.clear_s, np.clip(need, TIMING.walk_clear_s, TIMING.green_s - MIN_WALK_S))
+    assert (sig.clear_s > TIMING.walk_clear_s).any()
 
 
 def test_held_by_light_rule():
@@ -131,17 +137,20 @@ def test_traffic_and_pedestrians_obey_the_lights():
         light = w.lane_light.copy()
         walk = w.signals.walk(w.time_s)
         before = dict(zip(tr.ids.tolist(), tr.reserved))
-        pre = {int(i): (int(ln), float(v), float(d)) for i, ln, v, d in zip(tr.ids, tr.lane, tr.v, tr.to_stop_line())}
+        pre = {int(i): (int(ln), float(v), float(d), float(g))
+               for i, ln, v, d, g in zip(tr.ids, tr.lane, tr.v, tr.to_stop_line(), tr.waited_green)}
         was_waiting = {int(i): int(c) for i, s, c in zip(peds.ids, peds.state, peds.crosswalk) if s == WAIT}
         w.step(0, 0, 1)
         assert w.traffic_collisions() == 0
         held_seen += int(w.traffic.held.sum())
         for i, r in zip(w.traffic.ids.tolist(), w.traffic.reserved):
             if r >= 0 and before.get(i, -2) == -1 and i in pre:
-                ln, v, d = pre[i]
+                ln, v, d, waited_green = pre[i]
                 if light[ln] == NO_LIGHT:
                     continue
                 entries[int(light[ln])] += 1
+                if waited_green >= tr.p.clear_after_s:     # waited through the green: its turn now
+                    continue
                 assert light[ln] != RED, "a vehicle reserved its path on red"
                 if light[ln] == YELLOW:
                     assert v * v / (2 * tr.p.decel_comfort) >= d, "entered on a yellow it could stop for"
@@ -234,3 +243,92 @@ def test_signals_class_without_lights_is_empty():
     assert len(s) == 0 and (s.lane_signal < 0).all() and len(s.states(1.0)) == 0
     s_all = Signals(town, "all", TIMING, np.random.default_rng(0))
     assert set(w.signals.nodes) <= set(s_all.nodes)
+
+
+# --------------------------------------------------------------------------- the turn on the yellow
+def _left_turn_at_a_light():
+    """A world, a signalised road lane with a left-turn connector, and that connector."""
+    for seed in range(20):
+        w = _world(seed, seed)
+        if w.signals is None:
+            continue
+        for sig in w.signals.signals:
+            for lane in sig.lanes:
+                left = [c for c in w.lane_info[lane].successors if w.lane_info[c].turn == "left"]
+                if left:
+                    return w, lane, left[0]
+    raise AssertionError("no signalised lane with a left turn among 20 seeds")
+
+
+def _turner_at_the_line(w, lane, left):
+    """Traffic reduced to one vehicle standing 0.5 m before the stop line of ``lane``, turning left."""
+    tr, info = w.traffic, w.lane_info
+    tr.remove(np.arange(len(tr)))
+    tr.add(10_000, lane, 1.0, v=0.0)
+    tr.routes[0] = [left] + list(info[left].successors[:1])
+    tr.s[0] = w.lanes.length[lane] - info[lane].stop_back_m - tr.length[0] / 2 - 0.5
+    tr._update_pose()
+    return tr
+
+
+def _traffic_tick(w, lane, light, claim=()):
+    lane_light = np.full(len(w.lane_info), NO_LIGHT, np.int8)
+    lane_light[lane] = light
+    w.traffic.step(w.config.dt, np.zeros((0, 2)), np.zeros(0), np.zeros(len(w.geometry.crosswalks), bool),
+                   np.array([1e4, 1e4]), ego_claim=frozenset(claim), lane_light=lane_light)
+
+
+def test_traffic_left_turner_waiting_on_green_takes_its_turn_on_the_yellow():
+    """Regression (town 10004): a left-turner stood at its line through every green (the oncoming
+    traffic kept a conflicting path taken, its last car through the yellow) and was held by every
+    yellow and red, so the queue behind it (the expert) never moved. Now it takes its turn on the
+    yellow or the all-red; one that only arrived on the yellow stops, and the window closes."""
+    w, lane, left = _left_turn_at_a_light()
+    conflict = sorted(w.geometry.conflicts[left])[0]
+    tr = _turner_at_the_line(w, lane, left)
+    assert tr.p.clear_window_s == TIMING.yellow_s + TIMING.all_red_s
+    for _ in range(frames_for(3.0)):
+        _traffic_tick(w, lane, GREEN, claim={conflict})       # the oncoming path stays taken
+    assert tr.reserved[0] == -1 and tr.v[0] < 0.1 and tr.waited_green[0] >= tr.p.clear_after_s
+    for _ in range(frames_for(TIMING.yellow_s)):
+        _traffic_tick(w, lane, YELLOW, claim={conflict})      # ... through the yellow
+    assert tr.reserved[0] == -1 and not tr.held[0]
+    for _ in range(frames_for(0.5)):
+        _traffic_tick(w, lane, RED)                            # the all-red: the box is clear
+    assert tr.reserved[0] == left and not tr.held[0]
+    tr = _turner_at_the_line(w, lane, left)                    # arrived on the yellow: held
+    for _ in range(frames_for(2.0)):
+        _traffic_tick(w, lane, YELLOW)
+    assert tr.reserved[0] == -1 and tr.held[0]
+    tr = _turner_at_the_line(w, lane, left)                    # waited on green, the window passed: held
+    for _ in range(frames_for(2.0)):
+        _traffic_tick(w, lane, GREEN, claim={conflict})
+    for _ in range(frames_for(tr.p.clear_window_s + 0.5)):
+        _traffic_tick(w, lane, RED, claim={conflict})
+    _traffic_tick(w, lane, RED)
+    assert tr.reserved[0] == -1 and tr.held[0] and tr.waited_green[0] == 0.0
+
+
+def test_expert_waiting_on_green_may_turn_on_the_yellow_never_on_red():
+    """Regression (town 10018): the expert waited at its line for a left turn through the green
+    (a right-turner from the other side held the shared exit while pedestrians crossed) and
+    gave up its turn at every yellow, until the hard stuck limit. Now a wait at the line on green
+    lets it go on the yellow; a red still holds it, and so does a yellow it did not wait through."""
+    from ocdrive_env.expert.right_of_way import RightOfWay
+
+    w, lane, _ = _left_turn_at_a_light()
+    dt = w.config.dt
+    rw = RightOfWay(Expert().cfg)
+    w.lane_light[lane] = YELLOW
+    assert rw.light_hold(w, lane, 0.0, 0.5, False) == "yellow-light"
+    w.lane_light[lane] = GREEN
+    for _ in range(frames_for(2.0)):
+        rw._count_green_wait(w, lane, 0.0, 0.5, dt)
+    w.lane_light[lane] = YELLOW
+    rw._count_green_wait(w, lane, 0.0, 0.5, dt)
+    assert rw.light_hold(w, lane, 0.0, 0.5, False) == ""
+    w.lane_light[lane] = RED
+    rw._count_green_wait(w, lane, 0.0, 0.5, dt)
+    assert rw.light_hold(w, lane, 0.0, 0.5, False) == "red-light"
+    w.lane_light[lane] = YELLOW                                 # the next yellow: it waited on red, not green
+    assert rw.light_hold(w, lane, 0.0, 0.5, False) == "yellow-light"

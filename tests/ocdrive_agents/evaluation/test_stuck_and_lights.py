@@ -203,3 +203,38 @@ def test_the_tables_show_red_lights_beside_collisions_and_old_metrics_still_load
     (tmp_path / "metrics.json").write_text(json.dumps(old))
     row = metrics_rows([load_evaluation(tmp_path)])[0]
     assert np.isnan(row["red_lights_mean"]) and "n/a" in markdown_table([row])
+
+
+def _bench_stuck(car: BareWorld, seed: int, seconds: float, hooks=()) -> "Quality":
+    """The expert benchmark's counts (:mod:`ocdrive_agents.evaluation.quality`) for the
+    standing driver in ``car`` from episode ``seed``."""
+    from ocdrive_agents.driving import drive as drive_loop
+    from ocdrive_agents.evaluation.quality import Quality, _Counter
+
+    car.reset(seed)
+    q = Quality(scene="urban", driver="stand", minutes=seconds / 60.0)
+    counter = _Counter(q, car, Protocol().stuck_s, Protocol().hard_stuck_s, 2.0, None)
+    drive_loop(car, STAND, frames_for(seconds), None, None, list(hooks) + [counter], step=car.step)
+    q.stuck_held = dict(counter.stuck_held)
+    return q
+
+
+def test_the_benchmark_counts_stuck_by_the_protocols_honest_rule():
+    """``experiments.bench --only expert``'s stuck column means what the protocol's does: a red
+    light is no stuck, a green light with nothing ahead is after stuck_s, a queue only at the
+    hard limit."""
+    car = empty_town()
+    seed = first_seed(car, RED, 16.0)
+    red_s = float(car.world.signals.remaining_s(0.0)[car.world.governing_signal()])
+    q = _bench_stuck(car, seed, red_s + 5.0)
+    assert q.stuck_events == 0 and q.stuck_for_good == 0
+    car = empty_town(timing=SignalTiming(green_s=40.0))
+    q = _bench_stuck(car, first_seed(car, GREEN, 25.0), 20.0)
+    assert q.stuck_events == 1 and q.stuck_for_good == 0 and q.stuck_held == {"none": 1}
+    car = empty_town(lights="none")
+    p = Protocol()
+    q = _bench_stuck(car, 3, p.hard_stuck_s - 1.0, hooks=[Queue(car)])
+    assert q.stuck_events == 0
+    car = empty_town(lights="none")
+    q = _bench_stuck(car, 3, p.hard_stuck_s + 1.0, hooks=[Queue(car)])
+    assert q.stuck_events == 1 and q.stuck_for_good == 1 and q.stuck_held == {"queue": 1}
