@@ -41,7 +41,7 @@ import sys
 import time
 from pathlib import Path
 
-from ocdrive_agents import console
+from ocdrive_agents import backends, console
 from ocdrive_agents.cli import EXIT_USAGE, Parser, UsageError, positive_int, run_main, seed
 
 from .stages import Study, clear_work
@@ -88,6 +88,7 @@ def build_parser() -> Parser:
     ap.add_argument("--ship", action="store_true",
                     help="copy the trained models into ocdrive_agents/checkpoints (what rollout uses by default)")
     console.add_verbosity(ap, "warnings only, no progress bar")
+    backends.add_arguments(ap)
     return ap
 
 
@@ -148,6 +149,7 @@ def _update_readme(out: Path) -> None:
 
 def _run(args) -> int:
     _check_device(args.device)
+    backend = backends.from_args(args)
     work, out = _work(args), _out(args)
     for flag, path in (("--work", work), ("--out", out)):
         _check_creatable(flag, path)
@@ -160,7 +162,8 @@ def _run(args) -> int:
     study.prepare()                    # the work folder and its study.json, before the first line of output
     t0 = time.perf_counter()
     log.info(f"study {args.scale}: {study.s.describe()}\nwork in {work}, logs in {work / 'logs'}, results in {out}")
-    study.run(args.only)
+    with backends.using(backend):
+        study.run(args.only)
     if args.readme and (out / "results.md").exists():
         _update_readme(out)
     log.info(f"done in {time.perf_counter() - t0:.0f} s; results in {out / 'results.md'}, figures in {out}")

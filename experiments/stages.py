@@ -207,7 +207,9 @@ class Study:
 
     def _rollout_pool(self):
         """One pool of rollout workers for every evaluation (saves starting torch in each)."""
-        if self.workers < 2:
+        from ocdrive_agents import backends
+
+        if self.workers < 2 or backends.current().is_ray:       # Ray: the rollouts are Ray tasks
             return None
         if getattr(self, "_pool", None) is None:
             from ocdrive_agents.workers import start_pool

@@ -15,7 +15,7 @@ from pathlib import Path
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.spec import BOX_STREAMS, ENV_SCENES
 
-from ocdrive_agents import cli, console
+from ocdrive_agents import backends, cli, console
 from ocdrive_agents.dagger.config import CONFIG_FLAGS, PROG, RETRAIN, DaggerConfig, default_workers
 from ocdrive_agents.dagger.report import CSV_NAME, PLOT_NAME
 from ocdrive_agents.dagger.rounds import SUMMARY_NAME, run_dagger
@@ -80,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"worker processes (default: the number of CPU cores, {cores} here)")
     p.add_argument("--device", default="cpu", help="torch device for training, e.g. cuda (default: cpu)")
     console.add_verbosity(p, "no progress bars, warnings only (the per-round lines still print)")
+    backends.add_arguments(p)
     return p
 
 
@@ -98,9 +99,11 @@ def _config(args: argparse.Namespace) -> DaggerConfig:
 
 def _run(args: argparse.Namespace) -> int:
     cfg = _config(args)
+    backend = backends.from_args(args)
     t0 = time.perf_counter()
-    doc = run_dagger(cfg, args.out, data=args.data, round0_checkpoint=args.round0_checkpoint, resume=args.resume,
-                     overwrite=args.overwrite, progress=not args.quiet, device=args.device)
+    with backends.using(backend):
+        doc = run_dagger(cfg, args.out, data=args.data, round0_checkpoint=args.round0_checkpoint, resume=args.resume,
+                         overwrite=args.overwrite, progress=not args.quiet, device=args.device)
     print(f"DAgger finished: {len(doc['rounds'])} rounds in {args.out} ({time.perf_counter() - t0:.0f} s); "
           f"{args.out / SUMMARY_NAME}, {args.out / CSV_NAME}, {args.out / PLOT_NAME}")
     return cli.EXIT_OK

@@ -21,6 +21,7 @@ from ocdrive_agents.data.dataset import ShardWriter, shard_name
 from ocdrive_agents.data.plan import episode_lengths, group_shards
 from ocdrive_agents.drivers import PolicyDriver
 from ocdrive_agents.policies import load_checkpoint
+from ocdrive_agents import backends
 from ocdrive_agents.workers import start_pool
 
 ENTRY_KEYS = ("file", "frames", "episodes", "first_episode", "round")
@@ -82,6 +83,11 @@ def _collect_shard(task: tuple[str, list[MixtureSpec]]) -> dict:
             "collisions": collisions, "seconds": time.perf_counter() - t0}
 
 
+def _relocate_shard(task: tuple[str, list[MixtureSpec]], folder: Path) -> tuple[str, list[MixtureSpec]]:
+    path, specs = task
+    return str(folder / Path(path).name), specs
+
+
 def _run_tasks(tasks: list, checkpoint: Path, workers: int, progress: bool, desc: str) -> list[dict]:
     """Run :func:`_collect_shard` over ``tasks`` (in a pool of ``workers`` spawned processes when
     more than one); returns the results in the order of ``tasks``."""
@@ -90,8 +96,16 @@ def _run_tasks(tasks: list, checkpoint: Path, workers: int, progress: bool, desc
 
     bar = tqdm(total=total, desc=desc, unit="frame", dynamic_ncols=True, disable=not progress)
     results = []
+    backend = backends.current()
     try:
-        if workers > 1 and len(tasks) > 1:
+        if backend.is_ray:
+            tasks = [(str(Path(p).absolute()), specs) for p, specs in tasks]       # Ray workers have their own cwd
+            for res in backends.map_unordered(_collect_shard, tasks, backend, workers, initializer=_init_worker,
+                                              initargs=(str(Path(checkpoint).absolute()),),
+                                              relocate=_relocate_shard, out=Path(tasks[0][0]).parent):
+                results.append(res)
+                bar.update(res["frames"])
+        elif workers > 1 and len(tasks) > 1:
             with start_pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(str(checkpoint),)) as pool:
                 for res in pool.imap_unordered(_collect_shard, tasks):
                     results.append(res)

@@ -42,11 +42,11 @@ from ocdrive_env.expert import ExpertConfig
 from ocdrive_env.locations import N_TEST
 from ocdrive_env.spec import ENV_SCENES, FRAME_HZ, IMAGE_SIZE, frames_for
 
-from ocdrive_agents import cli, console, workers
+from ocdrive_agents import backends, cli, console, workers
 from ocdrive_agents.data.dataset import (KIND_COLLECTION, MANIFEST_NAME, SETTINGS_DIGEST, TMP_SUFFIX, DatasetError,
                                          ShardWriter, dataset_files, lock_directory, read_manifest, shard_name,
                                          unlock_directory, verify_shard, write_manifest)
-from ocdrive_agents.data.episodes import DRIVERS, EpisodeSpec, drive_episode, make_env
+from ocdrive_agents.data.episodes import DRIVERS, EpisodeSpec, drive_episode, fits, make_env
 from ocdrive_agents.data.noise import NoiseConfig
 from ocdrive_agents.data.plan import MIN_SHARDS, SHARD_TARGET_FRAMES, episode_lengths, group_shards  # noqa: F401
 
@@ -225,6 +225,61 @@ def _worker(tasks, results, parent_pid: int, lock_fd: int | None) -> None:
             return
 
 
+_TASK_ENV: list = [None]
+
+
+def _shard_task(task: tuple) -> tuple:
+    """One shard as a task of :func:`ocdrive_agents.backends.map_unordered` (the Ray backend):
+    drive and write it (reusing the worker's environment), returning the message
+    :func:`_worker` would send: ``("done", ...)`` or ``("error", ...)``."""
+    plan, path, attrs = task
+    try:
+        with ShardWriter(path, attrs=attrs) as writer:
+            for spec in plan.episodes:
+                env = _TASK_ENV[0]
+                if env is None or not fits(env, spec.env_id, spec.image_size):
+                    env = _TASK_ENV[0] = make_env(spec)
+                writer.write(drive_episode(spec, env=env))
+        return ("done", plan.index, writer.n_frames, writer.n_episodes)
+    except Exception as exc:  # noqa: BLE001 - reported as the local workers report it
+        return ("error", plan.index, f"{type(exc).__name__}: {exc}", traceback.format_exc(),
+                isinstance(exc, OCDriveError))
+
+
+def _relocate_shard(task: tuple, folder: Path) -> tuple:
+    plan, _, attrs = task
+    return plan, str(folder / plan.file), attrs
+
+
+def _handle(msg: tuple, bar, remaining: set[int], n_todo: int) -> None:
+    """Act on a worker's message: progress, a finished shard, or an error (raised as one line)."""
+    kind = msg[0]
+    if kind == "progress":
+        bar.update(msg[1])
+    elif kind == "done":
+        remaining.discard(msg[1])
+        console.get_logger("collect").debug(f"shard {msg[1]} complete ({n_todo - len(remaining)} of {n_todo})")
+        bar.set_postfix_str(f"{n_todo - len(remaining)}/{n_todo} shards", refresh=False)
+    elif kind == "error":
+        _, k, line, tb, user_error = msg
+        if not user_error:
+            sys.stderr.write(tb)
+        raise DatasetError(f"collecting shard {k} failed: {line}; complete shards are kept, "
+                           "fix the cause and rerun with --resume")
+
+
+def _run_ray(todo: list[ShardPlan], out: Path, settings: Settings, n_workers: int, bar,
+             backend: backends.Backend) -> None:
+    """The shards of ``todo`` as Ray tasks (progress by shard; files as the local workers write them)."""
+    frames = {plan.index: plan.frames for plan in todo}
+    remaining, out = set(frames), out.absolute()         # Ray workers have their own cwd
+    tasks = [(plan, str(out / plan.file), shard_attrs(settings, plan)) for plan in todo]
+    for msg in backends.map_unordered(_shard_task, tasks, backend, n_workers, relocate=_relocate_shard, out=out):
+        if msg[0] == "done":
+            bar.update(frames[msg[1]])
+        _handle(msg, bar, remaining, len(todo))
+
+
 def _mp_context():
     # fork is cheap (no re-import per worker) and safe here: the main process starts its workers
     # before it has any thread or open HDF5 file. Elsewhere, spawn.
@@ -238,9 +293,16 @@ class _Interrupted(Exception):
 
 
 def _run_workers(todo: list[ShardPlan], out: Path, settings: Settings, n_workers: int, total_frames: int,
-                 done_frames: int, lock_fd: int | None, quiet: bool = False) -> None:
+                 done_frames: int, lock_fd: int | None, quiet: bool = False,
+                 backend: backends.Backend | None = None) -> None:
     from tqdm import tqdm
 
+    backend = backend or backends.current()
+    if backend.is_ray:
+        with tqdm(total=total_frames, initial=done_frames, unit="frame", desc=f"collect {ENV_SCENES[settings.env_id]}",
+                  dynamic_ncols=True, smoothing=0.05, mininterval=0.5, file=sys.stderr, disable=quiet) as bar:
+            _run_ray(todo, out, settings, n_workers, bar, backend)
+        return
     ctx = _mp_context()
     tasks, results = ctx.Queue(), ctx.Queue()
     n_workers = max(1, min(n_workers, len(todo)))
@@ -268,20 +330,7 @@ def _run_workers(todo: list[ShardPlan], out: Path, settings: Settings, n_workers
                     raise DatasetError(f"the collection workers stopped with {len(remaining)} shards left; "
                                        "rerun with --resume")
                 continue
-            kind = msg[0]
-            if kind == "progress":
-                bar.update(msg[1])
-            elif kind == "done":
-                remaining.discard(msg[1])
-                console.get_logger("collect").debug(f"shard {msg[1]} complete ({len(todo) - len(remaining)} of "
-                                                    f"{len(todo)})")
-                bar.set_postfix_str(f"{len(todo) - len(remaining)}/{len(todo)} shards", refresh=False)
-            elif kind == "error":
-                _, k, line, tb, user_error = msg
-                if not user_error:
-                    sys.stderr.write(tb)
-                raise DatasetError(f"collecting shard {k} failed: {line}; complete shards are kept, "
-                                   "fix the cause and rerun with --resume")
+            _handle(msg, bar, remaining, len(todo))
     finally:
         bar.close()
         for p in procs:
@@ -342,7 +391,7 @@ def _compare(old: dict, settings: Settings, plans: list[ShardPlan], out: Path) -
 
 
 def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: bool = False,
-            overwrite: bool = False, quiet: bool = False) -> dict:
+            overwrite: bool = False, quiet: bool = False, backend: backends.Backend | None = None) -> dict:
     """Collect (or finish) the dataset ``settings`` describes into ``out``; returns its manifest.
 
     With ``resume``, the shards already in ``out`` are kept only when they pass
@@ -350,7 +399,8 @@ def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: 
 
     Raises :class:`DatasetError` for a directory that is in the way (existing data without
     ``resume``/``overwrite``, other settings on resume, a collection already running there) and
-    :class:`KeyboardInterrupt` when interrupted (complete shards are kept).
+    :class:`KeyboardInterrupt` when interrupted (complete shards are kept). ``backend``
+    (default :func:`ocdrive_agents.backends.current`) says where the shards are driven.
     """
     out = Path(out)
     say = console.get_logger("collect").info
@@ -367,13 +417,13 @@ def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: 
         if todo:
             say(f"collect: {sum(p.frames for p in todo)} frames of {settings.env_id} in "
                 f"{sum(len(p.episodes) for p in todo)} episodes, {len(todo)} shards, "
-                f"{max(1, min(n_workers, len(todo)))} worker(s) -> {out}")
+                f"{max(1, min(n_workers, len(todo)))} worker(s){_on(backend)} -> {out}")
         write_manifest(out, _manifest(settings, plans, out, n_workers, False, done))
         t0 = time.perf_counter()
         total = sum(p.frames for p in plans)
         done_frames = sum(p.frames for p in plans if p.index in done)
         if todo:
-            _run_workers(todo, out, settings, n_workers, total, done_frames, lock_fd, quiet)
+            _run_workers(todo, out, settings, n_workers, total, done_frames, lock_fd, quiet, backend)
         elapsed = time.perf_counter() - t0
         collected = total - done_frames
         stats = {"last_run": {"n_workers": min(n_workers, max(len(todo), 1)), "frames": collected,
@@ -384,6 +434,11 @@ def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: 
         return manifest
     finally:
         unlock_directory(out / LOCK_NAME, lock_fd)
+
+
+def _on(backend: backends.Backend | None) -> str:
+    backend = backend or backends.current()
+    return f" on {backend.describe()}" if backend.is_ray else ""
 
 
 def _check_out(out: Path, settings: Settings, plans: list[ShardPlan], resume: bool,
@@ -483,6 +538,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train: a random training location per episode (default); test: the held-out locations in "
                         "turn, for evaluation data (the offline study's test set; never train on it)")
     console.add_verbosity(p, "print only the final line: no plan, no progress bar")
+    backends.add_arguments(p)
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true",
                       help="continue an interrupted collection in --out (same settings required): keep its complete "
@@ -507,7 +563,7 @@ def _run(args: argparse.Namespace) -> int:
         raise cli.UsageError(str(exc)) from None
     t0 = time.perf_counter()
     manifest = collect(settings, args.out, args.workers, resume=args.resume, overwrite=args.overwrite,
-                       quiet=args.quiet)
+                       quiet=args.quiet, backend=backends.from_args(args))
     elapsed = time.perf_counter() - t0
     run = manifest.get("last_run", {})
     rate = ""

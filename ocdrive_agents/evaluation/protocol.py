@@ -59,6 +59,7 @@ import numpy as np
 from ocdrive_env.envs import OCDriveEnv
 from ocdrive_env.errors import OCDriveError, check_range
 from ocdrive_env.expert import Expert, world_of
+from ocdrive_env.world.infractions import StuckClock
 from ocdrive_env.spec import COLLISION_KINDS, frames_for, seconds_for
 
 from ocdrive_agents.cli import check_whole
@@ -181,10 +182,8 @@ class Intervener(Hooks):
         self.dt = world_of(env).config.dt
         self.active = False
         self.since = 0.0
-        self.no_progress_s = 0.0     # seconds without progress, held or not (the hard limit's clock)
-        self.idle_s = 0.0            # of those, the seconds nothing held the ego (the stuck_s clock)
-        self.held = ""
-        self.moved = 0.0
+        self.clock = StuckClock(protocol.stuck_s, protocol.hard_stuck_s)   # the honest stuck rule
+        self.stuck_now = False
         self.was_off = bool(offroad)
         self.intervened = False
 
@@ -209,7 +208,7 @@ class Intervener(Hooks):
         self.env.pid.reset()
         if hasattr(self.agent, "resume"):
             self.agent.resume(self.env)
-        self.no_progress_s, self.idle_s, self.moved = 0.0, 0.0, 0.0
+        self.clock.reset()
 
     def choose(self, t, obs, info):
         self.intervened = self.active
@@ -236,32 +235,19 @@ class Intervener(Hooks):
         self.log.distance_m += progress
         if info.get("red_light", -1) >= 0:
             self.log.red_light(int(info["red_light"]))
-        self._clocks(progress)
+        self.stuck_now, _ = self.clock.tick(world_of(self.env), progress, self.dt)
         cause, kind = self._incident(info)
         if cause is not None:
-            detail = {"limit": "stuck_s" if self.idle_s >= self.p.stuck_s else "hard_stuck_s", "held": self.held} \
-                if cause == "stuck" else {}
+            detail = {"limit": self.clock.limit, "held": self.clock.held} if cause == "stuck" else {}
             self.log.incident(cause, kind, **detail)
             self.start()
-
-    def _clocks(self, progress: float) -> None:
-        """Advance the two stuck clocks (see the module docstring): both restart after a metre of
-        progress; ``idle_s`` pauses while the world holds the ego."""
-        self.moved += progress
-        if self.moved >= 1.0:
-            self.moved, self.no_progress_s, self.idle_s, self.held = 0.0, 0.0, 0.0, ""
-            return
-        self.no_progress_s += self.dt
-        self.held = world_of(self.env).ego_held()
-        if not self.held:
-            self.idle_s += self.dt
 
     def _incident(self, info: dict) -> tuple[str | None, str | None]:
         if info["new_collision"]:
             return "collision", info["collision"]
         if info["offroad"] and not self.was_off:
             return "offroad", None
-        if self.idle_s >= self.p.stuck_s or self.no_progress_s >= self.p.hard_stuck_s:
+        if self.stuck_now:
             return "stuck", None
         return None, None
 

@@ -31,7 +31,7 @@ import argparse
 import csv
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -41,7 +41,7 @@ from ocdrive_env.errors import OCDriveError
 from ocdrive_env.locations import held_out_locations, parse_location
 from ocdrive_env.spec import FRAME_HZ, frames_for
 
-from ocdrive_agents import console, workers as worker_pool
+from ocdrive_agents import backends, console, workers as worker_pool
 from ocdrive_agents.cli import Parser, UsageError, bounded_int, number, run_main, seed as seed_arg
 from ocdrive_agents.drivers import (DEFAULT_IMAGE_SIZE, PolicyDriver, SHIPPED, camera_size,  # noqa: F401
                                     checkpoint_path, default_checkpoint, load_agent, shipped_checkpoint,
@@ -269,6 +269,12 @@ def _collect(results, done: dict, bar) -> None:
         log.debug(f"{name}: {rec.get('distance_m', 0.0):.0f} m, {len(rec.get('incidents', []))} incident(s)")
 
 
+def _relocate(job: RolloutJob, folder: Path) -> RolloutJob:
+    """``job`` writing into ``folder`` instead (a Ray task whose files the driver writes)."""
+    (folder / "rollouts").mkdir(parents=True, exist_ok=True)
+    return replace(job, out=folder)
+
+
 def _n_workers(workers: int, n_jobs: int, pool) -> int:
     """How many processes drive the rollouts (1: this one)."""
     if pool is not None and n_jobs:
@@ -284,8 +290,13 @@ def _run_jobs(jobs: list[RolloutJob], done: dict, model: str, workers: int, prog
     bar = tqdm(total=len(jobs) + len(done), initial=len(done), desc=f"rollouts {model}", unit="rollout",
                dynamic_ncols=True, disable=not progress)
     own_workers = _n_workers(workers, len(jobs), None)
+    backend = backends.current()
     try:
-        if pool is not None and jobs:
+        if backend.is_ray and jobs:
+            jobs = [replace(j, out=j.out.absolute()) for j in jobs]       # Ray workers have their own cwd
+            _collect(backends.map_unordered(_job, jobs, backend, workers, relocate=_relocate, out=jobs[0].out),
+                     done, bar)
+        elif pool is not None and jobs:
             _collect(pool.imap_unordered(_job, jobs), done, bar)
         elif own_workers > 1:
             with worker_pool.start_pool(own_workers) as own:
@@ -303,7 +314,8 @@ def _plan_line(model: str, boxes: str, locations: list, protocol: Protocol, out:
     return (f"plan: {len(locations)} location(s) x {protocol.rollouts} rollout(s) x {protocol.minutes:g} min of "
             f"{model} on {boxes} boxes = {len(locations) * protocol.rollouts * protocol.minutes:g} simulated min; "
             f"{len(found.finished)} finished, {n_jobs} to drive on {n_workers} worker(s)"
-            + "".join(f"; {f}" for f in fixes) + f" -> {out}")
+            + "".join(f"; {f}" for f in fixes)
+            + (f" ({backends.current().describe()})" if backends.current().is_ray else "") + f" -> {out}")
 
 
 def run_evaluation(model: str, locations: list[tuple[str, str]], boxes: str, protocol: Protocol, out: Path,
@@ -353,7 +365,7 @@ def _csv_rows(doc: dict) -> list[list]:
     groups = [("overall", "all", doc["overall"])] + [("scene", k, v) for k, v in doc["per_scene"].items()] + \
              [("location", k, v) for k, v in doc["per_location"].items()]
     for g, name, m in groups:
-        rows.append([g, name, m["n_rollouts"]] + [f"{m[k][s]:.4f}" for k in STAT_KEYS for s in stats])
+        rows.append([g, name, m["n_rollouts"]] + [f"{m[k][s]:.4f}" if k in m else "" for k in STAT_KEYS for s in stats])
     return rows
 
 
@@ -383,7 +395,8 @@ def format_table(doc: dict) -> str:
         lines.append(f"{name:16s} {m['n_rollouts']:3d} {m['distance_m']['mean'] * m['n_rollouts'] / 1000:6.2f}  "
                      f"{f(m['collisions_per_100m'], 3):>22s}  {f(m['red_lights_per_100m'], 3):>22s}  "
                      f"{f(m['interventions_per_100m'], 3):>22s}  "
-                     f"{f(m['distance_between_interventions_m'], 0):>26s}  {f(m['driving_score'], 2):>20s}  "
+                     f"{f(m['distance_between_interventions_m'], 0):>26s}  "
+                     f"{f(m['driving_score'], 2) if 'driving_score' in m else 'n/a':>20s}  "
                      f"{c['collision']}/{c['stuck']}/{c['offroad']}")
     return "\n".join(lines)
 
@@ -423,6 +436,7 @@ def _parser() -> Parser:
                          "stream, protocol or seed) and drive them again; nothing else is deleted")
     ap.add_argument("--video", action="store_true", help="also write a video and frames of each location's first rollout")
     console.add_verbosity(ap)
+    backends.add_arguments(ap)
     ap.add_argument("--no-report", dest="report", action="store_false",
                     help="do not draw the figures (default: Figs. 5-7 shapes and the table in OUT/report)")
     return ap
@@ -462,10 +476,11 @@ def _settings(args) -> tuple[str, Protocol, list[tuple[str, str]]]:
 def _run(args) -> int:
     model, protocol, locations = _settings(args)
     out = _out(args)
-    doc = run_evaluation(model, locations, args.boxes, protocol, out, checkpoint=args.checkpoint, seed=args.seed,
-                         workers=args.workers, video=args.video, allow_other_boxes=args.any_boxes,
-                         overwrite=args.overwrite, echo=console.get_logger("rollout").info,
-                         progress=console.progress_enabled(args))
+    with backends.using(backends.from_args(args)):
+        doc = run_evaluation(model, locations, args.boxes, protocol, out, checkpoint=args.checkpoint, seed=args.seed,
+                             workers=args.workers, video=args.video, allow_other_boxes=args.any_boxes,
+                             overwrite=args.overwrite, echo=console.get_logger("rollout").info,
+                             progress=console.progress_enabled(args))
     print(format_table(doc))
     fps = [r.get("frames_per_s") for r in doc["rollouts"] if r.get("frames_per_s")]
     print(f"metrics in {out / 'metrics.json'}" + (f"; {np.median(fps):.0f} frames/s per worker" if fps else ""))

@@ -27,6 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from ocdrive_env.envs import ENV_OPTIONS
+from ocdrive_env.spec import seconds_for
 
 PENALTIES: dict[str, float] = {"pedestrian": 0.50, "vehicle": 0.60, "static": 0.65, "red_light": 0.70}
 """The leaderboard's penalty coefficient of each infraction (collisions by what was hit, red lights)."""
@@ -44,7 +45,7 @@ def route_length_m(scene: str, minutes: float, speed_limit_kmh: float | None = N
 def rollout_score(record: dict) -> dict[str, float]:
     """``driving_score``, ``route_completion``, ``infraction_penalty`` and ``route_m`` of one
     rollout record (:meth:`~ocdrive_agents.evaluation.protocol.RolloutLog.to_record`)."""
-    L = route_length_m(record["scene"], float(record["minutes"]))
+    L = route_length_m(record["scene"], _minutes(record))
     stuck = [i["distance_m"] for i in record.get("incidents", []) if i["cause"] == "stuck"]
     end = min([L] + stuck)
     completion = min(float(record["distance_m"]), end) / L if L > 0 else 1.0
@@ -60,9 +61,19 @@ def rollout_score(record: dict) -> dict[str, float]:
             "infraction_penalty": penalty, "route_m": L}
 
 
+def _minutes(record: dict) -> float:
+    """The rollout's length: ``minutes``, or from its ``frames``."""
+    if record.get("minutes") is not None:
+        return float(record["minutes"])
+    return seconds_for(int(record["frames"])) / 60.0
+
+
 def summarize_scores(rollouts: list[dict], idx: np.ndarray, stat) -> dict:
     """The three scores of a group: each ``stat(mean, bootstrap means)`` over ``rollouts``
-    resampled by ``idx`` (``int[n_boot, n]``), as the protocol's other means."""
+    resampled by ``idx`` (``int[n_boot, n]``), as the protocol's other means. Records that say
+    neither how long they drove nor how many frames (hand-made ones) give none (``{}``)."""
+    if not all(r.get("minutes") is not None or r.get("frames") is not None for r in rollouts):
+        return {}
     per = [rollout_score(r) for r in rollouts]
     out = {}
     for key in SCORE_KEYS:

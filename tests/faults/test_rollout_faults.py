@@ -82,7 +82,7 @@ def full(tmp_path_factory):
     out = tmp_path_factory.mktemp("faults-rollout") / "full"
     proc = subprocess.Popen(rollout_cmd(out, *EVAL, "--workers", "2"), cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    plan = proc.stdout.readline()
+    plan = proc.stderr.readline()              # the plan line is the first thing logged
     t0 = time.monotonic()
     _, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 0, stderr
@@ -98,7 +98,7 @@ def test_kill_9_then_the_same_command_gives_the_uninterrupted_metrics(full, tmp_
     proc = subprocess.Popen(rollout_cmd(out, *EVAL, "--workers", "2"), cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        assert proc.stdout.readline().startswith("plan: ")          # planned: the rollouts start now
+        assert proc.stderr.readline().startswith("plan: ")          # planned: the rollouts start now
         rng = np.random.default_rng(trial)
         wait_files(out / "rollouts", int(rng.integers(0, 4)), seconds + 30)   # after 0..3 rollouts finished
         time.sleep(float(rng.uniform(0.0, 0.4)))
@@ -114,7 +114,7 @@ def test_kill_9_then_the_same_command_gives_the_uninterrupted_metrics(full, tmp_
     done = subprocess.run(rollout_cmd(out, *EVAL, "--workers", "2"), cwd=REPO, capture_output=True, text=True,
                           timeout=300)
     assert done.returncode == 0, done.stderr
-    assert f"{len(kept)} finished, {4 - len(kept)} to drive" in done.stdout.splitlines()[0]
+    assert f"{len(kept)} finished, {4 - len(kept)} to drive" in done.stderr.splitlines()[0]
     after = snapshot(out)
     assert all(after[k] == v for k, v in kept.items())          # finished rollouts reused, not driven again
     assert untimed(metrics(out)) == untimed(metrics(ref))

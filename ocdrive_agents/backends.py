@@ -1,0 +1,320 @@
+"""Where the package's independent tasks run: this host's process pool, or a Ray cluster.
+
+Collection shards, DAgger shards and closed-loop rollouts are independent tasks, each fully
+decided by its own seed. :func:`map_unordered` runs a list of them and yields their results as
+they finish:
+
+* ``local`` (the default): the process pool of :func:`ocdrive_agents.workers.start_pool`
+  (collection keeps its own queue-fed workers, :mod:`ocdrive_agents.data.collect`);
+* ``ray``: one Ray task per job (``num_cpus=1``), at most ``workers`` in flight, in a Ray
+  instance started here (``address=None``, ``workers`` CPUs) or the running cluster at
+  ``address`` (``auto``, ``host:port`` or ``ray://host:port``). The tasks are the same
+  functions on the same jobs, so the files are those of the local backend, byte for byte
+  (timing fields aside).
+
+Workers write their files (shards, rollout records, videos) to the output directory, which on a
+cluster must be shared storage mounted at the same path on every node. Without one,
+``results_to_driver`` makes each task write into a scratch folder on its node and return the files,
+which the driver then writes into the output directory (temp file, then rename).
+
+A task's exception is raised again here (with the remote traceback as a note); on the way out
+(Ctrl-C, an error) the tasks still running are cancelled. Ray is imported only when the ``ray``
+backend is used; a Ray instance started here is shut down when the process ends.
+
+``python -m ocdrive_agents.backends --bench`` measures collection and evaluation throughput with
+both backends at 1 and 2 workers, and the cost of one task (:mod:`ocdrive_agents.bench_backends`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import os
+import pickle
+import re
+import socket
+import tempfile
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+from ocdrive_env.errors import OCDriveError
+
+from ocdrive_agents.files import TMP_SUFFIX, atomic_write
+
+KINDS: tuple[str, ...] = ("local", "ray")
+"""The backends: this host's process pool, or Ray."""
+
+CONNECT_TIMEOUT_S = 5.0
+"""How long the driver waits for a cluster's address to answer before giving up (one line)."""
+
+_ADDRESS = re.compile(r"^(auto|(ray://)?[A-Za-z0-9_.\-]+:\d{1,5})$")
+
+
+class BackendError(OCDriveError):
+    """The backend cannot run the tasks (Ray missing, a cluster that does not answer)."""
+
+
+@dataclass(frozen=True)
+class Backend:
+    """Where tasks run: ``kind`` (:data:`KINDS`); for Ray the cluster ``address`` (``None``:
+    start a local instance) and ``results_to_driver`` (tasks return their files, the driver
+    writes them: for clusters without a shared file system)."""
+
+    kind: str = "local"
+    address: str | None = None
+    results_to_driver: bool = False
+
+    @property
+    def is_ray(self) -> bool:
+        return self.kind == "ray"
+
+    def describe(self) -> str:
+        if not self.is_ray:
+            return "local process pool"
+        where = "a local Ray instance" if self.address is None else f"the Ray cluster at {self.address}"
+        return where + (", results written by the driver" if self.results_to_driver else "")
+
+
+LOCAL = Backend()
+_CURRENT: list[Backend] = [LOCAL]
+
+
+def current() -> Backend:
+    """The backend of this process (set by the commands' ``--backend`` through :func:`using`)."""
+    return _CURRENT[-1]
+
+
+@contextlib.contextmanager
+def using(backend: Backend) -> Iterator[Backend]:
+    """Run the block with ``backend`` as :func:`current` (the layers in between need not pass it)."""
+    _CURRENT.append(backend)
+    try:
+        yield backend
+    finally:
+        _CURRENT.pop()
+
+
+# ------------------------------------------------------------------------------ the flags
+def ray_address(text: str) -> str:
+    """argparse type of ``--ray-address``: ``auto``, ``host:port`` or ``ray://host:port``."""
+    text = text.strip()
+    if not _ADDRESS.match(text):
+        raise argparse.ArgumentTypeError(f"{text!r} is no Ray address; give auto, host:port or ray://host:port")
+    return text
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--backend``, ``--ray-address`` and ``--ray-results-to-driver`` to a command."""
+    g = parser.add_argument_group("where the tasks run")
+    g.add_argument("--backend", choices=KINDS, default="local",
+                   help="local: worker processes on this host (default); ray: one Ray task per episode shard or "
+                        "rollout (pip install 'ocdrive[ray]'), same results")
+    g.add_argument("--ray-address", type=ray_address, default=None, metavar="ADDR",
+                   help="with --backend ray: auto joins the running Ray cluster, host:port or ray://host:port a given "
+                        "one (default: start a local Ray instance with --workers CPUs). --workers is then the "
+                        "number of tasks in flight; the output folder must be on storage every node shares")
+    g.add_argument("--ray-results-to-driver", action="store_true",
+                   help="with --backend ray on a cluster without shared storage: tasks return their files and this "
+                        "process writes them")
+
+
+def from_args(args: argparse.Namespace) -> Backend:
+    """The :class:`Backend` the flags of :func:`add_arguments` ask for (a misuse is one line)."""
+    from ocdrive_agents.cli import UsageError
+
+    if args.backend != "ray" and (args.ray_address is not None or args.ray_results_to_driver):
+        raise UsageError("--ray-address and --ray-results-to-driver need --backend ray")
+    return Backend(args.backend, args.ray_address, bool(args.ray_results_to_driver))
+
+
+# ------------------------------------------------------------------------------ Ray
+def _check_reachable(address: str) -> None:
+    """Refuse, in one line and within :data:`CONNECT_TIMEOUT_S`, a ``host:port`` nobody answers at."""
+    if address == "auto":
+        return
+    host, port = address.removeprefix("ray://").rsplit(":", 1)
+    try:
+        socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        raise BackendError(f"cannot reach the Ray cluster at {address} ({exc.strerror or exc}); start it with "
+                           "`ray start --head` or fix --ray-address") from None
+
+
+@contextlib.contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """Block ``SIGINT`` while Ray starts its processes: they inherit it blocked (Ctrl-C is the
+    driver's to handle, as with the local pool), and a Ctrl-C meanwhile is delivered here after."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def connect(backend: Backend, workers: int) -> Any:
+    """The ``ray`` module, initialised: a local instance of ``workers`` CPUs, or ``backend.address``'s
+    cluster (once per process; later calls reuse it). Raises :class:`BackendError`."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        import ray
+    except ImportError:
+        raise BackendError("--backend ray needs Ray: pip install 'ocdrive[ray]' (or 'ray>=2.9,<3')") from None
+    if ray.is_initialized():
+        return ray
+    kwargs: dict = {"include_dashboard": False, "logging_level": logging.WARNING}
+    if backend.address is None:
+        kwargs["num_cpus"] = max(1, int(workers))
+    else:
+        _check_reachable(backend.address)
+        kwargs["address"] = backend.address
+    try:
+        with _sigint_deferred():
+            ray.init(**kwargs)
+    except (ConnectionError, ValueError, RuntimeError) as exc:
+        where = "start a local Ray instance" if backend.address is None else f"join the Ray cluster at {backend.address}"
+        raise BackendError(f"cannot {where}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+    return ray
+
+
+_INITIALISED: list = [None]
+
+
+def _initialise_once(initializer: Callable[..., Any] | None, initargs: tuple) -> None:
+    """Run a pool-style ``initializer`` once per Ray worker process and arguments (workers are reused)."""
+    if initializer is None:
+        return
+    key = (getattr(initializer, "__module__", ""), getattr(initializer, "__qualname__", repr(initializer)), initargs)
+    if _INITIALISED[0] != key:
+        initializer(*initargs)
+        _INITIALISED[0] = key
+
+
+def _read_files(root: Path) -> dict[str, bytes]:
+    """Every finished file under ``root`` (by path relative to it)."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and not p.name.endswith(TMP_SUFFIX)}
+
+
+def _portable(exc: BaseException) -> BaseException:
+    """``exc`` if it survives pickling, else a :class:`RuntimeError` of its line."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+        return exc
+    except Exception:  # noqa: BLE001 - any pickling failure
+        return RuntimeError(f"{type(exc).__name__}: {exc}")
+
+
+def _remote_call(spec: tuple, job: Any) -> tuple[str, Any, dict | None]:
+    """The body of every Ray task: ``("ok", fn(job), files)`` or ``("error", exception, traceback)``.
+    With a ``relocate`` in ``spec`` the job writes into a scratch folder whose files come back."""
+    fn, initializer, initargs, relocate = spec
+    try:
+        _initialise_once(initializer, initargs)
+        if relocate is None:
+            return "ok", fn(job), None
+        with tempfile.TemporaryDirectory(prefix="ocdrive-task-") as tmp:
+            value = fn(relocate(job, Path(tmp)))
+            return "ok", value, _read_files(Path(tmp))
+    except BaseException as exc:  # noqa: BLE001 - everything goes back to the driver
+        return "error", _portable(exc), traceback.format_exc()
+
+
+def _write_files(out: Path, files: dict[str, bytes]) -> None:
+    """Write a task's returned files under ``out`` (each temp-then-rename)."""
+    for rel, data in files.items():
+        dest = out / rel
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(dest, lambda tmp, data=data: tmp.write_bytes(data))
+
+
+def _result(ray, ref, out: Path | None) -> Any:
+    status, value, extra = ray.get(ref)
+    if status == "error":
+        if hasattr(value, "add_note"):
+            value.add_note(f"in a Ray task:\n{extra}")
+        raise value
+    if extra:
+        _write_files(out, extra)
+    return value
+
+
+def _ray_map(fn: Callable, jobs: Sequence, backend: Backend, workers: int, initializer, initargs: tuple,
+             relocate, out: Path | None) -> Iterator:
+    ray = connect(backend, workers)
+    task = ray.remote(num_cpus=1, max_retries=0)(_remote_call)
+    ship = backend.results_to_driver and relocate is not None
+    spec = ray.put((fn, initializer, tuple(initargs), relocate if ship else None))
+    pending, running = iter(jobs), []
+    try:
+        while True:
+            for job in pending:
+                running.append(task.remote(spec, job))
+                if len(running) >= max(1, workers):
+                    break
+            if not running:
+                return
+            ready, running = ray.wait(running, num_returns=1)
+            for ref in ready:
+                yield _result(ray, ref, out)
+    finally:
+        for ref in running:
+            with contextlib.suppress(Exception):
+                ray.cancel(ref, force=True)
+
+
+# ------------------------------------------------------------------------------ the one entry point
+def _local_map(fn: Callable, jobs: Sequence, workers: int, initializer, initargs: tuple) -> Iterator:
+    from ocdrive_agents.workers import start_pool
+
+    if workers > 1 and len(jobs) > 1:
+        with start_pool(min(workers, len(jobs)), initializer=initializer, initargs=initargs) as pool:
+            yield from pool.imap_unordered(fn, jobs)
+        return
+    if initializer is not None:
+        initializer(*initargs)
+    yield from map(fn, jobs)
+
+
+def map_unordered(fn: Callable[[Any], Any], jobs: Iterable[Any], backend: Backend | None = None, workers: int = 1,
+                  *, initializer: Callable[..., Any] | None = None, initargs: Sequence[Any] = (),
+                  relocate: Callable[[Any, Path], Any] | None = None, out: Path | None = None) -> Iterator[Any]:
+    """Yield ``fn(job)`` for every job of ``jobs`` as each finishes, on ``backend`` (default
+    :func:`current`) with ``workers`` processes (Ray: tasks in flight). ``fn``, ``initializer``
+    and the jobs must pickle (module-level functions, plain data).
+
+    ``relocate(job, folder) -> job`` (with ``out``) says how a job writes into another folder
+    than ``out``: with ``backend.results_to_driver`` each Ray task writes into a scratch folder
+    and its files are written under ``out`` here before its result is yielded. A task's
+    exception is raised here; leaving the loop early cancels the tasks still running.
+    """
+    backend = backend or current()
+    jobs = list(jobs)
+    if backend.is_ray:
+        if backend.results_to_driver and relocate is not None and out is None:
+            raise ValueError("relocate needs out, the folder the returned files go to")
+        return _ray_map(fn, jobs, backend, workers, initializer, tuple(initargs), relocate, out)
+    return _local_map(fn, jobs, workers, initializer, tuple(initargs))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m ocdrive_agents.backends --bench``: the scaling figures (:mod:`ocdrive_agents.bench_backends`)."""
+    from ocdrive_agents import bench_backends
+
+    return bench_backends.main(argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+__all__ = ["KINDS", "Backend", "BackendError", "LOCAL", "current", "using", "add_arguments", "from_args",
+           "ray_address", "connect", "map_unordered"]
