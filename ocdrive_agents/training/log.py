@@ -21,8 +21,8 @@ from ocdrive_agents.files import TMP_SUFFIX, atomic_write, atomic_write_text
 
 METRICS_FILE = "metrics.csv"
 TENSORBOARD_DIR = "tb"
-HPARAMS_RUN = "hparams"
-"""Sub-folder of ``tb/`` that holds the hyperparameters and final metrics (``add_hparams``)."""
+HPARAMS_TAG = "hparams"
+"""Prefix of the final metrics written beside the hyperparameters (:meth:`TrainLog.hparams`)."""
 COLUMNS = (["epoch", "step", "split", "loss", "accuracy"] + [f"acc_{n}" for n in ACTION_NAMES]
            + ["frames_per_s", "elapsed_s"])
 """The columns of ``metrics.csv``: ``acc_<action>`` is the recall of that action (blank when absent)."""
@@ -119,13 +119,21 @@ class TrainLog:
                 self.tb.add_scalar("lr", lr, step)
             self.tb.flush()
 
-    def hparams(self, config: dict[str, Any], metrics: dict[str, float | None]) -> None:
-        """The run's hyperparameters beside its final metrics, for TensorBoard's HParams tab
-        (``<out>/tb/hparams``; values that are not numbers, strings or booleans are written as text)."""
+    def hparams(self, config: dict[str, Any], metrics: dict[str, float | None], step: int) -> None:
+        """The run's hyperparameters beside its final metrics (``hparams/<name>`` at ``step``), for
+        TensorBoard's HParams tab, in the run's own event file (``add_hparams`` would open a
+        second run folder); values that are not numbers, strings or booleans are written as text."""
         if self.tb is None:
             return
+        from torch.utils.tensorboard.summary import hparams as hparams_summaries
+
         hp = {k: v if isinstance(v, (bool, int, float, str)) else str(v) for k, v in config.items()}
-        self.tb.add_hparams(hp, {k: float(v) for k, v in metrics.items() if v is not None}, run_name=HPARAMS_RUN)
+        final = {f"{HPARAMS_TAG}/{k}": float(v) for k, v in metrics.items() if v is not None}
+        writer = self.tb._get_file_writer()
+        for summary in hparams_summaries(hp, final):
+            writer.add_summary(summary, step)
+        for k, v in final.items():
+            self.tb.add_scalar(k, v, step)
         self.tb.flush()
 
     def close(self) -> None:

@@ -450,7 +450,8 @@ def _loop(run: _Run, stores) -> None:
             _train_epoch(run, stores.train, epoch, first, run.n_batches, start.window if first else None)
             _end_epoch(run, epoch, stores.val)
         final = (run.history[-1].get("val") or {}) if run.history else {}
-        run.log.hparams(asdict(run.cfg), {"val/loss": final.get("loss"), "val/accuracy": final.get("accuracy")})
+        run.log.hparams(asdict(run.cfg), {"val_loss": final.get("loss"), "val_accuracy": final.get("accuracy")},
+                        run.step)
     finally:
         if run.bar is not None:
             run.bar.close()

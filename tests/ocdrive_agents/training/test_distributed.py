@@ -160,7 +160,7 @@ def test_killed_run_resumes_to_the_weights_of_an_uninterrupted_one(data, ddp_run
         assert time.monotonic() - t0 < 30
         time.sleep(0.05)
     assert not (out / "train.json").exists(), "the run finished before it was killed"
-    done = _run(*args, "--resume")
+    done = _run(*[a for a in args if a != "--quiet"], "--resume")     # (-q would hide the "resuming" line)
     assert done.returncode == 0, done.stderr[-3000:]
     said = re.search(r"resuming .* \(step (\d+)\)", done.stderr)
     assert said and 0 < int(said.group(1)) < 54, done.stderr

@@ -59,13 +59,12 @@ def test_checkpoint_reloads_to_the_same_validation_loss(data, tmp_path):
     assert list((tmp_path / "r" / "tb").glob("events.out.tfevents.*"))
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    scalars = EventAccumulator(str(tmp_path / "r" / "tb")).Reload().Tags()["scalars"]
-    assert {"lr", "train/loss", "val/loss"} <= set(scalars)
-    hp = EventAccumulator(str(tmp_path / "r" / "tb" / "hparams")).Reload()
-    assert hp.Scalars("val/loss")[0].value == pytest.approx(s["history"][-1]["val"]["loss"], rel=1e-6)
+    acc = EventAccumulator(str(tmp_path / "r" / "tb")).Reload()
+    assert {"lr", "train/loss", "val/loss", "hparams/val_loss"} <= set(acc.Tags()["scalars"])
+    assert acc.Scalars("hparams/val_loss")[0].value == pytest.approx(s["history"][-1]["val"]["loss"], rel=1e-6)
     from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
 
-    (events,) = (tmp_path / "r" / "tb" / "hparams").glob("events.out.tfevents.*")
+    (events,) = (tmp_path / "r" / "tb").glob("events.out.tfevents.*")       # one run, one file
     plugins = {v.metadata.plugin_data.plugin_name for e in EventFileLoader(str(events)).Load()
                if e.HasField("summary") for v in e.summary.value}
     assert "hparams" in plugins                       # TensorBoard's HParams tab has the run
