@@ -148,7 +148,7 @@ class RightOfWay:
         ``bool[B]`` the busy crosswalk stretches (:class:`~ocdrive_env.world.crossings.CrosswalkBands`)."""
         tr, info = w.traffic, w.lane_info
         conflicts = w.geometry.conflicts[con]
-        taken = _taken_connectors(tr)
+        taken = tr.taken_connectors()
         if any(c in taken for c in conflicts):
             self.block = "conflict-taken"
             return False
@@ -191,16 +191,3 @@ class RightOfWay:
         if lane_light is not None and coming.any():
             coming &= ~tr.held_by_light(lane_light)[rows]
         return bool(coming.any())
-
-
-def _taken_connectors(tr) -> set[int]:
-    """Connectors reserved or occupied by traffic (a vehicle that just left one still has its
-    tail in the box)."""
-    taken = set(r for r in tr.reserved if r >= 0)
-    on_con = tr.is_connector[tr.lane] if len(tr) else np.zeros(0, bool)
-    taken |= set(int(x) for x in tr.lane[on_con])
-    for k in range(len(tr)):
-        pv = tr.prev[k]
-        if pv >= 0 and tr.is_connector[pv] and tr.s[k] < tr.length[k] + 1.0:
-            taken.add(int(pv))
-    return taken

@@ -265,17 +265,6 @@ def _queue_hold(w: World, path: dict[int, float]) -> bool:
     return False
 
 
-def _taken(tr) -> set[int]:
-    """Connectors reserved or occupied by traffic (a vehicle just out of one still has its tail in it)."""
-    taken = {int(r) for r in tr.reserved if r >= 0}
-    taken |= {int(x) for x in tr.lane[tr.is_connector[tr.lane]]}
-    for k in range(len(tr)):
-        pv = tr.prev[k]
-        if pv >= 0 and tr.is_connector[pv] and tr.s[k] < tr.length[k] + 1.0:
-            taken.add(int(pv))
-    return taken
-
-
 def _priority_coming(w: World, exits: list[int]) -> bool:
     """A vehicle within :data:`YIELD_TIME_S` of entering a connector that conflicts with one of
     ``exits`` and has priority over it, and that its own light lets go."""
@@ -324,7 +313,7 @@ def _yield_hold(w: World, here: tuple[int, float]) -> str:
     tr = w.traffic
     if not len(tr):
         return ""
-    taken = _taken(tr)
+    taken = tr.taken_connectors()
     if any(c in taken for e in exits for c in w.geometry.conflicts[e]):
         return "yield"
     room = w.ego_params.length_m + 3.0

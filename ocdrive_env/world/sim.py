@@ -16,7 +16,7 @@ from ..spec import COLLISION_KINDS, NO_COLLISION, frames_for
 from .ego import Ego, EgoParams
 from .geometry import boxes_overlap, points_in_convex
 from .highway import Highway, HighwayLayout, generate_highway
-from .infractions import RedLightWatch, ego_held
+from .infractions import RedLightWatch, ego_held, ego_lane, governing
 from .parked import ParkedCars
 from .pedestrians import Pedestrians
 from .route_plan import RoutePlan
@@ -177,15 +177,7 @@ class World:
         line), or -1."""
         if self.signals is None:
             return -1
-        near = self.lanes.nearest(self.ego.xy, self.ego.heading, max_heading_diff=np.radians(45))
-        if near is None:
-            return -1
-        lane, s = int(near[0]), float(near[1])
-        sig = int(self.signals.lane_signal[lane])
-        if sig < 0:
-            return -1
-        to_line = self.lanes.length[lane] - self.lane_info[lane].stop_back_m - s - self.ego_params.length_m / 2
-        return sig if to_line > -1.0 else -1
+        return governing(self, ego_lane(self))
 
     def _ped_graph(self):
         t: Town = self.geometry

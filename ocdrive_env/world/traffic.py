@@ -314,6 +314,11 @@ class Traffic:
                 occupied.add(self.prev[k])
         return occupied
 
+    def taken_connectors(self) -> set[int]:
+        """Connectors reserved or occupied by traffic (a vehicle just out of one still has its tail
+        in the box): what the ego must not enter across (the expert, and what holds the ego)."""
+        return {int(r) for r in self.reserved if r >= 0} | {int(c) for c in self._occupied()}
+
     def _front(self, k: int, by_lane: dict[int, list[int]], crosswalk_busy: np.ndarray,
                approaching: list[tuple[int, int, float]]) -> tuple[float, float]:
         """Gap (bumper to bumper) and speed of what vehicle ``k`` follows: the nearest of its
