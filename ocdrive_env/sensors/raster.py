@@ -225,9 +225,10 @@ def _topological_rank(rank: np.ndarray, front: np.ndarray, back: np.ndarray, dis
     ``front[i]``, the farthest first among the objects free to go next."""
     n = len(rank)
     cnt_l = np.bincount(front, minlength=n).tolist()
-    succ: list[list[int]] = [[] for _ in range(n)]
-    for b_, f_ in zip(back.tolist(), front.tolist()):
-        succ[b_].append(f_)
+    by_back = np.argsort(back, kind="stable")
+    cut = np.searchsorted(back[by_back], np.arange(n + 1)).tolist()
+    after = front[by_back].tolist()
+    succ = [after[cut[i]:cut[i + 1]] for i in range(n)]   # the objects painted after each
     dl = dist.tolist()
     heap = [(-dl[i], i) for i in range(n) if cnt_l[i] == 0]
     heapq.heapify(heap)

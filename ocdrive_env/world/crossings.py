@@ -20,6 +20,9 @@ BAND_MARGIN_M = 1.0
 """Clearance beyond each edge of the lane (a car body and a step)."""
 
 
+_NONE = np.zeros(0, np.intp)
+
+
 class CrosswalkBands:
     """The bands of every lane crossing a crosswalk.
 
@@ -50,6 +53,9 @@ class CrosswalkBands:
             self.normal = np.stack([-np.sin(h), np.cos(h)], -1)
         else:
             self.centre = self.normal = np.zeros((0, 2))
+        self._of_cw: dict[int, np.ndarray] = {}   # crosswalk -> its bands
+        for c in np.unique(self.cw).tolist():
+            self._of_cw[c] = np.nonzero(self.cw == c)[0]
 
     def __len__(self) -> int:
         return len(self.cw)
@@ -64,11 +70,18 @@ class CrosswalkBands:
         out = np.zeros(len(self.cw), bool)
         if not len(xy) or not len(self.cw):
             return out
-        same = self.cw[:, None] == crosswalk[None, :]                       # [B, P]
-        d = xy[None, :, :] - self.centre[:, None, :]
-        lat = (d * self.normal[:, None, :]).sum(-1)                          # [B, P] along the walking axis
-        step = speed[None, :] * STEP_IN_S * (np.cos(heading)[None, :] * self.normal[:, None, 0] +
-                                             np.sin(heading)[None, :] * self.normal[:, None, 1])
+        # only the bands of crosswalks with someone on them can be busy
+        sel = np.concatenate([self._of_cw.get(c, _NONE) for c in set(np.asarray(crosswalk).tolist())])
+        if not len(sel):
+            return out
+        sel.sort()
+        cw, centre, normal, half = self.cw[sel], self.centre[sel], self.normal[sel], self.half[sel]
+        same = cw[:, None] == crosswalk[None, :]                             # [b, P]
+        d = xy[None, :, :] - centre[:, None, :]
+        lat = (d * normal[:, None, :]).sum(-1)                               # [b, P] along the walking axis
+        step = speed[None, :] * STEP_IN_S * (np.cos(heading)[None, :] * normal[:, None, 0] +
+                                             np.sin(heading)[None, :] * normal[:, None, 1])
         lo, hi = np.minimum(lat, lat + step), np.maximum(lat, lat + step)
-        inside = (hi > -self.half[:, None]) & (lo < self.half[:, None])
-        return (same & inside).any(axis=1)
+        inside = (hi > -half[:, None]) & (lo < half[:, None])
+        out[sel] = (same & inside).any(axis=1)
+        return out

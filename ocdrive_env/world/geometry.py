@@ -18,32 +18,46 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     b = np.asarray(b, dtype=np.float64).reshape(-1, 4, 2)
     if len(b) == 0:
         return np.zeros(0, bool)
-    ea = np.roll(a, -1, axis=0) - a                       # [4, 2]
-    eb = np.roll(b, -1, axis=1) - b                       # [N, 4, 2]
-    axes_a = np.broadcast_to(np.stack([-ea[:2, 1], ea[:2, 0]], -1), (len(b), 2, 2))
-    axes_b = np.stack([-eb[:, :2, 1], eb[:, :2, 0]], -1)  # [N, 2, 2]
-    axes = np.concatenate([axes_a, axes_b], axis=1)       # [N, 4, 2]
-    pa = np.einsum("nkd,pd->nkp", axes, a)                # [N, 4 axes, 4 points]
-    pb = np.einsum("nkd,npd->nkp", axes, b)
+    a = np.asarray(a)
+    ea = a[_NEXT] - a                                     # [4, 2] edges
+    eb = b[:, _NEXT] - b                                  # [N, 4, 2]
+    # the 4 axes (2 edge normals of each box) as x and y components, [N, 4] each
+    ax = np.empty((len(b), 4))
+    ay = np.empty((len(b), 4))
+    ax[:, :2], ay[:, :2] = -ea[:2, 1], ea[:2, 0]
+    ax[:, 2:], ay[:, 2:] = -eb[:, :2, 1], eb[:, :2, 0]
+    ax, ay = ax[:, :, None], ay[:, :, None]
+    pa = ax * a[:, 0] + ay * a[:, 1]                      # [N, 4 axes, 4 points]
+    pb = ax * b[:, None, :, 0] + ay * b[:, None, :, 1]
     sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
     return ~sep.any(axis=1)
 
 
-def points_in_convex(points: np.ndarray, polys: np.ndarray) -> np.ndarray:
+_NEXT = np.array([1, 2, 3, 0])
+"""The next corner of each corner of a quad."""
+
+
+def points_in_convex(points: np.ndarray, polys: np.ndarray, edges: np.ndarray | None = None) -> np.ndarray:
     """Which convex polygon contains each point.
 
     Args:
         points: ``float[P, 2]``. polys: ``float[Q, V, 2]`` counter-clockwise convex polygons.
+        edges: ``float[Q, V, 2]`` their edges (:func:`polygon_edges`) when kept, or None.
     Returns:
         ``bool[P, Q]``.
     """
-    e = np.roll(polys, -1, axis=1) - polys                               # [Q, V, 2]
+    e = polygon_edges(polys) if edges is None else edges                 # [Q, V, 2]
     d = points[:, None, None, :] - polys[None]                           # [P, Q, V, 2]
     cross = e[None, ..., 0] * d[..., 1] - e[None, ..., 1] * d[..., 0]    # [P, Q, V]
     return (cross >= -1e-9).all(-1)
 
 
 # ------------------------------------------------------------------ shapes of the generated scenes
+def polygon_edges(polys: np.ndarray) -> np.ndarray:
+    """``float[Q, V, 2]``: the edge vectors of polygons ``polys [Q, V, 2]`` (corner to the next)."""
+    return np.roll(polys, -1, axis=1) - polys
+
+
 def line_points(p0: np.ndarray, p1: np.ndarray, step: float = 1.0) -> np.ndarray:
     """``float64[n, 2]`` points from ``p0`` to ``p1`` (both included), at most ``step`` apart."""
     n = max(2, int(np.ceil(np.linalg.norm(p1 - p0) / step)) + 1)

@@ -90,6 +90,9 @@ class LaneTable:
         self.seg_lane = np.concatenate(seg_lane)
         self.seg_start = np.concatenate([np.arange(self.point_offset[i], self.point_offset[i + 1] - 1) for i in range(self.n_lanes)])
         self._grid: dict[tuple[int, int], np.ndarray] | None = None
+        self._near_key: tuple[bytes, float] | None = None   # the last point :meth:`nearest` measured
+        self._near_geom: tuple | None = None
+        self._near_answers: dict = {}   # (heading, max_heading_diff) -> answer, at that point
 
     # ------------------------------------------------------------------ queries along lanes
     def locate(self, lane: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -138,6 +141,29 @@ class LaneTable:
                     grid.setdefault((cx, cy), []).append(k)
         self._grid = {key: np.asarray(v) for key, v in grid.items()}
 
+    def _near_segments(self, xy: np.ndarray, cell: float) -> tuple | None:
+        """The segments of the grid cell under ``xy`` and the point's projection on each:
+        ``(cand [m], p0 [m], L2 [m], t [m], d [m, 2], dist [m], hd [m])``, or None outside the
+        grid. The last point's answer is kept: the world asks about the ego several times a frame."""
+        key = (xy.tobytes(), float(cell))
+        if key == self._near_key:
+            return self._near_geom
+        self._near_answers = {}
+        if self._grid is None:
+            self._build_grid(cell)
+        geom = None
+        cand = self._grid.get((int(np.floor(xy[0] / self._cell)), int(np.floor(xy[1] / self._cell))))
+        if cand is not None:
+            p0 = self.seg_start[cand]
+            a, b = self.points[p0], self.points[p0 + 1]
+            ab = b - a
+            L2 = np.maximum((ab * ab).sum(1), 1e-12)
+            t = np.clip(((xy - a) * ab).sum(1) / L2, 0.0, 1.0)
+            d = xy - (a + ab * t[:, None])
+            geom = (cand, p0, L2, t, d, np.hypot(d[:, 0], d[:, 1]), self.seg_heading[p0])
+        self._near_key, self._near_geom = key, geom
+        return geom
+
     def nearest(self, xy: np.ndarray, heading: float | None = None, max_heading_diff: float = np.pi / 2,
                 cell: float = 8.0) -> tuple[int, float, float, float] | None:
         """The lane nearest a point, optionally only among lanes heading within ``max_heading_diff``.
@@ -145,21 +171,19 @@ class LaneTable:
         Returns ``(lane, s, lateral, lane_heading)`` (lateral > 0 left of the lane), or ``None``
         when no lane passes within about one grid cell.
         """
-        if self._grid is None:
-            self._build_grid(cell)
-        key = (int(np.floor(xy[0] / self._cell)), int(np.floor(xy[1] / self._cell)))
-        cand = self._grid.get(key)
-        if cand is None:
+        geom = self._near_segments(np.asarray(xy, dtype=np.float64), cell)
+        if geom is None:
             return None
-        p0 = self.seg_start[cand]
-        a, b = self.points[p0], self.points[p0 + 1]
-        ab = b - a
-        L2 = np.maximum((ab * ab).sum(1), 1e-12)
-        t = np.clip(((xy - a) * ab).sum(1) / L2, 0.0, 1.0)
-        proj = a + ab * t[:, None]
-        d = xy - proj
-        dist = np.hypot(d[:, 0], d[:, 1])
-        hd = self.seg_heading[p0]
+        ask = None if heading is None else (float(heading), float(max_heading_diff))
+        if ask in self._near_answers:
+            return self._near_answers[ask]
+        self._near_answers[ask] = answer = self._nearest_of(geom, heading, max_heading_diff)
+        return answer
+
+    def _nearest_of(self, geom: tuple, heading: float | None, max_heading_diff: float
+                    ) -> tuple[int, float, float, float] | None:
+        """:meth:`nearest` among the segments ``geom`` of :meth:`_near_segments`."""
+        cand, p0, L2, t, d, dist, hd = geom
         if heading is not None:
             diff = np.abs((hd - heading + np.pi) % (2 * np.pi) - np.pi)
             dist = np.where(diff <= max_heading_diff, dist, np.inf)

@@ -102,13 +102,15 @@ class ParkedCars:
 
     Attributes:
         ids, slot: ``int64[N]``. xy: ``float64[N, 2]`` footprint centres. heading, length, width,
-        height: ``float64[N]``. color: ``uint8[N, 3]``.
+        height: ``float64[N]``. color: ``uint8[N, 3]``. radius: ``float64[N]`` half the
+        diagonal of each footprint.
     """
 
     def __init__(self, ids: np.ndarray, slot: np.ndarray, xy: np.ndarray, heading: np.ndarray, length: np.ndarray,
                  width: np.ndarray, height: np.ndarray, color: np.ndarray) -> None:
         self.ids, self.slot, self.xy, self.heading = ids, slot, xy, heading
         self.length, self.width, self.height, self.color = length, width, height, color
+        self.radius = np.hypot(length, width) / 2   # of each footprint (the collision check's cull)
         self._arrays = AgentArrays(ids=ids, kind=np.full(len(ids), VEHICLE, np.int64), xy=xy, heading=heading,
                                    length=length, width=width, height=height, color=color,
                                    speed=np.zeros(len(ids)))

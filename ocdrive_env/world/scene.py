@@ -154,6 +154,14 @@ def box_corners(xy: np.ndarray, heading: np.ndarray, length: np.ndarray, width: 
     """
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     c, s = np.cos(heading), np.sin(heading)
-    fwd = np.stack([c, s], -1) * (np.asarray(length) / 2)[..., None]
-    left = np.stack([-s, c], -1) * (np.asarray(width) / 2)[..., None]
-    return np.stack([xy + fwd - left, xy + fwd + left, xy - fwd + left, xy - fwd - left], axis=1)
+    half_l, half_w = np.asarray(length) / 2, np.asarray(width) / 2
+    fx, fy = c * half_l, s * half_l                        # forward half-length vector
+    lx, ly = -s * half_w, c * half_w                       # leftward half-width vector
+    x, y = xy[:, 0], xy[:, 1]
+    out = np.empty(np.broadcast_shapes(x.shape, np.shape(fx), np.shape(lx)) + (4, 2))
+    xf, yf, xb, yb = x + fx, y + fy, x - fx, y - fy
+    out[:, 0, 0], out[:, 0, 1] = xf - lx, yf - ly
+    out[:, 1, 0], out[:, 1, 1] = xf + lx, yf + ly
+    out[:, 2, 0], out[:, 2, 1] = xb + lx, yb + ly
+    out[:, 3, 0], out[:, 3, 1] = xb - lx, yb - ly
+    return out

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..spec import COLLISION_KINDS, NO_COLLISION, frames_for
 from .ego import Ego, EgoParams
-from .geometry import boxes_overlap, points_in_convex
+from .geometry import boxes_overlap, points_in_convex, polygon_edges
 from .highway import Highway, HighwayLayout, generate_highway
 from .infractions import RedLightWatch, ego_held, ego_lane, governing
 from .parked import ParkedCars
@@ -76,6 +76,14 @@ class FrameEvents:
     red_light: int = -1
 
 
+def _connector_points(lanes, cons: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The polylines of connectors ``cons`` end to end: ``(cons int64[c], points float[M, 2],
+    first point of each int64[c], points of each int64[c])``."""
+    counts = np.array([lanes.point_offset[c + 1] - lanes.point_offset[c] for c in cons], np.int64)
+    pts = np.concatenate([lanes.polyline(c) for c in cons]) if cons else np.zeros((0, 2))
+    return np.array(cons, np.int64), pts, np.cumsum(counts) - counts, counts
+
+
 class World:
     """A scene with traffic, pedestrians and the ego.
 
@@ -132,6 +140,7 @@ class World:
             self.geometry = cached_highway(loc.seed, cfg.highway)
         g = self.geometry
         self._drivable = np.array(g.drivable)
+        self._drivable_edges = polygon_edges(self._drivable)
         fps = g.scene.building_footprints
         self._static = fps
         self._static_centre = fps.mean(axis=1) if len(fps) else np.zeros((0, 2))
@@ -145,6 +154,7 @@ class World:
             for li in g.lane_info:
                 if li.kind == "connector":
                     self._node_connectors[li.node].append(li.index)
+            self._node_paths = [_connector_points(g.lanes, cons) for cons in self._node_connectors]
         self.signals = Signals(g, cfg.traffic_lights, cfg.signal_timing, self.sub_rngs["signals"]) \
             if self.is_urban else None
         self.lane_light = self._lane_lights()
@@ -413,14 +423,16 @@ class World:
         ext = g.extent[node]
         claim: set[int] = set()
         off = np.abs(e.xy - g.nodes[node])
-        if off[0] < ext[0] + 2.5 and off[1] < ext[1] + 2.5:
-            for c in self._node_connectors[node]:
-                pts = self.lanes.polyline(c)
-                dist = np.hypot(pts[:, 0] - e.x, pts[:, 1] - e.y)
-                i = int(np.argmin(dist))
-                hd = self.lanes.seg_heading[self.lanes.point_offset[c] + min(i, len(pts) - 2)]
-                if dist[i] < 2.5 and abs((hd - e.heading + np.pi) % (2 * np.pi) - np.pi) < np.radians(60):
-                    claim.add(c)
+        if off[0] < ext[0] + 2.5 and off[1] < ext[1] + 2.5 and self._node_connectors[node]:
+            # the node's connectors passing within 2.5 m of the ego, running its way there
+            cons, pts, starts, counts = self._node_paths[node]
+            dist = np.hypot(pts[:, 0] - e.x, pts[:, 1] - e.y)
+            dmin = np.minimum.reduceat(dist, starts)
+            at = np.where(dist == np.repeat(dmin, counts), np.arange(len(dist)), len(dist))
+            i = np.minimum.reduceat(at, starts) - starts       # the first nearest point of each
+            hd = self.lanes.seg_heading[self.lanes.point_offset[cons] + np.minimum(i, counts - 2)]
+            ok = (dmin < 2.5) & (np.abs((hd - e.heading + np.pi) % (2 * np.pi) - np.pi) < np.radians(60))
+            claim.update(cons[ok].tolist())
         waiting = False
         self._ego_light_held = False
         near = self.lanes.nearest(e.xy, e.heading, max_heading_diff=np.radians(45))
@@ -453,7 +465,7 @@ class World:
         new = kind != NO_COLLISION and (self._contact_kind == NO_COLLISION or
                                         (kind != STATIC_COLLISION and not set(ids) <= set(self._in_contact)))
         self._contact_kind, self._in_contact = kind, ids
-        offroad = not bool(points_in_convex(e.xy[None], self._drivable).any())
+        offroad = not bool(points_in_convex(e.xy[None], self._drivable, self._drivable_edges).any())
         near = self.lanes.nearest(e.xy, e.heading, max_heading_diff=np.radians(60))
         if near is not None:
             h = near[3]
@@ -474,7 +486,7 @@ class World:
                 continue
             d = np.hypot(group.xy[:, 0] - e.x, group.xy[:, 1] - e.y)
             if kind == VEHICLE_COLLISION:
-                r = np.hypot(group.length, group.width) / 2
+                r = group.radius if group is self.parked else np.hypot(group.length, group.width) / 2
                 near = np.nonzero(d < reach + r)[0]
                 if len(near):
                     bc = box_corners(group.xy[near], group.heading[near], group.length[near], group.width[near])
@@ -533,7 +545,7 @@ class World:
                 prow = np.nonzero(np.isin(self.pedestrians.ids, ids))[0]
                 for r in sorted(prow, reverse=True):
                     self._remove_pedestrian(int(r))
-        offroad = not bool(points_in_convex(self.ego.xy[None], self._drivable).any())
+        offroad = not bool(points_in_convex(self.ego.xy[None], self._drivable, self._drivable_edges).any())
         if self._contacts(self.ego_corners())[0] != NO_COLLISION or offroad:   # static or parked
             lane, s, _, _ = self.nearest_lane()
             s = max(0.0, s - 3.0)

@@ -124,6 +124,13 @@ class Traffic:
         self.stop_back = np.array([li.stop_back_m for li in info])
         self.bands = CrosswalkBands(lanes, info)
         self._band_busy: np.ndarray | None = None
+        self._band_lane = [li.index for li in info for _ in li.crosswalks or []]
+        self._band_span = [(float(a), float(b)) for li in info for _, a, b in li.crosswalks or []]
+        self._band_cw = np.array([cw for li in info for cw, _, _ in li.crosswalks or []], np.int64)
+        self._busy_on: dict[int, list[tuple[float, float]]] = {}
+        self._lane_length = lanes.length.tolist()
+        self._is_con = self.is_connector.tolist()
+        self._stop_back = self.stop_back.tolist()
         # connectors leaving the same approach lane share their first metres
         self.siblings: list[list[int]] = [[] for _ in info]
         for li in info:
@@ -236,10 +243,7 @@ class Traffic:
         self._band_busy = band_busy
         by_lane = self._by_lane()
         reserved = set(r for r in self.reserved if r >= 0) | self._occupied() | set(ego_claim)
-        approaching: list[tuple[int, int, float]] = []   # (vehicle, connector, time to stop line)
-        gap, lead_v = np.full(n, np.inf), np.zeros(n)
-        for k in range(n):
-            gap[k], lead_v[k] = self._front(k, by_lane, crosswalk_busy, approaching)
+        gap, lead_v, approaching = self._fronts(by_lane, crosswalk_busy)
         if len(obstacles_xy):
             gap, lead_v = self._corridor(gap, lead_v, obstacles_xy, obstacles_radius)
         self._reserve(approaching, reserved, crosswalk_busy, by_lane, ego_xy)
@@ -262,11 +266,14 @@ class Traffic:
             return np.zeros(len(self.ids), bool)
         light = lane_light[self.lane]
         held = held_by_light(light, self.v, self.to_stop_line(), self.p.decel_comfort)
-        held &= ~self.clearing(light)
         if held.any():
-            nxt = np.array([r[0] if r else -1 for r in self.routes])
-            held &= np.asarray(self.reserved) != nxt
+            held &= ~self.clearing(light)
+            held &= np.asarray(self.reserved) != self._next_lanes()
         return held
+
+    def _next_lanes(self) -> np.ndarray:
+        """``int64[n]``: the next lane of each vehicle's route (-1 where it has none)."""
+        return np.array([r[0] if r else -1 for r in self.routes], np.int64)
 
     def clearing(self, light: np.ndarray) -> np.ndarray:
         """``bool[n]``: vehicles that may still take their turn now, on the yellow or the
@@ -296,22 +303,24 @@ class Traffic:
         """Vehicles on each lane, sorted by s; half-way through a lane change, a body still
         blocks the lane it left."""
         by_lane: dict[int, list[int]] = {}
-        for k in np.argsort(self.s, kind="stable"):
-            by_lane.setdefault(int(self.lane[k]), []).append(int(k))
-            if abs(self.lat[k]) > 0.6:
-                li = self.info[int(self.lane[k])]
-                origin = li.left if self.lat[k] > 0 else li.right
+        lanes, lat = self.lane.tolist(), self.lat.tolist()
+        for k in np.argsort(self.s, kind="stable").tolist():
+            by_lane.setdefault(lanes[k], []).append(k)
+            if abs(lat[k]) > 0.6:
+                li = self.info[lanes[k]]
+                origin = li.left if lat[k] > 0 else li.right
                 if origin >= 0:
-                    by_lane.setdefault(origin, []).append(int(k))
+                    by_lane.setdefault(origin, []).append(k)
         return by_lane
 
     def _occupied(self) -> set[int]:
         """Connectors with a vehicle on them (one that just left a connector still has its tail
         in the box)."""
-        occupied = set(int(l) for l in self.lane[self.is_connector[self.lane]])
-        for k in range(len(self.ids)):
-            if self.prev[k] >= 0 and self.is_connector[self.prev[k]] and self.s[k] < self.length[k] + 1.0:
-                occupied.add(self.prev[k])
+        occupied = set(self.lane[self.is_connector[self.lane]].tolist())
+        prev = np.asarray(self.prev, np.int64)
+        tail = (prev >= 0) & (self.s < self.length + 1.0)
+        tail[tail] = self.is_connector[prev[tail]]
+        occupied.update(prev[tail].tolist())
         return occupied
 
     def taken_connectors(self) -> set[int]:
@@ -319,73 +328,88 @@ class Traffic:
         in the box): what the ego must not enter across (the expert, and what holds the ego)."""
         return {int(r) for r in self.reserved if r >= 0} | {int(c) for c in self._occupied()}
 
-    def _front(self, k: int, by_lane: dict[int, list[int]], crosswalk_busy: np.ndarray,
-               approaching: list[tuple[int, int, float]]) -> tuple[float, float]:
-        """Gap (bumper to bumper) and speed of what vehicle ``k`` follows: the nearest of its
-        leader along the route, the stop line before a connector not yet reserved (``k`` is then
-        ``approaching`` it) and an occupied crosswalk ahead; ``(inf, 0)`` when free."""
-        p, L = self.p, self.lanes.length
-        lane_k = int(self.lane[k])
-        s_k = float(self.s[k])
-        half = self.length[k] / 2
-        path = [lane_k] + self.routes[k]
-        gap, lead_v = np.inf, 0.0
-        leader = self._leader(k, path, by_lane)
-        if leader is not None and leader[0] < gap:
-            gap, lead_v = leader
-        nxt = self.routes[k][0] if self.routes[k] else -1
-        if nxt >= 0 and self.is_connector[nxt] and not self.is_connector[lane_k] and self.reserved[k] != nxt:
-            to_line = L[lane_k] - s_k - half
-            approaching.append((k, nxt, to_line / max(self.v[k], 0.5)))
-            stop = to_line - self.info[lane_k].stop_back_m
-            if stop < gap:
-                gap, lead_v = max(stop, 0.0), 0.0
-        base = -s_k
-        for ln in path:
-            if base > p.lookahead_m:
-                break
-            for j, (cw, a, b) in enumerate(self.info[ln].crosswalks):
-                if self._crossing_busy(ln, j, cw, crosswalk_busy):
-                    d_front = base + a - half
-                    d_back = base + b + half
-                    if d_back > 0 and d_front > -0.5:   # not yet on it
-                        g = d_front - 1.0
-                        if g < gap:
-                            gap, lead_v = max(g, 0.0), 0.0
-            base += L[ln]
-        return gap, lead_v
-
-    def _crossing_busy(self, lane: int, j: int, cw: int, crosswalk_busy: np.ndarray) -> bool:
-        """Whether the ``j``-th crosswalk stretch of ``lane`` (crosswalk ``cw``) is busy this tick."""
+    def _busy_stretches(self, crosswalk_busy: np.ndarray) -> dict[int, list[tuple[float, float]]]:
+        """Per lane, the ``(s_start, s_end)`` of its crosswalk stretches busy this tick (lanes
+        without one left out): its own band when :attr:`_band_busy` is given, else the whole
+        crosswalk of ``crosswalk_busy``."""
         if self._band_busy is not None:
-            return bool(self._band_busy[self.bands.of_lane[lane][j]])
-        return bool(crosswalk_busy[cw])
+            busy = self._band_busy
+        elif len(self._band_cw):
+            busy = np.asarray(crosswalk_busy, bool)[self._band_cw]
+        else:
+            return {}
+        out: dict[int, list[tuple[float, float]]] = {}
+        for b in np.nonzero(busy)[0].tolist():
+            out.setdefault(self._band_lane[b], []).append(self._band_span[b])
+        return out
 
-    def _leader(self, k: int, path: list[int], by_lane: dict[int, list[int]]) -> tuple[float, float] | None:
-        """Gap to and speed of the first vehicle ahead of ``k`` along ``path`` (its lane, then
-        its route) within ``lookahead_m``; vehicles just entering a sibling connector count."""
-        L = self.lanes.length
-        half = self.length[k] / 2
-        ks = by_lane[path[0]]
+    def _fronts(self, by_lane: dict[int, list[int]], crosswalk_busy: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, float]]]:
+        """Per vehicle, the gap (bumper to bumper, ``float[n]``, inf when free) to and the speed
+        (``float[n]``) of what it follows: the nearest of its leader along the route, the stop
+        line before a connector not yet reserved (the vehicle is then in the returned
+        ``approaching`` list of ``(vehicle, connector, time to stop line)``, by vehicle) and a
+        busy crosswalk stretch ahead."""
+        n = len(self.ids)
+        p, L = self.p, self._lane_length
+        s, half, v = self.s.tolist(), (self.length / 2).tolist(), self.v.tolist()
+        lanes = self.lane.tolist()
+        busy_on = self._busy_on = self._busy_stretches(crosswalk_busy)
+        gap, lead_v = [np.inf] * n, [0.0] * n
+        approaching: list[tuple[int, int, float]] = []
+        is_con, reserved, entering = self._is_con, self.reserved, {}
+        for k in range(n):
+            lane_k, s_k, half_k, route = lanes[k], s[k], half[k], self.routes[k]
+            g_k, v_k = np.inf, 0.0
+            leader = self._leader(k, lane_k, route, by_lane, (s, half, v), entering)
+            if leader is not None and leader[0] < g_k:
+                g_k, v_k = leader
+            nxt = route[0] if route else -1
+            if nxt >= 0 and is_con[nxt] and not is_con[lane_k] and reserved[k] != nxt:
+                to_line = L[lane_k] - s_k - half_k
+                approaching.append((k, nxt, to_line / max(v[k], 0.5)))
+                stop = to_line - self._stop_back[lane_k]
+                if stop < g_k:
+                    g_k, v_k = max(stop, 0.0), 0.0
+            if busy_on:
+                base = -s_k
+                for ln in [lane_k] + route:
+                    if base > p.lookahead_m:
+                        break
+                    for a, b in busy_on.get(ln, ()):
+                        d_front = base + a - half_k
+                        if base + b + half_k > 0 and d_front > -0.5:   # not yet on it
+                            g = d_front - 1.0
+                            if g < g_k:
+                                g_k, v_k = max(g, 0.0), 0.0
+                    base += L[ln]
+            gap[k], lead_v[k] = g_k, v_k
+        return np.array(gap, dtype=np.float64), np.array(lead_v, dtype=np.float64), approaching
+
+    def _leader(self, k: int, lane_k: int, route: list[int], by_lane: dict[int, list[int]],
+                values: tuple[list[float], list[float], list[float]], entering: dict[int, list[int]]
+                ) -> tuple[float, float] | None:
+        """Gap to and speed of the first vehicle ahead of ``k`` along its lane ``lane_k``, then
+        its ``route``, within ``lookahead_m``; vehicles just entering a sibling connector count.
+        ``values``: ``(s, half length, v)`` per vehicle, as lists. ``entering``: per connector,
+        the vehicles still in the shared first metres of its siblings (filled as needed)."""
+        L, sib = self._lane_length, self.siblings
+        s, half, v = values
+        ks = by_lane[lane_k]
         pos = ks.index(k)
-        dist_base = -float(self.s[k])
-        for depth, ln in enumerate(path):
+        dist_base = -s[k]
+        s_k = s[k]
+        for depth, ln in enumerate([lane_k] + route):
             if dist_base > self.p.lookahead_m:
                 break
-            cand = by_lane.get(ln, [])
-            if depth == 0:
-                cand = ks[pos + 1:]
-                if self.siblings[ln]:   # on a connector: a sibling's vehicle still in the shared metres
-                    cand = cand + [j for o in self.siblings[ln] for j in by_lane.get(o, [])
-                                   if self.s[k] < self.s[j] < self.length[j] + 8.0]
-                    cand.sort(key=lambda j: self.s[j])
-            elif self.siblings[ln]:
-                cand = cand + [j for o in self.siblings[ln] for j in by_lane.get(o, [])
-                               if self.s[j] < self.length[j] + 8.0]
-                cand.sort(key=lambda j: self.s[j])
+            cand = ks[pos + 1:] if depth == 0 else by_lane.get(ln, [])
+            if sib[ln]:   # on or before a connector: a sibling's vehicle still in the shared metres
+                if ln not in entering:
+                    entering[ln] = [j for o in sib[ln] for j in by_lane.get(o, ()) if s[j] < 2 * half[j] + 8.0]
+                cand = cand + ([j for j in entering[ln] if s_k < s[j]] if depth == 0 else entering[ln])
             if cand:
-                j = cand[0]
-                return dist_base + self.s[j] - half - self.length[j] / 2, self.v[j]
+                j = min(cand, key=s.__getitem__) if sib[ln] else cand[0]
+                return dist_base + s[j] - half[k] - half[j], v[j]
             dist_base += L[ln]
         return None
 
@@ -427,14 +451,13 @@ class Traffic:
         a path but then had to stop before it (someone stepped onto the zebra) gives the path
         back after a while instead of blocking the intersection."""
         p, L = self.p, self.lanes.length
-        n = len(self.ids)
         v0 = self.v0.copy()
         turning = self.is_turn[self.lane]
         v0[turning] *= p.turn_speed_factor
-        for k in range(n):
-            r = self.routes[k]
-            if r and self.is_turn[r[0]] and L[self.lane[k]] - self.s[k] < 15:
-                v0[k] = min(v0[k], self.v0[k] * p.turn_speed_factor)
+        nxt = self._next_lanes()
+        before_turn = (nxt >= 0) & (L[self.lane] - self.s < 15)
+        before_turn[before_turn] = self.is_turn[nxt[before_turn]]
+        v0[before_turn] = np.minimum(v0[before_turn], self.v0[before_turn] * p.turn_speed_factor)
         dv = self.v - lead_v
         a = idm(self.v, v0, gap, dv, p)
         self.accel = a
@@ -443,12 +466,13 @@ class Traffic:
         self.stopped_for = np.where(self.v < 0.1, self.stopped_for + dt, 0.0)
         self.waited_go = np.where((self.v < 0.1) & ~self.held, self.waited_go + dt, 0.0)
         self._count_green_wait(dt)
-        for k in range(n):
-            if self.reserved[k] >= 0 and self.lane[k] != self.reserved[k] and self.v[k] < 0.3:
-                self.held_stopped[k] += dt
-                if self.held_stopped[k] > 2.0:
-                    self.reserved[k] = -1
-                    self.held_stopped[k] = 0.0
+        res = np.asarray(self.reserved, np.int64)
+        waiting = (res >= 0) & (self.lane != res) & (self.v < 0.3)
+        self.held_stopped[waiting] += dt
+        give_back = waiting & (self.held_stopped > 2.0)
+        self.held_stopped[give_back] = 0.0
+        for k in np.nonzero(give_back)[0].tolist():
+            self.reserved[k] = -1
         self.lat = self.lat * np.exp(-dt / (p.lane_change_duration_s / 4))
 
     def _lane_transitions(self) -> None:
@@ -467,10 +491,11 @@ class Traffic:
                 if self.reserved[k] != nxt and self.is_connector[old]:
                     self.reserved[k] = -1
                 self._extend_route(k)
-        for k in range(len(self.ids)):
-            if self.reserved[k] >= 0 and self.lane[k] != self.reserved[k] and self.is_connector[self.prev[k]] \
-                    and self.prev[k] == self.reserved[k]:
-                self.reserved[k] = -1
+        res, prev = np.asarray(self.reserved, np.int64), np.asarray(self.prev, np.int64)
+        left = (res >= 0) & (self.lane != res) & (prev == res)   # left the connector it reserved
+        left[left] = self.is_connector[prev[left]]
+        for k in np.nonzero(left)[0].tolist():
+            self.reserved[k] = -1
 
     def _may_enter(self, k, con, reserved, approaching, crosswalk_busy, by_lane, ego_xy) -> bool:
         if any(c in reserved for c in self.conflicts[con]):
@@ -485,9 +510,8 @@ class Traffic:
                     and not self.held[j] and by_lane[int(self.lane[j])][-1] == j:
                 return False
         exit_lane = self.info[con].successors[0]
-        for j, (cw, a, b) in enumerate(self.info[exit_lane].crosswalks):
-            if self._crossing_busy(exit_lane, j, cw, crosswalk_busy):
-                return False
+        if self._busy_on.get(exit_lane):   # a busy stretch of its exit crosswalk
+            return False
         on_exit = by_lane.get(exit_lane, [])
         if on_exit and self.s[on_exit[0]] - self.length[on_exit[0]] / 2 < self.length[k] + 3.0:
             return False
