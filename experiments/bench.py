@@ -278,11 +278,12 @@ def bench_expert(minutes: float, workers: int, seed: int = 0) -> list:
     return [_quality_job(j) for j in jobs]
 
 
-def bench_train(data: Path | None, epochs: int = 2) -> dict:
+def bench_train(data: Path | None, epochs: int = 2, recipe: str = "paper") -> dict:
     """Training frames/s of every model from a real on-disk dataset (read into memory once, as
     ``ocdrive_agents.train`` does) beside the same model's forward+backward+Adam frames/s on
     batches of the same dataset already held as torch tensors, in the same process. Batch 128,
-    96x160. ``ratio_with_load`` charges the one-off read to a 3-epoch run."""
+    96x160, with the levers of training recipe ``recipe``. ``ratio_with_load`` charges the
+    one-off read to a 3-epoch run."""
     import tempfile
 
     import torch
@@ -291,7 +292,9 @@ def bench_train(data: Path | None, epochs: int = 2) -> dict:
     from ocdrive_agents.data.dataset import open_dataset
     from ocdrive_agents.names import MODEL_NAMES
     from ocdrive_agents.policies import build_model
-    from ocdrive_agents.training.train import InMemoryFrames, TrainConfig, select_frames, to_tensors, train
+    from ocdrive_agents.training.config import recipe as recipe_levers
+    from ocdrive_agents.training.objective import batch_tensors, model_inputs, row_losses
+    from ocdrive_agents.training.train import InMemoryFrames, TrainConfig, select_frames, train
 
     tmp = Path(tempfile.mkdtemp(prefix="ocdrive-bench-"))
     if data is None:
@@ -300,18 +303,23 @@ def bench_train(data: Path | None, epochs: int = 2) -> dict:
                 quiet=True)
     out = {"data": str(data), "threads": torch.get_num_threads()}
     ds = open_dataset(data)
-    cfg0 = TrainConfig(model="sparse")
+    levers = recipe_levers(recipe)
+    cfg0 = TrainConfig(model="sparse", **levers)
+    out["recipe"] = recipe
     tr, _, _ = select_frames(ds, cfg0)
-    store = InMemoryFrames(ds, tr[:128 * 16], "gt")
-    tensors = [to_tensors(b, "gt") for b in store.batches(np.arange(store.n), 128)]
+    store = InMemoryFrames(ds, tr[:128 * 16], "gt", extra=cfg0.extra_fields())
+    tensors = [batch_tensors(b, "gt", command=cfg0.command != "none", soft=cfg0.soft_lateral)
+               for b in store.batches(np.arange(store.n), 128)]
     for name in MODEL_NAMES:
-        model = build_model(TrainConfig(model=name).model_config(ds.manifest["image_size"]))
+        cfg = TrainConfig(model=name, epochs=epochs, **levers)
+        model = build_model(cfg.model_config(ds.manifest["image_size"]))
         opt = torch.optim.Adam(model.parameters(), lr=1e-3, weight_decay=1e-4)
 
         def steps(n_rounds=1):
             for _ in range(n_rounds):
-                for image, boxes, mask, speed, label in tensors:
-                    loss = torch.nn.functional.cross_entropy(model(image, boxes, mask, speed=speed).logits, label)
+                for t in tensors:
+                    out_t = model(t.image, t.boxes, t.mask, **model_inputs(t))
+                    loss = row_losses(out_t, t, speed_loss=cfg.speed_loss).mean()
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
                     opt.step()
@@ -321,9 +329,9 @@ def bench_train(data: Path | None, epochs: int = 2) -> dict:
         for _ in range(3):
             t = time.perf_counter()
             steps()
-            rates.append(sum(len(x[-1]) for x in tensors) / (time.perf_counter() - t))
+            rates.append(sum(len(x.label) for x in tensors) / (time.perf_counter() - t))
         pure = statistics.median(rates)
-        s = train(TrainConfig(model=name, epochs=epochs), data, tmp / f"run-{name}", progress=False,
+        s = train(cfg, data, tmp / f"run-{name}", progress=False,
                   echo=lambda *a: None)
         n = s["split"]["train_frames"]
         with_load = 3 * n / (3 * n / s["step_frames_per_s"] + s["load_seconds"])   # a 3-epoch run
@@ -427,10 +435,10 @@ def _expert_section(args, results: dict) -> None:
 
 
 def _train_section(args, results: dict) -> None:
-    r = bench_train(args.data)
+    r = bench_train(args.data, recipe=args.recipe)
     results["train"] = r
-    print(f"\nBehavioural cloning, batch 128, 96x160, {r['threads']} torch threads (frames/s; ratio = from disk / "
-          "in-memory tensors)")
+    print(f"\nBehavioural cloning, recipe {args.recipe}, batch 128, 96x160, {r['threads']} torch threads "
+          "(frames/s; ratio = from disk / in-memory tensors)")
     print(f"  {'model':<16}{'in memory':>10}{'from disk':>10}{'ratio':>7}{'3 epochs+read':>15}{'ratio':>7}")
     for name, v in r.items():
         if isinstance(v, dict):
@@ -464,6 +472,8 @@ def build_parser() -> Parser:
                     help="rollout section: a sparse checkpoint to drive (default: fresh weights)")
     ap.add_argument("--data", type=Path, default=None,
                     help="train section: dataset to train from (default: collect a 6000-frame urban one)")
+    ap.add_argument("--recipe", choices=("paper", "drive"), default="paper",
+                    help="train section: the training recipe (ocdrive_agents.train --recipe; default paper)")
     ap.add_argument("--minutes", type=number(0.0, 1e6, "minutes", low_open=True), default=20.0,
                     help="expert section: simulated minutes per driver and scene (default 20)")
     ap.add_argument("--workers", type=positive_int, default=1,

@@ -43,6 +43,7 @@ from pathlib import Path
 
 from ocdrive_agents import backends, console
 from ocdrive_agents.cli import EXIT_USAGE, Parser, UsageError, positive_int, run_main, seed
+from ocdrive_agents.training.config import RECIPES
 
 from .stages import Study, clear_work
 from .study import ROOT, SCALES, STAGES, StudyError
@@ -77,6 +78,9 @@ def build_parser() -> Parser:
                     help=f"parallel processes for collection and rollouts (default: {cpus})")
     ap.add_argument("--device", default="cpu", help="torch device for training, e.g. cuda (default: cpu)")
     ap.add_argument("--seed", type=seed, default=0, help="seed of the whole study (default: 0)")
+    ap.add_argument("--recipe", choices=tuple(RECIPES), default="paper",
+                    help="training recipe of every model: paper (the paper's) or drive (route commands, speed, soft "
+                         "lateral control, layout; see python -m ocdrive_agents.train --help; default: paper)")
     ap.add_argument("--only", type=_stages, default=None,
                     help="comma-separated stages to run now (collect, train, evaluate, offline, dagger, report); "
                          "default: all that are not finished")
@@ -135,7 +139,8 @@ def _open_study(args) -> Study:
             raise StudyError(f"{flag} {path} exists and is not a directory")
     if args.overwrite:
         clear_work(work, out)
-    return Study(SCALES[args.scale], work, out, args.workers, args.device, args.seed, ship=args.ship)
+    return Study(SCALES[args.scale], work, out, args.workers, args.device, args.seed, ship=args.ship,
+                 recipe=args.recipe)
 
 
 def _update_readme(out: Path) -> None:

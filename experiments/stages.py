@@ -43,16 +43,20 @@ class Study:
     """One study: a scale, a work folder (data, runs, evaluations, logs, ``study.json``) and a results folder."""
 
     def __init__(self, scale: Scale, work: Path, out: Path, workers: int, device: str, seed: int = 0,
-                 ship: bool = False) -> None:
+                 ship: bool = False, recipe: str = "paper") -> None:
         self.s, self.work, self.out = scale, Path(work), Path(out)
         self.workers, self.device, self.seed, self.ship = workers, device, seed, ship
+        self.recipe = recipe              # the training recipe of every model (ocdrive_agents.training.config.RECIPES)
         self.progress = True              # the study's progress bar (off with --quiet)
         self.state_path = self.work / STATE_FILE
         self.state = self._load_state()
 
     # ------------------------------------------------------------------ state
     def _settings(self) -> dict:
-        return {"scale": asdict(self.s), "seed": self.seed}
+        settings = {"scale": asdict(self.s), "seed": self.seed}
+        if self.recipe != "paper":        # a study of the paper's recipe keeps the settings it always had
+            settings["recipe"] = self.recipe
+        return settings
 
     def _load_state(self) -> dict:
         if self.state_path.exists():
@@ -180,7 +184,9 @@ class Study:
         if (out / SUMMARY_FILE).exists():
             print(f"{out} is trained")
             return
-        cfg = TrainConfig(model=model, boxes=boxes, epochs=self.s.epochs, seed=self.seed)
+        from ocdrive_agents.training.config import recipe
+
+        cfg = TrainConfig(model=model, boxes=boxes, epochs=self.s.epochs, seed=self.seed, **recipe(self.recipe))
         resume = (out / "resume").exists()
         summary = train(cfg, data_dir(self.work, scene), out, resume=resume, overwrite=not resume, progress=False,
                         device=self.device)
@@ -240,7 +246,7 @@ class Study:
                            frames_per_round=self.s.dagger_frames, seed=self.seed, boxes="gt",
                            epochs=self.s.epochs, round_epochs=self.s.dagger_round_epochs,
                            episode_s=self.s.episode_s, eval_rollouts=self.s.dagger_eval_rollouts,
-                           eval_minutes=self.s.dagger_eval_minutes, workers=self.workers)
+                           eval_minutes=self.s.dagger_eval_minutes, workers=self.workers, recipe=self.recipe)
         out = dagger_dir(self.work, model)
         run_dagger(cfg, out, data=data_dir(self.work, "urban"),
                    round0_checkpoint=run_dir(self.work, "urban", model, "gt"), resume=(out / "dagger.json").exists(),

@@ -17,14 +17,16 @@ what camera it sees: what a rollout record names its agent by.
 from __future__ import annotations
 
 import os
+from functools import partial
 from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
-from ocdrive_env.control import FAST, STRAIGHT, action_index
+from ocdrive_env.control import FAST, LATERAL_MODES, STRAIGHT, SoftAction, action_index, soft_action
 from ocdrive_env.errors import OCDriveError
-from ocdrive_env.expert import Expert, ExpertConfig
+from ocdrive_env.expert import Expert, ExpertConfig, world_of
+from ocdrive_env.expert.config import command_curvature, discretise
 
 from ocdrive_agents.names import run_name
 
@@ -44,18 +46,34 @@ class Driver(Protocol):
 
 class ExpertPID:
     """The expert's discretised action, for the shared PID controller: the upper bound of every
-    learned policy (same interface as a learned discrete policy)."""
+    learned policy (same interface as a learned discrete policy).
+
+    ``lateral="expected"``: the bound of policies executed with soft lateral control (a model
+    whose config says ``lateral="expected"``): the label's longitudinal part, steering to the
+    expert's own curvature clipped to the PID's corners (a :class:`~ocdrive_env.control.SoftAction`,
+    what such a policy executes when it predicts its soft label exactly).
+    """
 
     action_mode = "discrete"
 
-    def __init__(self, config: ExpertConfig = ExpertConfig()) -> None:
+    def __init__(self, config: ExpertConfig = ExpertConfig(), lateral: str = "argmax") -> None:
+        if lateral not in LATERAL_MODES:
+            raise OCDriveError(f"lateral={lateral!r} is not valid; choose one of {', '.join(LATERAL_MODES)}")
         self.expert = Expert(config)
+        self.lateral = lateral
 
     def reset(self, env, seed: int | None = None) -> None:
         self.expert.reset(env, seed)
 
     def act(self, obs, env) -> int:
-        return self.expert.label(env)
+        if self.lateral == "argmax":
+            return self.expert.label(env)
+        w = world_of(env)
+        cmd = self.expert.command(w)
+        label = discretise(cmd, w.ego.speed, w.config.speed_limit, self.expert.cfg)
+        radius = env.pid.cfg.turn_radius_m
+        kappa = float(np.clip(command_curvature(cmd[1]), -1.0 / radius, 1.0 / radius))
+        return SoftAction(label, kappa)
 
 
 class ConstantDriver:
@@ -74,8 +92,11 @@ class ConstantDriver:
 
 
 class PolicyDriver:
-    """A trained policy as a :class:`Driver`: greedy action on the env's
-    observation. ``last`` holds the model's output of the last frame (weights, attention)."""
+    """A trained policy as a :class:`Driver`: greedy action on the env's observation (with the
+    route command and the speed where the model reads them); a model whose config says
+    ``lateral="expected"`` returns a :class:`~ocdrive_env.control.SoftAction` of its softmax
+    (the most probable longitudinal action, the expected curvature). ``last`` holds the model's
+    output of the last frame (weights, attention)."""
 
     action_mode = "discrete"
 
@@ -91,11 +112,16 @@ class PolicyDriver:
 
     def act(self, obs, env) -> int:
         t = self.torch
+        command = obs.get("command")
         with t.no_grad():
             out = self.model(t.from_numpy(obs["image"][None]), t.from_numpy(obs["boxes"][None]),
                              t.from_numpy(obs["box_mask"][None].astype(np.bool_)),
-                             speed=t.from_numpy(obs["speed"][None]))
+                             speed=t.from_numpy(obs["speed"][None]),
+                             command=None if command is None else t.from_numpy(np.asarray(command)[None]))
         self.last = out
+        if self.model.config.lateral != "argmax":
+            return soft_action(t.softmax(out.logits[0].double(), 0).numpy(), env.pid.cfg.turn_radius_m,
+                               self.model.config.lateral)
         return int(out.logits[0].argmax())
 
 
@@ -115,7 +141,9 @@ def camera_size(driver: Driver) -> tuple[int, int]:
 SHIPPED = Path(__file__).resolve().parent / "checkpoints"
 """The package's own trained models (the small study's), used when there is no run of your own."""
 
-REFERENCE: dict[str, Callable[[], Driver]] = {"expert": Expert, "expert-pid": ExpertPID, "straight-fast": ConstantDriver}
+REFERENCE: dict[str, Callable[[], Driver]] = {"expert": Expert, "expert-pid": ExpertPID,
+                                              "expert-pid-soft": partial(ExpertPID, lateral="expected"),
+                                              "straight-fast": ConstantDriver}
 """The drivers of :data:`~ocdrive_agents.names.REFERENCE_DRIVERS` (no checkpoint), by name."""
 
 

@@ -25,6 +25,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ocdrive_env.control import SoftAction
 from ocdrive_env.expert import world_of
 
 
@@ -49,10 +50,12 @@ class Hooks:
 def command_of(env, action) -> np.ndarray:
     """The executed ``(throttle, steer, brake)`` (``float64[3]``) of a driver's ``action``: an
     ``int`` goes through ``env.pid`` (the shared PID controller) at the ego's current speed and
-    yaw rate; anything else is taken as the command itself."""
+    yaw rate, a :class:`~ocdrive_env.control.SoftAction` (an ``int`` that carries its curvature)
+    as it is, so that the PID steers its curvature; anything else is taken as the command itself."""
     if isinstance(action, (int, np.integer)):
         e = world_of(env).ego
-        return np.asarray(env.pid(int(action), e.speed, e.yaw_rate), dtype=np.float64)
+        return np.asarray(env.pid(action if isinstance(action, SoftAction) else int(action), e.speed, e.yaw_rate),
+                          dtype=np.float64)
     return np.asarray(action, dtype=np.float64)
 
 

@@ -25,14 +25,17 @@ SELECTOR_MODELS: tuple[str, ...] = ("dense", "sparse", "sparse_concat")
 TOPK_MODELS: tuple[str, ...] = ("sparse", "sparse_concat", "heuristic")
 """The heads that keep only the top k boxes."""
 
-REFERENCE_DRIVERS: tuple[str, ...] = ("expert", "expert-pid", "straight-fast")
+REFERENCE_DRIVERS: tuple[str, ...] = ("expert", "expert-pid", "expert-pid-soft", "straight-fast")
 """Drivers that need no checkpoint: the privileged expert, its discretised action through the
-shared PID (the bound of every learned policy) and a constant straight-fast action (the floor)."""
+shared PID (the bound of every learned policy executed by its argmax), the same with soft lateral
+control (the bound of a policy executed with ``lateral="expected"``: the label's speed, the
+expert's curvature) and a constant straight-fast action (the floor)."""
 
 LABELS: dict[str, str] = {
     "baseline": "baseline", "pixel_attention": "pixel attention", "dense": "dense object",
     "sparse": "sparse object", "sparse_concat": "sparse object concat", "heuristic": "heuristic selector",
-    "expert": "expert", "expert-pid": "expert through PID", "straight-fast": "straight, fast",
+    "expert": "expert", "expert-pid": "expert through PID",
+    "expert-pid-soft": "expert through PID, soft lateral", "straight-fast": "straight, fast",
 }
 """How tables and figures name each model and driver."""
 

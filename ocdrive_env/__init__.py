@@ -6,7 +6,7 @@ Importing this package registers ``OCDrive-Urban-v0`` and ``OCDrive-Highway-v0``
 
 from gymnasium.envs.registration import register, registry
 
-from .control import ACTION_NAMES, N_ACTIONS, PIDController, action_index, split_action
+from .control import ACTION_NAMES, N_ACTIONS, PIDController, SoftAction, action_index, soft_action, split_action
 from .errors import OCDriveError
 from .locations import held_out_locations, parse_location
 from .spec import BOX_STREAMS, ENV_SCENES, FRAME_HZ, MAX_BOXES, SCENE_ENV_IDS, SCENES
@@ -26,6 +26,7 @@ def _register() -> None:
 
 _register()
 
-__all__ = ["ACTION_NAMES", "N_ACTIONS", "PIDController", "action_index", "split_action", "OCDriveError",
+__all__ = ["ACTION_NAMES", "N_ACTIONS", "PIDController", "SoftAction", "action_index", "soft_action", "split_action",
+           "OCDriveError",
            "held_out_locations", "parse_location", "ENV_IDS", "ENV_SCENES", "SCENE_ENV_IDS", "SCENES",
            "BOX_STREAMS", "FRAME_HZ", "MAX_BOXES"]

@@ -24,6 +24,15 @@ Lateral: left and right track a fixed path curvature of ``1 / turn_radius_m`` (d
 urban corner) to that side; straight tracks zero curvature. The steering command is the
 kinematic feed-forward ``atan(wheelbase * curvature)`` plus a proportional correction on the
 measured yaw rate. At stop speed the wheels still steer, the car just does not turn.
+
+Soft lateral control (:class:`SoftAction`): a driver may hand the controller, instead of a bare
+action, its whole distribution over the 9 actions. The longitudinal part is then the most probable
+of the longitudinal marginal, and the lateral part steers to the *expected* curvature
+``(p_left - p_right) / turn_radius_m``, any curvature between the two corners. That is what
+holds a gentle curve: a 300 m bend is ``p_left`` = 0.018 every frame, where the argmax would need
+a rare one-frame pulse of left. :func:`lateral_distribution` is the inverse: the lateral
+distribution whose expectation is a given curvature (the soft training label of a continuous
+steering command).
 """
 
 from __future__ import annotations
@@ -41,6 +50,11 @@ N_ACTIONS = 9
 LATERAL_NAMES = ("left", "straight", "right")
 LONGITUDINAL_NAMES = ("fast", "slow", "stop")
 ACTION_NAMES = tuple(f"{a}-{b}" for a in LATERAL_NAMES for b in LONGITUDINAL_NAMES)
+LATERAL_MODES: tuple[str, ...] = ("argmax", "expected", "hybrid")
+"""How a driver executes a distribution over the actions: ``argmax`` (the paper: the most probable
+of the 9), ``expected`` (the most probable longitudinal action, steering to the expected curvature
+of the lateral marginal) or ``hybrid`` (as ``expected``, but a most probable left or right steers
+its full corner): :func:`soft_action`."""
 
 
 def action_index(lateral: int, longitudinal: int) -> int:
@@ -75,6 +89,58 @@ class PIDConfig:
         check_range("slow_fraction", self.slow_fraction, 0.0, 1.0, low_open=True)
 
 
+class SoftAction(int):
+    """A discrete action that carries the curvature to steer to: what a driver returns to have the
+    shared PID execute a distribution over the 9 actions (see the module docstring).
+
+    It *is* the int of the representative discrete action (the most probable lateral and
+    longitudinal ones), so that records and videos that store an action keep working; the PID
+    reads :attr:`curvature` (1/m, positive left) instead of that action's lateral target.
+    Build one with :func:`soft_action`.
+    """
+
+    curvature: float
+
+    def __new__(cls, action: int, curvature: float) -> "SoftAction":
+        obj = super().__new__(cls, int(action))
+        obj.curvature = float(curvature)
+        return obj
+
+    def __repr__(self) -> str:
+        return f"SoftAction({int(self)}, curvature={self.curvature:.4g})"
+
+
+def soft_action(probs, turn_radius_m: float = PIDConfig.turn_radius_m, mode: str = "expected") -> SoftAction:
+    """The :class:`SoftAction` of a distribution ``probs`` (``[9]``, any non-negative weights,
+    normalised here) over the actions: the most probable longitudinal action of the marginal and,
+    with ``mode="expected"``, the expected curvature of the lateral marginal (left ``+1 /
+    turn_radius_m``, right ``-1 / ...``); with ``mode="hybrid"``, the corner of the most probable
+    lateral action when it is left or right, the expected curvature when it is straight (turns as
+    the argmax, gentle curves as the expectation; see :data:`LATERAL_MODES`)."""
+    p = np.asarray(probs, dtype=np.float64).reshape(3, 3)   # [lateral, longitudinal]
+    total = p.sum()
+    if not np.isfinite(total) or total <= 0 or np.any(p < 0):
+        raise OCDriveError(f"probs={probs!r} must be 9 non-negative weights with a positive sum")
+    p = p / total
+    lat, lon = p.sum(axis=1), p.sum(axis=0)
+    side = int(np.argmax(lat))
+    if mode == "hybrid" and side != STRAIGHT:
+        curvature = (1.0 if side == LEFT else -1.0) / float(turn_radius_m)
+    elif mode in ("expected", "hybrid"):
+        curvature = (lat[LEFT] - lat[RIGHT]) / float(turn_radius_m)
+    else:
+        raise OCDriveError(f"mode={mode!r} is not a soft lateral mode; choose expected or hybrid")
+    return SoftAction(action_index(side, int(np.argmax(lon))), curvature)
+
+
+def lateral_distribution(curvature, turn_radius_m: float = PIDConfig.turn_radius_m) -> np.ndarray:
+    """``[..., 3]`` probabilities of (left, straight, right) whose expected curvature is
+    ``curvature`` (1/m, positive left; any shape), clipped to the corners' ``1 / turn_radius_m``:
+    all weight on one turn and straight, ``p_turn = |curvature| * turn_radius_m``."""
+    u = np.clip(np.asarray(curvature, dtype=np.float64) * float(turn_radius_m), -1.0, 1.0)
+    return np.stack([np.maximum(u, 0.0), 1.0 - np.abs(u), np.maximum(-u, 0.0)], axis=-1)
+
+
 class PIDController:
     """Turns a discrete action into ``(throttle, steer, brake)`` each frame.
 
@@ -100,7 +166,9 @@ class PIDController:
         return (1.0 / self.cfg.turn_radius_m, 0.0, -1.0 / self.cfg.turn_radius_m)[lateral]
 
     def __call__(self, action: int, speed: float, yaw_rate: float) -> tuple[float, float, float]:
-        """Controls for one frame: ``(throttle in [0,1], steer in [-1,1] positive right, brake in [0,1])``."""
+        """Controls for one frame: ``(throttle in [0,1], steer in [-1,1] positive right, brake in [0,1])``.
+
+        A :class:`SoftAction` steers to its own curvature (its longitudinal part is the action's)."""
         lat, lon = split_action(action)
         c = self.cfg
         v_t = self.target_speed(lon)
@@ -114,7 +182,7 @@ class PIDController:
             u = min(u, -0.3) if speed < 0.5 else u
         throttle = float(np.clip(u, 0.0, 1.0))
         brake = float(np.clip(-u, 0.0, 1.0))
-        kappa = self.target_curvature(lat)
+        kappa = action.curvature if isinstance(action, SoftAction) else self.target_curvature(lat)
         steer_angle = np.arctan(c.wheelbase_m * kappa) + c.kp_yaw * (kappa * speed - yaw_rate)
         steer = float(np.clip(-steer_angle / np.radians(c.max_steer_deg), -1.0, 1.0))
         return throttle, steer, brake

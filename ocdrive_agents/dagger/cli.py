@@ -21,6 +21,7 @@ from ocdrive_agents.dagger.report import CSV_NAME, PLOT_NAME
 from ocdrive_agents.dagger.rounds import SUMMARY_NAME, run_dagger
 from ocdrive_agents.dagger.schedule import BETA_KINDS, DEFAULT_EXPONENTIAL_P
 from ocdrive_agents.names import MODEL_NAMES
+from ocdrive_agents.training.config import RECIPES
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -76,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"closed-loop rollouts per held-out location per round, 0 = none (default: {d.eval_rollouts})")
     p.add_argument("--eval-minutes", type=cli.number(0.0, 24 * 60.0, "minutes", low_open=True),
                    default=d.eval_minutes, metavar="M", help=f"minutes per evaluation rollout (default: {d.eval_minutes:g})")
+    p.add_argument("--recipe", choices=tuple(RECIPES), default=d.recipe,
+                   help=f"training recipe of every round (see python -m ocdrive_agents.train --help; default: {d.recipe})")
     p.add_argument("--workers", type=cli.positive_int, default=cores, metavar="N",
                    help=f"worker processes (default: the number of CPU cores, {cores} here)")
     p.add_argument("--device", default="cpu", help="torch device for training, e.g. cuda (default: cpu)")

@@ -14,6 +14,7 @@ from ocdrive_agents.dagger.mixture import DaggerError
 from ocdrive_agents.dagger.schedule import beta_schedule
 from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.policies import ModelConfig, ModelError
+from ocdrive_agents.training.config import RECIPES
 
 PROG = "ocdrive_agents.dagger"
 """The command, as ``python -m`` runs it."""
@@ -29,7 +30,7 @@ CONFIG_FLAGS: dict[str, str] = {
     "beta": "--beta", "beta_param": "--beta-param", "max_frames": "--max-frames", "seed": "--seed",
     "boxes": "--boxes", "retrain": "--retrain", "epochs": "--epochs", "round_epochs": "--round-epochs",
     "round0_frames": "--round0-frames", "episode_s": "--episode-s", "image_size": "--image-size",
-    "eval_rollouts": "--eval-rollouts", "eval_minutes": "--eval-minutes"}
+    "eval_rollouts": "--eval-rollouts", "eval_minutes": "--eval-minutes", "recipe": "--recipe"}
 """The command-line flag of each field of :class:`DaggerConfig` (``workers`` is no setting)."""
 
 FLAGS: dict[str, str] = {**CONFIG_FLAGS, "data": "--data", "round0_checkpoint": "--round0-checkpoint"}
@@ -66,6 +67,7 @@ class DaggerConfig:
     image_size: tuple[int, int] = IMAGE_SIZE
     eval_rollouts: int = 1
     eval_minutes: float = 2.0
+    recipe: str = "paper"
     workers: int = field(default_factory=default_workers)
 
     def __post_init__(self) -> None:
@@ -93,7 +95,8 @@ class DaggerConfig:
 
     def _check_names(self) -> None:
         for name, value, choices in (("model", self.model, MODEL_NAMES), ("env_id", self.env_id, sorted(ENV_SCENES)),
-                                     ("boxes", self.boxes, BOX_STREAMS), ("retrain", self.retrain, RETRAIN)):
+                                     ("boxes", self.boxes, BOX_STREAMS), ("retrain", self.retrain, RETRAIN),
+                                     ("recipe", self.recipe, tuple(RECIPES))):
             if value not in choices:
                 raise DaggerError(f"{name}={value!r} is not valid; choose one of {', '.join(choices)}")
 

@@ -74,6 +74,7 @@ from ocdrive_agents.evaluation.protocol import Protocol
 from ocdrive_agents.evaluation.rollout import resolve_locations, run_evaluation
 from ocdrive_agents.files import lock_directory, unlock_directory, write_json
 from ocdrive_agents.policies import read_checkpoint_config
+from ocdrive_agents.training.config import recipe
 from ocdrive_agents.training.train import (RESUME_DIR, STATE_FILE, SUMMARY_FILE, TrainConfig, data_paths, data_record,
                                           train)
 
@@ -232,7 +233,7 @@ def _train(run: _Run, r: int, aggregate_frames: int) -> tuple[dict, str, Path | 
         return _copy_checkpoint(run.round0_checkpoint, run_dir), "copied", None
     scratch = r == 0 or cfg.retrain == "scratch"
     tcfg = TrainConfig(model=cfg.model, boxes=cfg.boxes, epochs=cfg.epochs if scratch else cfg.round_epochs,
-                       seed=cfg.seed)
+                       seed=cfg.seed, **recipe(cfg.recipe))
     init_from = None if scratch else run.out / f"round-{r - 1}"
     summary, again = None, (run_dir / RESUME_DIR / STATE_FILE).is_file()
     if (run_dir / SUMMARY_FILE).is_file():      # trained before it was cut off evaluating

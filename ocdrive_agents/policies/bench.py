@@ -15,13 +15,14 @@ from ocdrive_env.control import N_ACTIONS
 from ocdrive_env.spec import IMAGE_SIZE, MAX_BOXES
 
 from ocdrive_agents.names import MODEL_NAMES
+from ocdrive_agents.policies.config import N_COMMANDS
 from ocdrive_agents.policies.policy import build_model
 
 
 def synthetic_batch(batch: int, image_size: tuple[int, int] = IMAGE_SIZE, max_boxes: int = MAX_BOXES,
                     generator: torch.Generator | None = None, n_boxes: Iterable[int] | None = None) -> dict[str, torch.Tensor]:
     """A random batch shaped like the env's observations: ``image [B, H, W, 3]`` uint8, ``boxes
-    [B, K, 4]``, ``box_mask [B, K]``, ``speed [B, 1]``, ``action [B]``.
+    [B, K, 4]``, ``box_mask [B, K]``, ``speed [B, 1]``, ``action [B]``, ``command [B, 1]`` uint8.
 
     Each frame has ``n_boxes[b]`` boxes (default uniform in 0..K); box sizes are log-uniform from
     4 to ~H/1.5 pixels, aspect 0.4..2.5, placed inside the image, as a camera's boxes would be.
@@ -42,7 +43,8 @@ def synthetic_batch(batch: int, image_size: tuple[int, int] = IMAGE_SIZE, max_bo
     return {"image": torch.randint(0, 256, (batch, H, W, 3), dtype=torch.uint8, generator=g),
             "boxes": boxes.float(), "box_mask": mask.to(torch.uint8),
             "speed": torch.rand(batch, 1, generator=g) * 6.0,
-            "action": torch.randint(0, N_ACTIONS, (batch,), generator=g)}
+            "action": torch.randint(0, N_ACTIONS, (batch,), generator=g),
+            "command": torch.randint(0, N_COMMANDS, (batch, 1), generator=g).to(torch.uint8)}
 
 
 def benchmark(names: Iterable[str] = MODEL_NAMES, batch: int = 128, steps: int = 8, warmup: int = 2,
@@ -68,11 +70,13 @@ def benchmark(names: Iterable[str] = MODEL_NAMES, batch: int = 128, steps: int =
         model = build_model(name, image_size=tuple(image_size), **dict(overrides or {}))
         opt = torch.optim.Adam(model.parameters(), lr=1e-3, weight_decay=1e-4)
         data = synthetic_batch(batch, tuple(image_size), generator=torch.Generator().manual_seed(seed))
-        inputs = (data["image"], data["boxes"], data["box_mask"], data["speed"])
+        inputs = (data["image"], data["boxes"], data["box_mask"], data["speed"], data["command"])
 
         def train_step() -> None:
             out = model(*inputs)
             loss = F.cross_entropy(out.logits, data["action"])
+            if out.speed is not None:
+                loss = loss + (out.speed - data["speed"][:, 0]).square().mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

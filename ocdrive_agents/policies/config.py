@@ -7,8 +7,9 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from ocdrive_env.control import LATERAL_MODES
 from ocdrive_env.errors import OCDriveError
-from ocdrive_env.spec import IMAGE_SIZE
+from ocdrive_env.spec import COMMANDS, IMAGE_SIZE
 
 from ocdrive_agents.cli import check_image_size, check_whole
 from ocdrive_agents.names import MODEL_NAMES
@@ -16,7 +17,13 @@ from ocdrive_agents.names import MODEL_NAMES
 SPEED_SCALE_MPS = 10.0
 """The ego speed (m/s) is divided by this before it enters the final layer (``use_speed=True``)."""
 
-"""Image sides (pixels) a model config accepts: wider than the env's, for footage of other cameras."""
+
+COMMAND_MODES: tuple[str, ...] = ("none", "branch", "input")
+"""How a model takes the route command (``ModelConfig.command``): ``none`` (the paper: it does not),
+``branch`` (one action head per command, the command picks one: conditional imitation learning's
+branched network, Codevilla et al. 2018) or ``input`` (a one-hot of the command appended to the
+final layer's input)."""
+N_COMMANDS = len(COMMANDS)
 
 
 class ModelError(OCDriveError):
@@ -67,6 +74,20 @@ class ModelConfig:
     :mod:`ocdrive_agents.policies.heads`)"""
     selector_hidden: int = 0
     """0: the selector (and the pixel attention scorer) is linear, as in the paper; > 0: an MLP with this many hidden units"""
+    command: str = "none"
+    """how the route command enters (:data:`COMMAND_MODES`): ``none``, ``branch`` or ``input``"""
+    speed_head: bool = False
+    """a second output predicting the ego speed from the image features alone (the speed input is
+    not part of them): an auxiliary task against the inertia trap (Codevilla et al. 2019)"""
+    layout: tuple[int, int] = (0, 0)
+    """(rows, columns) of a grid of average-pooled cells of F, flattened and projected to
+    ``layout_dim`` features appended to the final layer's input: where things are, which ``G``
+    averages away; (0, 0): none (the paper)"""
+    layout_dim: int = 64
+    """size of the layout features (with ``layout``)"""
+    lateral: str = "argmax"
+    """how a driver executes the output (:data:`~ocdrive_env.control.LATERAL_MODES`); recorded with the model because it is
+    what its training labels were made for"""
 
     def __post_init__(self) -> None:
         if self.name not in MODEL_NAMES:
@@ -80,9 +101,29 @@ class ModelConfig:
             self._whole(name, low, high)
         if not (isinstance(self.dropout, (int, float)) and 0.0 <= self.dropout < 1.0):
             raise ModelError(f"dropout={self.dropout!r} must be a probability in [0, 1)")
-        for flag in ("use_speed", "topk_renormalize"):
+        self._check_levers()
+        for flag in ("use_speed", "topk_renormalize", "speed_head"):
             if not isinstance(getattr(self, flag), bool):
                 raise ModelError(f"{flag}={getattr(self, flag)!r} must be true or false")
+
+    def _check_levers(self) -> None:
+        if self.command not in COMMAND_MODES:
+            raise ModelError(f"command={self.command!r} is not valid; choose one of {', '.join(COMMAND_MODES)}")
+        if self.lateral not in LATERAL_MODES:
+            raise ModelError(f"lateral={self.lateral!r} is not valid; choose one of {', '.join(LATERAL_MODES)}")
+        try:
+            rows, cols = (int(v) for v in self.layout)
+        except (TypeError, ValueError):
+            rows = cols = -1
+        if not (rows == cols == 0 or (1 <= rows <= 16 and 1 <= cols <= 16)):
+            raise ModelError(f"layout={self.layout!r} must be (rows, columns), each 1..16, or (0, 0) for none")
+        self._set("layout", (rows, cols))
+        self._whole("layout_dim", 1, 4096)
+
+    @property
+    def uses_command(self) -> bool:
+        """Whether the model reads the route command."""
+        return self.command != "none"
 
     def _set(self, name: str, value: Any) -> None:
         object.__setattr__(self, name, value)  # a frozen dataclass: the validated form of a field
@@ -142,4 +183,5 @@ def check_fields(data: Mapping[str, Any], what: str) -> None:
         raise ModelError(f"unknown {what} field(s) {', '.join(map(repr, unknown))}; known: {', '.join(sorted(known))}")
 
 
-__all__ = ["ModelConfig", "ModelError", "CheckpointError", "SPEED_SCALE_MPS", "check_fields"]
+__all__ = ["ModelConfig", "ModelError", "CheckpointError", "SPEED_SCALE_MPS", "COMMAND_MODES", "LATERAL_MODES",
+           "N_COMMANDS", "check_fields"]

@@ -17,6 +17,8 @@ The exported file takes the env's observation as it is, batched, and returns the
 * ``boxes``: ``float32 [B, K, 4]`` xyxy pixels, ``K`` = 32 rows (the env's ``boxes``);
 * ``box_mask``: ``[B, K]`` (uint8 or bool; nonzero marks a real box, the env's ``box_mask``);
 * ``speed``: ``float32 [B, 1]`` m/s (the env's ``speed``; read only by models trained with it);
+* ``command``: ``uint8 [B, 1]`` route command 0..3 (the env's ``command``; read only by models
+  trained with it);
 * -> ``logits``: ``float32 [B, 9]``; the action is their argmax (names in the file's metadata).
 
 Formats: ``torchscript`` (``torch.jit.trace``; load with ``torch.jit.load``) and
@@ -66,10 +68,10 @@ IMAGE_LAYOUTS: dict[str, str] = {"hwc": "uint8 [B, H, W, 3], 0..255 (the env's i
 METADATA_FILE = "ocdrive.json"
 """The extra file of the exported archive that holds its metadata (JSON)."""
 EXPORT_FORMAT = "ocdrive-exported-policy"
-EXPORT_VERSION = 1
+EXPORT_VERSION = 2
 TOLERANCE = 1e-5
 """An export's logits may differ from the Python policy's by this much times ``1 + |logit|`` (:func:`compare`)."""
-INPUT_KEYS = ("image", "boxes", "box_mask", "speed")
+INPUT_KEYS = ("image", "boxes", "box_mask", "speed", "command")
 """The observation keys a policy reads, in the order of its inputs (any other key is ignored)."""
 
 
@@ -81,9 +83,9 @@ class ExportError(ModelError):
 class FixedShapePolicy(nn.Module):
     """``policy``'s logits with no data-dependent shape, for tracing and export.
 
-    ``forward(image, boxes, box_mask, speed) -> logits [B, n_actions]``, inputs as
+    ``forward(image, boxes, box_mask, speed, command) -> logits [B, n_actions]``, inputs as
     :class:`~ocdrive_agents.policies.policy.OCDrivePolicy` takes them (``speed`` is read only
-    by a ``use_speed`` model). The weights are ``policy``'s own (shared, not copied); only the
+    by a ``use_speed`` model, ``command`` by a model that reads the route command). The weights are ``policy``'s own (shared, not copied); only the
     head is a copy, set to :attr:`~ocdrive_agents.policies.heads.Head.fixed_shape`.
     """
 
@@ -96,13 +98,13 @@ class FixedShapePolicy(nn.Module):
         self.head.fixed_shape = True
 
     def forward(self, image: torch.Tensor, boxes: torch.Tensor, box_mask: torch.Tensor,
-                speed: torch.Tensor) -> torch.Tensor:
-        x, _ = self.policy.encode(image, boxes, box_mask, speed, head=self.head)
-        return self.policy.action_head(self.policy.dropout(x))
+                speed: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+        x, _ = self.policy.encode(image, boxes, box_mask, speed, head=self.head, command=command)
+        return self.policy.action_logits(self.policy.dropout(x), command)
 
 
 def observation_inputs(obs: Mapping[str, Any]) -> tuple[torch.Tensor, ...]:
-    """``(image, boxes, box_mask, speed)`` tensors of an env observation (a dict of arrays, one
+    """``(image, boxes, box_mask, speed, command)`` tensors of an env observation (a dict of arrays, one
     frame or a batch); keys other than :data:`INPUT_KEYS` are ignored. One frame gets a batch
     dimension of 1."""
     batched = np.ndim(obs["image"]) == 4
@@ -112,10 +114,10 @@ def observation_inputs(obs: Mapping[str, Any]) -> tuple[torch.Tensor, ...]:
 def check_inputs(policy: OCDrivePolicy, layout: str = "hwc", counts: tuple[int, ...] = (0, 1, 7, MAX_BOXES),
                  seed: int = 0) -> tuple[torch.Tensor, ...]:
     """Synthetic frames at the policy's image size with ``counts`` real boxes each, in ``layout``:
-    ``(image, boxes, box_mask, speed)`` like :func:`observation_inputs`."""
+    ``(image, boxes, box_mask, speed, command)`` like :func:`observation_inputs`."""
     data = synthetic_batch(len(counts), tuple(policy.config.image_size), MAX_BOXES,
                            generator=torch.Generator().manual_seed(seed), n_boxes=counts)
-    return (layout_image(data["image"], layout), data["boxes"], data["box_mask"], data["speed"])
+    return (layout_image(data["image"], layout), data["boxes"], data["box_mask"], data["speed"], data["command"])
 
 
 def check_layout(layout: str) -> None:
@@ -139,11 +141,14 @@ def metadata(policy: OCDrivePolicy, export_format: str, layout: str,
         "format": EXPORT_FORMAT, "format_version": EXPORT_VERSION, "export_format": export_format,
         "model": policy.config.name, "image_size": [H, W], "max_boxes": MAX_BOXES,
         "n_actions": policy.config.n_actions, "action_names": list(ACTION_NAMES), "use_speed": policy.config.use_speed,
+        "command": policy.config.command, "lateral": policy.config.lateral,
         "image_layout": layout,
         "inputs": {"image": IMAGE_LAYOUTS[layout].replace("H, W", f"H={H}, W={W}"),
                    "boxes": f"float32 [B, {MAX_BOXES}, 4], xyxy pixels",
                    "box_mask": f"uint8 or bool [B, {MAX_BOXES}], nonzero = a real box",
-                   "speed": "float32 [B, 1], m/s" + ("" if policy.config.use_speed else " (not read by this model)")},
+                   "speed": "float32 [B, 1], m/s" + ("" if policy.config.use_speed else " (not read by this model)"),
+                   "command": "uint8 [B, 1], route command 0..3" + ("" if policy.config.uses_command
+                                                                     else " (not read by this model)")},
         "outputs": {"logits": f"float32 [B, {policy.config.n_actions}], action = argmax"},
         "config": policy.config.to_dict(), "torch": torch.__version__, "torchvision": torchvision.__version__}
     if checkpoint is not None:
@@ -249,7 +254,7 @@ def compare(policy: OCDrivePolicy, exported: Callable[..., torch.Tensor], inputs
 
 # ------------------------------------------------------------------------------ reading
 def load_exported(path: str | os.PathLike) -> tuple[Callable[..., torch.Tensor], dict[str, Any]]:
-    """An exported file as ``(module, metadata)``: ``module(image, boxes, box_mask, speed) ->
+    """An exported file as ``(module, metadata)``: ``module(image, boxes, box_mask, speed, command) ->
     logits``. What a deployment needs is only this much (torch and torchvision)::
 
         import json, torch, torchvision          # torchvision registers roi_align

@@ -1,10 +1,19 @@
 """One policy of the family: backbone, head and final layer (:class:`OCDrivePolicy`), and
 :func:`build_model`.
 
-For every head (:mod:`ocdrive_agents.policies.heads`) a final linear layer maps ``x = [head's
-part, G]`` (optionally with the ego speed appended, ``use_speed=True``) to the action logits; an
-optional second linear layer maps it to ``offline_bins ** 2`` classes for the offline
-future-speed task.
+For every head (:mod:`ocdrive_agents.policies.heads`) a final linear layer maps ``x`` to the action
+logits, where ``x`` is the head's part and ``G`` and, as the model's config asks:
+
+* ``layout``: a coarse grid of F's cells (average-pooled, flattened, projected: where the lane and
+  the objects are, which ``G`` averages away);
+* the ego speed (``use_speed``);
+* a one-hot of the route command (``command="input"``).
+
+With ``command="branch"`` the final layer has one set of action logits per route command and the
+command picks the set (conditional imitation learning's branches). ``speed_head`` adds an output
+that predicts the ego speed from the image features alone (head, ``G``, layout; never the speed
+input), an auxiliary task. An optional second linear layer maps ``x`` to ``offline_bins ** 2``
+classes for the offline future-speed task. Every lever is off by default: the paper's policy.
 """
 
 from __future__ import annotations
@@ -13,9 +22,10 @@ from typing import Any, NamedTuple
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from ocdrive_agents.policies.backbones import build_backbone
-from ocdrive_agents.policies.config import SPEED_SCALE_MPS, ModelConfig, ModelError, check_fields
+from ocdrive_agents.policies.config import N_COMMANDS, SPEED_SCALE_MPS, ModelConfig, ModelError, check_fields
 from ocdrive_agents.policies.heads import Head, HeadOutput, build_head
 
 
@@ -34,12 +44,13 @@ class PolicyOutput(NamedTuple):
     kept: torch.Tensor | None               #: [B, K] bool (sparse, sparse_concat, heuristic), or None
     attention: torch.Tensor | None          #: [B, h, w] (pixel_attention), or None
     features: torch.Tensor                  #: [B, feature_size], the final layer's input
+    speed: torch.Tensor | None = None       #: [B] predicted ego speed in m/s (``speed_head``), or None
 
 
 class OCDrivePolicy(nn.Module):
     """One of the six policies of :data:`~ocdrive_agents.names.MODEL_NAMES` (built by :func:`build_model`).
 
-    Call it as ``model(image, boxes, box_mask, speed=None) -> PolicyOutput``:
+    Call it as ``model(image, boxes, box_mask, speed=None, command=None) -> PolicyOutput``:
 
     * ``image``: ``Tensor[B, H, W, 3]`` uint8 0..255 (the env's observation; a float tensor in
       this layout is read as 0..255 too) **or** ``Tensor[B, 3, H, W]`` float in [0, 1] (what
@@ -48,10 +59,14 @@ class OCDrivePolicy(nn.Module):
     * ``boxes``: ``Tensor[B, K, 4]`` xyxy in input pixels (any K, 0 included); ``None`` = no boxes.
     * ``box_mask``: ``Tensor[B, K]`` of any int, float or bool dtype; nonzero marks a real box.
     * ``speed``: ``Tensor[B]`` or ``Tensor[B, 1]`` ego speed in m/s (required iff ``use_speed``).
+    * ``command``: ``Tensor[B]`` or ``Tensor[B, 1]`` route command 0..3 (the env's ``command``
+      observation, any number dtype; required iff the config's ``command`` is not ``none``).
 
     Its modules: ``backbone``, the head's layers (``roi_proj``, ``selector``, ``attention``, as
-    the head has them; :attr:`head` is the head itself), ``dropout``, ``action_head`` and
-    ``offline_head`` (None without ``offline_bins``).
+    the head has them; :attr:`head` is the head itself), ``layout_proj`` (None without
+    ``layout``), ``dropout``, ``action_head`` (``n_actions`` outputs, ``N_COMMANDS * n_actions``
+    with branches), ``offline_head`` and ``speed_out`` (None without ``offline_bins`` /
+    ``speed_head``).
     """
 
     def __init__(self, config: ModelConfig) -> None:
@@ -63,11 +78,18 @@ class OCDrivePolicy(nn.Module):
         self.head = build_head(config, C, self.stride)
         for name, layer in self.head.layers().items():
             self.add_module(name, layer)      # the weights' names in every checkpoint
-        self.feature_size = self.head.out_dim + C + int(config.use_speed)
+        rows, cols = config.layout
+        self.layout_proj = (nn.Sequential(nn.Linear(C * rows * cols, config.layout_dim), nn.ReLU())
+                            if rows else None)
+        self.perception_size = self.head.out_dim + C + (config.layout_dim if rows else 0)
+        self.feature_size = (self.perception_size + int(config.use_speed)
+                             + (N_COMMANDS if config.command == "input" else 0))
+        self.branches = N_COMMANDS if config.command == "branch" else 1
         self.dropout = nn.Dropout(config.dropout) if config.dropout > 0 else nn.Identity()
-        self.action_head = nn.Linear(self.feature_size, config.n_actions)
+        self.action_head = nn.Linear(self.feature_size, config.n_actions * self.branches)
         self.offline_head = (nn.Linear(self.feature_size, config.offline_bins ** 2)
                              if config.offline_bins > 0 else None)
+        self.speed_out = nn.Linear(self.perception_size, 1) if config.speed_head else None
 
     @property
     def name(self) -> str:
@@ -119,8 +141,10 @@ class OCDrivePolicy(nn.Module):
     # -- the forward pass ----------------------------------------------------------------------
 
     def encode(self, image: torch.Tensor, boxes: torch.Tensor | None = None, box_mask: torch.Tensor | None = None,
-               speed: torch.Tensor | None = None, head: Head | None = None) -> tuple[torch.Tensor, HeadOutput]:
-        """The final layer's input ``x [B, feature_size]`` and what the head computed.
+               speed: torch.Tensor | None = None, head: Head | None = None,
+               command: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadOutput]:
+        """The final layer's input ``x [B, feature_size]`` and what the head computed; ``x``'s
+        first :attr:`perception_size` columns are the image features (head, ``G``, layout).
 
         ``head``: a copy of :attr:`head` sharing its layers to run instead (the fixed-shape one of
         :class:`~ocdrive_agents.policies.export.FixedShapePolicy`); default :attr:`head`.
@@ -132,24 +156,50 @@ class OCDrivePolicy(nn.Module):
         G = fmap.mean(dim=(2, 3))                                          # [B, C]
         head = (self.head if head is None else head)(fmap, G, boxes, mask, x.shape[2:])
         parts = [head.representation, G]
+        if self.layout_proj is not None:                                   # [B, C * rows * cols] -> [B, layout_dim]
+            parts.append(self.layout_proj(F.adaptive_avg_pool2d(fmap, self.config.layout).flatten(1)))
         if self.config.use_speed:
             if speed is None:
                 raise ModelError(f"model {self.name!r} was built with use_speed=True: pass speed (Tensor[B] in m/s)")
             parts.append(speed.reshape(B, 1).to(G) / SPEED_SCALE_MPS)
+        if self.config.command == "input":
+            parts.append(F.one_hot(self._command_index(command, B), N_COMMANDS).to(G))
         return torch.cat(parts, dim=1), head
 
+    def _command_index(self, command: torch.Tensor | None, batch: int) -> torch.Tensor:
+        """``command`` as ``int64 [B]`` in 0..N_COMMANDS-1 (values outside are clipped)."""
+        if command is None:
+            raise ModelError(f"model {self.name!r} reads the route command (command={self.config.command!r}): "
+                             "pass command (Tensor[B], the env's 'command' observation)")
+        if command.numel() != batch:
+            raise ModelError(f"command must be a Tensor[B={batch}] or [B, 1], got {tuple(command.shape)}")
+        return command.reshape(batch).to(self.action_head.weight.device).long().clamp(0, N_COMMANDS - 1)
+
+    def action_logits(self, h: torch.Tensor, command: torch.Tensor | None = None) -> torch.Tensor:
+        """The final layer on ``h [B, feature_size]``: ``[B, n_actions]`` (with branches, the
+        commanded branch's)."""
+        logits = self.action_head(h)
+        if self.branches == 1:
+            return logits
+        B = h.shape[0]
+        idx = self._command_index(command, B)
+        return logits.view(B, self.branches, self.config.n_actions)[torch.arange(B, device=h.device), idx]
+
     def features(self, image: torch.Tensor, boxes: torch.Tensor | None = None, box_mask: torch.Tensor | None = None,
-                 speed: torch.Tensor | None = None) -> torch.Tensor:
+                 speed: torch.Tensor | None = None, command: torch.Tensor | None = None) -> torch.Tensor:
         """The final layer's input, ``Tensor[B, feature_size]`` (what an SB3 extractor returns)."""
-        return self.encode(image, boxes, box_mask, speed)[0]
+        return self.encode(image, boxes, box_mask, speed, command=command)[0]
 
     def forward(self, image: torch.Tensor, boxes: torch.Tensor | None = None, box_mask: torch.Tensor | None = None,
-                speed: torch.Tensor | None = None) -> PolicyOutput:
-        x, head = self.encode(image, boxes, box_mask, speed)
+                speed: torch.Tensor | None = None, command: torch.Tensor | None = None) -> PolicyOutput:
+        x, head = self.encode(image, boxes, box_mask, speed, command=command)
         h = self.dropout(x)
-        return PolicyOutput(logits=self.action_head(h),
+        speed_pred = (self.speed_out(x[:, :self.perception_size])[:, 0] * SPEED_SCALE_MPS
+                      if self.speed_out is not None else None)
+        return PolicyOutput(logits=self.action_logits(h, command),
                             offline_logits=self.offline_head(h) if self.offline_head is not None else None,
-                            weights=head.weights, kept=head.kept, attention=head.attention, features=x)
+                            weights=head.weights, kept=head.kept, attention=head.attention, features=x,
+                            speed=speed_pred)
 
 
 def build_model(config_or_name: ModelConfig | str, **overrides: Any) -> OCDrivePolicy:

@@ -22,18 +22,22 @@ key of the Dict to ``(3, H, W)``; the policy's ``preprocess_obs`` then divides i
 (``normalize_images=True``, the default) and turns every other key into float (``box_mask``, a
 uint8 ``Box`` of 0/1, arrives as 0.0/1.0). So :meth:`OCDriveExtractor.forward` gets ``image`` as float
 ``[B, 3, H, W]`` in [0, 1], ``boxes [B, 32, 4]`` float pixels, ``box_mask [B, 32]`` float and
-``speed [B, 1]`` (and ``command [B, 1]`` float, unused for now);
+``speed [B, 1]`` and ``command [B, 1]`` float;
 :class:`~ocdrive_agents.policies.OCDrivePolicy` accepts exactly that. With
 ``normalize_images=False`` in ``policy_kwargs`` the image arrives as float 0..255: pass
 ``normalized_images=False`` to the extractor too (it then divides by 255 itself). If the image
 space is left channels-last (a user's own VecEnv without the transpose), the extractor reads
 ``[B, H, W, 3]`` just as well.
 
-The features are the policy's final-layer input (``[object representation, G]``, plus speed
-when the model uses it), ``features_dim = model.feature_size``; SB3's ``mlp_extractor`` and
-``action_net`` come after. With ``net_arch=[]`` the ``action_net`` is one linear layer on these
-features, exactly like the BC model's action layer, and :func:`load_bc_weights` copies that too,
-so PPO starts from the BC policy itself.
+The features are the policy's final-layer input (``[object representation, G]``, plus layout,
+speed and command where the model reads them), ``features_dim = model.feature_size``; SB3's
+``mlp_extractor`` and ``action_net`` come after. With ``net_arch=[]`` the ``action_net`` is one
+linear layer on these features, exactly like the BC model's action layer, and
+:func:`load_bc_weights` copies that too, so PPO starts from the BC policy itself. A model with
+command *branches* (``command="branch"``) has one action layer per command, which SB3's single
+``action_net`` cannot hold: its features get the command's one-hot appended
+(``features_dim = feature_size + 4``) so that SB3's heads can condition on it, and its action
+layer is not copied.
 """
 
 from __future__ import annotations
@@ -43,9 +47,11 @@ from typing import Any
 
 import gymnasium as gym
 import torch
+import torch.nn.functional as F
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from ocdrive_agents.policies import CheckpointError, ModelConfig, ModelError, OCDrivePolicy, load_checkpoint
+from ocdrive_agents.policies.config import N_COMMANDS
 
 #: config fields that may differ between a checkpoint and the extractor it is loaded into
 _FREE_FIELDS = ("image_size", "backbone_weights", "dropout")
@@ -101,9 +107,13 @@ class OCDriveExtractor(BaseFeaturesExtractor):
         config = config.replace(image_size=tuple(int(v) for v in image_size))
         if config.use_speed and "speed" not in observation_space.spaces:
             raise ModelError(f"model {config.name!r} uses speed, but the observation has no 'speed' key")
+        if config.uses_command and "command" not in observation_space.spaces:
+            raise ModelError(f"model {config.name!r} reads the route command, but the observation has no 'command' key")
 
         policy = OCDrivePolicy(config)
-        super().__init__(observation_space, features_dim=policy.feature_size)
+        # a branched model's features do not hold the command (its branches do): SB3's heads get it as a one-hot
+        self.command_one_hot = config.command == "branch"
+        super().__init__(observation_space, features_dim=policy.feature_size + (N_COMMANDS if self.command_one_hot else 0))
         self.model = policy
         self.normalized_images = bool(normalized_images)
         self._bc_state: dict[str, torch.Tensor] | None = None
@@ -134,8 +144,11 @@ class OCDriveExtractor(BaseFeaturesExtractor):
         channels_first = image.shape[1] == 3 and image.shape[-1] != 3
         if not self.normalized_images and image.is_floating_point() and channels_first:
             image = image / 255.0  # the model reads float channels-first images as [0, 1]
-        return self.model.features(image, observations["boxes"], observations["box_mask"],
-                                    observations.get("speed"))
+        x = self.model.features(image, observations["boxes"], observations["box_mask"],
+                                observations.get("speed"), observations.get("command"))
+        if self.command_one_hot:
+            x = torch.cat([x, F.one_hot(self.model._command_index(observations["command"], x.shape[0]), N_COMMANDS).to(x)], 1)
+        return x
 
 
 def _check_same_architecture(a: ModelConfig, b: ModelConfig, source: str) -> None:

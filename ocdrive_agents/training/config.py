@@ -3,14 +3,17 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 from dataclasses import dataclass
 
+from ocdrive_env.control import LATERAL_MODES
 from ocdrive_env.errors import OCDriveError
 
-from ocdrive_agents.cli import check_number, check_whole
+from ocdrive_agents.cli import check_number, check_whole, number
 from ocdrive_agents.names import BOX_STREAMS, MODEL_NAMES
 from ocdrive_agents.policies import ModelConfig, ModelError
+from ocdrive_agents.policies.config import COMMAND_MODES
 from ocdrive_agents.training.speedbins import N_BINS, SpeedBins
 
 TARGETS = ("action", "future")
@@ -39,6 +42,13 @@ class TrainConfig:
     use_speed: bool = False
     target: str = "action"                 # "action" (9 classes) or "future" (900 joint speed bins)
     bins: tuple[float, float] | None = None   # future target: (v_max, w_max) of the speed bins
+    # the levers of a policy that drives (all off: the paper's recipe; see RECIPES)
+    command: str = "none"                  # how the route command enters: none, branch or input
+    speed_loss: float = 0.0                # > 0: a speed-prediction head, its squared error weighted so
+    soft_lateral: bool = False             # soft lateral labels from the expert's steering (objective.soft_labels)
+    lateral: str = "argmax"                # how the trained model is executed: argmax, expected or hybrid
+    layout: tuple[int, int] = (0, 0)       # (rows, columns) of the layout grid appended to G; (0, 0) none
+    wait_weight: float = 1.0               # loss weight of waiting frames (standing, labelled stop)
 
     def __post_init__(self) -> None:
         if self.target not in TARGETS:
@@ -57,7 +67,16 @@ class TrainConfig:
             raise TrainError("val_fraction=1 leaves no episodes to train on; give a fraction in [0, 1)")
         check_number("lr", self.lr, 0.0, math.inf, low_open=True, error=TrainError)
         check_number("weight_decay", self.weight_decay, 0.0, math.inf, error=TrainError)
-        try:  # the model's own options (k), checked here, before a run writes anything
+        check_number("speed_loss", self.speed_loss, 0.0, 1e6, error=TrainError)
+        check_number("wait_weight", self.wait_weight, 0.0, 1e6, error=TrainError)
+        if self.speed_loss > 0 and self.target != "action":
+            raise TrainError("speed_loss is for the action target; the future target has no speed head")
+        if not isinstance(self.soft_lateral, bool):
+            raise TrainError(f"soft_lateral={self.soft_lateral!r} must be true or false")
+        if self.lateral not in LATERAL_MODES:
+            raise TrainError(f"lateral={self.lateral!r} is not valid; choose one of {', '.join(LATERAL_MODES)}")
+        object.__setattr__(self, "layout", tuple(self.layout))
+        try:  # the model's own options (k, command, layout), checked here, before a run writes anything
             self.model_config()
         except ModelError as exc:
             raise TrainError(str(exc)) from None
@@ -66,11 +85,74 @@ class TrainConfig:
         """The policy this run trains, for images of ``image_size`` (default: the model's default)."""
         size = {} if image_size is None else {"image_size": tuple(image_size)}
         return ModelConfig(name=self.model, k=self.k, use_speed=self.use_speed,
-                           offline_bins=N_BINS if self.target == "future" else 0, **size)
+                           offline_bins=N_BINS if self.target == "future" else 0, command=self.command,
+                           speed_head=self.speed_loss > 0, layout=self.layout,
+                           lateral=self.lateral, **size)
+
+    def extra_fields(self) -> tuple[str, ...]:
+        """The dataset fields this run reads besides images, boxes, speed and the target."""
+        return (("command",) if self.command != "none" else ()) + (("expert_command",) if self.soft_lateral else ())
 
     def speed_bins(self) -> SpeedBins | None:
         """The future target's bins, or None for the action target."""
         return SpeedBins(*self.bins) if self.target == "future" else None
 
 
-__all__ = ["TARGETS", "TrainError", "TrainConfig"]
+RECIPES: dict[str, dict] = {
+    "paper": {},
+    "drive": {"command": "branch", "use_speed": True, "speed_loss": 0.5, "soft_lateral": True, "lateral": "expected",
+              "layout": (3, 5)},
+}
+"""Named sets of :class:`TrainConfig` levers (``--recipe``): ``paper`` is the paper's recipe (no
+route command, no speed, argmax actions, ``G`` alone); ``drive`` turns on every lever of a policy
+that drives (the ablation in ``experiments/results/ablation`` measures each)."""
+
+
+def recipe(name: str) -> dict:
+    """The levers of recipe ``name`` (:data:`RECIPES`)."""
+    if name not in RECIPES:
+        raise TrainError(f"unknown recipe {name!r}; choose one of {', '.join(RECIPES)}")
+    return dict(RECIPES[name])
+
+
+def add_lever_arguments(ap: argparse.ArgumentParser) -> None:
+    """``--recipe`` and the flags of each lever (a flag given overrides the recipe's value)."""
+    g = ap.add_argument_group("recipe", "what the policy reads and how it is trained (default: the paper's)")
+    g.add_argument("--recipe", choices=tuple(RECIPES), default="paper",
+                   help="paper: the paper's recipe; drive: every lever below on (default: paper)")
+    g.add_argument("--command", choices=COMMAND_MODES, default=None,
+                   help="how the route command enters: none, branch (one action head per command) or input "
+                        "(a one-hot into the final layer)")
+    g.add_argument("--use-speed", action=argparse.BooleanOptionalAction, default=None,
+                   help="feed the ego speed to the final layer")
+    g.add_argument("--speed-loss", type=number(0.0, 1e6, "a loss weight"), default=None,
+                   help="weight of the auxiliary speed-prediction loss (0: no speed head)")
+    g.add_argument("--soft-lateral", action=argparse.BooleanOptionalAction, default=None,
+                   help="soft lateral labels: the distribution whose expected curvature is the expert's steering")
+    g.add_argument("--lateral", choices=LATERAL_MODES, default=None,
+                   help="how the model is executed: argmax (the paper), expected (steer the expected curvature) or "
+                        "hybrid (a most probable turn steers its corner, else the expected curvature)")
+    g.add_argument("--layout", type=_grid, default=None, metavar="RxC",
+                   help="grid of F's cells appended to G (e.g. 3x5), 0x0 for none")
+    g.add_argument("--wait-weight", type=number(0.0, 1e6, "a loss weight"), default=None,
+                   help="loss weight of waiting frames (the ego standing, labelled stop; 1: as any frame)")
+
+
+def _grid(text: str) -> tuple[int, int]:
+    try:
+        rows, cols = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not RxC (e.g. 3x5, or 0x0 for none)") from None
+    return rows, cols
+
+
+def levers_of(args: argparse.Namespace) -> dict:
+    """The :class:`TrainConfig` levers of parsed arguments: the recipe's, with each flag given on top."""
+    levers = recipe(args.recipe)
+    for name in ("command", "use_speed", "speed_loss", "soft_lateral", "lateral", "layout", "wait_weight"):
+        if getattr(args, name) is not None:
+            levers[name] = getattr(args, name)
+    return levers
+
+
+__all__ = ["TARGETS", "TrainError", "TrainConfig", "RECIPES", "recipe", "add_lever_arguments", "levers_of"]

@@ -42,7 +42,6 @@ from typing import Any, Callable, Iterator, Mapping, TypeVar
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from ocdrive_env.errors import OCDriveError
 
@@ -219,21 +218,22 @@ def all_sum(world: World, values: list[float]) -> list[float]:
     return t.tolist()
 
 
-def shard_loss(world: World, logits: torch.Tensor, label: torch.Tensor,
+def shard_loss(world: World, row_loss: torch.Tensor, right: torch.Tensor,
                rows: int) -> tuple[torch.Tensor, tuple[float, int, int]]:
     """The loss this rank backpropagates for its share of a global batch of ``rows`` rows, and the
     batch's ``(loss sum, correct, rows)`` over every rank.
 
-    ``logits [b, C]``, ``label [b]``: this rank's rows. DDP averages the ranks' gradients, so
-    each rank backpropagates ``W * (its sum of losses) / rows``: the average is the gradient of
-    the global batch's mean loss, whatever the shares' sizes. A rank with no rows of this batch
-    (the last of an epoch, under ``W`` rows) was handed one row to keep in step with the others
+    ``row_loss [b]``: this rank's rows' losses; ``right [b]`` bool: whether each row's argmax
+    is its label. DDP averages the ranks' gradients, so each rank backpropagates ``W * (its sum
+    of losses) / rows``: the average is the gradient of the global batch's mean loss, whatever
+    the shares' sizes. A rank with no rows of this batch (the last of an epoch, under ``W`` rows)
+    was handed one row to keep in step with the others
     (:func:`~ocdrive_agents.training.frames.shard_rows`); its loss counts zero.
     """
     live = world.rank < rows
-    loss_sum = F.cross_entropy(logits, label, reduction="sum")
+    loss_sum = row_loss.sum()
     if live:
-        correct, n = int((logits.argmax(1) == label).sum()), len(label)
+        correct, n = int(right.sum()), len(row_loss)
     else:
         loss_sum, correct, n = loss_sum * 0.0, 0, 0
     total, hits, count = all_sum(world, [float(loss_sum.detach()), float(correct), float(n)])

@@ -1,12 +1,14 @@
 """The frames a run trains and validates on: which rows of the dataset (:func:`select_frames`),
 how they are held (in memory, :class:`InMemoryFrames`, or streamed from disk,
-:class:`StreamedFrames`; :func:`open_stores` picks) and the tensors of one batch (:func:`to_tensors`).
+:class:`StreamedFrames`; :func:`open_stores` picks). The tensors of one batch are
+:func:`~ocdrive_agents.training.objective.batch_tensors`.
 
 A store has ``n`` (its frame count), ``boxes`` (the box stream it holds) and
 ``batches(order, batch_size, start=0, shard=None)``, which yields dicts of numpy arrays (``image
 [b, H, W, 3]`` uint8, ``<boxes>_boxes [b, K, 4]``, ``<boxes>_box_mask [b, K]``, ``speed [b]`` and
 ``label [b]`` or ``future_speed [b, 2]``) for the positions ``order[start * batch_size:]``, batch by
-batch; with ``shard=(rank, world)`` only that rank's rows of each batch (:func:`shard_rows`).
+batch (and the run's extra fields: ``command [b]``, ``expert_command [b, 3]``); with
+``shard=(rank, world)`` only that rank's rows of each batch (:func:`shard_rows`).
 """
 
 from __future__ import annotations
@@ -20,7 +22,6 @@ import time
 from typing import Iterator, NamedTuple
 
 import numpy as np
-import torch
 
 from ocdrive_env.spec import MAX_BOXES
 
@@ -31,9 +32,12 @@ IMAGE_CHUNK_ROWS = 2048
 """Rows of images read per call when this process reads them itself."""
 
 
-def frame_fields(boxes: str, target: str = "action") -> tuple[str, ...]:
-    """The dataset fields a run reads for box stream ``boxes`` and ``target``."""
-    return ("image", f"{boxes}_boxes", f"{boxes}_box_mask", "speed", "label" if target == "action" else "future_speed")
+def frame_fields(boxes: str, target: str = "action", extra: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """The dataset fields a run reads for box stream ``boxes`` and ``target``, and ``extra``
+    (:meth:`~ocdrive_agents.training.config.TrainConfig.extra_fields`; a soft-label run reads
+    ``label`` with the future target's fields too)."""
+    base = ("image", f"{boxes}_boxes", f"{boxes}_box_mask", "speed", "label" if target == "action" else "future_speed")
+    return base + tuple(f for f in extra if f not in base)
 
 
 def select_frames(ds, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -106,11 +110,11 @@ class InMemoryFrames:
     """
 
     def __init__(self, ds, indices: np.ndarray, boxes: str, progress: bool = False, readers: int | None = None,
-                 min_parallel_rows: int = 4096, target: str = "action") -> None:
+                 min_parallel_rows: int = 4096, target: str = "action", extra: tuple[str, ...] = ()) -> None:
         self.n = len(indices)
         self.boxes = boxes
         indices = np.asarray(indices, dtype=np.int64)
-        small = [k for k in frame_fields(boxes, target) if k != "image"]
+        small = [k for k in frame_fields(boxes, target, extra) if k != "image"]
         self.arrays = ds.get(indices, fields=small) if self.n else {k: np.zeros((0,) + ds.field_info[k][1],
                                                                                    ds.field_info[k][0]) for k in small}
         dtype, shape = ds.field_info["image"]
@@ -141,8 +145,8 @@ class StreamedFrames:
     rows (fast to read), shuffled again inside a buffer of blocks; a thread reads ahead."""
 
     def __init__(self, ds, indices: np.ndarray, boxes: str, block: int = 256, buffer_blocks: int = 16,
-                 target: str = "action") -> None:
-        self.ds, self.indices, self.boxes, self.target = ds, indices, boxes, target
+                 target: str = "action", extra: tuple[str, ...] = ()) -> None:
+        self.ds, self.indices, self.boxes, self.target, self.extra = ds, indices, boxes, target, extra
         self.n = len(indices)
         self.block, self.buffer_blocks = block, buffer_blocks
 
@@ -161,7 +165,7 @@ class StreamedFrames:
                 shard: tuple[int, int] | None = None) -> Iterator[dict[str, np.ndarray]]:
         """Yield batches of positions ``order[start*bs:]``, read ahead by a thread; ``shard``:
         only this rank's rows of each are read (:func:`shard_rows`)."""
-        names = frame_fields(self.boxes, self.target)
+        names = frame_fields(self.boxes, self.target, self.extra)
         nb = int(math.ceil(len(order) / batch_size))
         q: queue.Queue = queue.Queue(maxsize=4)
         stop = threading.Event()
@@ -213,29 +217,14 @@ def open_stores(ds, train_idx: np.ndarray, val_idx: np.ndarray, cfg: TrainConfig
     fits = (len(train_idx) + len(val_idx)) * bytes_per < cache_gb * 2 ** 30
     if not validate:
         val_idx = val_idx[:0]
+    kw = {"target": cfg.target, "extra": cfg.extra_fields()}
     if not fits:
-        return Stores(StreamedFrames(ds, train_idx, cfg.boxes, target=cfg.target),
-                      StreamedFrames(ds, val_idx, cfg.boxes, target=cfg.target) if len(val_idx) else None, 0.0, False)
+        return Stores(StreamedFrames(ds, train_idx, cfg.boxes, **kw),
+                      StreamedFrames(ds, val_idx, cfg.boxes, **kw) if len(val_idx) else None, 0.0, False)
     t0 = time.perf_counter()
-    store = InMemoryFrames(ds, train_idx, cfg.boxes, progress=progress, target=cfg.target)
-    val_store = InMemoryFrames(ds, val_idx, cfg.boxes, progress=False, target=cfg.target) if len(val_idx) else None
+    store = InMemoryFrames(ds, train_idx, cfg.boxes, progress=progress, **kw)
+    val_store = InMemoryFrames(ds, val_idx, cfg.boxes, progress=False, **kw) if len(val_idx) else None
     return Stores(store, val_store, time.perf_counter() - t0, True)
 
 
-def to_tensors(batch: dict[str, np.ndarray], boxes: str,
-               bins: SpeedBins | None = None) -> tuple[torch.Tensor, ...]:
-    """A batch of a store -> ``(image [b, H, W, 3] uint8, boxes [b, K, 4] float32, mask [b, K] bool,
-    speed [b, 1] float32, label [b] int64)``; the label is the action, or the future speed's bin with ``bins``."""
-    image = torch.from_numpy(np.ascontiguousarray(batch["image"]))
-    b = torch.from_numpy(np.ascontiguousarray(batch[f"{boxes}_boxes"], dtype=np.float32))
-    m = torch.from_numpy(np.ascontiguousarray(batch[f"{boxes}_box_mask"])).bool()
-    speed = torch.from_numpy(np.ascontiguousarray(batch["speed"], dtype=np.float32)).reshape(-1, 1)
-    if bins is None:
-        label = torch.from_numpy(np.ascontiguousarray(batch["label"]).astype(np.int64))
-    else:
-        label = torch.from_numpy(bins.encode(batch["future_speed"]))
-    return image, b, m, speed, label
-
-
-__all__ = ["frame_fields", "select_frames", "shard_rows", "InMemoryFrames", "StreamedFrames", "epoch_order", "Stores", "open_stores",
-           "to_tensors"]
+__all__ = ["frame_fields", "select_frames", "shard_rows", "InMemoryFrames", "StreamedFrames", "epoch_order", "Stores", "open_stores"]

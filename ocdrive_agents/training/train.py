@@ -47,7 +47,6 @@ from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from ocdrive_agents import console
 from ocdrive_agents.cli import (EXIT_OK, Parser, UsageError, fraction, nonneg_int, number, positive_int, run_main,
@@ -58,20 +57,20 @@ from ocdrive_agents.names import BOX_STREAMS, MODEL_NAMES
 from ocdrive_agents.policies import (CONFIG_FILE, CheckpointError, OCDrivePolicy, build_model,
                                      load_weights_into, read_checkpoint_config, read_checkpoint_weights,
                                      save_checkpoint)
-from ocdrive_agents.training.config import TrainConfig, TrainError
+from ocdrive_agents.training.config import TrainConfig, TrainError, add_lever_arguments, levers_of
 from ocdrive_agents.training.distributed import (DEFAULT_TIMEOUT_S, World, check_batch_size, check_same, env_rank, joined,
                                                  on_main,
                                                  quiet_unless_main, shard_loss, silence_usage_errors, world_from_env,
                                                  wrap)
-from ocdrive_agents.training.frames import (InMemoryFrames, StreamedFrames, epoch_order, open_stores, select_frames,
-                                           to_tensors)
+from ocdrive_agents.training.frames import InMemoryFrames, StreamedFrames, epoch_order, open_stores, select_frames
 from ocdrive_agents.training.log import METRICS_FILE, TrainLog
 from ocdrive_agents.training.resume import (OPTIMIZER_FILE, RESUME_DIR, STATE_FILE, Saved, has_resume, load_resume,
                                             restore, save_resume, settings_differences)
 from ocdrive_agents.training.rundir import (LOCK_FILE, RUN_FILES, SUMMARY_FILE, check_out, lock_run, make_out,
                                             remove_run, unlock_run)
 from ocdrive_agents.training.speedbins import SpeedBins
-from ocdrive_agents.training.validation import chance_loss, evaluate, target_logits
+from ocdrive_agents.training.objective import batch_tensors, logits_of, model_inputs, row_losses
+from ocdrive_agents.training.validation import chance_loss, evaluate
 
 
 # --------------------------------------------------------------------------- setting a run up
@@ -231,14 +230,15 @@ def _step(run: _Run, batch: dict, epoch: int, b: int, rows: int) -> tuple[float,
     the global batch's ``(loss sum, correct, frames)``. Raises ``KeyboardInterrupt`` after
     ``stop_after_steps`` steps of this call, as Ctrl-C would."""
     cfg = run.cfg
-    image, boxes, mask, speed, label = (t.to(run.device, non_blocking=True)
-                                        for t in to_tensors(batch, cfg.boxes, run.bins))
-    logits = target_logits(run.net(image, boxes, mask, speed=speed), run.bins)
+    t = batch_tensors(batch, cfg.boxes, run.bins, command=cfg.command != "none", soft=cfg.soft_lateral).to(run.device)
+    out = run.net(t.image, t.boxes, t.mask, **model_inputs(t))
+    losses = row_losses(out, t, run.bins, cfg.speed_loss, cfg.wait_weight)
+    logits, label = logits_of(out, run.bins), t.label
     if run.world is None:
-        loss = F.cross_entropy(logits, label)
+        loss = losses.mean()
         mean = loss
     else:
-        loss, sums = shard_loss(run.world, logits, label, rows)
+        loss, sums = shard_loss(run.world, losses, logits.argmax(1) == label, rows)
         mean = torch.tensor(sums[0] / sums[2])
     if not torch.isfinite(mean):
         raise TrainError(f"the loss became {float(mean)} at epoch {epoch + 1}, batch {b}: training "
@@ -297,7 +297,8 @@ def _validate(run: _Run, epoch: int, val_store) -> dict[str, Any]:
     accuracy (logged)."""
     metrics: dict[str, Any] = {"epoch": epoch + 1, "step": run.step}
     if val_store is not None:
-        v = evaluate(run.model, val_store, bins=run.bins)
+        v = evaluate(run.model, val_store, bins=run.bins, soft=run.cfg.soft_lateral, speed_loss=run.cfg.speed_loss,
+                     wait_weight=run.cfg.wait_weight)
         metrics["val"] = v
         run.log.row(epoch + 1, run.step, "val", v, elapsed=time.perf_counter() - run.t_start)
     return metrics
@@ -416,6 +417,10 @@ def _set_up(cfg: TrainConfig, ds, data: list[Path], out: Path, resume: bool, ini
     validates and logs."""
     manifest = ds.manifest
     image_size = manifest.get("image_size") or manifest.get("settings", {}).get("image_size")  # None: the default
+    missing = [f for f in cfg.extra_fields() if f not in ds.field_info]
+    if missing:
+        raise TrainError(f"{ds.directory} has no {', '.join(missing)} field (collected before route commands); "
+                         "train with --recipe paper, or collect the dataset again")
     torch.manual_seed(cfg.seed)
     split = _Split(*select_frames(ds, cfg))
     settings = _settings(cfg, ds, data, init_from)
@@ -489,7 +494,7 @@ def build_parser() -> Parser:
     ap.add_argument("--val-fraction", type=number(0.0, 1.0, "a fraction"), default=d.val_fraction,
                     help=f"fraction of the episodes held out for validation, in [0, 1) (default: {d.val_fraction:g})")
     ap.add_argument("--k", type=positive_int, default=d.k, help=f"objects kept by the sparse heads (default: {d.k})")
-    ap.add_argument("--use-speed", action="store_true", help="also feed the ego speed to the final layer")
+    add_lever_arguments(ap)
     ap.add_argument("--keep-flagged", action="store_true",
                     help="train on the frames under injected noise and the 7 after it too (default: dropped)")
     ap.add_argument("--seed", type=seed, default=d.seed, help="seed of the split, the batches and the weights (default: 0)")
@@ -523,7 +528,7 @@ def _config(args: argparse.Namespace) -> TrainConfig:
         return TrainConfig(model=args.model, boxes=args.boxes, epochs=args.epochs, lr=args.lr,
                            weight_decay=args.weight_decay, batch_size=args.batch_size, data_fraction=args.data_fraction,
                            val_fraction=args.val_fraction, seed=args.seed, keep_flagged=args.keep_flagged, k=args.k,
-                           use_speed=args.use_speed)
+                           **levers_of(args))
     except TrainError as exc:
         raise UsageError(str(exc)) from None
 
@@ -568,6 +573,6 @@ def main(argv: list[str] | None = None) -> int:
     return run_main(parser, argv, _run, interrupted=_interrupted)
 
 
-__all__ = ["TrainConfig", "TrainError", "InMemoryFrames", "StreamedFrames", "select_frames", "to_tensors", "evaluate",
-           "target_logits", "train", "build_parser", "main", "SUMMARY_FILE", "METRICS_FILE", "RESUME_DIR",
+__all__ = ["TrainConfig", "TrainError", "InMemoryFrames", "StreamedFrames", "select_frames", "evaluate",
+           "train", "build_parser", "main", "SUMMARY_FILE", "METRICS_FILE", "RESUME_DIR",
            "STATE_FILE", "OPTIMIZER_FILE", "LOCK_FILE", "RUN_FILES"]

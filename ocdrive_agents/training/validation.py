@@ -5,33 +5,35 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from ocdrive_env.control import ACTION_NAMES, N_ACTIONS
 
-from ocdrive_agents.policies import OCDrivePolicy, PolicyOutput
-from ocdrive_agents.training.frames import to_tensors
+from ocdrive_agents.policies import OCDrivePolicy
+from ocdrive_agents.training.objective import batch_tensors, logits_of, model_inputs, row_losses
 from ocdrive_agents.training.speedbins import SpeedBins
 
 
-def target_logits(out: PolicyOutput, bins: SpeedBins | None) -> torch.Tensor:
-    """The logits a run learns: the actions', or the future-speed head's with ``bins``."""
-    return out.logits if bins is None else out.offline_logits
-
-
 @torch.no_grad()
-def evaluate(model: OCDrivePolicy, store, batch_size: int = 256, bins: SpeedBins | None = None) -> dict:
+def evaluate(model: OCDrivePolicy, store, batch_size: int = 256, bins: SpeedBins | None = None,
+             soft: bool = False, speed_loss: float = 0.0, wait_weight: float = 1.0) -> dict:
     """Loss, accuracy and per-action accuracy (recall) of ``model`` on every frame of ``store``;
     with ``bins`` (:class:`~ocdrive_agents.training.speedbins.SpeedBins`) the 900-way future-speed
-    head instead (and no per-action figures)."""
+    head instead (and no per-action figures). The loss is the run's own
+    (:func:`~ocdrive_agents.training.objective.row_losses`: ``soft`` labels, ``speed_loss``,
+    ``wait_weight``); the
+    accuracy counts the argmax against the discrete label; with a speed head, ``speed_rmse`` is
+    its error in m/s."""
     model.eval()
     dev = next(model.parameters()).device
-    total, loss_sum, hits = 0, 0.0, 0
+    total, loss_sum, hits, sq_speed = 0, 0.0, 0, 0.0
     correct, count = np.zeros(N_ACTIONS), np.zeros(N_ACTIONS)
     for batch in store.batches(np.arange(store.n), batch_size):
-        image, boxes, mask, speed, label = (t.to(dev) for t in to_tensors(batch, store.boxes, bins))
-        logits = target_logits(model(image, boxes, mask, speed=speed), bins)
-        loss_sum += float(F.cross_entropy(logits, label, reduction="sum"))
+        b = batch_tensors(batch, store.boxes, bins, command=model.config.uses_command, soft=soft).to(dev)
+        out = model(b.image, b.boxes, b.mask, **model_inputs(b))
+        logits, label = logits_of(out, bins), b.label
+        loss_sum += float(row_losses(out, b, bins, speed_loss, wait_weight).sum())
+        if out.speed is not None:
+            sq_speed += float((out.speed - b.speed.reshape(-1)).square().sum())
         right = logits.argmax(1) == label
         hits += int(right.sum())
         total += len(label)
@@ -44,8 +46,11 @@ def evaluate(model: OCDrivePolicy, store, batch_size: int = 256, bins: SpeedBins
         with np.errstate(invalid="ignore", divide="ignore"):
             per = correct / count
         per_action = {ACTION_NAMES[a]: (None if count[a] == 0 else float(per[a])) for a in range(N_ACTIONS)}
-    return {"loss": loss_sum / max(total, 1), "accuracy": hits / max(total, 1), "per_action": per_action,
-            "frames": int(total)}
+    doc = {"loss": loss_sum / max(total, 1), "accuracy": hits / max(total, 1), "per_action": per_action,
+           "frames": int(total)}
+    if model.config.speed_head:
+        doc["speed_rmse"] = float(np.sqrt(sq_speed / max(total, 1)))
+    return doc
 
 
 def chance_loss(ds, train_idx: np.ndarray, val_idx: np.ndarray, bins: SpeedBins | None = None) -> dict[str, float]:
@@ -58,4 +63,4 @@ def chance_loss(ds, train_idx: np.ndarray, val_idx: np.ndarray, bins: SpeedBins 
     return {"uniform": float(np.log(n)), "label_prior": float(-np.log(p[v]).mean())}
 
 
-__all__ = ["target_logits", "evaluate", "chance_loss"]
+__all__ = ["evaluate", "chance_loss"]

@@ -17,7 +17,7 @@ EXPERT_DRIVERS: tuple[str, ...] = tuple(d for d in REFERENCE_DRIVERS if d.starts
 MODEL_COLORS = {
     "baseline": "#1f5fa8", "pixel_attention": "#62a6dd",
     "dense": "#8ccf7e", "sparse": "#2e9e44", "sparse_concat": "#146b2b", "heuristic": "#b3c23a",
-    "expert": "#4d4d4d", "expert-pid": "#9a9a9a",
+    "expert": "#4d4d4d", "expert-pid": "#9a9a9a", "expert-pid-soft": "#b8b8b8",
 }
 FAMILIES = (("object-centric", OBJECT_MODELS, "#2e9e44"),
             ("object-agnostic", OBJECT_AGNOSTIC, "#1f5fa8"),

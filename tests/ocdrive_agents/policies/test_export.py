@@ -38,15 +38,16 @@ def _tiny(name: str, seed: int = 0):
 
 
 def _drive(steps: int = 24, seed: int = 3) -> list[dict]:
-    """Real observations of OCDrive-Urban-v0 under the expert, each with an extra key a newer env
-    may add (``command``), which the exported path must ignore."""
+    """Real observations of OCDrive-Urban-v0 under the expert (``command`` included, an input of
+    the exported files), each with an extra key a newer env may add, which the exported path must
+    ignore."""
     env = gym.make("OCDrive-Urban-v0")
     driver = ExpertPID()
     obs, _ = env.reset(seed=seed)
     driver.reset(env.unwrapped, seed)
     frames = []
     for _ in range(steps):
-        frames.append({**obs, "command": np.int64(1)})
+        frames.append({**obs, "future_key": np.int64(1)})
         obs, _, term, trunc, _ = env.step(driver.act(obs, env.unwrapped))
         if term or trunc:
             break
@@ -195,7 +196,7 @@ def test_exported_files_record_what_a_deployment_needs(exported, capsys):
     for name, meta in metas.items():
         assert meta["image_size"] == [96, 160] and meta["max_boxes"] == MAX_BOXES, name
         assert meta["action_names"] == list(ACTION_NAMES) and meta["n_actions"] == len(ACTION_NAMES), name
-        assert set(meta["inputs"]) == {"image", "boxes", "box_mask", "speed"} and len(meta["weights_sha256"]) == 64
+        assert set(meta["inputs"]) == {"image", "boxes", "box_mask", "speed", "command"} and len(meta["weights_sha256"]) == 64
     assert metas["dense.pt"]["use_speed"] and not metas["sparse.pt"]["use_speed"]
     assert metas["sparse-chw.pt"]["image_layout"] == "chw"
     assert metas["heuristic.pt2"]["export_format"] == "exported-program"

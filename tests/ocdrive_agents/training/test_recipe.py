@@ -1,0 +1,121 @@
+"""Training with the levers of a policy that drives (``--recipe drive`` and each flag): soft
+lateral labels, the speed loss, route commands; a dataset without commands is refused."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from ocdrive_env.control import SoftAction, lateral_distribution
+from ocdrive_env.expert.config import command_curvature
+from ocdrive_agents.data.collect import Settings, collect
+from ocdrive_agents.data.dataset import open_dataset
+from ocdrive_agents.drivers import load_agent
+from ocdrive_agents.policies import load_checkpoint
+from ocdrive_agents.training.config import RECIPES, TrainConfig, TrainError, levers_of
+from ocdrive_agents.training.objective import Batch, batch_tensors, row_losses, soft_labels
+from ocdrive_agents.training.train import build_parser, train
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+SIZE = (48, 80)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("recipe") / "urban"
+    collect(Settings(env_id="OCDrive-Urban-v0", frames=1200, seed=4, episode_s=20.0, image_size=SIZE),
+            out, n_workers=2, quiet=True)
+    return out
+
+
+def test_soft_labels_keep_the_speed_and_spread_the_steering(data):
+    ds = open_dataset(data)
+    rows = ds.get(np.arange(len(ds)), fields=("label", "expert_command"))
+    soft = soft_labels(rows["label"], rows["expert_command"]).reshape(-1, 3, 3)
+    assert np.allclose(soft.sum(axis=(1, 2)), 1.0)
+    lon = soft.sum(axis=1)                                          # the longitudinal marginal is the label's
+    assert np.array_equal(lon.argmax(1), rows["label"] % 3) and np.allclose(lon.max(1), 1.0)
+    lat = soft.sum(axis=2)
+    kappa = np.array([command_curvature(c[1]) for c in rows["expert_command"]])
+    expected = (lat[:, 0] - lat[:, 2]) / 5.5
+    assert np.allclose(expected, np.clip(kappa, -1 / 5.5, 1 / 5.5), atol=1e-6)
+    # a gentle bend, below the discretisation's 25 m threshold: "straight" as a hard label, 1.8 % left soft
+    steer = -np.arctan(2.7 / 300.0) / np.radians(35.0)
+    gentle = soft_labels(np.array([3]), np.array([[0.5, steer, 0.0]])).reshape(3, 3)
+    assert gentle[:, 0] == pytest.approx([5.5 / 300.0, 1 - 5.5 / 300.0, 0.0])
+
+
+def test_row_losses_are_cross_entropy_plus_the_weighted_speed_error():
+    from ocdrive_agents.policies import PolicyOutput
+
+    torch.manual_seed(0)
+    logits = torch.randn(5, 9)
+    label = torch.tensor([0, 3, 5, 7, 8])
+    one_hot = torch.nn.functional.one_hot(label, 9).float()
+    speed = torch.rand(5, 1) * 8
+    out = PolicyOutput(logits, None, None, None, None, logits, speed=speed[:, 0] + 1.0)
+    b = Batch(None, None, None, speed, label, None, one_hot)
+    ce = torch.nn.functional.cross_entropy(logits, label, reduction="none")
+    assert torch.allclose(row_losses(out, b._replace(soft=None)), ce)
+    assert torch.allclose(row_losses(out, b), ce, atol=1e-6)        # a one-hot soft label is the hard one
+    assert torch.allclose(row_losses(out, b, speed_loss=0.5), ce + 0.5 * (1.0 / 10.0) ** 2, atol=1e-6)
+    # waiting frames (standing, labelled stop: actions 2, 5, 8) are scaled by wait_weight, others not
+    standing = b._replace(speed=torch.tensor([[0.0], [0.0], [0.2], [3.0], [0.1]]), soft=None)
+    weighted = row_losses(out, standing, wait_weight=0.25)
+    assert torch.allclose(weighted, ce * torch.tensor([1.0, 1.0, 0.25, 1.0, 0.25]))
+
+
+def test_recipe_drive_trains_a_policy_that_reads_commands_and_steers_softly(data, tmp_path):
+    cfg = TrainConfig(model="sparse", epochs=1, batch_size=64, **RECIPES["drive"])
+    s = train(cfg, data, tmp_path / "drive", progress=False, echo=lambda *a: None)
+    model, extra = load_checkpoint(tmp_path / "drive")
+    c = model.config
+    assert (c.command, c.use_speed, c.speed_head, c.lateral, c.layout) == ("branch", True, True, "expected", (3, 5))
+    assert extra["train"]["soft_lateral"] and extra["train"]["speed_loss"] == RECIPES["drive"]["speed_loss"]
+    val = s["history"][-1]["val"]
+    assert np.isfinite(val["loss"]) and 0.0 <= val["speed_rmse"] < 20.0
+    import gymnasium as gym
+
+    env = gym.make("OCDrive-Urban-v0", image_size=SIZE)
+    obs, _ = env.reset(seed=1)
+    driver = load_agent("sparse", tmp_path / "drive", "urban")
+    assert isinstance(driver.act(obs, env.unwrapped), SoftAction)
+    env.close()
+
+
+def test_flags_override_the_recipe():
+    args = build_parser().parse_args(["--model", "sparse", "--data", "d", "--out", "o", "--recipe", "drive",
+                                      "--no-soft-lateral", "--layout", "2x4", "--command", "input"])
+    levers = levers_of(args)
+    assert levers == {**RECIPES["drive"], "soft_lateral": False, "layout": (2, 4), "command": "input"}
+    args = build_parser().parse_args(["--model", "sparse", "--data", "d", "--out", "o", "--lateral", "hybrid",
+                                      "--wait-weight", "0.2"])
+    assert levers_of(args) == {"lateral": "hybrid", "wait_weight": 0.2}
+    assert TrainConfig(**levers_of(args)).model_config().lateral == "hybrid"
+    assert levers_of(build_parser().parse_args(["--model", "sparse", "--data", "d", "--out", "o"])) == {}
+
+
+def test_a_dataset_without_commands_is_refused_for_a_command_model(data, tmp_path):
+    """Strip ``command`` from a copy's shards (a dataset collected before route commands)."""
+    import shutil
+
+    import h5py
+
+    old = tmp_path / "old"
+    shutil.copytree(data, old)
+    for shard in old.glob("shard-*.h5"):
+        with h5py.File(shard, "r+") as f:
+            for group in f.values():
+                if isinstance(group, h5py.Group) and "command" in group:
+                    del group["command"]
+            if "command" in f:
+                del f["command"]
+    assert not open_dataset(old).has_commands
+    with pytest.raises(TrainError, match="has no command field"):
+        train(TrainConfig(model="sparse", epochs=1, command="branch"), old, tmp_path / "run", progress=False,
+              echo=lambda *a: None)
+    s = train(TrainConfig(model="sparse", epochs=1, batch_size=64), old, tmp_path / "paper", progress=False,
+              echo=lambda *a: None)
+    assert json.loads((tmp_path / "paper" / "train.json").read_text())["settings"]["config"]["command"] == "none"
+    assert s["history"][-1]["val"]["frames"] > 0
