@@ -78,7 +78,8 @@ class CrosswalkBands:
         cw, centre, normal, half = self.cw[sel], self.centre[sel], self.normal[sel], self.half[sel]
         same = cw[:, None] == crosswalk[None, :]                             # [b, P]
         d = xy[None, :, :] - centre[:, None, :]
-        lat = (d * normal[:, None, :]).sum(-1)                               # [b, P] along the walking axis
+        # [b, P] along the walking axis (the two-term sum written out: the same additions, fewer calls)
+        lat = d[..., 0] * normal[:, None, 0] + d[..., 1] * normal[:, None, 1]
         step = speed[None, :] * STEP_IN_S * (np.cos(heading)[None, :] * normal[:, None, 0] +
                                              np.sin(heading)[None, :] * normal[:, None, 1])
         lo, hi = np.minimum(lat, lat + step), np.maximum(lat, lat + step)

@@ -50,7 +50,8 @@ class Ego:
         target = -float(steer) * np.radians(p.max_steer_deg)
         self.steer_angle += (target - self.steer_angle) * min(1.0, dt / p.steer_lag_s)
         acc = float(throttle) * p.max_accel - float(brake) * p.max_brake - p.drag * self.speed
-        v_new = float(np.clip(self.speed + acc * dt, 0.0, p.max_speed))
+        v_new = self.speed + acc * dt      # clipped to [0, max_speed] as np.clip does (-0.0, nan kept)
+        v_new = float(0.0 if v_new < 0.0 else p.max_speed if v_new > p.max_speed else v_new)
         v_mid = 0.5 * (self.speed + v_new)
         # rear-axle reference moved to the centre: beta is the slip angle at the centre
         lr = p.wheelbase_m / 2

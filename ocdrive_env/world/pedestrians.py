@@ -103,11 +103,14 @@ class Pedestrians:
         left = np.array([-d[1], d[0]]) / max(float(np.hypot(d[0], d[1])), 1e-9)
         return self.nodes[b] + left * off
 
-    def arrays(self) -> AgentArrays:
+    def arrays(self, copy: bool = True) -> AgentArrays:
+        """The pedestrians as agents; with ``copy=False`` the rows share the pedestrians' own
+        arrays (for a caller that copies them anyway, as :meth:`AgentArrays.concat` with ``views``)."""
         n = len(self.ids)
-        return AgentArrays(ids=self.ids.copy(), kind=np.full(n, PEDESTRIAN, np.int64), xy=self.xy.copy(),
-                           heading=self.heading.copy(), length=np.full(n, 0.45), width=np.full(n, 0.55),
-                           height=self.height.copy(), color=self.color.copy(), speed=self.v.copy())
+        c = np.ndarray.copy if copy else np.asarray
+        return AgentArrays(ids=c(self.ids), kind=np.full(n, PEDESTRIAN, np.int64), xy=c(self.xy),
+                           heading=c(self.heading), length=np.full(n, 0.45), width=np.full(n, 0.55),
+                           height=c(self.height), color=c(self.color), speed=c(self.v))
 
     def crossing_mask(self) -> np.ndarray:
         """``bool[N]`` pedestrians on the roadway (crossing at a zebra or mid-block)."""
@@ -236,8 +239,9 @@ class Pedestrians:
     def _current_legs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The first leg of every plan: ``(goal [N, 2], mode [N], crosswalk [N], graph point [N])``."""
         goal, mode, cw, reach = zip(*(legs[0] for legs in self.plan))
-        return (np.array(goal, np.float64).reshape(-1, 2), np.array(mode, np.int64), np.array(cw, np.int64),
-                np.array(reach, np.int64))
+        # one concatenation of the 2-vectors is several times cheaper than np.array of a list of arrays
+        return (np.concatenate(goal).astype(np.float64, copy=False).reshape(-1, 2), np.array(mode, np.int64),
+                np.array(cw, np.int64), np.array(reach, np.int64))
 
     def _walk(self, rows: np.ndarray, dt: float, legs: tuple, veh_xy: np.ndarray, veh_heading: np.ndarray,
               veh_size: tuple[np.ndarray, np.ndarray] | None) -> None:

@@ -117,10 +117,12 @@ class AgentArrays:
         return np.asarray(self.light, np.int8)
 
     @staticmethod
-    def concat(parts: "list[AgentArrays]") -> "AgentArrays":
-        """The rows of ``parts``, in order (``light`` stays None unless a part has one)."""
+    def concat(parts: "list[AgentArrays]", views: bool = False) -> "AgentArrays":
+        """The rows of ``parts``, in order (``light`` stays None unless a part has one).
+        ``views``: the parts share memory with their owners, so a lone part is copied too (else
+        it is returned as it is)."""
         parts = [p for p in parts if len(p)] or parts[:1]
-        if len(parts) == 1:
+        if len(parts) == 1 and not views:
             return parts[0]
         cols = {f: np.concatenate([getattr(p, f) for p in parts]) for f in _ROW_FIELDS}
         if any(p.light is not None for p in parts):

@@ -329,14 +329,14 @@ class World:
     def agents(self) -> AgentArrays:
         """Every road user but the ego (vehicles first: traffic, then parked cars; then pedestrians),
         then the traffic light heads in their current state (:func:`.signal_heads.head_agents`)."""
-        parts = [self.traffic.arrays()]
+        parts = [self.traffic.arrays(copy=False)]
         if len(self.parked):
             parts.append(self.parked.arrays())
         if self.pedestrians is not None and len(self.pedestrians):
-            parts.append(self.pedestrians.arrays())
+            parts.append(self.pedestrians.arrays(copy=False))
         if self.signals is not None and len(self.signals):
             parts.append(head_agents(self.signals, self.time_s))
-        return AgentArrays.concat(parts)
+        return AgentArrays.concat(parts, views=True)
 
     def ego_corners(self) -> np.ndarray:
         e, p = self.ego, self.ego_params
@@ -361,7 +361,8 @@ class World:
             # a crossing pedestrian counts wider than its body, so that a car sees it before it steps
             # in front of the bumper: from the kerb it walks the parking strip first (a car slows
             # for someone stepping off the kerb between parked cars, as drivers do)
-            obs_r = np.concatenate([[ego_r], np.full(int(crossing.sum()), CROSSING_PEDESTRIAN_R)])
+            obs_r = np.full(len(obs_xy), CROSSING_PEDESTRIAN_R)
+            obs_r[0] = ego_r
             busy = peds.crosswalk_busy(len(self.geometry.crosswalks))
         else:
             obs_xy, obs_r = ego_xy[None], np.array([ego_r])

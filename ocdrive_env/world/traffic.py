@@ -208,10 +208,13 @@ class Traffic:
             return
         self.xy, self.heading = self.lanes.pose(self.lane, self.s, self.lat)
 
-    def arrays(self) -> AgentArrays:
-        return AgentArrays(ids=self.ids.copy(), kind=np.full(len(self.ids), VEHICLE, np.int64), xy=self.xy.copy(),
-                           heading=self.heading.copy(), length=self.length.copy(), width=self.width.copy(),
-                           height=self.height.copy(), color=self.color.copy(), speed=self.v.copy())
+    def arrays(self, copy: bool = True) -> AgentArrays:
+        """The vehicles as agents; with ``copy=False`` the rows share the traffic's own arrays
+        (for a caller that copies them anyway, as :meth:`AgentArrays.concat` with ``views``)."""
+        c = np.ndarray.copy if copy else np.asarray
+        return AgentArrays(ids=c(self.ids), kind=np.full(len(self.ids), VEHICLE, np.int64), xy=c(self.xy),
+                           heading=c(self.heading), length=c(self.length), width=c(self.width),
+                           height=c(self.height), color=c(self.color), speed=c(self.v))
 
     # ------------------------------------------------------------------ one tick
     def step(self, dt: float, obstacles_xy: np.ndarray, obstacles_radius: np.ndarray,
