@@ -23,7 +23,7 @@ from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
-from ocdrive_env.control import FAST, LATERAL_MODES, STRAIGHT, SoftAction, action_index, soft_action
+from ocdrive_env.control import FAST, LATERAL_MODES, STRAIGHT, SoftAction, action_index, corner_curvature, soft_action
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.expert import Expert, ExpertConfig, world_of
 from ocdrive_env.expert.config import command_curvature, discretise
@@ -119,10 +119,22 @@ class PolicyDriver:
                              speed=t.from_numpy(obs["speed"][None]),
                              command=None if command is None else t.from_numpy(np.asarray(command)[None]))
         self.last = out
-        if self.model.config.lateral != "argmax":
-            return soft_action(t.softmax(out.logits[0].double(), 0).numpy(), env.pid.cfg.turn_radius_m,
-                               self.model.config.lateral)
-        return int(out.logits[0].argmax())
+        cfg = self.model.config
+        if cfg.lateral == "argmax" and cfg.corner_accel == 0:
+            return int(out.logits[0].argmax())
+        kappa = corner_curvature(float(obs["speed"][0]), env.pid.cfg.turn_radius_m, cfg.corner_accel)
+        return soft_action(t.softmax(out.logits[0].double(), 0).numpy(), 1.0 / float(kappa), cfg.lateral)
+
+
+def execution(driver: Driver) -> dict | None:
+    """How a trained policy's output is executed, where that is not the paper's argmax at the
+    PID's own corners (``{"lateral": ..., "corner_accel": ...}``); None otherwise."""
+    if not isinstance(driver, PolicyDriver):
+        return None
+    c = driver.model.config
+    if c.lateral == "argmax" and c.corner_accel == 0:
+        return None
+    return {"lateral": c.lateral, "corner_accel": c.corner_accel}
 
 
 DEFAULT_IMAGE_SIZE: tuple[int, int] = (96, 160)

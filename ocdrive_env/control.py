@@ -110,34 +110,53 @@ class SoftAction(int):
         return f"SoftAction({int(self)}, curvature={self.curvature:.4g})"
 
 
+def corner_curvature(speed, turn_radius_m: float = PIDConfig.turn_radius_m, corner_accel: float = 0.0):
+    """The curvature (1/m) of a full left or right: ``1 / turn_radius_m`` (the paper's corner), or
+    with ``corner_accel > 0`` (m/s^2) the smaller ``corner_accel / speed^2``, so that at highway
+    speed a turn is a lateral acceleration a camera policy can hold a bend with (4 m/s^2: a 196 m
+    radius at 28 m/s) while a town's corners at turning speed keep ``turn_radius_m``. ``speed``:
+    m/s, any shape."""
+    k = 1.0 / float(turn_radius_m)
+    if corner_accel > 0:
+        k = np.minimum(k, float(corner_accel) / np.maximum(np.asarray(speed, dtype=np.float64), 1e-3) ** 2)
+    return k
+
+
 def soft_action(probs, turn_radius_m: float = PIDConfig.turn_radius_m, mode: str = "expected") -> SoftAction:
     """The :class:`SoftAction` of a distribution ``probs`` (``[9]``, any non-negative weights,
     normalised here) over the actions: the most probable longitudinal action of the marginal and,
     with ``mode="expected"``, the expected curvature of the lateral marginal (left ``+1 /
     turn_radius_m``, right ``-1 / ...``); with ``mode="hybrid"``, the corner of the most probable
     lateral action when it is left or right, the expected curvature when it is straight (turns as
-    the argmax, gentle curves as the expectation; see :data:`LATERAL_MODES`)."""
+    the argmax, gentle curves as the expectation; see :data:`LATERAL_MODES`); with
+    ``mode="argmax"``, the most probable of the 9 actions at a corner of ``turn_radius_m`` (for a
+    corner that is not the PID's own, :func:`corner_curvature`)."""
     p = np.asarray(probs, dtype=np.float64).reshape(3, 3)   # [lateral, longitudinal]
     total = p.sum()
     if not np.isfinite(total) or total <= 0 or np.any(p < 0):
         raise OCDriveError(f"probs={probs!r} must be 9 non-negative weights with a positive sum")
     p = p / total
     lat, lon = p.sum(axis=1), p.sum(axis=0)
+    corner = {LEFT: 1.0 / float(turn_radius_m), STRAIGHT: 0.0, RIGHT: -1.0 / float(turn_radius_m)}
+    if mode == "argmax":                            # the most probable of the 9, at this corner
+        action = int(np.argmax(p))
+        return SoftAction(action, corner[action // 3])
     side = int(np.argmax(lat))
     if mode == "hybrid" and side != STRAIGHT:
-        curvature = (1.0 if side == LEFT else -1.0) / float(turn_radius_m)
+        curvature = corner[side]
     elif mode in ("expected", "hybrid"):
         curvature = (lat[LEFT] - lat[RIGHT]) / float(turn_radius_m)
     else:
-        raise OCDriveError(f"mode={mode!r} is not a soft lateral mode; choose expected or hybrid")
+        raise OCDriveError(f"mode={mode!r} is not one of {', '.join(LATERAL_MODES)}")
     return SoftAction(action_index(side, int(np.argmax(lon))), curvature)
 
 
-def lateral_distribution(curvature, turn_radius_m: float = PIDConfig.turn_radius_m) -> np.ndarray:
+def lateral_distribution(curvature, turn_radius_m=PIDConfig.turn_radius_m) -> np.ndarray:
     """``[..., 3]`` probabilities of (left, straight, right) whose expected curvature is
-    ``curvature`` (1/m, positive left; any shape), clipped to the corners' ``1 / turn_radius_m``:
+    ``curvature`` (1/m, positive left; any shape), clipped to the corners' ``1 / turn_radius_m``
+    (a number, or an array that broadcasts with ``curvature``):
     all weight on one turn and straight, ``p_turn = |curvature| * turn_radius_m``."""
-    u = np.clip(np.asarray(curvature, dtype=np.float64) * float(turn_radius_m), -1.0, 1.0)
+    u = np.clip(np.asarray(curvature, dtype=np.float64) * np.asarray(turn_radius_m, dtype=np.float64), -1.0, 1.0)
     return np.stack([np.maximum(u, 0.0), 1.0 - np.abs(u), np.maximum(-u, 0.0)], axis=-1)
 
 

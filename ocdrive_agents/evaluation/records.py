@@ -4,9 +4,9 @@
 :meth:`~ocdrive_agents.evaluation.protocol.RolloutLog.to_record`) plus
 
 * ``rollout`` (``k``) and ``agent``: what drove it, :func:`agent_record`: the model name, the
-  SHA-256 of its checkpoint's weights file (``None`` for a reference driver, which has none), the
-  box stream, the camera size and the protocol of one rollout (all of it but the number of
-  rollouts);
+  SHA-256 of its checkpoint's weights file (``None`` for a reference driver, which has none), how
+  its output is executed (``execution``, only where it is not the argmax), the box stream, the
+  camera size and the protocol of one rollout (all of it but the number of rollouts);
 * ``wall_s`` and ``frames_per_s``: how long it took (:data:`TIMING_KEYS`, the only fields that
   differ between two runs of the same rollout);
 * ``sha256``: the SHA-256 of the rest of the record but the timing (:func:`seal`), so a damaged
@@ -36,7 +36,7 @@ RECORD_DIR = "rollouts"
 TIMING_KEYS: tuple[str, ...] = ("wall_s", "frames_per_s")
 """Fields of a record that say how long it took (left out of its checksum and of any comparison)."""
 DIGEST_KEY = "sha256"
-AGENT_KEYS: tuple[str, ...] = ("model", "checkpoint_sha256", "boxes", "image_size", "protocol")
+AGENT_KEYS: tuple[str, ...] = ("model", "checkpoint_sha256", "execution", "boxes", "image_size", "protocol")
 """What names the agent of a rollout, in the order a difference is reported."""
 SCENE_FREE_KEYS: tuple[str, ...] = ("model", "boxes", "protocol")
 """The part of :data:`AGENT_KEYS` that does not depend on the scene's checkpoint."""
@@ -50,11 +50,16 @@ def rollout_file(out: Path, location: str, k: int) -> Path:
 
 
 def agent_record(model: str, checkpoint_sha256: str | None, boxes: str, image_size: tuple[int, int],
-                 protocol: dict) -> dict:
+                 protocol: dict, execution: dict | None = None) -> dict:
     """The ``agent`` of a rollout record (see the module docstring); ``protocol`` is
-    :func:`~ocdrive_agents.evaluation.protocol.rollout_protocol`."""
-    return {"model": model, "checkpoint_sha256": checkpoint_sha256, "boxes": boxes,
-            "image_size": [int(image_size[0]), int(image_size[1])], "protocol": dict(protocol)}
+    :func:`~ocdrive_agents.evaluation.protocol.rollout_protocol`; ``execution``: how a policy's
+    output is executed where that is not the paper's argmax (its config's ``lateral`` and
+    ``corner_accel``): the same weights executed otherwise are another agent."""
+    record = {"model": model, "checkpoint_sha256": checkpoint_sha256, "boxes": boxes,
+              "image_size": [int(image_size[0]), int(image_size[1])], "protocol": dict(protocol)}
+    if execution:
+        record["execution"] = dict(execution)
+    return record
 
 
 def _digest(rec: dict) -> str:
@@ -84,6 +89,8 @@ def read_record(path: Path) -> tuple[str, dict | None]:
 
 
 def _show(key: str, value: Any) -> str:
+    if key == "execution":
+        return "the argmax execution" if not value else f"{value.get('lateral')} execution"
     if key == "checkpoint_sha256":
         return "no checkpoint" if value is None else f"weights sha256 {str(value)[:12]}"
     if key == "image_size" and isinstance(value, list) and len(value) == 2:
@@ -102,8 +109,8 @@ def difference(found: Any, expected: dict, keys: tuple[str, ...] = AGENT_KEYS) -
             for name, value in expected[key].items():
                 if found[key].get(name) != value:
                     return f"a rollout with {name}={found[key].get(name)!r}, not {value!r}"
-        elif found.get(key) != expected[key]:
-            return f"a rollout of {_show(key, found.get(key))}, not {_show(key, expected[key])}"
+        elif found.get(key) != expected.get(key):
+            return f"a rollout of {_show(key, found.get(key))}, not {_show(key, expected.get(key))}"
     return None
 
 

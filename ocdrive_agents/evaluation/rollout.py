@@ -44,7 +44,7 @@ from ocdrive_env.spec import FRAME_HZ, frames_for
 from ocdrive_agents import backends, console, workers as worker_pool
 from ocdrive_agents.cli import Parser, UsageError, bounded_int, number, run_main, seed as seed_arg
 from ocdrive_agents.drivers import (DEFAULT_IMAGE_SIZE, PolicyDriver, SHIPPED, camera_size,  # noqa: F401
-                                    checkpoint_path, default_checkpoint, load_agent, shipped_checkpoint,
+                                    checkpoint_path, default_checkpoint, execution, load_agent, shipped_checkpoint,
                                     weights_sha256)
 from ocdrive_agents.evaluation.protocol import (MAX_MINUTES, MAX_ROLLOUTS, MIN_MINUTES, PAPER, Protocol, aggregate,
                                                 protocol_dict, rollout_protocol, run_rollout)
@@ -248,7 +248,7 @@ def _agents(model: str, scenes: list[str], checkpoint, boxes: str, any_boxes: bo
             agents.used[scene] = given[scene] or str(path)
         agents.paths[scene] = None if path is None else str(path)
         agents.records[scene] = agent_record(model, None if path is None else weights_sha256(path), boxes,
-                                             camera_size(driver), rollout_protocol(protocol))
+                                             camera_size(driver), rollout_protocol(protocol), execution(driver))
     return agents
 
 

@@ -85,6 +85,10 @@ class ModelConfig:
     averages away; (0, 0): none (the paper)"""
     layout_dim: int = 64
     """size of the layout features (with ``layout``)"""
+    corner_accel: float = 0.0
+    """m/s^2: > 0 makes a full left or right the curvature ``min(1 / 5.5 m, corner_accel / v^2)``
+    at the ego speed v (:func:`~ocdrive_env.control.corner_curvature`; what the soft labels were
+    made with); 0: the PID's fixed 5.5 m corner (the paper)"""
     lateral: str = "argmax"
     """how a driver executes the output (:data:`~ocdrive_env.control.LATERAL_MODES`); recorded with the model because it is
     what its training labels were made for"""
@@ -119,6 +123,9 @@ class ModelConfig:
             raise ModelError(f"layout={self.layout!r} must be (rows, columns), each 1..16, or (0, 0) for none")
         self._set("layout", (rows, cols))
         self._whole("layout_dim", 1, 4096)
+        if not (isinstance(self.corner_accel, (int, float)) and 0.0 <= self.corner_accel <= 100.0):
+            raise ModelError(f"corner_accel={self.corner_accel!r} must be a number of m/s^2 in [0, 100]")
+        self._set("corner_accel", float(self.corner_accel))
 
     @property
     def uses_command(self) -> bool:

@@ -47,6 +47,7 @@ class TrainConfig:
     speed_loss: float = 0.0                # > 0: a speed-prediction head, its squared error weighted so
     soft_lateral: bool = False             # soft lateral labels from the expert's steering (objective.soft_labels)
     lateral: str = "argmax"                # how the trained model is executed: argmax, expected or hybrid
+    corner_accel: float = 0.0              # m/s^2: a full turn is min(1/5.5 m, corner_accel / v^2); 0: 1/5.5 m
     layout: tuple[int, int] = (0, 0)       # (rows, columns) of the layout grid appended to G; (0, 0) none
     wait_weight: float = 1.0               # loss weight of waiting frames (standing, labelled stop)
 
@@ -87,7 +88,7 @@ class TrainConfig:
         return ModelConfig(name=self.model, k=self.k, use_speed=self.use_speed,
                            offline_bins=N_BINS if self.target == "future" else 0, command=self.command,
                            speed_head=self.speed_loss > 0, layout=self.layout,
-                           lateral=self.lateral, **size)
+                           lateral=self.lateral, corner_accel=self.corner_accel, **size)
 
     def extra_fields(self) -> tuple[str, ...]:
         """The dataset fields this run reads besides images, boxes, speed and the target."""
@@ -100,12 +101,14 @@ class TrainConfig:
 
 RECIPES: dict[str, dict] = {
     "paper": {},
-    "drive": {"command": "branch", "use_speed": True, "speed_loss": 0.5, "soft_lateral": True, "lateral": "expected",
+    "drive": {"command": "branch", "use_speed": True, "speed_loss": 0.5, "soft_lateral": True, "lateral": "argmax",
               "layout": (3, 5)},
 }
 """Named sets of :class:`TrainConfig` levers (``--recipe``): ``paper`` is the paper's recipe (no
-route command, no speed, argmax actions, ``G`` alone); ``drive`` turns on every lever of a policy
-that drives (the ablation in ``experiments/results/ablation`` measures each)."""
+route command, no speed, hard labels, ``G`` alone); ``drive`` turns on the levers of a policy that
+drives: route-command branches, the speed input with its auxiliary speed loss, soft lateral labels
+and the layout grid, executed by the argmax (the expected curvature steered worse in town and on
+the highway: ``experiments/results/ablation`` measures each lever)."""
 
 
 def recipe(name: str) -> dict:
@@ -132,6 +135,9 @@ def add_lever_arguments(ap: argparse.ArgumentParser) -> None:
     g.add_argument("--lateral", choices=LATERAL_MODES, default=None,
                    help="how the model is executed: argmax (the paper), expected (steer the expected curvature) or "
                         "hybrid (a most probable turn steers its corner, else the expected curvature)")
+    g.add_argument("--corner-accel", type=number(0.0, 100.0, "m/s^2"), default=None,
+                   help="a full turn is the curvature min(1/5.5 m, A / speed^2) (soft labels and execution); "
+                        "0: the PID's fixed 5.5 m corner")
     g.add_argument("--layout", type=_grid, default=None, metavar="RxC",
                    help="grid of F's cells appended to G (e.g. 3x5), 0x0 for none")
     g.add_argument("--wait-weight", type=number(0.0, 1e6, "a loss weight"), default=None,
@@ -149,7 +155,8 @@ def _grid(text: str) -> tuple[int, int]:
 def levers_of(args: argparse.Namespace) -> dict:
     """The :class:`TrainConfig` levers of parsed arguments: the recipe's, with each flag given on top."""
     levers = recipe(args.recipe)
-    for name in ("command", "use_speed", "speed_loss", "soft_lateral", "lateral", "layout", "wait_weight"):
+    for name in ("command", "use_speed", "speed_loss", "soft_lateral", "lateral", "corner_accel", "layout",
+                 "wait_weight"):
         if getattr(args, name) is not None:
             levers[name] = getattr(args, name)
     return levers

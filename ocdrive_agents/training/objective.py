@@ -30,7 +30,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ocdrive_env.control import N_ACTIONS, STOP, PIDConfig, lateral_distribution
+from ocdrive_env.control import N_ACTIONS, STOP, PIDConfig, corner_curvature, lateral_distribution
 from ocdrive_env.expert.config import EGO
 
 from ocdrive_agents.policies import SPEED_SCALE_MPS, PolicyOutput
@@ -57,17 +57,20 @@ class Batch(NamedTuple):
         return Batch(*(None if t is None else t.to(device, non_blocking=True) for t in self))
 
 
-def soft_labels(label: np.ndarray, expert_command: np.ndarray,
-                turn_radius_m: float = PIDConfig.turn_radius_m) -> np.ndarray:
+def soft_labels(label: np.ndarray, expert_command: np.ndarray, speed: np.ndarray | None = None,
+                corner_accel: float = 0.0, turn_radius_m: float = PIDConfig.turn_radius_m) -> np.ndarray:
     """``[b, 9]`` float32: the soft label of each frame (see the module docstring).
 
     ``label [b]``: the discrete labels (their longitudinal part is kept); ``expert_command
-    [b, 3]``: the expert's continuous ``(throttle, steer, brake)``.
+    [b, 3]``: the expert's continuous ``(throttle, steer, brake)``; with ``corner_accel > 0`` a
+    full turn is :func:`~ocdrive_env.control.corner_curvature` at each frame's ``speed [b]``.
     """
     steer = np.asarray(expert_command, dtype=np.float64)[:, 1]
     # the curvature each steering asks for: command_curvature, vectorised
     kappa = np.tan(-steer * np.radians(EGO.max_steer_deg)) / EGO.wheelbase_m
-    lateral = lateral_distribution(kappa, turn_radius_m)                       # [b, 3]
+    corner = corner_curvature(np.zeros(len(steer)) if speed is None else np.asarray(speed).reshape(-1),
+                              turn_radius_m, corner_accel)
+    lateral = lateral_distribution(kappa, 1.0 / corner)                        # [b, 3]
     lon = np.asarray(label, dtype=np.int64) % 3
     out = np.zeros((len(lon), 3, 3), np.float32)
     out[np.arange(len(lon)), :, lon] = lateral
@@ -75,10 +78,10 @@ def soft_labels(label: np.ndarray, expert_command: np.ndarray,
 
 
 def batch_tensors(batch: dict[str, np.ndarray], boxes: str, bins: SpeedBins | None = None,
-                  command: bool = False, soft: bool = False) -> Batch:
+                  command: bool = False, soft: bool = False, corner_accel: float = 0.0) -> Batch:
     """A batch of a store (dict of numpy arrays) -> :class:`Batch`; the label is the action, or
     the future speed's bin with ``bins``; ``command`` / ``soft``: also the route command / the
-    soft label (their fields must be in the batch)."""
+    soft label (their fields must be in the batch; ``corner_accel``: see :func:`soft_labels`)."""
     image = torch.from_numpy(np.ascontiguousarray(batch["image"]))
     b = torch.from_numpy(np.ascontiguousarray(batch[f"{boxes}_boxes"], dtype=np.float32))
     m = torch.from_numpy(np.ascontiguousarray(batch[f"{boxes}_box_mask"])).bool()
@@ -88,7 +91,8 @@ def batch_tensors(batch: dict[str, np.ndarray], boxes: str, bins: SpeedBins | No
     else:
         label = torch.from_numpy(bins.encode(batch["future_speed"]))
     cmd = torch.from_numpy(np.asarray(batch["command"]).astype(np.int64).reshape(-1)) if command else None
-    target = torch.from_numpy(soft_labels(batch["label"], batch["expert_command"])) if soft else None
+    target = (torch.from_numpy(soft_labels(batch["label"], batch["expert_command"], batch["speed"], corner_accel))
+              if soft else None)
     return Batch(image, b, m, speed, label, cmd, target)
 
 

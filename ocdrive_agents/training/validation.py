@@ -28,7 +28,8 @@ def evaluate(model: OCDrivePolicy, store, batch_size: int = 256, bins: SpeedBins
     total, loss_sum, hits, sq_speed = 0, 0.0, 0, 0.0
     correct, count = np.zeros(N_ACTIONS), np.zeros(N_ACTIONS)
     for batch in store.batches(np.arange(store.n), batch_size):
-        b = batch_tensors(batch, store.boxes, bins, command=model.config.uses_command, soft=soft).to(dev)
+        b = batch_tensors(batch, store.boxes, bins, command=model.config.uses_command, soft=soft,
+                          corner_accel=model.config.corner_accel).to(dev)
         out = model(b.image, b.boxes, b.mask, **model_inputs(b))
         logits, label = logits_of(out, bins), b.label
         loss_sum += float(row_losses(out, b, bins, speed_loss, wait_weight).sum())

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from ocdrive_env.control import (LEFT, RIGHT, STOP, STRAIGHT, FAST, PIDController, SoftAction, action_index,
-                                 lateral_distribution, soft_action)
+                                 corner_curvature, lateral_distribution, soft_action)
 from ocdrive_agents.drivers import SHIPPED, PolicyDriver
 from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.policies import ModelConfig, ModelError, build_model, load_checkpoint, synthetic_batch
@@ -164,3 +164,32 @@ def test_the_driving_loop_executes_a_soft_actions_curvature():
     assert plain[1] == 0.0 and corner[1] < soft[1] < 0.0            # left is negative steer; 20 m is gentler
     assert soft[0] == plain[0] and soft[2] == plain[2]
     env.close()
+
+
+def test_corners_scale_with_speed_when_asked():
+    assert corner_curvature(28.0) == pytest.approx(1 / 5.5)                         # the paper's fixed corner
+    assert corner_curvature(28.0, corner_accel=4.0) == pytest.approx(4.0 / 28.0 ** 2)  # a 196 m radius at speed
+    assert corner_curvature(3.0, corner_accel=4.0) == pytest.approx(1 / 5.5)        # town turning speed: unchanged
+    assert np.allclose(corner_curvature(np.array([0.0, 3.0, 28.0]), corner_accel=4.0),
+                       [1 / 5.5, 1 / 5.5, 4.0 / 784.0])
+    p = np.zeros(9)
+    p[action_index(LEFT, FAST)] = 1.0
+    a = soft_action(p, 1.0 / corner_curvature(28.0, corner_accel=4.0), "argmax")  # a full left on the highway
+    assert int(a) == action_index(LEFT, FAST) and a.curvature == pytest.approx(4.0 / 784.0)
+
+
+def test_the_same_weights_executed_otherwise_are_another_agent():
+    """Rollouts of a model executed by its argmax are not reused for the expected curvature."""
+    from ocdrive_agents.drivers import execution
+    from ocdrive_agents.evaluation.records import agent_record, difference
+
+    torch.manual_seed(0)
+    plain = PolicyDriver(build_model("sparse", image_size=SIZE))
+    soft = PolicyDriver(build_model("sparse", image_size=SIZE, lateral="expected"))
+    assert execution(plain) is None
+    assert execution(soft) == {"lateral": "expected", "corner_accel": 0.0}
+    a = agent_record("sparse", "abc", "gt", SIZE, {"minutes": 2.0}, execution(plain))
+    b = agent_record("sparse", "abc", "gt", SIZE, {"minutes": 2.0}, execution(soft))
+    assert "execution" not in a                       # records of the argmax stay as they always were
+    assert difference(a, a) is None and difference(b, b) is None
+    assert difference(a, b) is not None and difference(b, a) is not None

@@ -134,3 +134,22 @@ def test_wrong_model_is_a_clear_error(env, tmp_path):
         load_bc_weights(ppo, tmp_path / "k3")
     with pytest.raises(ModelError, match="Dict observation"):
         OCDriveExtractor(gymnasium.spaces.Box(0, 255, (96, 160, 3), np.uint8))
+
+
+def test_a_branched_command_model_hands_sb3_the_command(env):
+    """A branched model's features carry the command's one-hot, so PPO's own heads can read it;
+    PPO learns with it on the real env."""
+    from ocdrive_agents.policies import ModelConfig
+    from ocdrive_agents.policies.config import N_COMMANDS
+
+    ppo = _ppo(env, model=ModelConfig("sparse", command="branch", use_speed=True))
+    ex = ppo.policy.features_extractor
+    assert ex.features_dim == ex.model.feature_size + N_COMMANDS
+    obs, _ = env.reset(seed=0)
+    batch = {k: np.stack([v, v]) for k, v in obs.items()}
+    batch["command"] = np.array([[1], [3]], dtype=np.uint8)
+    t = ppo.policy.obs_to_tensor(batch)[0]
+    with torch.no_grad():
+        x = ex(t)
+    assert torch.equal(x[:, -N_COMMANDS:], torch.eye(N_COMMANDS)[[1, 3]])
+    ppo.learn(64)

@@ -44,6 +44,9 @@ def test_soft_labels_keep_the_speed_and_spread_the_steering(data):
     steer = -np.arctan(2.7 / 300.0) / np.radians(35.0)
     gentle = soft_labels(np.array([3]), np.array([[0.5, steer, 0.0]])).reshape(3, 3)
     assert gentle[:, 0] == pytest.approx([5.5 / 300.0, 1 - 5.5 / 300.0, 0.0])
+    # with speed-scaled corners the same bend at 28 m/s is most of a (4 m/s^2) turn
+    scaled = soft_labels(np.array([3]), np.array([[0.5, steer, 0.0]]), np.array([28.0]), corner_accel=4.0)
+    assert scaled.reshape(3, 3)[0, 0] == pytest.approx(784.0 / 4.0 / 300.0)
 
 
 def test_row_losses_are_cross_entropy_plus_the_weighted_speed_error():
@@ -67,7 +70,7 @@ def test_row_losses_are_cross_entropy_plus_the_weighted_speed_error():
 
 
 def test_recipe_drive_trains_a_policy_that_reads_commands_and_steers_softly(data, tmp_path):
-    cfg = TrainConfig(model="sparse", epochs=1, batch_size=64, **RECIPES["drive"])
+    cfg = TrainConfig(model="sparse", epochs=1, batch_size=64, **{**RECIPES["drive"], "lateral": "expected"})
     s = train(cfg, data, tmp_path / "drive", progress=False, echo=lambda *a: None)
     model, extra = load_checkpoint(tmp_path / "drive")
     c = model.config

@@ -1,0 +1,219 @@
+"""The levers of a policy that drives, each on and off: ``python -m experiments.ablation``.
+
+Every row is a training recipe (:data:`~ocdrive_agents.training.config.RECIPES` plus single
+changes of it), trained for each model on the same demonstrations and driven through the rollout
+protocol on the held-out locations, the same (location, seed) starts for every row. The rows:
+
+* ``paper``: the paper's recipe (no route command, no speed, argmax actions, ``G`` alone);
+* ``drive``: every lever on (route-command branches, the speed input with its auxiliary
+  speed-prediction loss, soft lateral labels executed as the expected curvature, the layout grid);
+* ``drive - <lever>``: ``drive`` with one lever off; ``drive - speed loss`` keeps the speed input
+  but drops the auxiliary loss that guards against the inertia trap;
+* ``paper + <lever>``: the paper's recipe with one lever on.
+
+On the highway the route command is always ``follow``, so the command rows are not run there.
+
+It writes, in ``--out`` (default ``experiments/results/ablation``): ``ablation.json`` (every
+row's metrics, with 95 % bootstrap intervals), ``ablation.md`` (the table) and, per row, the
+run and evaluation folders under ``--work``. It resumes: a row's training or evaluation already
+done in ``--work`` is reused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+from ocdrive_agents import console
+from ocdrive_agents.cli import Parser, UsageError, positive_int, run_main
+from ocdrive_agents.evaluation.protocol import Protocol
+from ocdrive_agents.files import atomic_write_text, write_json
+from ocdrive_agents.names import SCENE_ENV_IDS, SCENES
+from ocdrive_agents.training.config import recipe
+
+LEVER_OFF: dict[str, dict] = {
+    "command": {"command": "none"},
+    "speed": {"use_speed": False, "speed_loss": 0.0},
+    "speed loss": {"speed_loss": 0.0},
+    "soft lateral": {"soft_lateral": False},
+    "layout": {"layout": (0, 0)},
+}
+"""What turns each lever of the ``drive`` recipe off."""
+
+LEVER_ON: dict[str, dict] = {
+    "command": {"command": "branch"},
+    "speed": {"use_speed": True, "speed_loss": 0.5},
+    "soft lateral": {"soft_lateral": True},
+    "layout": {"layout": (3, 5)},
+}
+"""What turns each lever on, over the ``paper`` recipe."""
+
+VARIANTS: dict[str, dict] = {
+    "drive + expected execution": {"lateral": "expected"},
+    "drive + hybrid execution": {"lateral": "hybrid"},
+    "drive + wait weight 0.2": {"wait_weight": 0.2},
+}
+"""Other changes of ``drive`` that were measured: how its output is executed, the waiting frames' weight."""
+
+
+def rows() -> dict[str, dict]:
+    """Row name -> the :class:`~ocdrive_agents.training.config.TrainConfig` levers it trains with."""
+    out = {"paper": recipe("paper"), "drive": recipe("drive")}
+    out.update({f"drive - {k}": {**recipe("drive"), **v} for k, v in LEVER_OFF.items()})
+    out.update({name: {**recipe("drive"), **v} for name, v in VARIANTS.items()})
+    out.update({f"paper + {k}": {**recipe("paper"), **v} for k, v in LEVER_ON.items()})
+    return out
+
+
+def applies(row: str, scene: str) -> bool:
+    """Whether ``row`` is run in ``scene`` (the command rows are urban only)."""
+    return not (scene == "highway" and row.endswith("command"))
+
+
+def slug(row: str) -> str:
+    """A folder name for ``row``."""
+    return row.replace(" + ", "+").replace(" - ", "-").replace(" ", "_")
+
+
+def training_levers(levers: dict) -> dict:
+    """``levers`` without how the model is executed (``lateral``: it does not change training, so
+    rows that differ only there share one trained model)."""
+    return {k: v for k, v in levers.items() if k != "lateral"}
+
+
+def with_execution(run: Path, lateral: str, out: Path) -> Path:
+    """A copy of the checkpoint ``run`` in ``out`` executed with ``lateral`` (same weights)."""
+    from ocdrive_agents.policies import load_checkpoint, save_checkpoint
+
+    if not (out / "config.json").exists():
+        model, extra = load_checkpoint(run)
+        model.config = model.config.replace(lateral=lateral)
+        save_checkpoint(out, model, extra={**extra, "executed_as": lateral})
+        shutil.copy2(run / "train.json", out / "train.json")
+    return out
+
+
+def train_row(work: Path, data: Path, scene: str, model: str, levers: dict, epochs: int, seed: int) -> Path:
+    """Train (or reuse) the model of ``levers`` (folder named by a digest of its training levers)
+    and return the run folder to evaluate: it, or a copy executed as ``levers["lateral"]`` says."""
+    from ocdrive_agents.training.train import SUMMARY_FILE, TrainConfig, train
+
+    trained = training_levers(levers)          # trained as argmax; another execution is a copy
+    key = json.dumps({k: list(v) if isinstance(v, tuple) else v for k, v in sorted(trained.items())})
+    out = work / "runs" / f"{scene}-{model}-{hashlib.sha256(key.encode()).hexdigest()[:10]}"
+    if not (out / SUMMARY_FILE).exists():
+        resume = (out / "resume").exists()
+        cfg = TrainConfig(model=model, epochs=epochs, seed=seed, **trained)
+        train(cfg, data, out, resume=resume, overwrite=not resume, progress=False, echo=lambda *a: None)
+    lateral = levers.get("lateral", "argmax")
+    if lateral == "argmax":
+        return out
+    return with_execution(out, lateral, out.with_name(f"{out.name}-{lateral}"))
+
+
+def evaluate_row(work: Path, run: Path, scene: str, model: str, row: str, protocol: Protocol, workers: int,
+                 seed: int) -> dict:
+    """Drive one row's model on the held-out locations of ``scene``; returns its ``metrics.json``."""
+    from ocdrive_agents.evaluation.rollout import resolve_locations, run_evaluation
+
+    out = work / "eval" / f"{scene}-{model}-{slug(row)}"
+    done = out / "metrics.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    return run_evaluation(model, resolve_locations("test", SCENE_ENV_IDS[scene]), "gt", protocol, out,
+                          checkpoint=run, seed=seed, workers=workers, progress=False)
+
+
+METRICS = ("distance_between_interventions_m", "interventions_per_100m", "collisions_per_100m",
+           "red_lights_per_100m", "driving_score")
+
+
+def summary_row(doc: dict, train_summary: dict) -> dict:
+    """The figures of one (row, model, scene) for the table."""
+    m = doc["overall"]
+    val = (train_summary.get("history") or [{}])[-1].get("val") or {}
+    return {**{k: m[k] for k in METRICS}, "km": sum(r["distance_m"] for r in doc["rollouts"]) / 1000.0,
+            "by_cause": dict(m["interventions_by_cause"]), "red_lights": int(round(m["red_lights"]["mean"] * m["n_rollouts"])),
+            "val_accuracy": val.get("accuracy"), "train_fps": train_summary.get("step_frames_per_s")}
+
+
+def _ci(v: dict, fmt: str = "{:.0f}") -> str:
+    return f"{fmt.format(v['mean'])} [{fmt.format(v['ci_low'])}, {fmt.format(v['ci_high'])}]"
+
+
+def table(results: dict) -> str:
+    """``ablation.md``: one line per (scene, model, row)."""
+    lines = ["| scene | model | recipe | km | m between interventions | interventions /100 m | collisions /100 m "
+             "| red lights /100 m | collision / stuck / off-road | driving score | val acc |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for key, r in results.items():
+        scene, model, row = key.split("|")
+        c = r["by_cause"]
+        acc = "" if r["val_accuracy"] is None else f"{r['val_accuracy']:.3f}"
+        lines.append(f"| {scene} | {model} | {row} | {r['km']:.2f} | {_ci(r['distance_between_interventions_m'])} | "
+                     f"{_ci(r['interventions_per_100m'], '{:.2f}')} | {_ci(r['collisions_per_100m'], '{:.2f}')} | "
+                     f"{_ci(r['red_lights_per_100m'], '{:.2f}')} | {c['collision']} / {c['stuck']} / {c['offroad']} | "
+                     f"{_ci(r['driving_score'], '{:.2f}')} | {acc} |")
+    return "\n".join(lines) + "\n"
+
+
+def run(args: argparse.Namespace) -> int:
+    from ocdrive_agents.training.train import SUMMARY_FILE
+
+    all_rows = rows()
+    wanted = list(all_rows) if args.rows == "all" else [r.strip() for r in args.rows.split(",")]
+    unknown = [r for r in wanted if r not in all_rows]
+    if unknown:
+        raise UsageError(f"unknown row(s) {', '.join(map(repr, unknown))}; choose among {', '.join(all_rows)}")
+    protocol = Protocol(rollouts=args.rollouts, minutes=args.minutes)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    found = out / "ablation.json"
+    results = json.loads(found.read_text())["results"] if found.exists() else {}
+    for scene in [s.strip() for s in args.scenes.split(",")]:
+        data = Path(args.data) / scene
+        for model in [m.strip() for m in args.models.split(",")]:
+            for row in wanted:
+                if not applies(row, scene):
+                    continue
+                run_dir = train_row(Path(args.work), data, scene, model, all_rows[row], args.epochs, args.seed)
+                doc = evaluate_row(Path(args.work), run_dir, scene, model, row, protocol, args.workers, args.seed)
+                summary = json.loads((run_dir / SUMMARY_FILE).read_text())
+                results[f"{scene}|{model}|{row}"] = summary_row(doc, summary)
+                print(f"{scene} {model} {row}: {results[f'{scene}|{model}|{row}']['distance_between_interventions_m']['mean']:.0f} m "
+                      f"between interventions", flush=True)
+                write_json(found, {"protocol": {"rollouts": args.rollouts, "minutes": args.minutes, "seed": args.seed,
+                                                "epochs": args.epochs, "data": str(args.data)},
+                                   "rows": {k: {kk: list(vv) if isinstance(vv, tuple) else vv for kk, vv in v.items()}
+                                            for k, v in all_rows.items()},
+                                   "results": results})
+                atomic_write_text(out / "ablation.md", table(results))
+    return 0
+
+
+def build_parser() -> Parser:
+    ap = Parser(prog="python -m experiments.ablation", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", required=True, help="folder with the datasets <scene>/ (ocdrive_agents.collect)")
+    ap.add_argument("--work", required=True, help="folder for the runs and evaluations (reused on a rerun)")
+    ap.add_argument("--out", default="experiments/results/ablation", help="where ablation.json and ablation.md go")
+    ap.add_argument("--rows", default="all", help="comma-separated rows (default: all)")
+    ap.add_argument("--models", default="sparse,baseline", help="comma-separated models (default: sparse,baseline)")
+    ap.add_argument("--scenes", default=",".join(SCENES), help="comma-separated scenes (default: urban,highway)")
+    ap.add_argument("--epochs", type=positive_int, default=3)
+    ap.add_argument("--rollouts", type=positive_int, default=3, help="rollouts per held-out location (default 3)")
+    ap.add_argument("--minutes", type=float, default=2.0, help="minutes per rollout (default 2)")
+    ap.add_argument("--workers", type=positive_int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    console.add_verbosity(ap)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main(build_parser(), argv, run)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
