@@ -22,6 +22,7 @@ import argparse
 import json
 from collections import Counter
 from pathlib import Path
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -39,6 +40,20 @@ WRONG_WAY_WINDOW_S = 5.0
 IMAGE_EVERY = 6
 
 
+class Frame(NamedTuple):
+    """What :class:`Context` keeps of one frame."""
+
+    t: int
+    command: int            #: route command index (:data:`~ocdrive_env.spec.COMMANDS`)
+    intersection_m: float   #: to the next stop line (negative: past it, in the box)
+    light: str              #: the governing light's state, or "none"
+    speed: float
+    lon: int                #: the driver's longitudinal action, -1 while the expert drives
+    driver_acted: bool
+    expert_lon: int         #: the expert's longitudinal label here
+    deviations: int         #: route deviations so far
+
+
 class Context(Hooks):
     """Every frame's context (see the module docstring) and every ``IMAGE_EVERY``-th camera image."""
 
@@ -46,15 +61,15 @@ class Context(Hooks):
         self.env = env
         self.expert = Expert()
         self.expert.reset(env, seed=seed)
-        self.rows: list[tuple] = []
+        self.rows: list[Frame] = []
         self.images: dict[int, np.ndarray] = {}
 
     def record(self, t, obs, info, action, command, driver_acted) -> None:
         expert_lon = self.expert.label(self.env) % 3
         lon = int(action) % 3 if driver_acted else -1
-        self.rows.append((t, int(obs["command"][0]), float(info["intersection_m"]), str(info["light_state"]),
-                          float(obs["speed"][0]), lon, bool(driver_acted), int(expert_lon),
-                          int(info["route_deviations"])))
+        self.rows.append(Frame(t, int(obs["command"][0]), float(info["intersection_m"]), str(info["light_state"]),
+                               float(obs["speed"][0]), lon, bool(driver_acted), int(expert_lon),
+                               int(info["route_deviations"])))
         if t % IMAGE_EVERY == 0:
             self.images[t] = obs["image"]
 
@@ -63,20 +78,18 @@ def frames_of(seconds: float) -> int:
     return int(round(seconds * FRAME_HZ))
 
 
-def classify(incident: dict, rows: np.ndarray) -> str:
-    """The context class of one incident (``rows``: the :class:`Context` rows up to it, as an
-    object array)."""
-    t = len(rows) - 1
+def classify(incident: dict, rows: Sequence[Frame]) -> str:
+    """The context class of one incident (``rows``: the :class:`Context` frames up to it)."""
+    now = rows[-1]
     if incident["cause"] == "stuck":
-        light = rows[t][3]
-        if light in ("red", "yellow"):
+        if now.light in ("red", "yellow"):
             return "red light"
-        return "expert would go" if rows[t][7] != STOP else "expert waits too"
-    recent = rows[max(0, t - frames_of(TURN_WINDOW_S)):t + 1]
-    commands = {COMMANDS[r[1]] for r in recent}
+        return "expert would go" if now.expert_lon != STOP else "expert waits too"
+    t = len(rows) - 1
+    commands = {COMMANDS[r.command] for r in rows[max(0, t - frames_of(TURN_WINDOW_S)):]}
     where = "turn" if commands & {"left", "right"} else "straight through" if "straight" in commands else "lane"
-    before = rows[max(0, t - frames_of(WRONG_WAY_WINDOW_S))][8]
-    return where + (", wrong way" if rows[t][8] > before else "")
+    before = rows[max(0, t - frames_of(WRONG_WAY_WINDOW_S))].deviations
+    return where + (", wrong way" if now.deviations > before else "")
 
 
 def diagnose_one(job: tuple) -> dict:
@@ -98,12 +111,13 @@ def diagnose_one(job: tuple) -> dict:
     agent.reset(env, seed=int(seed))
     ctx = Context(env, int(seed))
     log = drive_rollout(env, agent, seed, p, obs, info, hooks=[ctx])
-    rows = np.array(ctx.rows, dtype=object)
+    rows = ctx.rows
     out = []
     for k, inc in enumerate(log.incidents):
         t = min(len(rows) - 1, frames_of(inc["time_s"]) - 1)
         entry = {**inc, "location": location, "seed": int(seed), "context": classify(inc, rows[:t + 1]),
-                 "command": COMMANDS[rows[t][1]], "light": rows[t][3], "intersection_m": round(rows[t][2], 1)}
+                 "command": COMMANDS[rows[t].command], "light": rows[t].light,
+                 "intersection_m": round(rows[t].intersection_m, 1)}
         out.append(entry)
         _save_frame(ctx.images, t - frames_of(1.0), Path(frames_dir) / f"{location.replace('/', '_')}-{seed}-{k}-"
                     f"{inc['cause']}.png")
