@@ -27,6 +27,8 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
+
 from ocdrive_agents import console
 from ocdrive_agents.cli import Parser, UsageError, positive_int, run_main
 from ocdrive_agents.evaluation.protocol import Protocol
@@ -96,17 +98,21 @@ def with_execution(run: Path, lateral: str, out: Path) -> Path:
     return out
 
 
+def trained_folder(work: Path, scene: str, model: str, levers: dict) -> Path:
+    """Where the model of ``levers`` is trained: named by a digest of its training levers."""
+    key = json.dumps({k: list(v) if isinstance(v, tuple) else v for k, v in sorted(training_levers(levers).items())})
+    return work / "runs" / f"{scene}-{model}-{hashlib.sha256(key.encode()).hexdigest()[:10]}"
+
+
 def train_row(work: Path, data: Path, scene: str, model: str, levers: dict, epochs: int, seed: int) -> Path:
-    """Train (or reuse) the model of ``levers`` (folder named by a digest of its training levers)
-    and return the run folder to evaluate: it, or a copy executed as ``levers["lateral"]`` says."""
+    """Train (or reuse) the model of ``levers`` and return the run folder to evaluate: it, or a
+    copy executed as ``levers["lateral"]`` says (training does not depend on the execution)."""
     from ocdrive_agents.training.train import SUMMARY_FILE, TrainConfig, train
 
-    trained = training_levers(levers)          # trained as argmax; another execution is a copy
-    key = json.dumps({k: list(v) if isinstance(v, tuple) else v for k, v in sorted(trained.items())})
-    out = work / "runs" / f"{scene}-{model}-{hashlib.sha256(key.encode()).hexdigest()[:10]}"
+    out = trained_folder(work, scene, model, levers)
     if not (out / SUMMARY_FILE).exists():
         resume = (out / "resume").exists()
-        cfg = TrainConfig(model=model, epochs=epochs, seed=seed, **trained)
+        cfg = TrainConfig(model=model, epochs=epochs, seed=seed, **training_levers(levers))
         train(cfg, data, out, resume=resume, overwrite=not resume, progress=False, echo=lambda *a: None)
     lateral = levers.get("lateral", "argmax")
     if lateral == "argmax":
@@ -114,12 +120,17 @@ def train_row(work: Path, data: Path, scene: str, model: str, levers: dict, epoc
     return with_execution(out, lateral, out.with_name(f"{out.name}-{lateral}"))
 
 
+def eval_folder(work: Path, scene: str, model: str, row: str) -> Path:
+    """Where one row's evaluation is written."""
+    return work / "eval" / f"{scene}-{model}-{slug(row)}"
+
+
 def evaluate_row(work: Path, run: Path, scene: str, model: str, row: str, protocol: Protocol, workers: int,
                  seed: int) -> dict:
     """Drive one row's model on the held-out locations of ``scene``; returns its ``metrics.json``."""
     from ocdrive_agents.evaluation.rollout import resolve_locations, run_evaluation
 
-    out = work / "eval" / f"{scene}-{model}-{slug(row)}"
+    out = eval_folder(work, scene, model, row)
     done = out / "metrics.json"
     if done.exists():
         return json.loads(done.read_text())
@@ -135,9 +146,32 @@ def summary_row(doc: dict, train_summary: dict) -> dict:
     """The figures of one (row, model, scene) for the table."""
     m = doc["overall"]
     val = (train_summary.get("history") or [{}])[-1].get("val") or {}
+    starts = {f"{r['location']}#{r.get('rollout', 0)}": [sum(r["interventions"].values()), r["distance_m"]]
+              for r in doc["rollouts"]}
     return {**{k: m[k] for k in METRICS}, "km": sum(r["distance_m"] for r in doc["rollouts"]) / 1000.0,
             "by_cause": dict(m["interventions_by_cause"]), "red_lights": int(round(m["red_lights"]["mean"] * m["n_rollouts"])),
-            "val_accuracy": val.get("accuracy"), "train_fps": train_summary.get("step_frames_per_s")}
+            "val_accuracy": val.get("accuracy"), "train_fps": train_summary.get("step_frames_per_s"), "starts": starts}
+
+
+def paired_difference(a: dict, b: dict, n_boot: int = 2000, seed: int = 0) -> dict | None:
+    """Interventions per 100 m of row ``a`` minus row ``b`` over the starts both drove (the same
+    location and rollout, so the same seed), with a 95 % bootstrap interval over those starts;
+    None where they share none."""
+    common = sorted(set(a.get("starts", {})) & set(b.get("starts", {})))
+    if not common:
+        return None
+    x = np.array([a["starts"][k] for k in common], float)
+    y = np.array([b["starts"][k] for k in common], float)
+
+    def rate(v, idx):
+        return 100.0 * v[idx, 0].sum(-1) / np.maximum(v[idx, 1].sum(-1), 1e-9)
+
+    everything = np.arange(len(common))
+    idx = np.random.default_rng(seed).integers(0, len(common), size=(n_boot, len(common)))
+    diff = rate(x, idx) - rate(y, idx)
+    lo, hi = np.percentile(diff, [2.5, 97.5])
+    return {"mean": float(rate(x, everything) - rate(y, everything)), "ci_low": float(lo), "ci_high": float(hi),
+            "starts": len(common)}
 
 
 def _ci(v: dict, fmt: str = "{:.0f}") -> str:
@@ -145,24 +179,44 @@ def _ci(v: dict, fmt: str = "{:.0f}") -> str:
 
 
 def table(results: dict) -> str:
-    """``ablation.md``: one line per (scene, model, row)."""
-    lines = ["| scene | model | recipe | km | m between interventions | interventions /100 m | collisions /100 m "
-             "| red lights /100 m | collision / stuck / off-road | driving score | val acc |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    """``ablation.md``: one line per (scene, model, row); ``vs drive``: the paired difference of
+    interventions per 100 m to the same model's ``drive`` row (negative: fewer than ``drive``)."""
+    lines = ["| scene | model | recipe | km | m between interventions | interventions /100 m | vs drive (paired) "
+             "| collisions /100 m | red lights /100 m | collision / stuck / off-road | driving score | val acc |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key, r in results.items():
         scene, model, row = key.split("|")
         c = r["by_cause"]
         acc = "" if r["val_accuracy"] is None else f"{r['val_accuracy']:.3f}"
+        ref = results.get(f"{scene}|{model}|drive")
+        d = paired_difference(r, ref) if ref is not None and row != "drive" else None
+        vs = "" if d is None else f"{d['mean']:+.2f} [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}]"
         lines.append(f"| {scene} | {model} | {row} | {r['km']:.2f} | {_ci(r['distance_between_interventions_m'])} | "
-                     f"{_ci(r['interventions_per_100m'], '{:.2f}')} | {_ci(r['collisions_per_100m'], '{:.2f}')} | "
+                     f"{_ci(r['interventions_per_100m'], '{:.2f}')} | {vs} | {_ci(r['collisions_per_100m'], '{:.2f}')} | "
                      f"{_ci(r['red_lights_per_100m'], '{:.2f}')} | {c['collision']} / {c['stuck']} / {c['offroad']} | "
                      f"{_ci(r['driving_score'], '{:.2f}')} | {acc} |")
     return "\n".join(lines) + "\n"
 
 
-def run(args: argparse.Namespace) -> int:
+def row_result(args: argparse.Namespace, levers: dict, scene: str, model: str, row: str,
+               protocol: Protocol) -> dict | None:
+    """One row's figures: trained and driven now if need be (None with ``--report-only`` when
+    it was not driven yet)."""
     from ocdrive_agents.training.train import SUMMARY_FILE
 
+    work = Path(args.work)
+    if args.report_only:
+        done = eval_folder(work, scene, model, row) / "metrics.json"
+        if not done.exists():
+            return None
+        doc, run_dir = json.loads(done.read_text()), trained_folder(work, scene, model, levers)
+    else:
+        run_dir = train_row(work, Path(args.data) / scene, scene, model, levers, args.epochs, args.seed)
+        doc = evaluate_row(work, run_dir, scene, model, row, protocol, args.workers, args.seed)
+    return summary_row(doc, json.loads((run_dir / SUMMARY_FILE).read_text()))
+
+
+def run(args: argparse.Namespace) -> int:
     all_rows = rows()
     wanted = list(all_rows) if args.rows == "all" else [r.strip() for r in args.rows.split(",")]
     unknown = [r for r in wanted if r not in all_rows]
@@ -174,24 +228,28 @@ def run(args: argparse.Namespace) -> int:
     found = out / "ablation.json"
     results = json.loads(found.read_text())["results"] if found.exists() else {}
     for scene in [s.strip() for s in args.scenes.split(",")]:
-        data = Path(args.data) / scene
         for model in [m.strip() for m in args.models.split(",")]:
-            for row in wanted:
-                if not applies(row, scene):
+            for row in (r for r in wanted if applies(r, scene)):
+                result = row_result(args, all_rows[row], scene, model, row, protocol)
+                if result is None:
                     continue
-                run_dir = train_row(Path(args.work), data, scene, model, all_rows[row], args.epochs, args.seed)
-                doc = evaluate_row(Path(args.work), run_dir, scene, model, row, protocol, args.workers, args.seed)
-                summary = json.loads((run_dir / SUMMARY_FILE).read_text())
-                results[f"{scene}|{model}|{row}"] = summary_row(doc, summary)
-                print(f"{scene} {model} {row}: {results[f'{scene}|{model}|{row}']['distance_between_interventions_m']['mean']:.0f} m "
-                      f"between interventions", flush=True)
-                write_json(found, {"protocol": {"rollouts": args.rollouts, "minutes": args.minutes, "seed": args.seed,
-                                                "epochs": args.epochs, "data": str(args.data)},
-                                   "rows": {k: {kk: list(vv) if isinstance(vv, tuple) else vv for kk, vv in v.items()}
-                                            for k, v in all_rows.items()},
-                                   "results": results})
-                atomic_write_text(out / "ablation.md", table(results))
+                results[f"{scene}|{model}|{row}"] = result
+                if not args.report_only:
+                    print(f"{scene} {model} {row}: {result['distance_between_interventions_m']['mean']:.0f} m "
+                          "between interventions", flush=True)
+                    _write(out, args, all_rows, results)
+    _write(out, args, all_rows, results)
     return 0
+
+
+def _write(out: Path, args: argparse.Namespace, all_rows: dict, results: dict) -> None:
+    """``ablation.json`` and ``ablation.md`` of the results so far."""
+    write_json(out / "ablation.json", {"protocol": {"rollouts": args.rollouts, "minutes": args.minutes, "seed": args.seed,
+                                                    "epochs": args.epochs, "data": str(args.data)},
+                                       "rows": {k: {kk: list(vv) if isinstance(vv, tuple) else vv for kk, vv in v.items()}
+                                                for k, v in all_rows.items()},
+                                       "results": results})
+    atomic_write_text(out / "ablation.md", table(results))
 
 
 def build_parser() -> Parser:
@@ -207,6 +265,8 @@ def build_parser() -> Parser:
     ap.add_argument("--minutes", type=float, default=2.0, help="minutes per rollout (default 2)")
     ap.add_argument("--workers", type=positive_int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--report-only", action="store_true",
+                    help="train and drive nothing: rewrite the table from the evaluations already in --work")
     console.add_verbosity(ap)
     return ap
 

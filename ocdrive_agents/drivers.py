@@ -93,10 +93,11 @@ class ConstantDriver:
 
 class PolicyDriver:
     """A trained policy as a :class:`Driver`: greedy action on the env's observation (with the
-    route command and the speed where the model reads them); a model whose config says
-    ``lateral="expected"`` returns a :class:`~ocdrive_env.control.SoftAction` of its softmax
-    (the most probable longitudinal action, the expected curvature). ``last`` holds the model's
-    output of the last frame (weights, attention)."""
+    route command and the speed where the model reads them). A model executed otherwise than by
+    the argmax at the PID's corners (its config's ``lateral`` is ``expected`` or ``hybrid``, or
+    its ``corner_accel`` > 0) returns a :class:`~ocdrive_env.control.SoftAction` of its softmax
+    (:func:`~ocdrive_env.control.soft_action` at the corner of the current speed). ``last`` holds
+    the model's output of the last frame (weights, attention)."""
 
     action_mode = "discrete"
 

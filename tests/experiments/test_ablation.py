@@ -39,6 +39,9 @@ def test_the_table_reads_its_results():
     r.update(km=2.5, by_cause={"collision": 1, "stuck": 2, "offroad": 3}, red_lights=0, val_accuracy=0.8, train_fps=900)
     text = ablation.table({"urban|sparse|drive": r})
     assert "| urban | sparse | drive | 2.50 |" in text and "1 / 2 / 3" in text and "0.800" in text
+    other = ablation.table({"urban|sparse|drive": {**r, "starts": {"a#0": [1, 100.0]}},
+                            "urban|sparse|paper": {**r, "starts": {"a#0": [3, 100.0]}}})
+    assert "+2.00 [+2.00, +2.00]" in other
 
 
 def _rows(n, command=0, light="none", expert_lon=2, deviations=0):
@@ -57,3 +60,12 @@ def test_incidents_are_put_in_context():
     wrong = _rows(100, command=1)
     wrong[-1] = wrong[-1]._replace(deviations=1)      # left the route in the last 5 s
     assert diagnose.classify(off, wrong) == "turn, wrong way"
+
+
+def test_paired_differences_compare_the_same_starts():
+    a = {"starts": {"urban/test-0#0": [2, 100.0], "urban/test-0#1": [0, 100.0], "urban/test-1#0": [1, 100.0]}}
+    b = {"starts": {"urban/test-0#0": [1, 100.0], "urban/test-0#1": [0, 100.0], "urban/test-9#0": [5, 100.0]}}
+    d = ablation.paired_difference(a, b)
+    assert d["starts"] == 2 and d["mean"] == 0.5                 # (2 + 0) / 200 m - (1 + 0) / 200 m, per 100 m
+    assert d["ci_low"] <= d["mean"] <= d["ci_high"]
+    assert ablation.paired_difference(a, {"starts": {}}) is None
