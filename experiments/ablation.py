@@ -57,6 +57,7 @@ VARIANTS: dict[str, dict] = {
     "drive + expected execution": {"lateral": "expected"},
     "drive + hybrid execution": {"lateral": "hybrid"},
     "drive + wait weight 0.2": {"wait_weight": 0.2},
+    "drive + turn weight 5": {"turn_weight": 5.0},
 }
 """Other changes of ``drive`` that were measured: how its output is executed, the waiting frames' weight."""
 

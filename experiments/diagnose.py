@@ -12,7 +12,8 @@ put in a context class:
   through`` (a straight command), ``lane`` (follow-the-lane, away from intersections), and with
   ``wrong way`` when the route was left (a route deviation) in the 5 s before.
 
-It prints the counts and writes ``diagnose.json`` (every incident with its context) and the
+It also counts how often the model left its planned route (route deviations against the
+intersections it entered). It prints the counts and writes ``diagnose.json`` (every incident with its context) and the
 camera frame about 1 s before each incident (``frames/<location>-<seed>-<k>-<cause>.png``) in ``--out``.
 """
 
@@ -121,7 +122,14 @@ def diagnose_one(job: tuple) -> dict:
         out.append(entry)
         _save_frame(ctx.images, t - frames_of(1.0), Path(frames_dir) / f"{location.replace('/', '_')}-{seed}-{k}-"
                     f"{inc['cause']}.png")
-    return {"distance_m": log.distance_m, "incidents": out}
+    return {"distance_m": log.distance_m, "incidents": out, **route_following(rows)}
+
+
+def route_following(rows: Sequence[Frame]) -> dict:
+    """How often the route was left: ``intersections`` entered (stop lines crossed) and the
+    route ``deviations`` over the rollout (the expert, when it drives, keeps to the route)."""
+    entered = sum(1 for a, b in zip(rows, rows[1:]) if a.intersection_m > 0 >= b.intersection_m)
+    return {"intersections": entered, "deviations": rows[-1].deviations if rows else 0}
 
 
 def _save_frame(images: dict[int, np.ndarray], t: int, path: Path) -> None:
@@ -159,12 +167,15 @@ def run(args: argparse.Namespace) -> int:
     incidents = [i for r in results for i in r["incidents"]]
     km = sum(r["distance_m"] for r in results) / 1000.0
     counts = Counter((i["cause"], i["context"]) for i in incidents)
-    print(f"{args.checkpoint}: {km:.2f} km, {len(incidents)} incidents")
+    entered, left = sum(r["intersections"] for r in results), sum(r["deviations"] for r in results)
+    print(f"{args.checkpoint}: {km:.2f} km, {len(incidents)} incidents; left the route {left} times in "
+          f"{entered} intersections")
     for (cause, context), n in sorted(counts.items()):
         print(f"  {cause:<10} {context:<28} {n}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "diagnose.json").write_text(json.dumps({"checkpoint": str(args.checkpoint), "km": km,
+                                                    "intersections": entered, "route_deviations": left,
                                                     "counts": {f"{c}|{x}": n for (c, x), n in counts.items()},
                                                     "incidents": incidents}, indent=1))
     return 0

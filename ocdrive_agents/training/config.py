@@ -50,6 +50,7 @@ class TrainConfig:
     corner_accel: float = 0.0              # m/s^2: a full turn is min(1/5.5 m, corner_accel / v^2); 0: 1/5.5 m
     layout: tuple[int, int] = (0, 0)       # (rows, columns) of the layout grid appended to G; (0, 0) none
     wait_weight: float = 1.0               # loss weight of waiting frames (standing, labelled stop)
+    turn_weight: float = 1.0               # loss weight of frames labelled left or right
 
     def __post_init__(self) -> None:
         if self.target not in TARGETS:
@@ -70,6 +71,7 @@ class TrainConfig:
         check_number("weight_decay", self.weight_decay, 0.0, math.inf, error=TrainError)
         check_number("speed_loss", self.speed_loss, 0.0, 1e6, error=TrainError)
         check_number("wait_weight", self.wait_weight, 0.0, 1e6, error=TrainError)
+        check_number("turn_weight", self.turn_weight, 0.0, 1e6, error=TrainError)
         if self.speed_loss > 0 and self.target != "action":
             raise TrainError("speed_loss is for the action target; the future target has no speed head")
         if not isinstance(self.soft_lateral, bool):
@@ -142,6 +144,8 @@ def add_lever_arguments(ap: argparse.ArgumentParser) -> None:
                    help="grid of F's cells appended to G (e.g. 3x5), 0x0 for none")
     g.add_argument("--wait-weight", type=number(0.0, 1e6, "a loss weight"), default=None,
                    help="loss weight of waiting frames (the ego standing, labelled stop; 1: as any frame)")
+    g.add_argument("--turn-weight", type=number(0.0, 1e6, "a loss weight"), default=None,
+                   help="loss weight of frames labelled left or right (1: as any frame)")
 
 
 def _grid(text: str) -> tuple[int, int]:
@@ -156,7 +160,7 @@ def levers_of(args: argparse.Namespace) -> dict:
     """The :class:`TrainConfig` levers of parsed arguments: the recipe's, with each flag given on top."""
     levers = recipe(args.recipe)
     for name in ("command", "use_speed", "speed_loss", "soft_lateral", "lateral", "corner_accel", "layout",
-                 "wait_weight"):
+                 "wait_weight", "turn_weight"):
         if getattr(args, name) is not None:
             levers[name] = getattr(args, name)
     return levers

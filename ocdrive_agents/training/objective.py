@@ -20,6 +20,9 @@ copies of each other (a red light holds the expert for up to 19 s), while the fr
 expert sets off from a standstill, the decision a policy must learn at every stop line, are 1 %
 (255 of 20000 in the small study's town data against 7302 waiting ones): at full weight a model
 learns "standing means stop".
+
+``turn_weight`` scales the loss of frames whose (hard) label turns left or right: 3 % and 4 % of
+a town's labels, where a model must take the commanded turn.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ocdrive_env.control import N_ACTIONS, STOP, PIDConfig, corner_curvature, lateral_distribution
+from ocdrive_env.control import N_ACTIONS, STOP, STRAIGHT, PIDConfig, corner_curvature, lateral_distribution
 from ocdrive_env.expert.config import EGO
 
 from ocdrive_agents.policies import SPEED_SCALE_MPS, PolicyOutput
@@ -102,7 +105,7 @@ def logits_of(out: PolicyOutput, bins: SpeedBins | None) -> torch.Tensor:
 
 
 def row_losses(out: PolicyOutput, batch: Batch, bins: SpeedBins | None = None,
-               speed_loss: float = 0.0, wait_weight: float = 1.0) -> torch.Tensor:
+               speed_loss: float = 0.0, wait_weight: float = 1.0, turn_weight: float = 1.0) -> torch.Tensor:
     """``[b]``: each frame's loss (see the module docstring); the run's loss is their mean."""
     logits = logits_of(out, bins)
     if batch.soft is not None and bins is None:
@@ -112,6 +115,9 @@ def row_losses(out: PolicyOutput, batch: Batch, bins: SpeedBins | None = None,
     if wait_weight != 1.0 and bins is None:
         waiting = (batch.speed.reshape(-1) < STANDING_MPS) & (batch.label % 3 == STOP)
         loss = torch.where(waiting, loss * wait_weight, loss)
+    if turn_weight != 1.0 and bins is None:
+        turning = batch.label // 3 != STRAIGHT
+        loss = torch.where(turning, loss * turn_weight, loss)
     if speed_loss > 0 and out.speed is not None:
         err = (out.speed - batch.speed.reshape(-1)) / SPEED_SCALE_MPS
         loss = loss + speed_loss * err.square()

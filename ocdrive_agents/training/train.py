@@ -233,7 +233,7 @@ def _step(run: _Run, batch: dict, epoch: int, b: int, rows: int) -> tuple[float,
     t = batch_tensors(batch, cfg.boxes, run.bins, command=cfg.command != "none", soft=cfg.soft_lateral,
                       corner_accel=cfg.corner_accel).to(run.device)
     out = run.net(t.image, t.boxes, t.mask, **model_inputs(t))
-    losses = row_losses(out, t, run.bins, cfg.speed_loss, cfg.wait_weight)
+    losses = row_losses(out, t, run.bins, cfg.speed_loss, cfg.wait_weight, cfg.turn_weight)
     logits, label = logits_of(out, run.bins), t.label
     if run.world is None:
         loss = losses.mean()
@@ -299,7 +299,7 @@ def _validate(run: _Run, epoch: int, val_store) -> dict[str, Any]:
     metrics: dict[str, Any] = {"epoch": epoch + 1, "step": run.step}
     if val_store is not None:
         v = evaluate(run.model, val_store, bins=run.bins, soft=run.cfg.soft_lateral, speed_loss=run.cfg.speed_loss,
-                     wait_weight=run.cfg.wait_weight)
+                     wait_weight=run.cfg.wait_weight, turn_weight=run.cfg.turn_weight)
         metrics["val"] = v
         run.log.row(epoch + 1, run.step, "val", v, elapsed=time.perf_counter() - run.t_start)
     return metrics

@@ -15,12 +15,12 @@ from ocdrive_agents.training.speedbins import SpeedBins
 
 @torch.no_grad()
 def evaluate(model: OCDrivePolicy, store, batch_size: int = 256, bins: SpeedBins | None = None,
-             soft: bool = False, speed_loss: float = 0.0, wait_weight: float = 1.0) -> dict:
+             soft: bool = False, speed_loss: float = 0.0, wait_weight: float = 1.0, turn_weight: float = 1.0) -> dict:
     """Loss, accuracy and per-action accuracy (recall) of ``model`` on every frame of ``store``;
     with ``bins`` (:class:`~ocdrive_agents.training.speedbins.SpeedBins`) the 900-way future-speed
     head instead (and no per-action figures). The loss is the run's own
     (:func:`~ocdrive_agents.training.objective.row_losses`: ``soft`` labels, ``speed_loss``,
-    ``wait_weight``); the
+    ``wait_weight``, ``turn_weight``); the
     accuracy counts the argmax against the discrete label; with a speed head, ``speed_rmse`` is
     its error in m/s."""
     model.eval()
@@ -32,7 +32,7 @@ def evaluate(model: OCDrivePolicy, store, batch_size: int = 256, bins: SpeedBins
                           corner_accel=model.config.corner_accel).to(dev)
         out = model(b.image, b.boxes, b.mask, **model_inputs(b))
         logits, label = logits_of(out, bins), b.label
-        loss_sum += float(row_losses(out, b, bins, speed_loss, wait_weight).sum())
+        loss_sum += float(row_losses(out, b, bins, speed_loss, wait_weight, turn_weight).sum())
         if out.speed is not None:
             sq_speed += float((out.speed - b.speed.reshape(-1)).square().sum())
         right = logits.argmax(1) == label

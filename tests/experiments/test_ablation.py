@@ -69,3 +69,9 @@ def test_paired_differences_compare_the_same_starts():
     assert d["starts"] == 2 and d["mean"] == 0.5                 # (2 + 0) / 200 m - (1 + 0) / 200 m, per 100 m
     assert d["ci_low"] <= d["mean"] <= d["ci_high"]
     assert ablation.paired_difference(a, {"starts": {}}) is None
+
+
+def test_route_following_counts_intersections_entered():
+    rows = [diagnose.Frame(t, 1, m, "none", 3.0, 0, True, 0, d)
+            for t, (m, d) in enumerate([(5.0, 0), (1.0, 0), (-2.0, 0), (-6.0, 1), (20.0, 1), (0.5, 1), (-1.0, 1)])]
+    assert diagnose.route_following(rows) == {"intersections": 2, "deviations": 1}

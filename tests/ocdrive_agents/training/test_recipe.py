@@ -67,6 +67,9 @@ def test_row_losses_are_cross_entropy_plus_the_weighted_speed_error():
     standing = b._replace(speed=torch.tensor([[0.0], [0.0], [0.2], [3.0], [0.1]]), soft=None)
     weighted = row_losses(out, standing, wait_weight=0.25)
     assert torch.allclose(weighted, ce * torch.tensor([1.0, 1.0, 0.25, 1.0, 0.25]))
+    # frames labelled left or right (actions 0, 7, 8) are scaled by turn_weight
+    turned = row_losses(out, standing, turn_weight=3.0)
+    assert torch.allclose(turned, ce * torch.tensor([3.0, 1.0, 1.0, 3.0, 3.0]))
 
 
 def test_recipe_drive_trains_a_policy_that_reads_commands_and_steers_softly(data, tmp_path):
