@@ -10,7 +10,7 @@ worker runs :func:`watch_parent` before the caller's own initializer, so that
   thread sees ``os.getppid()`` change within :data:`POLL_S` and calls ``os._exit(0)``. No worker
   is left running, and none prints a ``BrokenPipeError`` traceback when it finds the parent gone;
 * Ctrl-C in a terminal (which reaches the whole process group) is the parent's to handle: the
-  workers ignore ``SIGINT`` from their first instruction (they are started with it ignored), the
+  workers ignore ``SIGINT`` from their first instruction (they are started with it blocked), the
   parent stops the pool (``Pool.terminate``) and says what was kept;
 * ``multiprocessing``'s resource tracker, which frees the pool's semaphores once the parent is
   gone, does so without its "leaked semaphore objects" warning (expected after a ``kill -9``).
@@ -69,6 +69,7 @@ def watch_parent(parent: int) -> None:
     """Make this process exit, quietly, as soon as process ``parent`` (its parent) is gone; and
     leave ``SIGINT`` to the parent. Called first in every worker of :func:`start_pool`."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})     # held while it started (start_pool)
     _kill_with_parent()
     if os.getppid() != parent:              # the parent died before the kernel was asked to tell us
         os._exit(0)
@@ -89,18 +90,21 @@ def _quiet_resource_tracker() -> None:
 
 
 @contextlib.contextmanager
-def _sigint_ignored():
-    """Ignore ``SIGINT`` here while workers start: a process started with it ignored keeps it
-    ignored (Python installs no ``KeyboardInterrupt`` handler then), so a Ctrl-C while a worker
-    is still importing does not print a traceback from it either."""
+def _sigint_held():
+    """Hold ``SIGINT`` back here while workers start: it is *blocked*, not ignored, so a Ctrl-C in
+    that window stays pending and reaches this process (as ``KeyboardInterrupt``) the moment the
+    pool is up, instead of being lost. A process starts with its parent's signal mask (across
+    ``fork`` and ``exec``), so the workers start with ``SIGINT`` blocked too: a Ctrl-C while a
+    worker is still importing prints no traceback from it; :func:`watch_parent` then ignores it
+    for good, which discards one pending in the worker, and unblocks it."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 def _initialize(parent: int, initializer: Callable[..., Any] | None, initargs: Sequence[Any]) -> None:
@@ -117,7 +121,7 @@ def start_pool(processes: int, initializer: Callable[..., Any] | None = None,
     if processes < 1:
         raise ValueError(f"a pool needs at least one worker, not {processes}")
     _quiet_resource_tracker()
-    with _sigint_ignored():
+    with _sigint_held():
         return context().Pool(processes, initializer=_initialize,
                               initargs=(os.getpid(), initializer, tuple(initargs)))
 

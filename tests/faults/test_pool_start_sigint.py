@@ -1,0 +1,39 @@
+"""A Ctrl-C that arrives while a pool's workers are starting is not lost: it reaches the parent
+as soon as the pool is up (it was held back, not ignored), and the workers never see it."""
+
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from ocdrive_agents import workers
+
+
+def test_a_sigint_while_workers_start_is_delivered_afterwards():
+    with pytest.raises(KeyboardInterrupt):
+        with workers._sigint_held():
+            os.kill(os.getpid(), signal.SIGINT)          # a Ctrl-C inside the window
+            reached = True                                # ... is held back here
+        pytest.fail("the held SIGINT should have been delivered on leaving the window")
+    assert reached
+
+
+CHILD = """
+import os, signal, sys, time
+from ocdrive_agents.workers import start_pool
+pool = start_pool(1)
+pid = pool._pool[0].pid
+time.sleep(1.0)
+blocked = int(open(f"/proc/{pid}/status").read().split("SigBlk:")[1].split()[0], 16)
+ignored = int(open(f"/proc/{pid}/status").read().split("SigIgn:")[1].split()[0], 16)
+print(bool(blocked & (1 << (signal.SIGINT - 1))), bool(ignored & (1 << (signal.SIGINT - 1))))
+pool.terminate()
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_end_up_ignoring_sigint_unblocked():
+    out = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.split() == ["False", "True"]         # not blocked any more, ignored for good
