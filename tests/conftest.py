@@ -31,3 +31,20 @@ def _sb3_logs_under_pytests_temporary_folder(tmp_path_factory):
         os.environ.pop("SB3_LOGDIR", None)
     else:
         os.environ["SB3_LOGDIR"] = before
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _sigint_not_ignored():
+    """The Ctrl-C tests send SIGINT to the commands they start. A test run started in the
+    background of a non-interactive shell (``cmd &``, or under ``nohup``) has SIGINT *ignored*,
+    and every process it starts inherits that, so those commands could never see a Ctrl-C.
+    Handle SIGINT as Python normally does for the whole run; the commands started from here then
+    begin with the default disposition, as from a terminal."""
+    import signal
+
+    before = signal.getsignal(signal.SIGINT)
+    if before == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    if before == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
