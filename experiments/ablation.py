@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from ocdrive_agents import console
-from ocdrive_agents.cli import Parser, UsageError, positive_int, run_main
-from ocdrive_agents.evaluation.protocol import Protocol
+from ocdrive_agents.cli import Parser, UsageError, positive_int, run_main, seed
+from ocdrive_agents.evaluation.protocol import Protocol, add_protocol_arguments
 from ocdrive_agents.files import atomic_write_text, write_json
 from ocdrive_agents.names import SCENE_ENV_IDS, SCENES
 from ocdrive_agents.training.config import recipe
@@ -262,10 +262,8 @@ def build_parser() -> Parser:
     ap.add_argument("--models", default="sparse,baseline", help="comma-separated models (default: sparse,baseline)")
     ap.add_argument("--scenes", default=",".join(SCENES), help="comma-separated scenes (default: urban,highway)")
     ap.add_argument("--epochs", type=positive_int, default=3)
-    ap.add_argument("--rollouts", type=positive_int, default=3, help="rollouts per held-out location (default 3)")
-    ap.add_argument("--minutes", type=float, default=2.0, help="minutes per rollout (default 2)")
-    ap.add_argument("--workers", type=positive_int, default=2)
-    ap.add_argument("--seed", type=int, default=0)
+    add_protocol_arguments(ap)
+    ap.add_argument("--seed", type=seed, default=0, help="seed of the trainings and the rollouts (default 0)")
     ap.add_argument("--report-only", action="store_true",
                     help="train and drive nothing: rewrite the table from the evaluations already in --work")
     console.add_verbosity(ap)

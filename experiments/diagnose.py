@@ -32,8 +32,9 @@ from ocdrive_env.expert import Expert
 from ocdrive_env.spec import COMMANDS, FRAME_HZ
 
 from ocdrive_agents import console
-from ocdrive_agents.cli import Parser, positive_int, run_main
+from ocdrive_agents.cli import Parser, run_main
 from ocdrive_agents.driving import Hooks
+from ocdrive_agents.evaluation.protocol import add_protocol_arguments
 from ocdrive_agents.names import SCENE_ENV_IDS, SCENES
 
 TURN_WINDOW_S = 3.0
@@ -185,9 +186,7 @@ def build_parser() -> Parser:
     ap = Parser(prog="python -m experiments.diagnose", description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", required=True, type=Path, help="a trained run (ocdrive_agents.train --out)")
     ap.add_argument("--scene", choices=SCENES, default="urban")
-    ap.add_argument("--rollouts", type=positive_int, default=3, help="rollouts per held-out location (default 3)")
-    ap.add_argument("--minutes", type=float, default=2.0)
-    ap.add_argument("--workers", type=positive_int, default=2)
+    add_protocol_arguments(ap)
     ap.add_argument("--out", type=Path, default=Path("runs/diagnose"))
     console.add_verbosity(ap)
     return ap

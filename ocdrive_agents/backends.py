@@ -43,6 +43,7 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 from ocdrive_env.errors import OCDriveError
 
 from ocdrive_agents.files import TMP_SUFFIX, atomic_write
+from ocdrive_agents.workers import sigint_held
 
 KINDS: tuple[str, ...] = ("local", "ray")
 """The backends: this host's process pool, or Ray."""
@@ -143,23 +144,6 @@ def _check_reachable(address: str) -> None:
                            "`ray start --head` or fix --ray-address") from None
 
 
-@contextlib.contextmanager
-def _sigint_deferred() -> Iterator[None]:
-    """Block ``SIGINT`` while Ray starts its processes: they inherit it blocked (Ctrl-C is the
-    driver's to handle, as with the local pool), and a Ctrl-C meanwhile is delivered here after."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
-        yield
-        return
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-
-
 def connect(backend: Backend, workers: int) -> Any:
     """The ``ray`` module, initialised: a local instance of ``workers`` CPUs, or ``backend.address``'s
     cluster (once per process; later calls reuse it). Raises :class:`BackendError`."""
@@ -177,7 +161,7 @@ def connect(backend: Backend, workers: int) -> Any:
         _check_reachable(backend.address)
         kwargs["address"] = backend.address
     try:
-        with _sigint_deferred():
+        with sigint_held():                # Ray's processes start with Ctrl-C held back, as the local pool's
             ray.init(**kwargs)
     except (ConnectionError, ValueError, RuntimeError) as exc:
         where = "start a local Ray instance" if backend.address is None else f"join the Ray cluster at {backend.address}"

@@ -90,14 +90,16 @@ def _quiet_resource_tracker() -> None:
 
 
 @contextlib.contextmanager
-def _sigint_held():
-    """Hold ``SIGINT`` back here while workers start: it is *blocked*, not ignored, so a Ctrl-C in
-    that window stays pending and reaches this process (as ``KeyboardInterrupt``) the moment the
-    pool is up, instead of being lost. A process starts with its parent's signal mask (across
-    ``fork`` and ``exec``), so the workers start with ``SIGINT`` blocked too: a Ctrl-C while a
-    worker is still importing prints no traceback from it; :func:`watch_parent` then ignores it
-    for good, which discards one pending in the worker, and unblocks it."""
-    if threading.current_thread() is not threading.main_thread():
+def sigint_held():
+    """Hold ``SIGINT`` back here while child processes start (this module's pool, Ray's
+    processes): it is *blocked*, not ignored, so a Ctrl-C in that window stays pending and
+    reaches this process (as ``KeyboardInterrupt``) the moment they are up, instead of being
+    lost. A process starts with its parent's signal mask (across ``fork`` and ``exec``), so the
+    children start with ``SIGINT`` blocked too: a Ctrl-C while one is still importing prints no
+    traceback from it (a pool worker's :func:`watch_parent` then ignores it for good, which
+    discards one pending there, and unblocks it). A no-op off the main thread or where the
+    platform has no ``pthread_sigmask``."""
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
         yield
         return
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
@@ -121,9 +123,9 @@ def start_pool(processes: int, initializer: Callable[..., Any] | None = None,
     if processes < 1:
         raise ValueError(f"a pool needs at least one worker, not {processes}")
     _quiet_resource_tracker()
-    with _sigint_held():
+    with sigint_held():
         return context().Pool(processes, initializer=_initialize,
                               initargs=(os.getpid(), initializer, tuple(initargs)))
 
 
-__all__ = ["START_METHOD", "POLL_S", "context", "watch_parent", "start_pool"]
+__all__ = ["START_METHOD", "POLL_S", "context", "watch_parent", "sigint_held", "start_pool"]

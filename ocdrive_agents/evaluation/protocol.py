@@ -78,6 +78,20 @@ MAX_MINUTES = 24 * 60.0
 """The longest rollout: a simulated day."""
 
 
+def add_protocol_arguments(ap, rollouts: int = 3, minutes: float = 2.0, workers: int = 2) -> None:
+    """``--rollouts`` (per held-out location), ``--minutes`` (per rollout) and ``--workers`` with
+    these defaults, for a tool that drives the rollout protocol (``experiments.ablation``,
+    ``experiments.diagnose``)."""
+    from ocdrive_agents.cli import bounded_int, number
+
+    ap.add_argument("--rollouts", type=bounded_int(1, MAX_ROLLOUTS), default=rollouts,
+                    help=f"rollouts per held-out location, at most {MAX_ROLLOUTS} (default {rollouts})")
+    ap.add_argument("--minutes", type=number(MIN_MINUTES, MAX_MINUTES, "minutes"), default=minutes,
+                    help=f"simulated minutes per rollout, up to {MAX_MINUTES:g} (default {minutes:g})")
+    ap.add_argument("--workers", type=bounded_int(1, 256), default=workers,
+                    help=f"parallel worker processes (default {workers})")
+
+
 @dataclass(frozen=True)
 class Protocol:
     """How rollouts are run. ``PAPER`` is the paper's (10 rollouts of 10 minutes per location).

@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from ocdrive_env.control import N_ACTIONS, STOP, STRAIGHT, PIDConfig, corner_curvature, lateral_distribution
-from ocdrive_env.expert.config import EGO
+from ocdrive_env.expert.config import command_curvature
 
 from ocdrive_agents.policies import SPEED_SCALE_MPS, PolicyOutput
 from ocdrive_agents.training.speedbins import SpeedBins
@@ -69,8 +69,7 @@ def soft_labels(label: np.ndarray, expert_command: np.ndarray, speed: np.ndarray
     full turn is :func:`~ocdrive_env.control.corner_curvature` at each frame's ``speed [b]``.
     """
     steer = np.asarray(expert_command, dtype=np.float64)[:, 1]
-    # the curvature each steering asks for: command_curvature, vectorised
-    kappa = np.tan(-steer * np.radians(EGO.max_steer_deg)) / EGO.wheelbase_m
+    kappa = command_curvature(steer)                                           # [b], 1/m
     corner = corner_curvature(np.zeros(len(steer)) if speed is None else np.asarray(speed).reshape(-1),
                               turn_radius_m, corner_accel)
     lateral = lateral_distribution(kappa, 1.0 / corner)                        # [b, 3]

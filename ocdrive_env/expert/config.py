@@ -78,9 +78,11 @@ class ExpertState:
     waited_s: float = 0.0
 
 
-def command_curvature(steer: float, ego: EgoParams = EGO) -> float:
-    """Path curvature (1/m, positive = left) a steering command ``steer`` (positive right) asks for."""
-    return float(np.tan(-float(steer) * np.radians(ego.max_steer_deg)) / ego.wheelbase_m)
+def command_curvature(steer, ego: EgoParams = EGO):
+    """Path curvature (1/m, positive = left) a steering command ``steer`` (positive right) asks
+    for: a ``float`` for a number, a float64 array of its shape for an array of them."""
+    kappa = np.tan(-np.asarray(steer, dtype=np.float64) * np.radians(ego.max_steer_deg)) / ego.wheelbase_m
+    return float(kappa) if kappa.ndim == 0 else kappa
 
 
 def discretise(command, speed: float, speed_limit: float, config: ExpertConfig = ExpertConfig(),

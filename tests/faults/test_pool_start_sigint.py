@@ -13,7 +13,7 @@ from ocdrive_agents import workers
 
 def test_a_sigint_while_workers_start_is_delivered_afterwards():
     with pytest.raises(KeyboardInterrupt):
-        with workers._sigint_held():
+        with workers.sigint_held():
             os.kill(os.getpid(), signal.SIGINT)          # a Ctrl-C inside the window
             reached = True                                # ... is held back here
         pytest.fail("the held SIGINT should have been delivered on leaving the window")
