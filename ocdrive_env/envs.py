@@ -13,6 +13,8 @@ from gymnasium import spaces
 from .config import WorldConfig
 from .control import N_ACTIONS, PIDController
 from .errors import OCDriveError, check_choice
+from .expert import Expert, discretise
+from .expert.relevance import relevance_info, rows_showing
 from .locations import Location, parse_location
 from .sensors import Camera, CameraConfig, DetectorConfig, NoisyDetector, TopDownMap
 from .sensors.overlay import draw_boxes
@@ -137,7 +139,10 @@ class OCDriveEnv(gym.Env):
     (the signal whose red the ego ran this frame, or -1; :mod:`ocdrive_env.world.infractions`).
     With ``expert_labels=True`` also ``expert_action`` (the
     privileged expert's discrete action for the current state, :mod:`ocdrive_env.expert`; what
-    DAgger labels with) and ``expert_command`` (its continuous command); about 1.5 ms a frame.
+    DAgger labels with), ``expert_command`` (its continuous command), ``relevant_id`` (the first agent
+    id of the expert's *relevant object*, what sets its speed, :mod:`ocdrive_env.expert`; -1: none)
+    and ``relevant_box`` (the ``gt_boxes`` row of its largest box, -1 when none is in view); about
+    1.5 ms a frame. :meth:`relevant_rows` finds the object in both streams.
 
     ## Arguments
 
@@ -267,8 +272,6 @@ class OCDriveEnv(gym.Env):
         self._events = None
         self._command = (0.0, 0.0, 0.0)
         if self.expert_labels:
-            from .expert import Expert
-
             self._expert = self._expert or Expert()
             self._expert.reset(self, seed=episode_seed ^ 0xE)
         obs = self._observe()
@@ -345,6 +348,7 @@ class OCDriveEnv(gym.Env):
             det = self.detector.detect(frame.boxes, frame.box_ids, frame.box_class, frame.visible_fraction,
                                        (self.camera_config.height_px, self.camera_config.width_px))
             p = det.padded(MAX_BOXES)
+            self._noisy_source = det.source_id[:MAX_BOXES]
             self._noisy = (p["boxes"], p["box_mask"].astype(np.uint8), p["box_class"].astype(np.uint8),
                            p["box_score"].astype(np.float32))
         return self._noisy
@@ -360,6 +364,19 @@ class OCDriveEnv(gym.Env):
         self._require_reset("box_streams()")
         keys = ("boxes", "box_mask", "box_class", "box_score")
         return {"gt": dict(zip(keys, self._gt_boxes())), "noisy": dict(zip(keys, self._noisy_boxes()))}
+
+    def relevant_rows(self, ids) -> dict[str, np.ndarray]:
+        """``{"gt": bool[K], "noisy": bool[K]}``: the rows of :meth:`box_streams` that show any of the agent
+        ids ``ids`` (GT rows by box id, detections by source: duplicates yes, false positives never)."""
+        self._require_reset("relevant_rows()")
+        self._noisy_boxes()
+        return {"gt": rows_showing(self._last_frame.box_ids, ids, MAX_BOXES),
+                "noisy": rows_showing(self._noisy_source, ids, MAX_BOXES)}
+
+    @property
+    def expert_relevant(self) -> tuple[int, ...]:
+        """The agent ids of the expert's relevant object in the last ``info`` (``()``: none or no ``expert_labels``)."""
+        return self._expert.last.relevant if self.expert_labels and self._expert is not None else ()
 
     def _observe(self) -> dict[str, np.ndarray]:
         w = self.world
@@ -413,11 +430,11 @@ class OCDriveEnv(gym.Env):
                 "route_deviations": int(plan.deviations)}
 
     def _expert_info(self) -> dict[str, Any]:
-        from .expert import discretise
-
         cmd = self._expert.command(self.world)
+        f = self._last_frame
         return {"expert_action": discretise(cmd, self.world.ego.speed, self.world.config.speed_limit, self._expert.cfg),
-                "expert_command": tuple(float(c) for c in cmd)}
+                "expert_command": tuple(float(c) for c in cmd),
+                **relevance_info(self._expert.last.relevant, f.box_ids, f.boxes, MAX_BOXES)}
 
     def debug_view(self, scale: int = 3) -> np.ndarray:
         """The camera (scaled up) with its boxes, beside a top-down map around the ego."""
@@ -439,7 +456,6 @@ class OCDriveEnv(gym.Env):
 
 BOX_CLASS_MAX = len(KIND_NAMES) - 1
 """The largest box class (:data:`~ocdrive_env.world.scene.KIND_NAMES`)."""
-
 
 MAX_CONTACTS = 8
 """Slots of ``info["collided_ids"]`` (padded with -1)."""

@@ -19,7 +19,7 @@ from ocdrive_env.errors import OCDriveError
 from ocdrive_env.spec import IMAGE_SIZE
 
 from ocdrive_agents.data.episodes import (ENV_SCENES, FRAME_FIELDS, FUTURE_FRAMES, Episode, EpisodeRecorder,
-                                          episode_attrs, episode_seconds, fits)
+                                          episode_attrs, episode_seconds, fits, relevance_columns)
 from ocdrive_agents.driving import Hooks, SeparateCollisions, drive
 
 #: per-frame columns of the aggregate besides FRAME_FIELDS (and the writer's EXTRA_FIELDS)
@@ -106,7 +106,7 @@ class _MixtureRecorder(EpisodeRecorder):
         return {"label": int(info["expert_action"]),
                 "expert_command": np.asarray(info["expert_command"], dtype=np.float64),
                 "executed_command": command, "round": self.round, "expert_acted": not driver_acted,
-                "learner_action": learner_action}
+                "learner_action": learner_action, **relevance_columns(self.env, self.env.expert_relevant)}
 
 
 def _check_env(spec: MixtureSpec, env: OCDriveEnv) -> None:
@@ -125,7 +125,8 @@ def drive_mixture_episode(spec: MixtureSpec, learner, env: OCDriveEnv | None = N
 
     Every frame records :data:`~ocdrive_agents.data.episodes.FRAME_FIELDS` as a demonstration does
     (``label`` and ``expert_command``: the expert's for the state the frame shows, whoever
-    acted; ``executed_command``: what was executed; ``noise``/``after_noise`` false) plus
+    acted; ``executed_command``: what was executed; ``noise``/``after_noise`` false; the
+    ``relevant_*`` fields: the expert's relevant object of that state) plus
     :data:`DAGGER_FIELDS`. On a collision the bodies are separated, the state observed again
     (:func:`after_collision`) and driving goes on.
 

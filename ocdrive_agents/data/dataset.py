@@ -94,6 +94,9 @@ class Source(NamedTuple):
     infos: list[dict]
 
 
+RELEVANCE_FIELDS: tuple[str, ...] = ("relevant_id", "gt_relevant", "noisy_relevant")
+"""The frame fields of the expert's relevant object (:meth:`Dataset.relevance`)."""
+
 SHARED_SETTINGS: tuple[str, ...] = ("kind", "env_id", "scene", "episode_s", "episode_frames", "image_size",
                                     "driver", "noise", "expert")
 """What datasets read as one must share (their seeds, sizes and locations may differ)."""
@@ -433,6 +436,21 @@ class Dataset:
         not: the field is absent, never invented."""
         return "command" in self.field_info
 
+    @property
+    def has_relevance(self) -> bool:
+        """Whether the frames carry the expert's relevant object (:data:`RELEVANCE_FIELDS`).
+        Datasets collected before it was recorded do not: the fields are absent, never invented."""
+        return all(name in self.field_info for name in RELEVANCE_FIELDS)
+
+    def relevance(self, indices) -> dict[str, np.ndarray]:
+        """The expert's relevant object at frames ``indices [n]``: ``relevant_id`` ``int64[n]`` (its
+        first agent id, -1 none), ``gt_relevant`` and ``noisy_relevant`` ``uint8[n, K]`` (1 on the box
+        rows of that stream showing it; :func:`ocdrive_agents.data.episodes.relevance_columns`)."""
+        if not self.has_relevance:
+            raise DatasetError(f"{self.directory} was collected before relevant objects were recorded; collect it "
+                               "again with python -m ocdrive_agents.collect")
+        return self.get(indices, RELEVANCE_FIELDS)
+
     # -- selections
     def flagged(self) -> np.ndarray:
         """``bool[len(self)]``: frames under injected noise or within the frames after it."""
@@ -480,4 +498,4 @@ class Dataset:
 __all__ = ["SCHEMA_VERSION", "MANIFEST_NAME", "DatasetError", "ShardWriter", "write_manifest", "read_manifest",
            "open_dataset", "combine_sources", "Source", "SHARED_SETTINGS", "verify_dataset", "Dataset", "check_shard", "verify_shard", "shard_name", "EXTRA_FIELDS",
            "EPISODE_COLUMNS", "dataset_files", "add_columns", "copy_shard", "rewrite_shard", "lock_directory",
-           "resume_hint", "KIND_COLLECTION", "KIND_DAGGER"]
+           "resume_hint", "KIND_COLLECTION", "KIND_DAGGER", "RELEVANCE_FIELDS"]

@@ -6,9 +6,12 @@ privileged expert (:mod:`ocdrive_env.expert`) with periodic noise injection
 speed, the route command the frame's observation carried (``command``, an index of
 :data:`~ocdrive_env.spec.COMMANDS`), the expert's label and commands, the noise flags, the pose,
 the time, collisions, the env's reward of the step that led to the frame (``reward``, 0 at the
-first frame) and the future speeds (:data:`FRAME_FIELDS`). Datasets collected before
-route commands existed have no ``command`` column; they still open, and say so
-(:attr:`~ocdrive_agents.data.dataset.Dataset.has_commands`). The expert's *clean* command is what is labelled; the
+first frame), the future speeds and the expert's relevant object (:data:`FRAME_FIELDS`:
+``relevant_id``, its first agent id or -1, and ``gt_relevant`` / ``noisy_relevant``, 1 on the box
+rows of each stream that show it; :func:`relevance_columns`). Datasets collected before route
+commands (or relevant objects) existed have no ``command`` (or ``relevant_*``) columns; they still
+open, and say so (:attr:`~ocdrive_agents.data.dataset.Dataset.has_commands`,
+:attr:`~ocdrive_agents.data.dataset.Dataset.has_relevance`). The expert's *clean* command is what is labelled; the
 executed command carries the noise.
 
 The episode is the one driving loop (:func:`ocdrive_agents.driving.drive`) with the
@@ -60,6 +63,9 @@ FRAME_FIELDS: dict[str, tuple[str, tuple]] = {
     "collision": ("bool", ()),
     "reward": ("float32", ()),
     "future_speed": ("float32", (2,)),
+    "relevant_id": ("int64", ()),
+    "gt_relevant": ("uint8", ("K",)),
+    "noisy_relevant": ("uint8", ("K",)),
 }
 
 
@@ -169,6 +175,17 @@ def record_frame(out: dict, t: int, env: OCDriveEnv, obs: dict, info: dict, pose
     out["reward"][t] = step_reward(info["distance_m"], info["new_collision"], info["offroad"], env.world_config.dt)
 
 
+def relevance_columns(env: OCDriveEnv, ids) -> dict[str, np.ndarray | int]:
+    """The relevance fields of the current frame for the expert's relevant object ``ids`` (agent
+    ids, :attr:`~ocdrive_env.expert.config.ExpertState.relevant`): ``relevant_id`` (the first, or
+    -1), ``gt_relevant`` and ``noisy_relevant`` (``uint8[K]``, 1 on the rows showing it;
+    :meth:`~ocdrive_env.envs.OCDriveEnv.relevant_rows`)."""
+    ids = tuple(ids)
+    rows = env.relevant_rows(ids)
+    return {"relevant_id": int(ids[0]) if ids else -1, "gt_relevant": rows["gt"].astype(np.uint8),
+            "noisy_relevant": rows["noisy"].astype(np.uint8)}
+
+
 class EpisodeRecorder(Hooks):
     """Records an episode as :func:`~ocdrive_agents.driving.drive` drives it: the poses of
     ``frames + FUTURE_FRAMES`` frames (the future speeds look ahead) and, for the first ``frames``,
@@ -253,7 +270,7 @@ class _DemoRecorder(EpisodeRecorder):
     def columns(self, t, obs, info, action, command, driver_acted) -> dict:
         d = self.demonstrator
         return {"label": d.label, "expert_command": d.command, "executed_command": command, "noise": d.noisy,
-                "after_noise": d.after}
+                "after_noise": d.after, **relevance_columns(self.env, d.expert.last.relevant)}
 
 
 def drive_episode(spec: EpisodeSpec, progress=None, env: OCDriveEnv | None = None) -> Episode:

@@ -17,7 +17,9 @@ One Minari episode per recorded episode of ``T`` frames:
   off-road penalties; datasets collected before rewards were recorded cannot be exported);
 * ``terminations`` all false, ``truncations`` true on the last step (episodes end on time);
 * ``infos`` (``T`` rows): ``executed_command``, ``expert_command``, ``noise``, ``after_noise``,
-  ``pose``, ``time_s``, ``collision``.
+  ``pose``, ``time_s``, ``collision`` and, when recorded, the expert's relevant object:
+  ``relevant_id`` (its first agent id, -1 none) and ``relevant`` (``uint8[K]``, 1 on the rows of
+  the exported box stream that show it).
 
 Images are stored losslessly (no JPEG encoding). The dataset is built in a temporary folder of
 the Minari root and moved into place when complete, so an interrupted export leaves no dataset
@@ -42,7 +44,8 @@ from ocdrive_agents import console
 from ocdrive_agents.data.dataset import Dataset, open_dataset
 
 FORMATS = ("minari",)
-INFO_FIELDS = ("executed_command", "expert_command", "noise", "after_noise", "pose", "time_s", "collision")
+INFO_FIELDS = ("executed_command", "expert_command", "noise", "after_noise", "pose", "time_s", "collision",
+               "relevant_id")
 BOX_KEYS = ("boxes", "box_mask", "box_class", "box_score")
 TMP_ROOT = ".ocdrive-export-tmp"
 
@@ -78,7 +81,8 @@ def episode_buffers(ds: Dataset, space, boxes: str):
     from minari.data_collector.episode_buffer import EpisodeBuffer
 
     wanted = set(space.spaces) - set(BOX_KEYS) | {f"{boxes}_{k}" for k in BOX_KEYS}
-    fields = sorted((wanted | {"label", "reward"} | set(INFO_FIELDS)) & set(ds.field_info))
+    relevant = f"{boxes}_relevant"
+    fields = sorted((wanted | {"label", "reward", relevant} | set(INFO_FIELDS)) & set(ds.field_info))
     for j, ep in enumerate(ds.episodes):
         n = int(ep["length"])
         if n < 2:
@@ -86,11 +90,14 @@ def episode_buffers(ds: Dataset, space, boxes: str):
         rows = ds.get(np.arange(ep["start"], ep["start"] + n), fields)
         trunc = np.zeros(n - 1, bool)
         trunc[-1] = True
+        infos = {k: rows[k] for k in INFO_FIELDS if k in rows}
+        if relevant in rows:
+            infos["relevant"] = rows[relevant]
         yield EpisodeBuffer(
             id=None, seed=int(ep["seed"]), options={"location": str(ep["location"])},
             observations=_observations(rows, space, boxes), actions=rows["label"][:-1].astype(np.int64),
             rewards=rows["reward"][1:].astype(np.float64).tolist(), terminations=np.zeros(n - 1, bool).tolist(),
-            truncations=trunc.tolist(), infos={k: rows[k] for k in INFO_FIELDS if k in rows})
+            truncations=trunc.tolist(), infos=infos)
 
 
 def export_minari(data: str | os.PathLike | Sequence[str | os.PathLike], dataset_id: str, boxes: str = "gt",

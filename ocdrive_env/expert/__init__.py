@@ -30,6 +30,16 @@ How it drives, each frame (:meth:`Expert.act`, :mod:`.driver`):
    conflicting path free. On the highway it changes lanes past a slower leader when the gaps
    ahead and behind are safe.
 
+**The relevant object.** Every constraint on the speed names the object behind it, as agent ids
+(those of :meth:`~ocdrive_env.world.sim.World.agents` and ``info["gt_boxes"]["ids"]``): a vehicle
+or pedestrian in the corridor its own id, a red or yellow light the ids of its signal's heads, a
+busy crosswalk the pedestrians in the ego's stretch of it, a stop line the ego may not cross yet
+nothing (a rule, not something to see). The constraint that binds (its IDM acceleration is the
+lowest, below the free one) is the frame's *relevant object*,
+:attr:`ExpertState.relevant <ocdrive_env.expert.config.ExpertState>`: ``()`` while driving
+free, slowing for a curve, or held by a plain stop line. :mod:`.relevance` finds it in the box
+rows; the env reports it in ``info`` (``relevant_id``, ``relevant_box``) with ``expert_labels``.
+
 The output is the continuous command ``(throttle, steer, brake)``; :func:`discretise`
 (:mod:`.config`) maps it to one of the 9 actions of :mod:`ocdrive_env.control` with the
 documented thresholds of :class:`ExpertConfig`.

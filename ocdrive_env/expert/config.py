@@ -67,7 +67,13 @@ class ExpertConfig:
 
 @dataclass
 class ExpertState:
-    """What the expert decided in its last frame (for labels, logging and pictures)."""
+    """What the expert decided in its last frame (for labels, logging and pictures).
+
+    ``relevant``: the agent ids (those of :meth:`~ocdrive_env.world.sim.World.agents`) of the
+    object the expert reacts to, its *relevant object*: the road user, light or crosswalk whose
+    constraint set the speed (:mod:`ocdrive_env.expert`); ``()`` when nothing did (free driving,
+    a curve) or when a rule with nothing to see did (a stop line it may not cross yet).
+    """
 
     curvature: float = 0.0
     target_speed: float = 0.0
@@ -76,6 +82,7 @@ class ExpertState:
     lane: int = -1
     committed: int = -1         # connector it is committed to, or -1
     waited_s: float = 0.0
+    relevant: tuple[int, ...] = ()
 
 
 def command_curvature(steer, ego: EgoParams = EGO):

@@ -82,12 +82,12 @@ class Expert:
         v = e.speed
         kappa, steer = self._pure_pursuit(w, P, v)
         v0, reason = self._free_speed(w, P, A)
-        a, reason = self._acceleration(w, P, A, s0, v, v0, reason, dt)
+        a, reason, relevant = self._acceleration(w, P, A, s0, v, v0, reason, dt)
         throttle, brake = _pedals(a, v, w.ego_params)
         self.lane_changer.tick(dt)
         self.last = ExpertState(curvature=float(kappa), target_speed=float(max(0.0, v + a * self.cfg.label_horizon_s)),
                                 accel=a, reason=reason, lane=int(route.lanes[0]), committed=route.committed,
-                                waited_s=self.right_of_way.waited)
+                                waited_s=self.right_of_way.waited, relevant=relevant)
         return np.array([throttle, steer, brake], dtype=np.float64)
 
     def _pure_pursuit(self, w, P: np.ndarray, v: float) -> tuple[float, float]:
@@ -140,19 +140,21 @@ class Expert:
         return v0, reason
 
     def _acceleration(self, w, P: np.ndarray, A: np.ndarray, s0: float, v: float, v0: float, reason: str,
-                      dt: float) -> tuple[float, str]:
+                      dt: float) -> tuple[float, str, tuple[int, ...]]:
         """The IDM acceleration towards ``v0`` against the nearest constraint (road users in the
-        corridor, stop lines, busy crosswalks) and what limits it."""
+        corridor, stop lines, busy crosswalks), what limits it, and the agent ids of the binding
+        constraint's object (the relevant object; ``()`` when no constraint binds)."""
         cfg, p = self.cfg, w.ego_params
         half = p.length_m / 2
         constraints = obstacles(w, cfg, P, A, v)
         constraints += self.right_of_way.rules(w, self.route, s0, v, dt)
         a = _idm(v, v0, np.inf, 0.0, cfg)
-        for gap, vl, why in constraints:
+        relevant: tuple[int, ...] = ()
+        for gap, vl, why, ids in constraints:
             ai = _idm(v, v0, gap - half, v - vl, cfg)
             if ai < a:
-                a, reason = ai, why
-        return float(np.clip(a, -p.max_brake, cfg.accel_max)), reason
+                a, reason, relevant = ai, why, ids
+        return float(np.clip(a, -p.max_brake, cfg.accel_max)), reason, relevant
 
 
 def _pedals(a: float, v: float, p) -> tuple[float, float]:

@@ -2,7 +2,10 @@
 seconds (vehicles along their own routes, pedestrians straight ahead), and each one that is in
 the ego's corridor along the path, now or later, becomes a constraint on the expert's speed.
 
-A constraint is ``(gap, leader speed along the path, reason)``: the IDM then keeps the gap.
+A constraint is ``(gap, leader speed along the path, reason, ids)``: the IDM then keeps the gap;
+``ids`` (a tuple of agent ids, those of :meth:`~ocdrive_env.world.sim.World.agents`) names the
+object behind it, here the vehicle's or pedestrian's own id (the right-of-way rules name a
+light's heads, the pedestrians on a crosswalk, or nothing).
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ PREDICTION_TIMES_S = np.array([0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0])
 PEDESTRIAN_SIZE_M = (0.45, 0.55)
 """Length and width of a pedestrian's footprint."""
 
-Constraint = tuple[float, float, str]
+Constraint = tuple[float, float, str, tuple[int, ...]]
 
 
 def obstacles(w, cfg: ExpertConfig, P: np.ndarray, A: np.ndarray, v: float) -> list[Constraint]:
@@ -36,8 +39,8 @@ def obstacles(w, cfg: ExpertConfig, P: np.ndarray, A: np.ndarray, v: float) -> l
 
 
 def _predicted(w, reach: float, times: np.ndarray) -> list[tuple]:
-    """``(kind, future poses [n, T, 3], speeds [n], lengths [n], widths [n])`` of the vehicles and
-    of the pedestrians on the roadway within ``reach + 10`` m of the ego."""
+    """``(kind, future poses [n, T, 3], speeds [n], lengths [n], widths [n], ids int64[n])`` of the
+    vehicles and of the pedestrians on the roadway within ``reach + 10`` m of the ego."""
     e = w.ego
     groups = []
     tr = w.traffic
@@ -45,7 +48,7 @@ def _predicted(w, reach: float, times: np.ndarray) -> list[tuple]:
         near = np.nonzero(np.hypot(tr.xy[:, 0] - e.x, tr.xy[:, 1] - e.y) < reach + 10)[0]
         if len(near):
             fut = traffic_future(w, near, times)        # [n, T, 3]
-            groups.append((KIND_NAMES[VEHICLE], fut, tr.v[near], tr.length[near], tr.width[near]))
+            groups.append((KIND_NAMES[VEHICLE], fut, tr.v[near], tr.length[near], tr.width[near], tr.ids[near]))
     peds = w.pedestrians
     if peds is not None and len(peds):
         near = np.nonzero(np.hypot(peds.xy[:, 0] - e.x, peds.xy[:, 1] - e.y) < reach + 10)[0]
@@ -62,16 +65,17 @@ def _predicted(w, reach: float, times: np.ndarray) -> list[tuple]:
             fut[..., 2] = h[:, None]
             length, width = PEDESTRIAN_SIZE_M
             groups.append((KIND_NAMES[PEDESTRIAN], fut, vel, np.full(len(near), length),
-                           np.full(len(near), width)))
+                           np.full(len(near), width), peds.ids[near]))
     return groups
 
 
 def _in_corridor(cfg: ExpertConfig, kind: str, fut: np.ndarray, vel: np.ndarray, length: np.ndarray,
-                 width: np.ndarray, P: np.ndarray, A: np.ndarray, hp: np.ndarray, half_w: float, v: float,
-                 times: np.ndarray) -> list[Constraint]:
-    """Constraints from one group of predicted road users: one in the corridor now is a leader
-    (moving our way) or an obstacle; one entering it later is stopped short of unless the ego
-    passes first. ``hp [n]``: the path's headings; ``half_w``: the ego's half width."""
+                 width: np.ndarray, ids: np.ndarray, P: np.ndarray, A: np.ndarray, hp: np.ndarray, half_w: float,
+                 v: float, times: np.ndarray) -> list[Constraint]:
+    """Constraints from one group of predicted road users (``ids [n]`` their agent ids): one in
+    the corridor now is a leader (moving our way) or an obstacle; one entering it later is stopped
+    short of unless the ego passes first. ``hp [n]``: the path's headings; ``half_w``: the ego's
+    half width."""
     reach = A[-1]
     n, T = fut.shape[:2]
     q = fut[..., :2].reshape(-1, 2)
@@ -106,12 +110,12 @@ def _in_corridor(cfg: ExpertConfig, kind: str, fut: np.ndarray, vel: np.ndarray,
         if t0 == 0:
             # in the corridor now: a leader (moving our way) or an obstacle
             vl = float(max(along_v[r, 0], 0.0))
-            out.append((gap, vl if kind == KIND_NAMES[VEHICLE] else 0.0, kind))
+            out.append((gap, vl if kind == KIND_NAMES[VEHICLE] else 0.0, kind, (int(ids[r]),)))
         else:
             # enters the corridor later: stop short of where it enters unless we pass first
             t = times[t0]
             if gap < v * t + 0.5 * cfg.accel_max * t * t + 6.0:   # we could be there by then
-                out.append((gap, 0.0, f"{kind}-crossing"))
+                out.append((gap, 0.0, f"{kind}-crossing", (int(ids[r]),)))
     return out
 
 

@@ -13,12 +13,19 @@ on green it yields only to the oncoming traffic of its own green), the exit cros
 and the exit lane has room (the rules the traffic itself obeys); after waiting ``max_wait_s``
 (time before a red or yellow light does not count) it stops yielding to approaching traffic but
 still needs every conflicting path free. It stops before a busy crosswalk ahead.
+
+Each constraint names what it stops for (its ``ids``, agent ids of
+:meth:`~ocdrive_env.world.sim.World.agents`): a red or yellow light its signal's heads
+(:mod:`ocdrive_env.world.signal_heads`), a busy crosswalk the pedestrians in the ego's stretch
+of it; a stop line the ego may not cross yet names nothing (a rule, not an object to see).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from ocdrive_env.world.pedestrians import CROSS
+from ocdrive_env.world.signal_heads import head_table
 from ocdrive_env.world.signals import GREEN, NO_LIGHT, RED, YELLOW, held_by_light
 
 from .config import ExpertConfig
@@ -56,11 +63,13 @@ class RightOfWay:
         bands = w.traffic.bands
         # per lane stretch of each crosswalk (ocdrive_env.world.crossings): the ego waits only
         # for pedestrians in, or stepping into, its own lane
-        busy = bands.busy(*w.pedestrians.on_crossings()) if w.pedestrians is not None else np.zeros(len(bands), bool)
-        return self._crosswalks(w, route, s0, busy) + self._stop_line(w, route, s0, v, dt, busy)
+        walkers = w.pedestrians.on_crossings() if w.pedestrians is not None else None
+        busy = bands.busy(*walkers) if walkers is not None else np.zeros(len(bands), bool)
+        return self._crosswalks(w, route, s0, busy, walkers) + self._stop_line(w, route, s0, v, dt, busy)
 
-    def _crosswalks(self, w, route: Route, s0: float, busy: np.ndarray) -> list[Constraint]:
-        """Busy crosswalks ahead on the route (not once on them)."""
+    def _crosswalks(self, w, route: Route, s0: float, busy: np.ndarray, walkers) -> list[Constraint]:
+        """Busy crosswalks ahead on the route (not once on them); ``walkers``: what
+        :meth:`~ocdrive_env.world.pedestrians.Pedestrians.on_crossings` gave (for their ids)."""
         cfg, info, L = self.cfg, w.lane_info, w.lanes
         out = []
         base = -s0
@@ -72,7 +81,8 @@ class RightOfWay:
                     d_front = base + a
                     d_back = base + b
                     if d_back > -front and d_front > front - 0.3:
-                        out.append((d_front + cfg.min_gap_m - cfg.stop_margin_m, 0.0, "crosswalk"))
+                        out.append((d_front + cfg.min_gap_m - cfg.stop_margin_m, 0.0, "crosswalk",
+                                    _walkers_in(w, of_lane[ln][j], walkers)))
             base += L.length[ln]
             if base > CROSSWALK_LOOKAHEAD_M:
                 break
@@ -99,8 +109,8 @@ class RightOfWay:
         if light:
             route.committed = -1
             self.block = light
-            return [(gap, 0.0, light)]
-        stop = (gap, 0.0, "stop-line")
+            return [(gap, 0.0, light, signal_head_ids(w, cur))]
+        stop = (gap, 0.0, "stop-line", ())
         out = []
         if route.committed != con:
             decide = to_line - front < max(v * v / (2 * cfg.decel_comfort) + 6.0, 8.0)
@@ -191,3 +201,30 @@ class RightOfWay:
         if lane_light is not None and coming.any():
             coming &= ~tr.held_by_light(lane_light)[rows]
         return bool(coming.any())
+
+
+def signal_head_ids(w, lane: int) -> tuple[int, ...]:
+    """The agent ids of the heads of the signal governing road ``lane`` of world ``w`` (``()``
+    when no signal governs it)."""
+    signals = getattr(w, "signals", None)
+    sig = int(signals.lane_signal[lane]) if signals is not None else -1
+    if sig < 0:
+        return ()
+    tab = head_table(signals)
+    return tuple(int(i) for i in tab.agents.ids[tab.signal == sig])
+
+
+def _walkers_in(w, band: int, walkers) -> tuple[int, ...]:
+    """The agent ids of the pedestrians that make crosswalk stretch ``band`` busy (each one's
+    :meth:`~ocdrive_env.world.crossings.CrosswalkBands.busy` alone); ``walkers``: the
+    ``(xy, heading, speed, crosswalk)`` of the pedestrians on a crossing, or ``None``."""
+    if walkers is None:
+        return ()
+    peds, bands = w.pedestrians, w.traffic.bands
+    ids = peds.ids[peds.state == CROSS]
+    xy, heading, speed, cw = walkers
+    out = []
+    for k in np.nonzero(cw == bands.cw[band])[0]:
+        if bands.busy(xy[k:k + 1], heading[k:k + 1], speed[k:k + 1], cw[k:k + 1])[band]:
+            out.append(int(ids[k]))
+    return tuple(out)
