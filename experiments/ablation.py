@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -88,15 +87,11 @@ def training_levers(levers: dict) -> dict:
 
 
 def with_execution(run: Path, lateral: str, out: Path) -> Path:
-    """A copy of the checkpoint ``run`` in ``out`` executed with ``lateral`` (same weights)."""
-    from ocdrive_agents.policies import load_checkpoint, save_checkpoint
+    """A copy of the checkpoint ``run`` in ``out`` executed with ``lateral`` (same weights;
+    :func:`~ocdrive_agents.policies.checkpoint.executed_copy`)."""
+    from ocdrive_agents.policies.checkpoint import executed_copy
 
-    if not (out / "config.json").exists():
-        model, extra = load_checkpoint(run)
-        model.config = model.config.replace(lateral=lateral)
-        save_checkpoint(out, model, extra={**extra, "executed_as": lateral})
-        shutil.copy2(run / "train.json", out / "train.json")
-    return out
+    return executed_copy(run, out, extra={"executed_as": lateral}, lateral=lateral)
 
 
 def trained_folder(work: Path, scene: str, model: str, levers: dict) -> Path:

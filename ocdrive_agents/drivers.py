@@ -96,8 +96,10 @@ class PolicyDriver:
     route command and the speed where the model reads them). A model executed otherwise than by
     the argmax at the PID's corners (its config's ``lateral`` is ``expected`` or ``hybrid``, or
     its ``corner_accel`` > 0) returns a :class:`~ocdrive_env.control.SoftAction` of its softmax
-    (:func:`~ocdrive_env.control.soft_action` at the corner of the current speed). ``last`` holds
-    the model's output of the last frame (weights, attention)."""
+    (:func:`~ocdrive_env.control.soft_action` at the corner of the current speed). A model whose
+    config's ``drop_top`` is k > 0 is run twice a frame: once to rank the boxes, then without its
+    k boxes of highest weight (:func:`top_boxes`), and acts on the second run. ``last`` holds
+    the output acted on in the last frame (weights, attention)."""
 
     action_mode = "discrete"
 
@@ -114,28 +116,49 @@ class PolicyDriver:
     def act(self, obs, env) -> int:
         t = self.torch
         command = obs.get("command")
-        with t.no_grad():
-            out = self.model(t.from_numpy(obs["image"][None]), t.from_numpy(obs["boxes"][None]),
-                             t.from_numpy(obs["box_mask"][None].astype(np.bool_)),
-                             speed=t.from_numpy(obs["speed"][None]),
-                             command=None if command is None else t.from_numpy(np.asarray(command)[None]))
-        self.last = out
+        image, boxes = t.from_numpy(obs["image"][None]), t.from_numpy(obs["boxes"][None])
+        mask = obs["box_mask"][None].astype(np.bool_)
+        inputs = {"speed": t.from_numpy(obs["speed"][None]),
+                  "command": None if command is None else t.from_numpy(np.asarray(command)[None])}
         cfg = self.model.config
+        with t.no_grad():
+            out = self.model(image, boxes, t.from_numpy(mask), **inputs)
+            if cfg.drop_top > 0 and out.weights is not None:
+                mask = mask & ~top_boxes(out.weights.numpy(), mask, obs["boxes"][None], cfg.drop_top)
+                out = self.model(image, boxes, t.from_numpy(mask), **inputs)
+        self.last = out
         if cfg.lateral == "argmax" and cfg.corner_accel == 0:
             return int(out.logits[0].argmax())
         kappa = corner_curvature(float(obs["speed"][0]), env.pid.cfg.turn_radius_m, cfg.corner_accel)
         return soft_action(t.softmax(out.logits[0].double(), 0).numpy(), 1.0 / float(kappa), cfg.lateral)
 
 
+def top_boxes(weights: np.ndarray, mask: np.ndarray, boxes: np.ndarray, k: int) -> np.ndarray:
+    """``bool [B, K]``: the ``k`` real boxes (``mask [B, K]``) of highest ``weights [B, K]`` in
+    each frame (all of them where a frame has fewer), ties broken by the larger box (area of
+    ``boxes [B, K, 4]`` xyxy), then the lower index: so the heuristic model, whose kept boxes weigh
+    the same, ranks them by size. What ``drop_top`` removes and the selection study ranks by."""
+    mask = np.asarray(mask, bool)
+    weights, boxes = np.asarray(weights, np.float64), np.asarray(boxes, np.float64)
+    area = np.clip(boxes[..., 2] - boxes[..., 0], 0, None) * np.clip(boxes[..., 3] - boxes[..., 1], 0, None)
+    order = np.lexsort((-area, -np.where(mask, weights, -np.inf)), axis=-1)     # stable: then by index
+    rank = np.empty_like(order)
+    np.put_along_axis(rank, order, np.arange(order.shape[-1])[None].repeat(len(order), 0), axis=-1)
+    return (rank < int(k)) & mask
+
+
 def execution(driver: Driver) -> dict | None:
     """How a trained policy's output is executed, where that is not the paper's argmax at the
-    PID's own corners (``{"lateral": ..., "corner_accel": ...}``); None otherwise."""
+    PID's own corners on every box (``{"lateral": ..., "corner_accel": ...}`` where those are not
+    the paper's, ``"drop_top": k`` where the k top-weighted boxes are dropped); None otherwise."""
     if not isinstance(driver, PolicyDriver):
         return None
     c = driver.model.config
-    if c.lateral == "argmax" and c.corner_accel == 0:
-        return None
-    return {"lateral": c.lateral, "corner_accel": c.corner_accel}
+    paper = c.lateral == "argmax" and c.corner_accel == 0
+    doc = {} if paper else {"lateral": c.lateral, "corner_accel": c.corner_accel}
+    if c.drop_top:
+        doc["drop_top"] = c.drop_top
+    return doc or None
 
 
 DEFAULT_IMAGE_SIZE: tuple[int, int] = (96, 160)

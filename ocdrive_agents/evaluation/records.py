@@ -5,7 +5,7 @@
 
 * ``rollout`` (``k``) and ``agent``: what drove it, :func:`agent_record`: the model name, the
   SHA-256 of its checkpoint's weights file (``None`` for a reference driver, which has none), how
-  its output is executed (``execution``, only where it is not the argmax), the box stream, the
+  its output is executed (``execution``, only where it is not the argmax on every box), the box stream, the
   camera size and the protocol of one rollout (all of it but the number of rollouts);
 * ``wall_s`` and ``frames_per_s``: how long it took (:data:`TIMING_KEYS`, the only fields that
   differ between two runs of the same rollout);
@@ -53,8 +53,9 @@ def agent_record(model: str, checkpoint_sha256: str | None, boxes: str, image_si
                  protocol: dict, execution: dict | None = None) -> dict:
     """The ``agent`` of a rollout record (see the module docstring); ``protocol`` is
     :func:`~ocdrive_agents.evaluation.protocol.rollout_protocol`; ``execution``: how a policy's
-    output is executed where that is not the paper's argmax (its config's ``lateral`` and
-    ``corner_accel``): the same weights executed otherwise are another agent."""
+    output is executed where that is not the paper's argmax on every box (its config's ``lateral``
+    and ``corner_accel``, and ``drop_top``: :func:`~ocdrive_agents.drivers.execution`): the same
+    weights executed otherwise are another agent."""
     record = {"model": model, "checkpoint_sha256": checkpoint_sha256, "boxes": boxes,
               "image_size": [int(image_size[0]), int(image_size[1])], "protocol": dict(protocol)}
     if execution:
@@ -90,7 +91,11 @@ def read_record(path: Path) -> tuple[str, dict | None]:
 
 def _show(key: str, value: Any) -> str:
     if key == "execution":
-        return "the argmax execution" if not value else f"{value.get('lateral')} execution"
+        if not value:
+            return "the argmax execution"
+        dropped = f" without its top {value['drop_top']} boxes" if value.get("drop_top") else ""
+        lateral = value.get("lateral")
+        return (f"{lateral} execution" if lateral else "the argmax execution") + dropped
     if key == "checkpoint_sha256":
         return "no checkpoint" if value is None else f"weights sha256 {str(value)[:12]}"
     if key == "image_size" and isinstance(value, list) and len(value) == 2:

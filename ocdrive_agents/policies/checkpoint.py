@@ -17,6 +17,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -195,6 +196,48 @@ def load_checkpoint(directory: str | os.PathLike, device: str | torch.device = "
     return model.to(device).eval(), extra
 
 
+EXECUTION_FIELDS: tuple[str, ...] = ("lateral", "drop_top")
+"""The :class:`ModelConfig` fields that say how a model is executed and change neither its
+training nor its network: a copy of a checkpoint that changes only these is the same weights."""
+
+
+def executed_copy(run: str | os.PathLike, out: str | os.PathLike, extra: Mapping[str, Any] | None = None,
+                  beside: tuple[str, ...] = ("train.json",), **execution: Any) -> Path:
+    """A copy of the checkpoint ``run`` in ``out`` executed as ``execution`` says (fields of
+    :data:`EXECUTION_FIELDS`, e.g. ``drop_top=5``): the same weights (the same bytes, so the same
+    SHA-256), its config changed there, ``extra`` added to its metadata, and the files named in
+    ``beside`` (the training summary) copied where ``run`` has them. An ``out`` that already holds
+    this copy (the same config and weights) is kept as it is; anything else there is replaced."""
+    other = sorted(set(execution) - set(EXECUTION_FIELDS))
+    if other:
+        raise ModelError(f"executed_copy changes only how a model is executed ({', '.join(EXECUTION_FIELDS)}), "
+                         f"not {', '.join(other)}; train another model for those")
+    run, out = Path(run), Path(out)
+    config, _, checksum = _read_config(run)
+    wanted = config.replace(**execution)
+    if (out / CONFIG_FILE).is_file():
+        try:
+            have, _, have_sum = _read_config(out)
+            if have == wanted and have_sum == checksum and checksum is not None:
+                return out
+        except CheckpointError:
+            pass                                                         # a damaged copy: written again
+    model, meta = load_checkpoint(run)
+    model.config = wanted
+    save_checkpoint(out, model, extra={**meta, **dict(extra or {})})
+    for name in beside:
+        if (run / name).is_file():
+            shutil.copy2(run / name, out / name)
+    return out
+
+
+def with_drop_top(run: str | os.PathLike, k: int, out: str | os.PathLike) -> Path:
+    """A copy of the checkpoint ``run`` in ``out`` executed with ``drop_top=k`` (its ``k``
+    top-weighted boxes dropped every frame; see :class:`~ocdrive_agents.drivers.PolicyDriver`),
+    the same weights; its metadata says ``dropped_top: k``. ``k = 0`` gives the model as trained."""
+    return executed_copy(run, out, extra={"dropped_top": k}, drop_top=k)
+
+
 __all__ = ["WEIGHTS_FILE", "CONFIG_FILE", "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CHECKSUM_KEY", "file_sha256",
            "save_checkpoint", "read_checkpoint_config", "read_checkpoint_weights", "verify_weights",
-           "load_weights_into", "load_checkpoint"]
+           "load_weights_into", "load_checkpoint", "EXECUTION_FIELDS", "executed_copy", "with_drop_top"]

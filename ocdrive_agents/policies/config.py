@@ -12,7 +12,7 @@ from ocdrive_env.errors import OCDriveError
 from ocdrive_env.spec import COMMANDS, IMAGE_SIZE
 
 from ocdrive_agents.cli import check_image_size, check_whole
-from ocdrive_agents.names import MODEL_NAMES
+from ocdrive_agents.names import MODEL_NAMES, OBJECT_MODELS
 
 SPEED_SCALE_MPS = 10.0
 """The ego speed (m/s) is divided by this before it enters the final layer (``use_speed=True``)."""
@@ -92,6 +92,11 @@ class ModelConfig:
     lateral: str = "argmax"
     """how a driver executes the output (:data:`~ocdrive_env.control.LATERAL_MODES`); recorded with the model because it is
     what its training labels were made for"""
+    drop_top: int = 0
+    """object models only, execution only (it changes neither training nor the network): > 0 makes
+    a driver run the model once, mask out the ``drop_top`` real boxes of highest weight and act on
+    a second run over the rest (:class:`~ocdrive_agents.drivers.PolicyDriver`): the closed-loop
+    test of what the selector selects; 0: the model as trained"""
 
     def __post_init__(self) -> None:
         if self.name not in MODEL_NAMES:
@@ -123,6 +128,10 @@ class ModelConfig:
             raise ModelError(f"layout={self.layout!r} must be (rows, columns), each 1..16, or (0, 0) for none")
         self._set("layout", (rows, cols))
         self._whole("layout_dim", 1, 4096)
+        self._whole("drop_top", 0, 32)
+        if self.drop_top and self.name not in OBJECT_MODELS:
+            raise ModelError(f"drop_top={self.drop_top} drops boxes, which model {self.name!r} does not read; it "
+                             f"takes an object model ({', '.join(OBJECT_MODELS)}) or drop_top=0")
         if not (isinstance(self.corner_accel, (int, float)) and 0.0 <= self.corner_accel <= 100.0):
             raise ModelError(f"corner_accel={self.corner_accel!r} must be a number of m/s^2 in [0, 100]")
         self._set("corner_accel", float(self.corner_accel))
