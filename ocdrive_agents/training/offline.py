@@ -16,6 +16,13 @@ episodes) and used for every model and fraction. Writes ``offline.json``, ``tabl
 each trained model stays in ``--out/<model>-<fraction>/`` (an existing one is reused, so an
 interrupted study resumes).
 
+``--seeds N`` trains each model and fraction with the seeds ``--seed`` .. ``--seed + N - 1`` (the
+first in ``<model>-<fraction>/``, the others in ``<model>-<fraction>-seed<s>/``, each reused when
+finished): the tables and the plot show the mean test loss and its spread over the seeds (the
+minimum and maximum for 2 seeds, a 95% Student-t interval of the mean for 3 or more). More than
+one seed needs ``--test-data``: the seed also draws the validation episodes, so the validation
+episodes of one seed are training episodes of another.
+
 Bring your own data: any directory in the dataset format of :mod:`ocdrive_agents.data.dataset` with
 ``image``, ``<boxes>_boxes``, ``<boxes>_box_mask``, ``speed`` and ``future_speed`` per frame works
 (for dash-cam footage: frames at 12 Hz, the speed from the car, the future speeds from the
@@ -35,6 +42,7 @@ import numpy as np
 from ocdrive_env.errors import OCDriveError
 
 from ocdrive_agents import cli, console
+from ocdrive_agents.cli import SEED_MAX, UsageError
 from ocdrive_agents.data.dataset import open_dataset
 from ocdrive_agents.files import atomic_write, atomic_write_text, write_json
 from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES
@@ -48,6 +56,11 @@ RESULTS_FILE = "offline.json"
 TABLE_FILE = "table.md"
 TABLE_CSV_FILE = "table.csv"
 PLOT_FILE = "offline_loss.png"
+MAX_SEEDS = 100
+"""The most training seeds per model and fraction (``--seeds``)."""
+#: Two-sided 95% quantiles of Student's t for 1 .. 30 degrees of freedom.
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
+         2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
 
 
 def parse_models(text: str) -> tuple[str, ...]:
@@ -88,8 +101,14 @@ def _test_store(ds, val_idx: np.ndarray, data, test_data, boxes: str) -> tuple[I
 
 def _train_and_score(cfg: TrainConfig, data: Path, run_dir: Path, test_store: InMemoryFrames, bins: SpeedBins,
                      device: str) -> dict:
-    """Train ``cfg`` into ``run_dir`` (unless a finished run is there) and score it on ``test_store``."""
-    if not (run_dir / SUMMARY_FILE).exists():
+    """Train ``cfg`` into ``run_dir`` (unless a finished run of the same seed is there) and score it
+    on ``test_store``: ``{"test_loss", "test_accuracy", "train_frames"}``."""
+    if (run_dir / SUMMARY_FILE).exists():
+        done = json.loads((run_dir / SUMMARY_FILE).read_text()).get("settings", {}).get("config", {}).get("seed")
+        if done is not None and done != cfg.seed:
+            raise OCDriveError(f"{run_dir} was trained with seed {done}, not {cfg.seed}; give another --out "
+                               "or remove that folder")
+    else:
         train(cfg, data, run_dir, overwrite=True, progress=False, echo=lambda *a: None, device=device)
     model, _ = load_checkpoint(run_dir)
     r = evaluate(model, test_store, bins=bins)
@@ -97,9 +116,67 @@ def _train_and_score(cfg: TrainConfig, data: Path, run_dir: Path, test_store: In
     return {"test_loss": r["loss"], "test_accuracy": r["accuracy"], "train_frames": summary["split"]["train_frames"]}
 
 
+def run_dir_of(out: Path, model: str, fraction: float, seed: int, first_seed: int) -> Path:
+    """Where the run of ``model`` on ``fraction`` with ``seed`` lives: ``out/<model>-<fraction>`` for
+    the study's first seed (the one-seed layout), ``out/<model>-<fraction>-seed<seed>`` for the others."""
+    return out / (f"{model}-{fraction:g}" if seed == first_seed else f"{model}-{fraction:g}-seed{seed}")
+
+
+def spread(losses) -> tuple[float, float, float, str]:
+    """``(mean, low, high, kind)`` of the per-seed test losses ``float[n]``: for n < 3 the minimum and
+    maximum (kind ``"min-max"``; n = 1: the loss itself, kind ``"none"``), for n >= 3 the 95%
+    Student-t interval of the mean, mean -+ t(0.975, n - 1) * sd / sqrt(n) (kind ``"t95"``)."""
+    x = np.asarray(losses, np.float64).reshape(-1)
+    if x.size == 0:
+        raise OCDriveError("no per-seed losses to summarise; train at least one seed")
+    mean = float(x.mean())
+    if x.size < 3:
+        return mean, float(x.min()), float(x.max()), "none" if x.size == 1 else "min-max"
+    df = x.size - 1
+    z = 1.959964
+    t = _T975[df - 1] if df <= len(_T975) else z + (z ** 3 + z) / (4 * df)
+    half = t * float(x.std(ddof=1)) / math.sqrt(x.size)
+    return mean, mean - half, mean + half, "t95"
+
+
+def _over_seeds(per_seed: list[dict]) -> dict:
+    """One (model, fraction) cell from its per-seed results: the mean ``test_loss`` (what Table I
+    shows), ``test_losses`` per seed, ``test_loss_low`` / ``test_loss_high`` (see :func:`spread`),
+    the mean ``test_accuracy`` and the mean ``train_frames`` (rounded)."""
+    losses = [r["test_loss"] for r in per_seed]
+    mean, lo, hi, _ = spread(losses)
+    acc = [r["test_accuracy"] for r in per_seed]
+    frames = [r["train_frames"] for r in per_seed]
+    return {"test_loss": mean, "test_accuracy": float(np.mean(acc)), "train_frames": int(round(float(np.mean(frames)))),
+            "test_losses": losses, "test_loss_low": lo, "test_loss_high": hi, "test_accuracies": acc}
+
+
+def _check_seeds(seeds, seed: int, test_data) -> int:
+    """``seeds`` as an int in 1 .. :data:`MAX_SEEDS` whose last seed is valid; more than one needs test data."""
+    cli.check_whole("seeds", seeds, 1, MAX_SEEDS, error=UsageError)
+    if seed + seeds - 1 > SEED_MAX:
+        raise UsageError(f"--seed {seed} with --seeds {seeds} goes past the largest seed {SEED_MAX}; "
+                         "give a smaller --seed")
+    if seeds > 1 and test_data is None:
+        raise UsageError(f"--seeds {seeds} needs --test-data (held-out locations): the seed also draws the validation "
+                         "episodes, so one seed's validation frames would be another's training frames")
+    return int(seeds)
+
+
 def run(models, data, out: Path, fractions=FRACTIONS, test_data=None, boxes: str = "gt",
-        epochs: int = 3, seed: int = 0, progress: bool = True, device: str = "cpu") -> dict:
-    """Train and score every model on every fraction; write the results, tables and plot to ``out``."""
+        epochs: int = 3, seed: int = 0, progress: bool = True, device: str = "cpu", seeds: int = 1) -> dict:
+    """Train and score every model on every fraction with ``seeds`` training seeds; write the
+    results (``offline.json``), tables and plot to ``out`` and return the results document.
+
+    Each (model, fraction) is trained with the seeds ``seed .. seed + seeds - 1`` (see
+    :func:`run_dir_of`; a finished run is reused, so a cut-off study resumes per model, fraction
+    and seed). ``doc["results"][model][f"{fraction:g}"]`` holds ``test_loss``, the MEAN over the
+    seeds, with ``test_losses`` (one per seed) and ``test_loss_low`` / ``test_loss_high`` (the
+    minimum and maximum over the seeds for 1 or 2 seeds, the 95% Student-t interval of the mean
+    for 3 or more; ``doc["spread"]`` says which: ``none``, ``min-max`` or ``t95``). More than one
+    seed needs ``test_data``. With ``seeds=1`` the files and numbers are those of a one-seed study.
+    """
+    seeds = _check_seeds(seeds, seed, test_data)
     ds = open_dataset(data)
     _check_targets(ds, "dataset")
     base = TrainConfig(model=models[0], boxes=boxes, epochs=epochs, seed=seed, target="future", bins=(1.0, 1.0))
@@ -109,60 +186,89 @@ def run(models, data, out: Path, fractions=FRACTIONS, test_data=None, boxes: str
     test_store, test_name = _test_store(ds, val_idx, data, test_data, boxes)
     out.mkdir(parents=True, exist_ok=True)
     results: dict = {}
+    log = console.get_logger("offline")
     for name in models:
         for frac in fractions:
-            cfg = TrainConfig(model=name, boxes=boxes, epochs=epochs, seed=seed, data_fraction=frac,
-                              target="future", bins=(bins.v_max, bins.w_max))
-            r = _train_and_score(cfg, data, out / f"{name}-{frac:g}", test_store, bins, device)
-            results.setdefault(name, {})[f"{frac:g}"] = r
-            if progress:
-                console.get_logger("offline").info(f"{name:<15} {frac:>5.0%}  test cross-entropy {r['test_loss']:.3f}")
+            per_seed = []
+            for s in range(seed, seed + seeds):
+                cfg = TrainConfig(model=name, boxes=boxes, epochs=epochs, seed=s, data_fraction=frac,
+                                  target="future", bins=(bins.v_max, bins.w_max))
+                per_seed.append(_train_and_score(cfg, data, run_dir_of(out, name, frac, s, seed), test_store, bins,
+                                                 device))
+                if progress:
+                    tag = f"  seed {s}" if seeds > 1 else ""
+                    log.info(f"{name:<15} {frac:>5.0%}{tag}  test cross-entropy {per_seed[-1]['test_loss']:.3f}")
+            results.setdefault(name, {})[f"{frac:g}"] = _over_seeds(per_seed)
     prior = np.bincount(bins.encode(train_speeds), minlength=bins.n_classes).astype(float) + 1.0
     prior /= prior.sum()
     test_labels = bins.encode(test_store.arrays["future_speed"])
     doc = {"test_set": test_name, "test_frames": int(test_store.n), "bins": bins.to_dict(), "fractions": list(fractions),
-           "epochs": epochs, "boxes": boxes, "seed": seed, "uniform_loss": math.log(bins.n_classes),
-           "prior_loss": float(-np.log(prior[test_labels]).mean()), "results": results}
+           "epochs": epochs, "boxes": boxes, "seed": seed, "seeds": seeds, "spread": spread([0.0] * seeds)[3],
+           "uniform_loss": math.log(bins.n_classes), "prior_loss": float(-np.log(prior[test_labels]).mean()),
+           "results": results}
     write_json(out / RESULTS_FILE, doc, indent=1)
     _tables(doc, out)
     _plot(doc, out)
     return doc
 
 
+def _cell(v: dict, seeds: int, best: bool) -> str:
+    """One table cell: the mean test loss (bold when best), with ``[low, high]`` over seeds when there are several."""
+    x = f"**{v['test_loss']:.2f}**" if best else f"{v['test_loss']:.2f}"
+    return x if seeds <= 1 else f"{x} [{v['test_loss_low']:.2f}, {v['test_loss_high']:.2f}]"
+
+
 def format_table(doc: dict) -> str:
-    """The results as a Markdown table: a row per model, a column per fraction, the best in bold."""
+    """The results as a Markdown table: a row per model, a column per fraction, the best mean in
+    bold; with several seeds each cell is ``mean [low, high]`` (the spread of ``doc["spread"]``)."""
     fr = doc["fractions"]
+    seeds = int(doc.get("seeds", 1))
     head = "| % data trained on | " + " | ".join(f"{f:.0%}" for f in fr) + " |"
     lines = [head, "|---|" + "---:|" * len(fr)]
     best = {f"{f:g}": min(v[f"{f:g}"]["test_loss"] for v in doc["results"].values()) for f in fr}
     for name, row in doc["results"].items():
-        cells = []
-        for f in fr:
-            x = row[f"{f:g}"]["test_loss"]
-            cells.append(f"**{x:.2f}**" if x == best[f"{f:g}"] else f"{x:.2f}")
+        cells = [_cell(row[f"{f:g}"], seeds, row[f"{f:g}"]["test_loss"] == best[f"{f:g}"]) for f in fr]
         lines.append(f"| {LABELS.get(name, name)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
+def seeds_note(doc: dict) -> str:
+    """What the numbers of a several-seed study are (empty for one seed)."""
+    n = int(doc.get("seeds", 1))
+    if n <= 1:
+        return ""
+    what = "the 95% Student-t interval of the mean" if doc.get("spread") == "t95" else "the lowest and highest seed"
+    return f"Mean over {n} training seeds ({doc['seed']} .. {doc['seed'] + n - 1}); brackets: {what}."
+
+
 def _tables(doc: dict, out: Path) -> None:
+    note = seeds_note(doc)
     text = (f"Test cross-entropy of the 900-way future-speed prediction (lower is better) on {doc['test_set']}, "
             f"{doc['test_frames']} frames; uniform guessing {doc['uniform_loss']:.2f}, the training bin frequencies "
             f"{doc['prior_loss']:.2f}. Bins: 30 x 30 over [0, {doc['bins']['v_max']}] m/s x "
-            f"[-{doc['bins']['w_max']}, {doc['bins']['w_max']}] rad/s.\n\n" + format_table(doc) + "\n")
+            f"[-{doc['bins']['w_max']}, {doc['bins']['w_max']}] rad/s.{' ' + note if note else ''}\n\n"
+            + format_table(doc) + "\n")
     atomic_write_text(out / TABLE_FILE, text)
+    several = int(doc.get("seeds", 1)) > 1
 
     def write_csv(tmp: Path) -> None:
         with open(tmp, "w", newline="") as fh:
             w = csv.writer(fh)
-            w.writerow(["model", "fraction", "test_loss", "test_accuracy", "train_frames"])
+            w.writerow(["model", "fraction", "test_loss", "test_accuracy", "train_frames"]
+                       + (["test_loss_low", "test_loss_high", "test_losses"] if several else []))
             for name, row in doc["results"].items():
                 for f, v in row.items():
-                    w.writerow([name, f, f"{v['test_loss']:.5f}", f"{v['test_accuracy']:.5f}", v["train_frames"]])
+                    extra = ([f"{v['test_loss_low']:.5f}", f"{v['test_loss_high']:.5f}",
+                              " ".join(f"{x:.5f}" for x in v["test_losses"])] if several else [])
+                    w.writerow([name, f, f"{v['test_loss']:.5f}", f"{v['test_accuracy']:.5f}", v["train_frames"]]
+                               + extra)
 
     atomic_write(out / TABLE_CSV_FILE, write_csv)
 
 
 def _plot(doc: dict, out: Path) -> None:
+    """``offline_loss.png``: test loss against the data fraction, a line per model; with several
+    seeds the mean with error bars over the seeds (models nudged apart along the log axis)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -170,15 +276,31 @@ def _plot(doc: dict, out: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=150)
     fr = doc["fractions"]
-    for name, row in doc["results"].items():
-        ax.plot([100 * f for f in fr], [row[f"{f:g}"]["test_loss"] for f in fr], marker="o", label=LABELS.get(name, name))
+    several = int(doc.get("seeds", 1)) > 1
+    n = len(doc["results"])
+    for j, (name, row) in enumerate(doc["results"].items()):
+        y = np.array([row[f"{f:g}"]["test_loss"] for f in fr])
+        if not several:
+            ax.plot([100 * f for f in fr], y, marker="o", label=LABELS.get(name, name))
+            continue
+        x = [100 * f * 1.035 ** (j - (n - 1) / 2) for f in fr]
+        lo = np.array([row[f"{f:g}"]["test_loss_low"] for f in fr])
+        hi = np.array([row[f"{f:g}"]["test_loss_high"] for f in fr])
+        ax.errorbar(x, y, yerr=[np.maximum(y - lo, 0), np.maximum(hi - y, 0)], marker="o", ms=4, capsize=3,
+                    elinewidth=1.0, label=LABELS.get(name, name))
     ax.axhline(doc["prior_loss"], color="grey", ls="--", lw=1, label="training bin frequencies")
     ax.set_xscale("log")
     ax.set_xticks([100 * f for f in fr])
     ax.set_xticklabels([f"{f:.0%}" for f in fr])
+    if several:
+        ax.minorticks_off()
     ax.set_xlabel("training data used (share of episodes)")
     ax.set_ylabel("test cross-entropy (900 bins)")
-    ax.set_title("Offline future-speed prediction (paper Table I)")
+    title = "Offline future-speed prediction (paper Table I)"
+    if several:
+        what = "bars: 95% t-interval of the mean" if doc.get("spread") == "t95" else "bars: lowest to highest seed"
+        title += f"\nmean over {doc['seeds']} training seeds; {what}"
+    ax.set_title(title, **({"fontsize": 10} if several else {}))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -202,6 +324,9 @@ def build_parser() -> cli.Parser:
     ap.add_argument("--boxes", default="gt", choices=BOX_STREAMS, help="box stream (default: gt)")
     ap.add_argument("--epochs", type=cli.positive_int, default=3, help="epochs per training (default: 3, the paper's)")
     ap.add_argument("--seed", type=cli.seed, default=0, help="seed (default: 0)")
+    ap.add_argument("--seeds", type=cli.bounded_int(1, MAX_SEEDS), default=1, metavar="N",
+                    help="train each model and fraction with the seeds SEED .. SEED+N-1; the tables and plot show "
+                         "the mean and the spread over them (default: 1; more than 1 needs --test-data)")
     ap.add_argument("--out", type=Path, default=Path("runs/offline"), help="output directory (default: runs/offline)")
     console.add_verbosity(ap, "no progress output")
     return ap
@@ -209,7 +334,7 @@ def build_parser() -> cli.Parser:
 
 def _run(args: argparse.Namespace) -> int:
     run(args.model, args.data, args.out, tuple(sorted(set(args.fractions))), args.test_data, args.boxes, args.epochs,
-        args.seed, progress=not args.quiet)
+        args.seed, progress=not args.quiet, seeds=args.seeds)
     print((args.out / TABLE_FILE).read_text())
     return cli.EXIT_OK
 
@@ -223,5 +348,5 @@ def main(argv: list[str] | None = None) -> int:
     return cli.run_main(build_parser(), argv, _run, interrupted=_interrupted)
 
 
-__all__ = ["FRACTIONS", "RESULTS_FILE", "TABLE_FILE", "TABLE_CSV_FILE", "PLOT_FILE", "parse_models", "run",
-           "format_table", "build_parser", "main"]
+__all__ = ["FRACTIONS", "RESULTS_FILE", "TABLE_FILE", "TABLE_CSV_FILE", "PLOT_FILE", "MAX_SEEDS", "parse_models",
+           "run", "run_dir_of", "spread", "format_table", "seeds_note", "build_parser", "main"]

@@ -15,30 +15,35 @@ from .style import CAUSE_COLORS, FAMILIES, NOISY_HATCH, box_style, fmt, model_co
 
 #: Fig. 5's three panels, in the paper's order: key, axis label (with units).
 PERFORMANCE_METRICS = (
-    ("distance_between_interventions_m", "distance between\ninterventions (m)"),
+    ("distance_between_interventions_m", "distance between\ninterventions (m, log)"),
     ("interventions_per_100m", "interventions per 100 m"),
     ("collisions_per_100m", "collisions per 100 m"),
 )
+LOG_METRICS = frozenset({"distance_between_interventions_m"})
+"""Fig. 5's panels on a log axis: the expert drives kilometres between interventions, the models tens of metres."""
 _MUTED = "#777777"
 
 
 # ========================================================================= Fig. 5: bars
-def _bar(ax, x: float, width: float, e: Evaluation, m: dict | None, key: str, others: dict[str, str]) -> float:
-    """One evaluation's bar of ``key`` at ``x`` with its interval and value; returns the height it
+def _bar(ax, x: float, width: float, e: Evaluation, m: dict | None, key: str, others: dict[str, str],
+         base: float = 0.0) -> float:
+    """One evaluation's bar of ``key`` at ``x`` with its interval and value, rising from ``base``
+    (0, or the floor of a log axis, where an interval's low end is clipped); returns the height it
     needs (0 for "not run" and "n/a")."""
     if m is None:
-        ax.text(x, 0, "not\nrun", ha="center", va="bottom", fontsize=7, color=_MUTED)
+        ax.text(x, base, "not\nrun", ha="center", va="bottom", fontsize=7, color=_MUTED)
         return 0.0
     st = m[key]
     mean, lo, hi = st["mean"], st["ci_low"], st["ci_high"]
-    if not np.isfinite(mean):
-        ax.text(x, 0, "n/a", ha="center", va="bottom", fontsize=7, color=_MUTED)
+    if not np.isfinite(mean) or (base > 0 and mean <= 0):     # nothing to draw (or no bar on a log axis)
+        ax.text(x, base, "n/a" if not np.isfinite(mean) else fmt(mean), ha="center", va="bottom", fontsize=7,
+                color=_MUTED)
         return 0.0
     err, top = None, mean
     if np.isfinite(lo) and np.isfinite(hi):
-        err = [[max(mean - lo, 0.0)], [max(hi - mean, 0.0)]]
+        err = [[max(mean - max(lo, base), 0.0)], [max(hi - mean, 0.0)]]
         top = hi
-    ax.bar(x, mean, width * 0.92, yerr=err, capsize=3, color=model_color(e.model, others),
+    ax.bar(x, mean - base, width * 0.92, bottom=base, yerr=err, capsize=3, color=model_color(e.model, others),
            **box_style(e.boxes, "none"), linewidth=0.0, error_kw={"elinewidth": 1.0, "ecolor": "#222222"})
     ax.annotate(fmt(mean), (x, top), xytext=(0, 2), textcoords="offset points", ha="center",
                 va="bottom", fontsize=7, color="#333333")
@@ -46,14 +51,14 @@ def _bar(ax, x: float, width: float, e: Evaluation, m: dict | None, key: str, ot
 
 
 def _performance_panel(ax, slots: dict[str, list[Evaluation]], width: float, scene: str, key: str,
-                       others: dict[str, str]) -> float:
-    """The bars of ``key`` in ``scene``, one group of bars per label group; returns the tallest."""
+                       others: dict[str, str], base: float = 0.0) -> float:
+    """The bars of ``key`` in ``scene`` from ``base``, one group of bars per label group; returns the tallest."""
     row_max = 0.0
     for gi, members in enumerate(slots.values()):
         for j, e in enumerate(members):
             m = e.metrics["overall"] if scene == "overall" else e.metrics["per_scene"].get(scene)
             x = gi + (j - (len(members) - 1) / 2) * width
-            row_max = max(row_max, _bar(ax, x, width, e, m, key, others))
+            row_max = max(row_max, _bar(ax, x, width, e, m, key, others, base))
     n = len(slots)
     ax.set_xticks(range(n), list(slots), rotation=25, ha="right")
     ax.set_xlim(-0.6, n - 0.4)
@@ -61,6 +66,29 @@ def _performance_panel(ax, slots: dict[str, list[Evaluation]], width: float, sce
     ax.set_axisbelow(True)
     ax.spines[["top", "right"]].set_visible(False)
     return row_max
+
+
+def log_floor(evals: list[Evaluation], scenes: list[str], key: str) -> float:
+    """The bottom of ``key``'s log axis: the power of ten at or below the smallest positive mean or
+    interval low end of ``evals`` in ``scenes`` (1 when there is none)."""
+    vals = []
+    for e in evals:
+        for scene in scenes:
+            m = e.metrics["overall"] if scene == "overall" else e.metrics.get("per_scene", {}).get(scene)
+            if m is not None:
+                vals += [m[key][k] for k in ("mean", "ci_low")]
+    pos = [v for v in vals if np.isfinite(v) and v > 0]
+    return float(10.0 ** np.floor(np.log10(min(pos)))) if pos else 1.0
+
+
+def _log_axis(ax) -> None:
+    """Plain numbers on a log axis ("10", "100", "1,000"), fainter lines at the minor ticks."""
+    from matplotlib.ticker import FuncFormatter, NullFormatter
+
+    ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:,.0f}" if v >= 1 else f"{v:g}"))
+    ax.yaxis.set_minor_formatter(NullFormatter())
+    ax.grid(axis="y", which="minor", alpha=0.12)
 
 
 def _performance_legend(fig, evals: list[Evaluation], others: dict[str, str], n_scenes: int) -> None:
@@ -76,8 +104,10 @@ def _performance_legend(fig, evals: list[Evaluation], others: dict[str, str], n_
                frameon=False)
 
 
-def plot_performance(evals: list[Evaluation], path: Path, dpi: int = 150) -> Path:
-    """The paper's Fig. 5: the three driving metrics with 95% intervals, urban and highway side by side."""
+def performance_figure(evals: list[Evaluation]):
+    """The paper's Fig. 5 as a matplotlib ``Figure``: a row per metric of :data:`PERFORMANCE_METRICS`
+    (those of :data:`LOG_METRICS` on a log axis), a column per scene, a bar per evaluation with its
+    95% interval."""
     scenes = scene_order({k for e in evals for k in e.metrics.get("per_scene", {})})
     if not scenes or any(not e.metrics.get("per_scene") for e in evals):
         scenes.append("overall")              # an evaluation without a per-scene split shows in "all locations"
@@ -90,19 +120,31 @@ def plot_performance(evals: list[Evaluation], path: Path, dpi: int = 150) -> Pat
     fig = new_figure(fig_w, 9.0)
     axes = fig.subplots(len(PERFORMANCE_METRICS), len(scenes), squeeze=False, sharex=True, sharey="row")
     for r, (key, ylabel) in enumerate(PERFORMANCE_METRICS):
+        log = key in LOG_METRICS
+        base = log_floor(evals, scenes, key) if log else 0.0
         row_max = 0.0
         for c, scene in enumerate(scenes):
-            row_max = max(row_max, _performance_panel(axes[r, c], slots, width, scene, key, others))
+            if log:
+                _log_axis(axes[r, c])
+            row_max = max(row_max, _performance_panel(axes[r, c], slots, width, scene, key, others, base))
             if r == 0:
                 axes[r, c].set_title(scope_title(scene), fontsize=12)
             if c == 0:
                 axes[r, c].set_ylabel(ylabel)
-        axes[r, 0].set_ylim(0, row_max * 1.18 if row_max > 0 else 1.0)
+        if log:                               # room for the value labels: a third of a decade above the tallest
+            axes[r, 0].set_ylim(base, max(row_max, base * 10) * 10 ** 0.35)
+        else:
+            axes[r, 0].set_ylim(0, row_max * 1.18 if row_max > 0 else 1.0)
     _performance_legend(fig, evals, others, len(scenes))
     note = protocol_note(evals)
     sub = f"mean over rollouts with its 95% bootstrap interval{'; ' + note if note else ''}"
     fig.suptitle("Closed-loop driving performance\n" + textwrap.fill(sub, int(fig_w * 12)), fontsize=12)
-    return save(fig, path, dpi)
+    return fig
+
+
+def plot_performance(evals: list[Evaluation], path: Path, dpi: int = 150) -> Path:
+    """The paper's Fig. 5 (:func:`performance_figure`) written to ``path`` as a PNG; returns ``path``."""
+    return save(performance_figure(evals), path, dpi)
 
 
 # ============================================================ Fig. 6: causes and histograms

@@ -139,31 +139,131 @@ def _box_colors(real: np.ndarray, w: np.ndarray | None, kp: np.ndarray | None):
     return weight_colors(rel), order, labelled
 
 
+def _overlaps(a: tuple[int, int, int, int], b: tuple[int, int, int, int], margin: int = 0) -> bool:
+    """Whether the half-open rectangles ``a`` and ``b`` (x0, y0, x1, y1) come closer than ``margin`` pixels."""
+    return a[0] < b[2] + margin and b[0] < a[2] + margin and a[1] < b[3] + margin and b[1] < a[3] + margin
+
+
+def _label_spots(box, w: int, h: int, gap: int):
+    """Candidate label rectangles ``(x0, y0, x1, y1)`` of a ``w`` x ``h`` label for ``box`` (int
+    xyxy, inclusive), best first: above it (left-, then right-aligned), below it, inside its top-left
+    corner, then slid sideways along the rows above and below, then one and two rows further out."""
+    x0, y0, x1, y1 = (int(v) for v in box)
+    lefts = (x0, x1 + 1 - w)
+    slide = [x0 + k * (w + gap) // 2 * sgn for k in (1, 2, 3, 4) for sgn in (-1, 1)]
+    for r in range(3):
+        above, below = y0 - gap - h - r * (h + gap), y1 + 1 + gap + r * (h + gap)
+        for x in (lefts + tuple(slide)) if r else lefts:
+            yield x, above, x + w, above + h
+        for x in (lefts + tuple(slide)) if r else lefts:
+            yield x, below, x + w, below + h
+        if r == 0:
+            yield x0 + 2 * gap, y0 + 2 * gap, x0 + 2 * gap + w, y0 + 2 * gap + h
+            for x in slide:
+                yield x, above, x + w, above + h
+            for x in slide:
+                yield x, below, x + w, below + h
+
+
+def place_labels(boxes: np.ndarray, sizes, shape: tuple[int, int], gap: int = 2) -> list[tuple[int, int, int, int] | None]:
+    """Where to write one label per box so that no two labels overlap (nor touch).
+
+    Greedy, in the order given (put the most important box first): each label takes the first
+    spot of :func:`_label_spots` that lies on the canvas, keeps ``gap`` pixels from every label
+    placed before and covers no other box; failing that, the first that covers another box but
+    no label; a label with no free spot at all is left out (None).
+
+    Args:
+        boxes: ``int[N, 4]`` xyxy boxes in canvas pixels (inclusive corners).
+        sizes: ``[(w, h)] * N``: each label's rectangle in pixels, its outline included.
+        shape: ``(H, W)`` of the canvas.
+        gap: pixels between a label and its box, and between two labels.
+    Returns:
+        ``[(x0, y0, x1, y1) | None] * N``: each label's half-open rectangle.
+    """
+    H, W = shape
+    rects = [(int(b[0]), int(b[1]), int(b[2]) + 1, int(b[3]) + 1) for b in np.asarray(boxes).reshape(-1, 4)]
+    placed: list[tuple[int, int, int, int]] = []
+    out: list[tuple[int, int, int, int] | None] = []
+    for i, (w, h) in enumerate(sizes):
+        free = [c for c in _label_spots(rects[i][:2] + (rects[i][2] - 1, rects[i][3] - 1), w, h, gap)
+                if c[0] >= 0 and c[1] >= 0 and c[2] <= W and c[3] <= H
+                and not any(_overlaps(c, p, gap) for p in placed)]
+        clear = [c for c in free if not any(_overlaps(c, r) for j, r in enumerate(rects) if j != i)]
+        best = (clear or free or [None])[0]
+        out.append(best)
+        if best is not None:
+            placed.append(best)
+    return out
+
+
+def _leader(canvas: np.ndarray, box, rect, col, gap: int) -> None:
+    """A thin line from a label's rectangle ``rect`` to its ``box`` when the label is not beside it."""
+    x0, y0, x1, y1 = (int(v) for v in box)
+    above = rect[3] <= y0
+    ly = rect[3] - 1 if above else rect[1]
+    by = y0 if above else y1
+    lx = int(np.clip((x0 + x1) // 2, rect[0], rect[2] - 1))
+    bx = int(np.clip((rect[0] + rect[2]) // 2, x0, x1))
+    if rect[0] <= x1 and x0 < rect[2] and abs(ly - by) <= gap + 1:
+        return                                                   # the label touches its box
+    if rect[1] >= y0 and rect[3] <= y1 + 1 and rect[0] >= x0 and rect[2] <= x1 + 1:
+        return                                                   # inside the box
+    cv2.line(canvas, (lx, ly), (bx, by), col, 1, cv2.LINE_AA)
+
+
+def weight_labels(b: np.ndarray, real: np.ndarray, w: np.ndarray, labelled: set, s: int,
+                  shape: tuple[int, int]) -> list[tuple[int, str, tuple[int, int, int, int]]]:
+    """The weight labels of a frame scaled ``s`` times: ``[(box index, text, rectangle)]``, placed by
+    :func:`place_labels` heaviest first (a label with no room is left out). ``b``: ``float[K, 4]``
+    boxes in camera pixels; ``real``: indices of the real boxes; ``w``: ``float[K]`` weights;
+    ``labelled``: the indices to label; ``shape``: ``(H, W)`` of the scaled canvas."""
+    fs = 0.16 * s * 0.85
+    idx = sorted(labelled, key=lambda i: (-float(np.nan_to_num(w[i])), i))
+    texts = [f"{w[i]:.2f}" for i in idx]
+    sizes = []
+    for t in texts:
+        (tw, th), _ = cv2.getTextSize(t, _FONT, fs, 3)          # the outline's thickness
+        sizes.append((tw + 2, th + 4))
+    boxes = np.array([_canvas_box(b[i], s, shape) for i in idx], int).reshape(-1, 4)
+    rects = place_labels(boxes, sizes, shape, gap=max(1, s // 2 + 1))
+    return [(i, t, r) for i, t, r in zip(idx, texts, rects) if r is not None]
+
+
+def _canvas_box(box, s: int, shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """A camera-pixel box ``float[4]`` as inclusive xyxy pixels of the canvas ``shape`` scaled ``s`` times."""
+    Hs, Ws = shape
+    x0, y0, x1, y1 = (np.asarray(box, np.float64) * s).round().astype(int)
+    x0, x1 = sorted((int(np.clip(x0, 0, Ws - 1)), int(np.clip(x1, 0, Ws - 1))))
+    y0, y1 = sorted((int(np.clip(y0, 0, Hs - 1)), int(np.clip(y1, 0, Hs - 1))))
+    return x0, y0, x1, y1
+
+
 def _draw_boxes(canvas: np.ndarray, b: np.ndarray, real: np.ndarray, w: np.ndarray | None,
                 kp: np.ndarray | None, s: int) -> None:
     """Outline the real boxes on the scaled-up ``canvas``: solid when kept (or without a top-k head),
-    dashed when dropped, thin and white without weights; label the weights of the labelled ones."""
-    Hs, Ws = canvas.shape[:2]
-    fs = 0.16 * s
+    dashed when dropped, thin and white without weights; then write the weights of the labelled ones
+    where no two labels overlap (:func:`weight_labels`), with a leader line when not beside the box."""
+    shape = canvas.shape[:2]
     colors, order, labelled = _box_colors(real, w, kp)
+    col_of = {}
     for j in order:
         i = real[j]
-        x0, y0, x1, y1 = (b[i] * s).round().astype(int)
-        x0, x1 = sorted((int(np.clip(x0, 0, Ws - 1)), int(np.clip(x1, 0, Ws - 1))))
-        y0, y1 = sorted((int(np.clip(y0, 0, Hs - 1)), int(np.clip(y1, 0, Hs - 1))))
-        col = tuple(int(c) for c in colors[j])
+        x0, y0, x1, y1 = _canvas_box(b[i], s, shape)
+        col = col_of[i] = tuple(int(c) for c in colors[j])
         if w is None:
             cv2.rectangle(canvas, (x0, y0), (x1, y1), col, max(1, s // 2), cv2.LINE_8)
         elif kp is not None and not kp[i]:
             _dashed_rect(canvas, (x0, y0), (x1, y1), col, max(1, s // 2), dash=max(2, 2 * s))
         else:
             cv2.rectangle(canvas, (x0, y0), (x1, y1), col, max(2, s), cv2.LINE_8)
-        if i in labelled and s >= 2:
-            label = f"{w[i]:.2f}"
-            th = cv2.getTextSize(label, _FONT, fs * 0.85, 1)[0][1]
-            inside = y0 - 3 - th < 0                          # no room above: write it inside the top edge
-            org = (x0 + (s + 1 if inside else 0), y0 + th + s + 2 if inside else y0 - 3)
-            _text(canvas, label, org, fs * 0.85, col)
+    if w is None or s < 2:
+        return
+    labels = weight_labels(b, real, w, labelled, s, shape)
+    for i, _, rect in labels:
+        _leader(canvas, _canvas_box(b[i], s, shape), rect, col_of[i], max(1, s // 2 + 1))
+    for i, text, rect in labels:
+        _text(canvas, text, (rect[0] + 1, rect[3] - 2), 0.16 * s * 0.85, col_of[i])
 
 
 def _expert_banner(canvas: np.ndarray, s: int) -> None:
@@ -185,8 +285,8 @@ def draw_attention_frame(image: np.ndarray, boxes: np.ndarray, box_mask: np.ndar
 
     The frame is scaled up ``scale`` times. Each real box is outlined in the colour of its
     selector weight relative to the frame's largest weight (blue low -> red high, see
-    :func:`weight_colors`): boxes a top-k head kept are thick and labelled with their weight,
-    dropped ones thin and dashed; without weights the boxes are thin and white. A pixel
+    :func:`weight_colors`): boxes a top-k head kept are thick and labelled with their weight
+    (placed so that no two labels overlap, see :func:`place_labels`), dropped ones thin and dashed; without weights the boxes are thin and white. A pixel
     attention map is laid over the frame as a heat map (same colours, brighter where
     attended). A footer shows the action (its name and a 3 x 3 grid: columns left, straight,
     right; rows fast, slow, stop), the speed and the colour key; ``intervened`` adds an

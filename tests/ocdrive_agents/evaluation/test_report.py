@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 
 import ocdrive_env  # noqa: F401  (registers the environments)
-from ocdrive_agents.evaluation.report import (ReportError, draw_attention_frame, load_evaluation, load_frame, main,
-                                   weight_colors)
+from ocdrive_agents.evaluation.report import (LOG_METRICS, PERFORMANCE_METRICS, ReportError, draw_attention_frame,
+                                             load_evaluation, load_frame, main, performance_figure, place_labels,
+                                             weight_colors)
+from ocdrive_agents.evaluation.report.frames import _text, weight_labels
 from ocdrive_env.config import WorldConfig
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.locations import parse_location
@@ -192,6 +194,23 @@ def test_report_writes_every_figure_and_they_are_not_blank(report):
         assert len(np.unique(img.reshape(-1, 3)[::7], axis=0)) > 50, f"{name} has almost no colours"
 
 
+def test_distance_panel_is_on_a_log_axis_and_bars_reach_their_means(evals):
+    loaded = [load_evaluation(e) for e in evals]
+    fig = performance_figure(loaded)
+    axes = np.array(fig.axes).reshape(len(PERFORMANCE_METRICS), -1)
+    keys = [k for k, _ in PERFORMANCE_METRICS]
+    for r, key in enumerate(keys):
+        assert {ax.get_yscale() for ax in axes[r]} == {"log" if key in LOG_METRICS else "linear"}
+    key = "distance_between_interventions_m"
+    row = axes[keys.index(key)]
+    stats = [m[key] for e in loaded for m in e.metrics["per_scene"].values()]
+    lo, hi = row[0].get_ylim()
+    assert 0 < lo <= min(st["ci_low"] for st in stats) and hi > max(st["ci_high"] for st in stats)
+    tops = sorted(round(p.get_y() + p.get_height(), 6) for ax in row for p in ax.patches)
+    assert tops == sorted(round(st["mean"], 6) for st in stats)        # one bar per evaluation and scene
+    assert all(p.get_y() == pytest.approx(lo) for ax in row for p in ax.patches)   # rising from the axis floor
+
+
 def test_map_shows_the_roads_the_path_and_the_incident_markers(report):
     img = _image(report[0] / "fig7_map_urban_test-0.png")[..., ::-1].astype(int)   # RGB
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
@@ -325,6 +344,53 @@ def test_box_colour_follows_the_weight_and_kept_boxes_are_thick():
     thin = (np.abs(img[:, col] - 128).sum(1) > 30)[3 * LOW[1] - 6: 3 * LOW[1] + 6].sum()
     assert thick >= 3 and thin <= 2 and thick > thin
     np.testing.assert_array_equal(weight_colors(np.array([0.0, 1.0]))[:, [0, 2]], [[40, 255], [255, 30]])
+
+
+CLUSTER = [[52, 42, 57, 46], [57, 42, 62, 47], [62, 42, 66, 46], [66, 41, 71, 46], [71, 42, 75, 46],
+           [20, 0, 30, 8], [152, 60, 159, 70]]          # five neighbours, one at the top edge, one at the right
+
+
+def _rect_of_text(text: str, org: tuple[int, int], shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """Where the renderer puts ``text`` written as a frame label at ``org``: (x0, y0, x1, y1), half-open."""
+    blank = np.zeros(shape + (3,), np.uint8)
+    _text(blank, text, org, 0.16 * 3 * 0.85, (255, 255, 255))
+    ys, xs = np.nonzero(blank.any(-1))
+    return xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
+
+
+def test_weight_labels_of_neighbouring_boxes_do_not_overlap():
+    k = len(CLUSTER)
+    b = np.asarray(CLUSTER, np.float64)
+    w = np.array([0.30, 0.25, 0.2, 0.15, 0.05, 0.03, 0.02])
+    shape = (96 * 3, 160 * 3)
+    labels = weight_labels(b, np.arange(k), w, set(range(k)), 3, shape)
+    assert sorted(i for i, _, _ in labels) == list(range(k))                  # every label found room
+    assert [t for _, t, _ in labels] == [f"{x:.2f}" for x in w]                # heaviest placed first
+    drawn = [_rect_of_text(t, (r[0] + 1, r[3] - 2), shape) for _, t, r in labels]
+    for (_, _, r), d in zip(labels, drawn):
+        assert r[0] <= d[0] and r[1] <= d[1] and d[2] <= r[2] and d[3] <= r[3], (r, d)   # the text stays in its rect
+        assert 0 <= r[0] and 0 <= r[1] and r[2] <= shape[1] and r[3] <= shape[0]
+    for a in range(k):
+        for c in range(a + 1, k):
+            da, dc = drawn[a], drawn[c]
+            assert not (da[0] < dc[2] and dc[0] < da[2] and da[1] < dc[3] and dc[1] < da[3]), (labels[a], labels[c])
+    # the old placement (each label above its box's left corner) overlaps for these boxes
+    naive = [_rect_of_text(f"{x:.2f}", (int(bx[0] * 3), int(bx[1] * 3) - 3), shape) for x, bx in zip(w[:5], b[:5])]
+    assert any(naive[a][2] > naive[a + 1][0] for a in range(4))
+    # the frame shows them: the heaviest box's red label is written where it was placed
+    boxes, mask = np.zeros((32, 4), np.float32), np.zeros(32)
+    boxes[:k], mask[:k] = b, 1
+    wk = np.zeros(32, np.float32)
+    wk[:k] = w
+    img = draw_attention_frame(GREY, boxes, mask, weights=wk, kept=None).astype(int)
+    x0, y0, x1, y1 = labels[0][2]
+    patch = img[y0:y1, x0:x1]
+    assert ((patch[..., 0] > 200) & (patch[..., 2] < 80)).sum() > 10
+
+
+def test_a_label_without_room_is_left_out():
+    rects = place_labels(np.array([[0, 0, 9, 9], [0, 0, 9, 9]]), [(6, 6), (6, 6)], (10, 10), gap=1)
+    assert rects == [(2, 2, 8, 8), None]                  # the first inside its box, no room for the second
 
 
 def test_action_banner_and_no_boxes():

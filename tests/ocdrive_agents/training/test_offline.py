@@ -1,4 +1,4 @@
-"""The offline study: the 900-bin encoding, chance level, the Table I run, bad input."""
+"""The offline study: the 900-bin encoding, chance level, the Table I run, several training seeds, bad input."""
 
 import json
 import math
@@ -12,17 +12,27 @@ import torch
 from ocdrive_agents.data.collect import Settings, collect
 from ocdrive_agents.data.dataset import open_dataset
 from ocdrive_agents.policies import build_model
-from ocdrive_agents.training.offline import main
+from ocdrive_agents.training.offline import main, run, spread
 from ocdrive_agents.training.speedbins import SpeedBins
 from ocdrive_agents.training.train import InMemoryFrames, evaluate
 
 
+def _collect(factory, name: str, frames: int, seed: int, **settings):
+    """A small town dataset of 48 x 80 frames in a fresh temporary folder ``name``."""
+    out = factory.mktemp("off") / name
+    collect(Settings(env_id="OCDrive-Urban-v0", frames=frames, seed=seed, episode_s=10.0, image_size=(48, 80),
+                     **settings), out, n_workers=2, quiet=True)
+    return out
+
+
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("off") / "urban"
-    collect(Settings(env_id="OCDrive-Urban-v0", frames=1200, seed=5, episode_s=10.0, image_size=(48, 80)),
-            out, n_workers=2, quiet=True)
-    return out
+    return _collect(tmp_path_factory, "urban", 1200, 5)
+
+
+@pytest.fixture(scope="module")
+def held_out(tmp_path_factory):
+    return _collect(tmp_path_factory, "urban-test", 240, 6, locations="test")
 
 
 def test_bins_round_trip_values_to_their_bin():
@@ -77,7 +87,47 @@ def test_table_one_run(data, tmp_path, capsys):
     assert (out / "sparse-1" / "model.safetensors").stat().st_mtime_ns == before
 
 
+def test_several_seeds_mean_spread_and_resume(data, held_out, tmp_path, capsys):
+    out = tmp_path / "seeds"
+    doc = run(("sparse",), data, out, fractions=(1.0,), test_data=held_out, epochs=1, seed=3, progress=False, seeds=2)
+    cell = doc["results"]["sparse"]["1"]
+    losses = cell["test_losses"]
+    assert len(losses) == 2 and losses[0] != losses[1]            # two seeds train two different models
+    assert cell["test_loss"] == pytest.approx(np.mean(losses))
+    assert (cell["test_loss_low"], cell["test_loss_high"]) == (min(losses), max(losses))
+    assert doc["seeds"] == 2 and doc["spread"] == "min-max"
+    seeds = {d.name: json.loads((d / "train.json").read_text())["settings"]["config"]["seed"] for d in out.iterdir()
+             if d.is_dir()}
+    assert seeds == {"sparse-1": 3, "sparse-1-seed4": 4}
+    table = (out / "table.md").read_text()
+    assert "Mean over 2 training seeds (3 .. 4)" in table
+    assert f"| sparse object | **{np.mean(losses):.2f}** [{min(losses):.2f}, {max(losses):.2f}] |" in table
+    with open(out / "table.csv") as fh:
+        row = next(iter(__import__("csv").DictReader(fh)))
+    assert [float(x) for x in row["test_losses"].split()] == pytest.approx(losses, abs=1e-5)
+    # a third seed: the two finished ones are reused, and 3 seeds give a Student-t interval
+    mtimes = {n: (out / n / "model.safetensors").stat().st_mtime_ns for n in seeds}
+    doc3 = run(("sparse",), data, out, fractions=(1.0,), test_data=held_out, epochs=1, seed=3, progress=False, seeds=3)
+    assert {n: (out / n / "model.safetensors").stat().st_mtime_ns for n in seeds} == mtimes
+    c3 = doc3["results"]["sparse"]["1"]
+    assert c3["test_losses"][:2] == pytest.approx(losses) and doc3["spread"] == "t95"
+    half = 4.303 * np.std(c3["test_losses"], ddof=1) / np.sqrt(3)
+    assert (c3["test_loss_low"], c3["test_loss_high"]) == pytest.approx((c3["test_loss"] - half, c3["test_loss"] + half))
+    assert (out / "offline_loss.png").stat().st_size > 10_000
+    # a folder trained with another seed is not reused as this one
+    rc = main(["--model", "sparse", "--data", str(data), "--test-data", str(held_out), "--fractions", "1",
+               "--epochs", "1", "--seed", "4", "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1 and "trained with seed 3, not 4" in err[0]
+
+
+def test_spread_of_one_seed_is_the_loss_itself():
+    assert spread([2.5]) == (2.5, 2.5, 2.5, "none")
+
+
 @pytest.mark.parametrize("args,code,needle", [
+    (["--seeds", "2"], 2, "needs --test-data"),
+    (["--seeds", "0"], 2, "[1, 100]"),
     (["--fractions", "0,0.5"], 2, "(0, 1]"),
     (["--fractions", "1.5"], 2, "(0, 1]"),
     (["--model", "resnet"], 2, "unknown model"),
