@@ -6,19 +6,30 @@ Stages (each one resumable; a rerun of the same command skips what is finished):
    highway (``ocdrive_agents.collect``), plus urban frames from the held-out towns for the
    offline test set;
 2. **train**: the six models on each scene, once on ground-truth boxes and once on the noisy
-   detector's boxes (``ocdrive_agents.train``, the paper's optimiser);
+   detector's boxes (``ocdrive_agents.train``, the paper's optimiser), and the town models on
+   ground-truth boxes again with further training seeds (the scale's ``seeds``);
 3. **evaluate**: every model, the expert and the expert through the PID on the 8 held-out
    locations (6 towns, 2 highway circuits) under the intervention protocol, with the boxes the
-   model was trained on (``ocdrive_agents.rollout``);
-4. **offline**: the Table I study (900-way future speeds over data fractions, tested on the
-   held-out towns; ``ocdrive_agents.offline``), and **dagger**: a short DAgger comparison of the
-   sparse model and the baseline in the town (``ocdrive_agents.dagger``);
-5. **report**: ``<out>/results.md`` (tables with 95% intervals beside the paper's numbers where
-   the paper prints numbers, and a check of each of the paper's claims), ``results.json``,
-   ``main_table.csv`` and every figure (Figs. 4-8 shapes, Table I, DAgger).
+   model was trained on (``ocdrive_agents.rollout``); every agent drives the same starts (the
+   rollout seeds follow from the study's seed), the further seeds drive the towns; and the sparse
+   model driving without its top k boxes (the closed-loop counterfactual);
+4. **selection**: on the held-out town frames, how often each object model's top-1 and top-5
+   boxes contain the object the expert reacts to, against chance and the size heuristic, and how
+   often its action changes when its top box is removed against a random one
+   (:mod:`experiments.relevance`);
+5. **offline**: the Table I study (900-way future speeds over data fractions, each with the
+   scale's ``offline_seeds`` training seeds, tested on the held-out towns;
+   ``ocdrive_agents.offline``), and **dagger**: a short DAgger comparison of the sparse model
+   and the baseline in the town (``ocdrive_agents.dagger``);
+6. **report**: ``<out>/results.md`` (tables with 95% intervals beside the paper's numbers where
+   the paper prints numbers; each of the paper's claims decided on paired differences over the
+   shared starts, :mod:`experiments.claims`; the spread between training seeds; what difference
+   each scale can detect; the selector tables), ``results.json``, ``main_table.csv`` and every
+   figure (Figs. 4-8 shapes, Table I, DAgger).
 
 Scales (see :data:`SCALES`): ``tiny`` is a smoke run of a few minutes (the tests run it),
-``small`` fits about an hour on a 2-core CPU, ``paper`` is the paper's protocol (1.6 M frames,
+``small`` fits about an hour on a 2-core CPU, ``medium`` about 2.5 hours there (sized to detect a
+difference of about a quarter between two models), ``paper`` is the paper's protocol (1.6 M frames,
 3 epochs at batch 128, 10 rollouts x 10 minutes per location) for a GPU machine (``--device cuda``).
 
 Intermediate data, runs and evaluations go to ``--work`` (default ``runs/paper-<scale>``), one
@@ -78,11 +89,13 @@ def build_parser() -> Parser:
                     help=f"parallel processes for collection and rollouts (default: {cpus})")
     ap.add_argument("--device", default="cpu", help="torch device for training, e.g. cuda (default: cpu)")
     ap.add_argument("--seed", type=seed, default=0, help="seed of the whole study (default: 0)")
-    ap.add_argument("--recipe", choices=tuple(RECIPES), default="paper",
-                    help="training recipe of every model: paper (the paper's) or drive (route commands, speed, soft "
-                         "lateral control, layout; see python -m ocdrive_agents.train --help; default: paper)")
+    ap.add_argument("--recipe", choices=tuple(RECIPES), default="drive",
+                    help="training recipe of every model: drive (route commands, speed, soft lateral labels, layout; "
+                         "see python -m ocdrive_agents.train --help) or paper (the paper's own; its models do not "
+                         "follow a route); default: drive")
     ap.add_argument("--only", type=_stages, default=None,
-                    help="comma-separated stages to run now (collect, train, evaluate, offline, dagger, report); "
+                    help="comma-separated stages to run now (collect, train, evaluate, selection, offline, dagger, "
+                         "report); "
                          "default: all that are not finished")
     ap.add_argument("--overwrite", action="store_true",
                     help="delete --work and start again (only a study's work folder: it holds study.json and "

@@ -17,152 +17,25 @@ from pathlib import Path
 
 import numpy as np
 
-from ocdrive_agents.evaluation.protocol import summarize
 from ocdrive_agents.files import atomic_write, atomic_write_text
-from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES, OBJECT_AGNOSTIC, OBJECT_MODELS, SCENES
+from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES, SCENES
 
-from .study import (DAGGER_MODELS, PAPER_FRACTIONS, PAPER_TABLE_I, REFERENCE, STAGES, Scale, dagger_dir, eval_dir,
-                    git_commit, offline_dir)
+from .claims import Evaluations, claims
+from .study_tables import power_section, seeds_section, selection_section
+from .study import (DAGGER_MODELS, DROP_MODEL, PAPER_FRACTIONS, PAPER_TABLE_I, REFERENCE, STAGES, Scale, dagger_dir,
+                    drop_agent, eval_dir, git_commit, offline_dir)
 
 METRICS = (("distance_between_interventions_m", "m between interventions", 0),
            ("interventions_per_100m", "interventions / 100 m", 2),
            ("collisions_per_100m", "collisions / 100 m", 2))
 """The closed-loop tables' statistics: key, column title, decimals."""
 IPM = "interventions_per_100m"
-"""The statistic the claims compare."""
-N_BOOT = 2000
+"""The statistic the DAgger plot shows."""
 
 
 def fmt(stat: dict, p: int = 2) -> str:
     m, lo, hi = stat["mean"], stat["ci_low"], stat["ci_high"]
     return f"{m:.{p}f} [{lo:.{p}f}, {hi:.{p}f}]"
-
-
-def _rollouts(ev, scene: str) -> list[dict]:
-    return [r for r in ev.rollouts if r["scene"] == scene]
-
-
-def _pooled(evals: list, scene: str) -> dict:
-    rs = [r for e in evals for r in _rollouts(e, scene)]
-    return summarize(rs, N_BOOT) if rs else None
-
-
-def _compare(a: dict, b: dict, key: str = IPM) -> str:
-    """'lower' when a's interval lies below b's, 'higher' when above, else 'overlap'."""
-    if a[key]["ci_high"] < b[key]["ci_low"]:
-        return "lower"
-    if a[key]["ci_low"] > b[key]["ci_high"]:
-        return "higher"
-    return "overlap"
-
-
-def _town(ev: dict, agent: str, boxes: str, scene: str = "urban") -> dict:
-    return ev[(agent, boxes)].metrics["per_scene"][scene]
-
-
-def _claim_object_centric(ev: dict) -> dict:
-    """1. Object-centric models beat object-agnostic ones in the town (rollouts of each family pooled)."""
-    parts, verdicts = [], []
-    for boxes in BOX_STREAMS:
-        oc = _pooled([ev[(x, boxes)] for x in OBJECT_MODELS], "urban")
-        oa = _pooled([ev[(x, boxes)] for x in OBJECT_AGNOSTIC], "urban")
-        c = _compare(oc, oa)
-        verdicts.append({"lower": "holds", "higher": "does not hold", "overlap": "inconclusive"}[c])
-        parts.append(f"{boxes}: object-centric {fmt(oc[IPM])} vs object-agnostic {fmt(oa[IPM])} interventions/100 m")
-    return {"claim": "Object-centric models beat object-agnostic ones in the town",
-            "verdict": _join(verdicts), "evidence": "; ".join(parts) + " (rollouts of each family pooled)"}
-
-
-def _claim_sparse_best(ev: dict) -> dict:
-    """2. The sparse model is the best in the town."""
-    parts, verdicts = [], []
-    for boxes in BOX_STREAMS:
-        ranked = sorted(MODEL_NAMES, key=lambda x: _town(ev, x, boxes)[IPM]["mean"])
-        best = ranked[0]
-        rank = ranked.index("sparse") + 1
-        sparse = _town(ev, "sparse", boxes)
-        if best == "sparse":
-            others = [x for x in MODEL_NAMES if x != "sparse"]
-            clear = all(_compare(sparse, _town(ev, x, boxes)) == "lower" for x in others)
-            verdicts.append("holds" if clear else "inconclusive")
-        else:
-            c = _compare(sparse, _town(ev, best, boxes))
-            verdicts.append("does not hold" if c == "higher" else "inconclusive")
-        parts.append(f"{boxes}: sparse ranks {rank} of 6 ({fmt(sparse[IPM])}); best "
-                     f"{LABELS[best]} {fmt(_town(ev, best, boxes)[IPM])}")
-    return {"claim": "The sparse object model is the best (town, interventions/100 m)",
-            "verdict": _join(verdicts), "evidence": "; ".join(parts)}
-
-
-def _claim_learned_selector(ev: dict) -> dict:
-    """3. The learned selector is at least as good as the heuristic one (holds: sparse's mean is no
-    worse; inconclusive: worse within the intervals; does not hold: worse beyond them)."""
-    parts, verdicts = [], []
-    for boxes in BOX_STREAMS:
-        a, b = _town(ev, "sparse", boxes), _town(ev, "heuristic", boxes)
-        if a[IPM]["mean"] <= b[IPM]["mean"]:
-            verdicts.append("holds")
-        else:
-            verdicts.append("does not hold" if _compare(a, b) == "higher" else "inconclusive")
-        parts.append(f"{boxes}: sparse {fmt(a[IPM])} vs heuristic {fmt(b[IPM])}")
-    return {"claim": "A learned selector is at least as good as the size heuristic (town, interventions/100 m)",
-            "verdict": _join(verdicts), "evidence": "; ".join(parts)}
-
-
-def _claim_noisy_boxes(ev: dict) -> dict:
-    """4. Noisy detector boxes cost little (object-centric models pooled, town)."""
-    gt = _pooled([ev[(x, "gt")] for x in OBJECT_MODELS], "urban")
-    noisy = _pooled([ev[(x, "noisy")] for x in OBJECT_MODELS], "urban")
-    c = _compare(noisy, gt)
-    return {"claim": "Noisy detector boxes cost little (object-centric models, town)",
-            "verdict": {"higher": "does not hold", "lower": "holds", "overlap": "holds"}[c],
-            "evidence": f"noisy {fmt(noisy[IPM])} vs ground truth {fmt(gt[IPM])} interventions/100 m"}
-
-
-def _claim_highway(ev: dict) -> dict:
-    """5. The highway is easier than the town for every model and box stream."""
-    easier = [_town(ev, x, boxes, "highway")[IPM]["mean"] <= _town(ev, x, boxes)[IPM]["mean"]
-              for x in MODEL_NAMES for boxes in BOX_STREAMS]
-    hw = _pooled([ev[(x, b)] for x in MODEL_NAMES for b in BOX_STREAMS], "highway")
-    ur = _pooled([ev[(x, b)] for x in MODEL_NAMES for b in BOX_STREAMS], "urban")
-    return {"claim": "The highway is easier than the town, for every model",
-            "verdict": "holds" if all(easier) else "does not hold",
-            "evidence": f"{sum(easier)} of {len(easier)} model/box pairs have no more interventions per 100 m on the "
-                        f"highway; all models pooled: highway {fmt(hw[IPM])} vs town {fmt(ur[IPM])}"}
-
-
-def _claim_offline(offline_doc: dict) -> dict:
-    """6. Offline, the sparse model has the lowest test loss at the small data fractions (<= 10%)."""
-    res = offline_doc["results"]
-    fr = [f"{f:g}" for f in offline_doc["fractions"]]
-    small = [f for f in fr if float(f) <= 0.1] or fr[:1]
-    ranks = {f: sorted(res, key=lambda x: res[x][f]["test_loss"]).index("sparse") + 1 for f in small}
-    best = {f: min(res, key=lambda x: res[x][f]["test_loss"]) for f in small}
-    return {"claim": "Offline, the sparse model models the data best when data is scarce (Table I, 5-10%)",
-            "verdict": "holds" if all(r == 1 for r in ranks.values()) else "does not hold",
-            "evidence": "; ".join(f"{float(f):.0%}: sparse {res['sparse'][f]['test_loss']:.2f} ranks "
-                                  f"{ranks[f]} of {len(res)}, best {LABELS.get(best[f], best[f])} "
-                                  f"{res[best[f]][f]['test_loss']:.2f}" for f in small)}
-
-
-def claims(ev: dict, offline_doc: dict | None) -> list[dict]:
-    """Each of the paper's claims with what our numbers say: ``holds``, ``does not hold`` or
-    ``inconclusive`` (95% intervals overlap), and the numbers behind it.
-
-    Args:
-        ev: ``{(agent, boxes): Evaluation}`` of every model on both box streams.
-        offline_doc: the offline study's ``offline.json``, or None when it did not run.
-    """
-    out = [_claim_object_centric(ev), _claim_sparse_best(ev), _claim_learned_selector(ev), _claim_noisy_boxes(ev),
-           _claim_highway(ev)]
-    if offline_doc:
-        out.append(_claim_offline(offline_doc))
-    return out
-
-
-def _join(verdicts: list[str]) -> str:
-    u = list(dict.fromkeys(verdicts))
-    return u[0] if len(u) == 1 else "mixed (" + ", ".join(verdicts) + ")"
 
 
 # ------------------------------------------------------------------------------ tables
@@ -181,7 +54,8 @@ def scene_table(ev: dict, scene: str) -> str:
 
 
 def offline_table(doc: dict) -> str:
-    """Table I's shape: test loss per model and data fraction (the best in bold, the paper's in brackets)."""
+    """Table I's shape: test loss per model and data fraction (the mean over training seeds, the best in
+    bold; with several seeds their spread in square brackets; the paper's in round brackets)."""
     fr = doc["fractions"]
     lines = ["| % data trained on | " + " | ".join(f"{f:.0%}" for f in fr) + " |", "|---|" + "---:|" * len(fr)]
     best = {f"{f:g}": min(v[f"{f:g}"]["test_loss"] for v in doc["results"].values()) for f in fr}
@@ -191,8 +65,11 @@ def offline_table(doc: dict) -> str:
             continue
         cells = []
         for f in fr:
-            x = row[f"{f:g}"]["test_loss"]
+            r = row[f"{f:g}"]
+            x = r["test_loss"]
             ours = f"**{x:.2f}**" if x == best[f"{f:g}"] else f"{x:.2f}"
+            if len(r.get("test_losses", ())) > 1:
+                ours += f" [{r['test_loss_low']:.2f}, {r['test_loss_high']:.2f}]"
             paper = ""
             if float(f) in PAPER_FRACTIONS:
                 paper = f" ({PAPER_TABLE_I[name][PAPER_FRACTIONS.index(float(f))]:.2f})"
@@ -271,9 +148,10 @@ def slowest_tasks(state: dict, n: int = 5) -> list[tuple[str, float]]:
 
 
 # ------------------------------------------------------------------------------ the report
-def load_evaluations(work: Path) -> dict:
-    """``{(agent, boxes): Evaluation}``: the references on GT boxes and every model on both box
-    streams, each named as the tables name it."""
+def load_evaluations(work: Path, scale: Scale) -> Evaluations:
+    """The study's evaluations (:class:`~experiments.claims.Evaluations`): the references on GT
+    boxes and every model on both box streams (first training seed), each named as the tables
+    name it; every seed of the town models on GT boxes; the counterfactual evaluations."""
     from ocdrive_agents.evaluation.report import load_evaluation
 
     ev = {}
@@ -286,7 +164,10 @@ def load_evaluations(work: Path) -> dict:
             e = load_evaluation(eval_dir(work, model, boxes))
             e.name = f"{LABELS[model]} ({boxes})"
             ev[(model, boxes)] = e
-    return ev
+    seeds = {m: [ev[(m, "gt")]] + [load_evaluation(eval_dir(work, m, "gt", k)) for k in range(1, scale.seeds)]
+             for m in MODEL_NAMES}
+    dropped = {k: load_evaluation(eval_dir(work, drop_agent(DROP_MODEL, k), "gt")) for k in scale.drop_top}
+    return Evaluations(first=ev, seeds=seeds, dropped=dropped)
 
 
 def _closed_loop_outputs(ev: dict, scale: Scale, out: Path) -> list[Path]:
@@ -345,20 +226,28 @@ def _write_csv(rows: list[dict], path: Path) -> None:
     atomic_write(path, write)
 
 
-def _results_md(doc: dict, scale: Scale, ev: dict, state: dict) -> str:
-    """``results.md``: the closed-loop tables, the claims, Table I, DAgger, the figures and the time spent."""
+def _results_md(doc: dict, scale: Scale, ev: dict, state: dict, extra: list[str]) -> str:
+    """``results.md``: the closed-loop tables, the claims, the seeds, the power, the selectors
+    (``extra``), Table I, DAgger, the figures and the time spent."""
     md = [f"# Results: `python -m experiments.paper --scale {scale.name}`", "",
           f"Commit {doc['commit'] or '?'}, {doc['date']}. {scale.describe()}.", "",
           "Means over rollouts with [95% bootstrap intervals over rollouts]; rates pool events over distance. "
+          "Every model and reference drives the same starts (held-out location, rollout seed); the closed-loop "
+          "tables show each model's first training seed. "
           "The expert does not look at boxes; its rows are one evaluation shown under both box streams. "
           "The paper prints Figs. 5-7 as plots without numbers, so only Table I has the paper's numbers beside "
           "ours.", ""]
     for scene in SCENES:
         md += [f"## Closed loop, {'town' if scene == 'urban' else 'highway'} ({scene}, held-out locations)", "",
                scene_table(ev, scene), ""]
-    md += ["## The paper's claims in our world", "", "| claim | verdict | evidence |", "|---|---|---|"]
+    md += ["## The paper's claims in our world", "",
+           "Decided on paired differences over the same starts (model A minus model B, interventions per 100 m; 95 % "
+           "interval from a bootstrap over starts and, in the town on GT boxes, over each model's training seeds): "
+           "**holds** when the interval lies on the claimed side of 0, **does not hold** when on the other, "
+           "**inconclusive** otherwise. \"detectable\" is the smallest true difference that comparison finds at "
+           "80 % power.", "", "| claim | verdict | evidence |", "|---|---|---|"]
     md += [f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} |" for c in doc["claims"]]
-    md += [""]
+    md += [""] + extra
     md += _offline_md(doc["offline"]) + _dagger_md(doc["dagger"]) + _figures_md(doc["figures"])
     md += _times_md(doc["stage_wall_s"], state)
     return "\n".join(md)
@@ -369,10 +258,18 @@ def _offline_md(offline_doc: dict | None) -> list[str]:
         return []
     return ["## Offline (Table I shape)", "",
             f"Test cross-entropy of the 900-way future-speed head on {offline_doc['test_frames']:,} frames from the "
-            f"held-out towns (lower is better; ours, and the paper's real dash-cam number in brackets); uniform "
+            f"held-out towns (lower is better; ours, the mean over {offline_doc.get('seeds', 1)} training seed(s)"
+            f"{_spread_words(offline_doc)}, and the paper's real dash-cam number in brackets); uniform "
             f"guessing {offline_doc['uniform_loss']:.2f}, the training bin frequencies "
             f"{offline_doc['prior_loss']:.2f}.", "", offline_table(offline_doc), "",
             "![Table I](table1_offline_loss.png)", ""]
+
+
+def _spread_words(offline_doc: dict) -> str:
+    kind = offline_doc.get("spread")
+    if kind == "t95":
+        return " [its 95% t-interval]"
+    return " [the lowest and highest seed]" if kind == "min-max" else ""
 
 
 def _dagger_md(drows: dict) -> list[str]:
@@ -417,21 +314,26 @@ def write(scale: Scale, work: Path, out: Path, state: dict) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob("fig*.png"):
         old.unlink()
-    ev = load_evaluations(work)
+    evs = load_evaluations(work, scale)
+    ev = evs.first
     figures = _closed_loop_outputs(ev, scale, out)
     offline_doc = _offline_outputs(work, out, figures)
     drows = dagger_rows(work)
     if drows:
         figures.append(plot_dagger(drows, out / "dagger_interventions.png"))
-    cl = claims(ev, offline_doc)
+    cl = claims(evs, offline_doc)
+    seeds_md, spreads = seeds_section(evs)
+    power_md, power = power_section(evs, scale)
+    selection_md, selection = selection_section(work, evs)
     times = stage_times(state)
     rows = main_rows(ev)
     _write_csv(rows, out / "main_table.csv")
     doc = {"scale": scale.name, "describe": scale.describe(), "commit": git_commit(),
            "date": _dt.date.today().isoformat(), "stage_wall_s": times, "main": rows, "claims": cl,
-           "offline": offline_doc, "dagger": drows, "figures": [p.name for p in figures]}
+           "offline": offline_doc, "dagger": drows, "figures": [p.name for p in figures], "seed_spread": spreads,
+           "power": power, **selection}
     atomic_write_text(out / "results.json", json.dumps(doc, indent=1))
-    atomic_write_text(out / "results.md", _results_md(doc, scale, ev, state))
+    atomic_write_text(out / "results.md", _results_md(doc, scale, ev, state, seeds_md + power_md + selection_md))
     return doc
 
 

@@ -23,11 +23,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ocdrive_agents.files import atomic_write, atomic_write_text, write_json
-from ocdrive_agents.names import BOX_STREAMS, FRAME_HZ, MODEL_NAMES, SCENE_ENV_IDS, SCENES, run_name
+from ocdrive_agents.names import BOX_STREAMS, FRAME_HZ, MODEL_NAMES, OBJECT_MODELS, SCENE_ENV_IDS, SCENES, run_name
 from ocdrive_env.errors import OCDriveError
 
-from .study import (DAGGER_MODELS, REFERENCE, STATE_FILE, Scale, StudyError, dagger_dir, data_dir, eval_dir,
-                    foreign_entries, offline_dir, run_dir)
+from .study import (DAGGER_MODELS, DROP_MODEL, REFERENCE, STATE_FILE, Scale, StudyError, dagger_dir, data_dir,
+                    drop_agent, eval_dir, foreign_entries, offline_dir, run_dir, selection_dir)
 
 @dataclass
 class Task:
@@ -43,7 +43,7 @@ class Study:
     """One study: a scale, a work folder (data, runs, evaluations, logs, ``study.json``) and a results folder."""
 
     def __init__(self, scale: Scale, work: Path, out: Path, workers: int, device: str, seed: int = 0,
-                 ship: bool = False, recipe: str = "paper") -> None:
+                 ship: bool = False, recipe: str = "drive") -> None:
         self.s, self.work, self.out = scale, Path(work), Path(out)
         self.workers, self.device, self.seed, self.ship = workers, device, seed, ship
         self.recipe = recipe              # the training recipe of every model (ocdrive_agents.training.config.RECIPES)
@@ -96,14 +96,31 @@ class Study:
                     cost = 4 + 0.9 * s.frames[scene] * s.epochs / 1400
                     t.append(Task(f"train/{run_name(scene, model, boxes)}", "train", cost,
                                   lambda sc=scene, m=model, b=boxes: self._train(sc, m, b)))
-        per_eval = 8 * s.rollouts * s.minutes * 60 * FRAME_HZ / (150 * min(self.workers, 2)) + 6
+        for k in range(1, s.seeds):                     # the extra training seeds: town models on GT boxes
+            for model in MODEL_NAMES:
+                cost = 4 + 0.9 * s.frames["urban"] * s.epochs / 1400
+                t.append(Task(f"train/{run_dir(self.work, 'urban', model, 'gt', k).name}", "train", cost,
+                              lambda m=model, k=k: self._train("urban", m, "gt", k)))
+        per_loc = s.rollouts * s.minutes * 60 * FRAME_HZ / (150 * min(self.workers, 2))
+        per_eval = 8 * per_loc + 6
         for agent in REFERENCE:
             t.append(Task(f"evaluate/{agent}-gt", "evaluate", per_eval, lambda a=agent: self._evaluate(a, "gt")))
         for boxes in BOX_STREAMS:
             for model in MODEL_NAMES:
                 t.append(Task(f"evaluate/{model}-{boxes}", "evaluate", per_eval * 1.1,
                               lambda m=model, b=boxes: self._evaluate(m, b)))
-        off = 6 * (4 * len(s.fractions) + 0.9 * sum(s.fractions) * s.frames["urban"] * s.offline_epochs / 1400)
+        for k in range(1, s.seeds):
+            for model in MODEL_NAMES:
+                t.append(Task(f"evaluate/{eval_dir(self.work, model, 'gt', k).name}", "evaluate", 6.6 * per_loc + 6,
+                              lambda m=model, k=k: self._evaluate(m, "gt", k)))
+        for k in s.drop_top:
+            t.append(Task(f"evaluate/{drop_agent(DROP_MODEL, k)}-gt", "evaluate", 6.6 * per_loc + 6,
+                          lambda k=k: self._evaluate_dropped(DROP_MODEL, k)))
+        n_sel = min(s.selection_frames or s.test_frames, s.test_frames)
+        t.append(Task("selection/urban", "selection", 4 + len(OBJECT_MODELS) * (s.seeds + 1) * n_sel / 300,
+                      self._selection))
+        off = 6 * s.offline_seeds * (4 * len(s.fractions) + 0.9 * sum(s.fractions) * s.frames["urban"]
+                                     * s.offline_epochs / 1400)
         t.append(Task("offline/urban", "offline", off, self._offline))
         for model in DAGGER_MODELS:
             t.append(Task(f"dagger/{model}", "dagger", self._dagger_cost(), lambda m=model: self._dagger(m)))
@@ -177,16 +194,17 @@ class Study:
         collect(settings, out, n_workers=self.workers, resume=(out / MANIFEST_NAME).exists(), quiet=False)
 
     # ------------------------------------------------------------------ stage 2
-    def _train(self, scene: str, model: str, boxes: str) -> None:
+    def _train(self, scene: str, model: str, boxes: str, seed_index: int = 0) -> None:
         from ocdrive_agents.training.train import SUMMARY_FILE, TrainConfig, train
 
-        out = run_dir(self.work, scene, model, boxes)
+        out = run_dir(self.work, scene, model, boxes, seed_index)
         if (out / SUMMARY_FILE).exists():
             print(f"{out} is trained")
             return
         from ocdrive_agents.training.config import recipe
 
-        cfg = TrainConfig(model=model, boxes=boxes, epochs=self.s.epochs, seed=self.seed, **recipe(self.recipe))
+        cfg = TrainConfig(model=model, boxes=boxes, epochs=self.s.epochs, seed=self.seed + seed_index,
+                          **recipe(self.recipe))
         resume = (out / "resume").exists()
         summary = train(cfg, data_dir(self.work, scene), out, resume=resume, overwrite=not resume, progress=False,
                         device=self.device)
@@ -195,21 +213,44 @@ class Study:
               f"{summary['frames_per_s']:.0f} frames/s")
 
     # ------------------------------------------------------------------ stage 3
-    def _locations(self) -> list[tuple[str, str]]:
+    def _locations(self, scenes=SCENES) -> list[tuple[str, str]]:
         from ocdrive_agents.evaluation.rollout import resolve_locations
 
-        return resolve_locations("test", "all")
+        return [loc for sc in scenes for loc in resolve_locations("test", SCENE_ENV_IDS[sc])]
 
-    def _evaluate(self, agent: str, boxes: str) -> None:
+    def _evaluate(self, agent: str, boxes: str, seed_index: int = 0) -> None:
+        """One agent on the held-out locations (an extra training seed: the towns only). Every
+        agent drives the same starts: the rollout seeds follow from the study's seed alone."""
+        scenes = SCENES if seed_index == 0 else ("urban",)
+        ck = None if agent in REFERENCE else {sc: run_dir(self.work, sc, agent, boxes, seed_index) for sc in scenes}
+        self._drive(agent, boxes, scenes, ck, eval_dir(self.work, agent, boxes, seed_index),
+                    video=agent in self.s.video and seed_index == 0)
+
+    def _evaluate_dropped(self, model: str, k: int) -> None:
+        """``model`` (town, GT boxes, first seed) driving without its ``k`` highest-weight boxes."""
+        from ocdrive_agents.policies.checkpoint import with_drop_top
+
+        run = run_dir(self.work, "urban", model, "gt")
+        ck = with_drop_top(run, k, run.with_name(f"{run.name}-drop{k}"))
+        self._drive(model, "gt", ("urban",), {"urban": ck}, eval_dir(self.work, drop_agent(model, k), "gt"))
+
+    def _drive(self, agent: str, boxes: str, scenes, checkpoint, out: Path, video: bool = False) -> None:
         from ocdrive_agents.evaluation.protocol import Protocol
         from ocdrive_agents.evaluation.rollout import format_table, run_evaluation
 
         protocol = Protocol(rollouts=self.s.rollouts, minutes=self.s.minutes)
-        ck = None if agent in REFERENCE else {sc: run_dir(self.work, sc, agent, boxes) for sc in SCENES}
-        doc = run_evaluation(agent, self._locations(), boxes, protocol, eval_dir(self.work, agent, boxes),
-                             checkpoint=ck, seed=self.seed, workers=self.workers, video=agent in self.s.video,
-                             progress=False, pool=self._rollout_pool())
+        doc = run_evaluation(agent, self._locations(scenes), boxes, protocol, out, checkpoint=checkpoint,
+                             seed=self.seed, workers=self.workers, video=video, progress=False,
+                             pool=self._rollout_pool())
         print(format_table(doc))
+
+    def _selection(self) -> None:
+        from experiments.relevance import run_selection
+
+        runs = {(m, b, k): run_dir(self.work, "urban", m, b, k) for m in OBJECT_MODELS for b in BOX_STREAMS
+                for k in (range(self.s.seeds) if b == "gt" else (0,))}
+        run_selection(runs, data_dir(self.work, "urban-test"), selection_dir(self.work),
+                      frames=self.s.selection_frames or None, seed=self.seed)
 
     def _rollout_pool(self):
         """One pool of rollout workers for every evaluation (saves starting torch in each)."""
@@ -237,7 +278,7 @@ class Study:
 
         offline.run(MODEL_NAMES, data_dir(self.work, "urban"), offline_dir(self.work), fractions=self.s.fractions,
                     test_data=data_dir(self.work, "urban-test"), epochs=self.s.offline_epochs, seed=self.seed,
-                    progress=True, device=self.device)
+                    progress=True, device=self.device, seeds=self.s.offline_seeds)
 
     def _dagger(self, model: str) -> None:
         from ocdrive_agents.dagger.rounds import DaggerConfig, run_dagger

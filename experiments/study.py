@@ -23,6 +23,8 @@ REFERENCE: tuple[str, ...] = tuple(d for d in REFERENCE_DRIVERS if d.startswith(
 """The references the study evaluates beside the models: the expert and the expert through the PID."""
 DAGGER_MODELS: tuple[str, ...] = ("sparse", "baseline")
 """The models of the DAgger comparison."""
+DROP_MODEL = "sparse"
+"""The model of the closed-loop counterfactual (driving without its top-k boxes, :attr:`Scale.drop_top`)."""
 
 PAPER_TABLE_I: dict[str, tuple[float, ...]] = {
     "baseline": (2.52, 2.40, 2.29, 1.94, 1.80),
@@ -36,8 +38,10 @@ PAPER_TABLE_I: dict[str, tuple[float, ...]] = {
 PAPER_FRACTIONS: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 1.0)
 """The data fractions of :data:`PAPER_TABLE_I`'s columns."""
 
-STAGES: tuple[str, ...] = ("collect", "train", "evaluate", "offline", "dagger", "report")
+STAGES: tuple[str, ...] = ("collect", "train", "evaluate", "selection", "offline", "dagger", "report")
 """The study's stages, in the order they run."""
+MAX_SEEDS = 10
+"""The most training seeds a scale may ask for (names of the runs the work folder may hold)."""
 
 
 class StudyError(OCDriveError):
@@ -64,13 +68,20 @@ class Scale:
     dagger_eval_rollouts: int = 1
     video: tuple = ("sparse", "pixel_attention")   # models whose rollouts save frames (Figs. 4/8)
     maps: tuple = ("expert", "baseline", "pixel_attention", "sparse")  # panels of Fig. 7 (GT boxes)
+    seeds: int = 1                   # training seeds of every town model on GT boxes (the claims' rows)
+    offline_seeds: int = 1           # training seeds of each (model, fraction) of Table I
+    drop_top: tuple = ()             # k of the closed-loop counterfactual: the sparse model driving without its top k
+    selection_frames: int = 0        # held-out town frames of the relevance and counterfactual tables (0: all)
 
     def describe(self) -> str:
         return (f"{self.frames['urban']:,} urban + {self.frames['highway']:,} highway demonstration frames "
                 f"({self.episode_s:g} s episodes, noise injection), {self.epochs} epochs at batch 128; "
-                f"{self.rollouts} rollout(s) x {self.minutes:g} min on each of the 8 held-out locations; "
+                f"{self.seeds} training seed(s) of the town models on GT boxes; "
+                f"{self.rollouts} rollout(s) x {self.minutes:g} min on each of the 8 held-out locations "
+                f"(the same starts for every model); "
                 f"offline: fractions {', '.join(f'{f:g}' for f in self.fractions)} x {self.offline_epochs} epochs, "
-                f"tested on {self.test_frames:,} frames from the held-out towns; DAgger: {self.dagger_rounds} "
+                f"{self.offline_seeds} seed(s), tested on {self.test_frames:,} frames from the held-out towns; "
+                f"DAgger: {self.dagger_rounds} "
                 f"round(s) of {self.dagger_frames:,} frames, {self.dagger_round_epochs} epoch(s) each, evaluated "
                 f"{self.dagger_eval_rollouts} x {self.dagger_eval_minutes:g} min per held-out town")
 
@@ -78,17 +89,25 @@ class Scale:
 SCALES: dict[str, Scale] = {
     "tiny": Scale("tiny", frames={"urban": 480, "highway": 360}, episode_s=20.0, test_frames=240, epochs=1,
                   rollouts=1, minutes=0.1, fractions=(0.5, 1.0), offline_epochs=1, dagger_rounds=1,
-                  dagger_frames=240, dagger_round_epochs=1, dagger_eval_minutes=0.1),
+                  dagger_frames=240, dagger_round_epochs=1, dagger_eval_minutes=0.1, seeds=2, offline_seeds=2,
+                  drop_top=(1,)),
     "small": Scale("small", frames={"urban": 20000, "highway": 10000}, episode_s=60.0, test_frames=4000, epochs=3,
-                   rollouts=2, minutes=1.5, fractions=PAPER_FRACTIONS, offline_epochs=3, dagger_rounds=2,
-                   dagger_frames=3000, dagger_round_epochs=1, dagger_eval_minutes=1.5),
+                   rollouts=2, minutes=1.25, fractions=PAPER_FRACTIONS, offline_epochs=2, dagger_rounds=2,
+                   dagger_frames=3000, dagger_round_epochs=1, dagger_eval_minutes=1.5, seeds=3, offline_seeds=2,
+                   drop_top=(1,), selection_frames=2000),
+    "medium": Scale("medium", frames={"urban": 40000, "highway": 20000}, episode_s=60.0, test_frames=8000, epochs=3,
+                    rollouts=9, minutes=1.0, fractions=PAPER_FRACTIONS, offline_epochs=1, dagger_rounds=2,
+                    dagger_frames=6000, dagger_round_epochs=1, dagger_eval_minutes=1.0, seeds=3, offline_seeds=3,
+                    drop_top=(1, 3), selection_frames=4000),
     "paper": Scale("paper", frames={"urban": 800_000, "highway": 800_000}, episode_s=120.0, test_frames=50_000,
                    epochs=3, rollouts=10, minutes=10.0, fractions=PAPER_FRACTIONS, offline_epochs=3,
                    dagger_rounds=5, dagger_frames=50_000, dagger_round_epochs=1, dagger_eval_minutes=10.0,
-                   dagger_eval_rollouts=3),
+                   dagger_eval_rollouts=3, seeds=3, offline_seeds=3, drop_top=(1, 3)),
 }
-"""``tiny``: a smoke run of a few minutes; ``small``: about an hour on a 2-core CPU; ``paper``: the
-paper's protocol, for a GPU machine."""
+"""``tiny``: a smoke run of a few minutes; ``small``: about an hour on a 2-core CPU; ``medium``: about
+2.5 hours there, with enough paired starts (54 town starts x 3 seeds) to detect a difference of
+about a quarter in interventions per 100 m between two models (the power estimate is in
+:mod:`experiments.paired`); ``paper``: the paper's protocol, for a GPU machine."""
 
 
 # ------------------------------------------------------------------------------ the work folder
@@ -101,14 +120,32 @@ def data_dir(work: Path, name: str) -> Path:
     return Path(work) / "data" / name
 
 
-def run_dir(work: Path, scene: str, model: str, boxes: str) -> Path:
-    """One trained model, ``runs/<scene>-<model>-<boxes>`` (:func:`~ocdrive_agents.names.run_name`)."""
-    return Path(work) / "runs" / run_name(scene, model, boxes)
+def seed_suffix(index: int) -> str:
+    """The name suffix of training seed ``index`` (0: none, the study's own seed; k: ``-seed<k>``,
+    trained with the study's seed + k)."""
+    return f"-seed{index}" if index else ""
 
 
-def eval_dir(work: Path, agent: str, boxes: str) -> Path:
-    """One closed-loop evaluation of a model or reference on every held-out location, ``eval/<agent>-<boxes>``."""
-    return Path(work) / "eval" / f"{agent}-{boxes}"
+def run_dir(work: Path, scene: str, model: str, boxes: str, seed_index: int = 0) -> Path:
+    """One trained model, ``runs/<scene>-<model>-<boxes>[-seed<k>]`` (:func:`~ocdrive_agents.names.run_name`)."""
+    return Path(work) / "runs" / (run_name(scene, model, boxes) + seed_suffix(seed_index))
+
+
+def eval_dir(work: Path, agent: str, boxes: str, seed_index: int = 0) -> Path:
+    """One closed-loop evaluation of a model or reference on the held-out locations,
+    ``eval/<agent>-<boxes>[-seed<k>]`` (the extra seeds drive the towns only)."""
+    return Path(work) / "eval" / (f"{agent}-{boxes}" + seed_suffix(seed_index))
+
+
+def drop_agent(model: str, k: int) -> str:
+    """The agent name of ``model`` driving without its ``k`` highest-weight boxes (the closed-loop
+    counterfactual; its evaluation is ``eval/<model>-drop<k>-gt``, towns only)."""
+    return f"{model}-drop{k}"
+
+
+def selection_dir(work: Path) -> Path:
+    """The relevance and counterfactual tables of the selector models (``selection.json``)."""
+    return Path(work) / "selection"
 
 
 def offline_dir(work: Path) -> Path:
@@ -125,11 +162,15 @@ def _own_folders(work: Path) -> dict[str, set[str] | None]:
     """The folders the study writes at the top of ``work``: name -> the names it writes inside
     (``None``: the folder belongs to one tool whole)."""
     data = {data_dir(work, n).name for scene in SCENES for n in (scene, f"{scene}-test")}
-    runs = {run_dir(work, sc, m, b).name for sc in SCENES for m in MODEL_NAMES for b in BOX_STREAMS}
+    seeds = range(MAX_SEEDS)
+    runs = {run_dir(work, sc, m, b, k).name for sc in SCENES for m in MODEL_NAMES for b in BOX_STREAMS for k in seeds}
+    runs |= {f"{run_dir(work, 'urban', DROP_MODEL, 'gt').name}-drop{k}" for k in range(1, 33)}
     evals = {eval_dir(work, a, "gt").name for a in REFERENCE}
-    evals |= {eval_dir(work, m, b).name for m in MODEL_NAMES for b in BOX_STREAMS}
+    evals |= {eval_dir(work, m, b, k).name for m in MODEL_NAMES for b in BOX_STREAMS for k in seeds}
+    evals |= {eval_dir(work, drop_agent(DROP_MODEL, k), "gt").name for k in range(1, 33)}
     return {"logs": {f"{s}.log" for s in STAGES}, "data": data, "runs": runs, "eval": evals,
-            offline_dir(work).name: None, "dagger": {dagger_dir(work, m).name for m in DAGGER_MODELS}}
+            offline_dir(work).name: None, selection_dir(work).name: None,
+            "dagger": {dagger_dir(work, m).name for m in DAGGER_MODELS}}
 
 
 def foreign_entries(work: Path, out: Path | None = None) -> list[str]:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from experiments import paper
-from experiments.paper_report import claims
+from experiments.claims import Evaluations, claims
 from experiments.stages import Study, Task
 from experiments.study import DAGGER_MODELS, REFERENCE, SCALES, StudyError, eval_dir, run_dir
 from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES, OBJECT_AGNOSTIC, SCENES, run_name
@@ -114,9 +114,13 @@ def test_runs_are_named_scene_model_boxes(tmp_path):
     study = Study(SCALES["tiny"], tmp_path / "w", tmp_path / "o", workers=1, device="cpu")
     train = [t.key for t in study.tasks() if t.stage == "train"]
     want = [f"train/{run_name(s, m, b)}" for s in SCENES for b in BOX_STREAMS for m in MODEL_NAMES]
-    assert train == want and len(set(train)) == 2 * 2 * 6
+    # the further training seeds: the town models on GT boxes
+    want += [f"train/{run_name('urban', m, 'gt')}-seed{k}" for k in range(1, SCALES["tiny"].seeds) for m in MODEL_NAMES]
+    assert train == want and len(set(train)) == 2 * 2 * 6 + 6 * (SCALES["tiny"].seeds - 1)
     assert run_dir(tmp_path, "urban", "sparse", "noisy") == tmp_path / "runs" / "urban-sparse-noisy"
+    assert run_dir(tmp_path, "urban", "sparse", "gt", 2) == tmp_path / "runs" / "urban-sparse-gt-seed2"
     assert eval_dir(tmp_path, "expert", "gt") == tmp_path / "eval" / "expert-gt"
+    assert eval_dir(tmp_path, "dense", "gt", 1) == tmp_path / "eval" / "dense-gt-seed1"
     assert not (tmp_path / "w").exists()           # listing the tasks writes nothing
 
 
@@ -129,17 +133,15 @@ def _fake_eval(ipm: dict):
             for scene, r in rates.items():
                 st = {"mean": r, "ci_low": r * 0.9, "ci_high": r * 1.1}
                 self.metrics["per_scene"][scene] = {"interventions_per_100m": st}
-                # ten rollouts of 100 m, r interventions per 100 m on average
+                # ten starts of 100 m with r interventions each (the same starts for every model)
                 for k in range(10):
-                    n = int(round(r)) if k < 5 else int(round(r))
-                    self.rollouts.append({"scene": scene, "distance_m": 100.0,
+                    n = int(round(r))
+                    self.rollouts.append({"scene": scene, "location": f"{scene}/test-{k % 5}", "rollout": k // 5,
+                                          "distance_m": 100.0,
                                           "collisions": {"vehicle": 0, "pedestrian": 0, "static": 0},
                                           "interventions": {"collision": n, "stuck": 0, "offroad": 0},
                                           "distance_between_interventions_m": []})
-    ev = {}
-    for (model, boxes), rates in ipm.items():
-        ev[(model, boxes)] = E(rates)
-    return ev
+    return Evaluations(first={(model, boxes): E(rates) for (model, boxes), rates in ipm.items()})
 
 
 def test_claims_read_the_numbers():

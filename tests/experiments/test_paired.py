@@ -1,0 +1,91 @@
+"""Paired comparisons over shared starts: the difference, its two-level bootstrap interval, the
+verdicts, what a scale can detect, and the spread between training seeds."""
+
+import numpy as np
+import pytest
+
+from experiments.paired import detectable, paired_rate, power_table, seed_spread, start_values, verdict
+from experiments.study import SCALES
+
+
+class Ev:
+    """An evaluation made of rollout records: ``{start index: (interventions, metres)}``."""
+
+    def __init__(self, starts: dict, scene: str = "urban", collisions: dict | None = None):
+        self.rollouts = [{"scene": scene, "location": f"{scene}/test-{i % 6}", "rollout": i // 6, "distance_m": m,
+                          "interventions": {"collision": n, "stuck": 0, "offroad": 0},
+                          "collisions": {"vehicle": (collisions or {}).get(i, 0), "pedestrian": 0, "static": 0}}
+                         for i, (n, m) in starts.items()]
+
+
+def _random_starts(rng, n, rate):
+    return {i: (int(rng.poisson(rate * 2)), 200.0) for i in range(n)}
+
+
+def test_the_difference_is_of_the_rates_over_the_shared_starts():
+    a = Ev({0: (1, 100.0), 1: (0, 300.0), 2: (4, 100.0)})
+    b = Ev({0: (2, 100.0), 1: (2, 100.0), 3: (9, 10.0)})      # start 3 is b's alone, start 2 a's alone
+    d = paired_rate({"a": [a]}, {"b": [b]})
+    assert d["starts"] == 2
+    assert d["a"] == pytest.approx(100 * 1 / 400) and d["b"] == pytest.approx(100 * 4 / 200)
+    assert d["mean"] == pytest.approx(0.25 - 2.0)
+    assert d["ci_low"] <= d["mean"] <= d["ci_high"]
+    assert d["detectable"] == pytest.approx(detectable(d["se"])) and d["se"] > 0
+
+
+def test_pairing_removes_what_the_starts_share():
+    # b is a plus one intervention on every start: start-to-start variation is large, the paired
+    # difference is exactly the same every time, so its interval is a point
+    rng = np.random.default_rng(0)
+    base = _random_starts(rng, 30, 3.0)
+    a = Ev(base)
+    b = Ev({i: (n + 1, m) for i, (n, m) in base.items()})
+    d = paired_rate({"a": [a]}, {"b": [b]})
+    assert d["mean"] == pytest.approx(-0.5) and d["ci_high"] < 0
+    assert verdict(d) == "holds" and verdict(d, better="higher") == "does not hold"
+
+
+def test_seeds_widen_the_interval_and_pool_into_the_rate():
+    rng = np.random.default_rng(1)
+    base = _random_starts(rng, 24, 2.0)
+    same = [Ev(base), Ev(base)]
+    spread = [Ev(base), Ev({i: (n + 3, m) for i, (n, m) in base.items()})]
+    ref = {"r": [Ev(base)]}
+    d_same = paired_rate({"m": same}, ref)
+    d_spread = paired_rate({"m": spread}, ref)
+    assert d_same["mean"] == pytest.approx(0.0) and d_same["ci_low"] == pytest.approx(0.0)
+    assert d_spread["mean"] == pytest.approx(0.75)                        # (0 + 1.5) / 2 per 100 m
+    assert d_spread["ci_high"] - d_spread["ci_low"] > 0.5                  # the seed draw is in the interval
+    assert d_spread["seeds"] == (2, 1)
+
+
+def test_no_shared_start_is_none_and_inconclusive():
+    a, b = Ev({0: (1, 100.0)}), Ev({1: (1, 100.0)})
+    assert paired_rate({"a": [a]}, {"b": [b]}) is None
+    assert verdict(None) == "inconclusive"
+
+
+def test_collisions_are_counted_as_their_own_events():
+    a = Ev({0: (5, 100.0), 1: (5, 100.0)}, collisions={0: 1})
+    b = Ev({0: (0, 100.0), 1: (0, 100.0)})
+    d = paired_rate({"a": [a]}, {"b": [b]}, events="collisions")
+    assert d["mean"] == pytest.approx(0.5)
+    assert start_values(a, "urban", "collisions")["urban/test-0#0"] == (1.0, 100.0)
+
+
+def test_power_shrinks_with_the_square_root_of_the_driving():
+    d = {"a": 1.0, "b": 1.2, "se": 0.2}
+    rows = {r["scale"]: r for r in power_table(d, SCALES["small"], SCALES)}
+    s, m = SCALES["small"], SCALES["medium"]
+    ratio = np.sqrt((6 * m.rollouts * m.seeds * m.minutes) / (6 * s.rollouts * s.seeds * s.minutes))
+    assert rows["small"]["detectable"] == pytest.approx(detectable(0.2)) and rows["small"]["measured"]
+    assert rows["medium"]["detectable"] == pytest.approx(rows["small"]["detectable"] / ratio)
+    assert rows["medium"]["detectable_share"] == pytest.approx(rows["medium"]["detectable"] / 1.1)
+
+
+def test_seed_spread_reports_each_seed_over_the_same_starts():
+    base = {i: (1, 100.0) for i in range(12)}
+    s = seed_spread([Ev(base), Ev({i: (2, 100.0) for i in range(12)}), Ev({**base, 99: (50, 1.0)})])
+    assert s["per_seed"] == pytest.approx([1.0, 2.0, 1.0])       # the start only one seed drove is left out
+    assert s["starts"] == 12 and s["sd"] == pytest.approx(np.std([1, 2, 1], ddof=1))
+    assert s["rollout_ci_width"] == pytest.approx(0.0)
