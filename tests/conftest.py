@@ -19,6 +19,21 @@ def one_thread():
 
 
 @pytest.fixture(autouse=True, scope="session")
+def _compiled_kernels():
+    """Compile the world's and the camera's numba kernels once, in this process, before any test
+    starts worker processes: on a fresh checkout each process would otherwise compile them at
+    the same time (about 15 s of CPU each); afterwards every process loads them from the cache."""
+    from ocdrive_env.envs import OCDriveEnv
+
+    for scene in ("urban", "highway"):
+        env = OCDriveEnv(scene=scene, boxes="noisy")
+        env.reset(seed=0)
+        for a in range(9):
+            env.step(a)
+        env.close()
+
+
+@pytest.fixture(autouse=True, scope="session")
 def _sb3_logs_under_pytests_temporary_folder(tmp_path_factory):
     """Stable-Baselines3 makes a log folder even for a silent model (``$SB3_LOGDIR``, else
     ``/tmp/SB3-<date>``); keep the tests' ones in pytest's own temporary folder."""

@@ -1,4 +1,4 @@
-"""Front camera: a deterministic software rasteriser on numpy and OpenCV (no display, no GPU).
+"""Front camera: a deterministic software rasteriser on numpy, numba kernels and OpenCV (no display, no GPU).
 
 It reads only :class:`~ocdrive_env.world.scene.StaticScene` (flat ground polygons and building
 prisms) and :class:`~ocdrive_env.world.scene.AgentArrays` (vehicles and pedestrians), and
@@ -78,19 +78,18 @@ from ocdrive_env.errors import OCDriveError
 from ocdrive_env.spec import IMAGE_SIDE_PX
 from ocdrive_env.world.scene import AgentArrays, StaticScene
 
-from .bodies import DARK_LAMP, LIT_LAMP, agent_parts
+from .bodies import DARK_LAMP, agent_parts
 from .frame import CameraFrame, Paint, finish_frame
 from .ground import GroundView
 from .lighting import GROUND_COLORS, Light, sun_light
-from .raster import (BOX_EDGES, FACE_IDX, ONE, SHIFT, edge_normals, footprint_corners, frustum_cull,
-                     merge_clipped, painter_order, prism_points)
+from .raster import (BOX_EDGES, SHIFT, edge_normals, footprint_corners, frustum_cull, in_reach,
+                     merge_clipped, object_boxes, ordered_faces, painter_order, prism_points, screen_corners)
+from .shading import face_colours
 
 __all__ = ["CameraConfig", "CameraFrame", "Camera", "GROUND_COLORS"]
 
 MAX_AGENT_ID = 2 ** 31 - 1
 """Agent ids must fit the ``int32`` instance buffer (1 .. this)."""
-EMISSIVE_FOG = 0.3
-"""A lit lamp takes this share of the fog of other surfaces at the same distance."""
 
 
 def _check(name: str, value: float, ok: bool, accepted: str) -> None:
@@ -245,6 +244,7 @@ class Camera:
         p = math.radians(cfg.pitch_deg)
         self._sp, self._cp = math.sin(p), math.cos(p)
         self._tan_p = abs(math.tan(p))
+        self._view = np.array([self._cp, self._sp, self._tan_x, self._side_norm])   # for in_reach
         self._ground = GroundView(scene, cfg, (self.fx, self.fy, self.cx, self.cy), self._sp, self._cp)
         self._prepare_buildings()
         self._light_key: float | None = None
@@ -411,9 +411,7 @@ class Camera:
         """Culling: distance first, then the view frustum on the 8 corners of each prism."""
         cfg = self.config
         if len(self._b_fp):
-            bd = np.hypot(self._b_ctr[:, 0] - cam[0], self._b_ctr[:, 1] - cam[1]) - self._b_rad
-            bidx = (bd <= cfg.far_m).nonzero()[0]
-            bidx = bidx[self._beside_view(self._b_ctr[bidx], self._b_h[bidx], self._b_rad[bidx], cam, c, s)]
+            bidx = in_reach(self._b_ctr, self._b_h, self._b_rad, cam, c, s, float(cfg.far_m), -1.0, self._view)
         else:
             bidx = np.zeros(0, np.intp)
         pre, a_fp, a_pts, a_rad = self._agents_ahead(agents, cam, c, s)
@@ -436,29 +434,12 @@ class Camera:
         axy = np.asarray(agents.xy, np.float64)
         a_h = np.asarray(agents.height, np.float64)
         a_rad = 0.5 * np.hypot(agents.length, agents.width)
-        dx, dy = axy[:, 0] - cam[0], axy[:, 1] - cam[1]
-        margin = a_rad + (cam[2] + a_h) * self._tan_p
-        pre = ((dx * c + dy * s > -margin)
-               & (dx * dx + dy * dy <= (self.config.far_m + a_rad) ** 2)).nonzero()[0]
-        pre = pre[self._beside_view(axy[pre], a_h[pre], a_rad[pre], cam, c, s)]
+        pre = in_reach(axy, a_h, a_rad, cam, c, s, float(self.config.far_m), self._tan_p, self._view)
         ah = np.asarray(agents.heading, np.float64)[pre]
         a_fp = footprint_corners(axy[pre, 0], axy[pre, 1], np.cos(ah), np.sin(ah),
                                  np.asarray(agents.length, np.float64)[pre],
                                  np.asarray(agents.width, np.float64)[pre])
         return pre, a_fp, prism_points(a_fp, np.zeros(len(pre)), a_h[pre]), a_rad
-
-    def _beside_view(self, ctr: np.ndarray, height: np.ndarray, rad: np.ndarray, cam: np.ndarray, c: float,
-                     s: float) -> np.ndarray:
-        """``bool[n]``: prisms (footprint centre ``ctr [n, 2]``, bounding radius ``rad``,
-        ``height``, standing on the ground) not wholly beyond the left or right plane of the view
-        frustum, by their bounding spheres. Conservative: a prism it rejects has every corner
-        outside that plane, so :func:`~ocdrive_env.sensors.raster.frustum_cull` would cull it
-        too; it only spares computing the corners of objects beside the view."""
-        dx, dy, dz = ctr[:, 0] - cam[0], ctr[:, 1] - cam[1], 0.5 * height - cam[2]
-        x = s * dx - c * dy                                       # camera frame, x right
-        z = self._cp * (c * dx + s * dy) - self._sp * dz          # forward
-        reach = (np.sqrt(rad * rad + 0.25 * height * height) + 1e-3) * self._side_norm
-        return np.abs(x) - self._tan_x * z <= reach
 
     def _parts(self, agents: AgentArrays, view: _InView, cam: np.ndarray, R: np.ndarray,
                tvec: np.ndarray) -> _Parts:
@@ -492,47 +473,24 @@ class Camera:
 
     def _face_colours(self, parts: _Parts, cam: np.ndarray, light: Light) -> tuple[np.ndarray, np.ndarray]:
         """Back-face visibility ``bool[P, 5]`` and lit, fogged colours ``uint8[P, 5, 3]`` of the
-        5 faces (4 sides, top) of every part."""
-        p_fp, nb, na = parts.fp, parts.nb, parts.na
-        P = len(p_fp)
-        nrm = edge_normals(p_fp)
-        vis = np.empty((P, 5), bool)
-        rel = cam[:2] - p_fp
-        vis[:, :4] = rel[..., 0] * nrm[..., 0] + rel[..., 1] * nrm[..., 1] > 1e-9
-        vis[:, 4] = cam[2] > parts.z1
-        if na:
-            lamp = nb + (parts.role[nb:] >= DARK_LAMP).nonzero()[0]
-            vis[lamp, 1:] = False      # a lamp is its front face, seen only from the front
-        fcol = np.empty((P, 5, 3))
-        if nb:
-            fcol[:nb] = light.b_fcol[parts.bsel]
-        if na:
-            sun = light.sun
-            shade = ((light.ambient + light.diffuse * np.maximum(nrm[nb:] @ sun[:2], 0.0))
-                     / (light.ambient + light.diffuse * sun[2]))
-            fcol[nb:, :4] = parts.a_side[:, None] * shade[..., None]
-            fcol[nb:, 4] = parts.a_top
-            fcol[nb:] *= light.gain
-        pctr = (p_fp[:, 0] + p_fp[:, 1] + p_fp[:, 2] + p_fp[:, 3]) * 0.25
-        fog = np.minimum(np.hypot(pctr[:, 0] - cam[0], pctr[:, 1] - cam[1]) / self.config.far_m, 1.0) ** 2
-        if na:
-            lit = (parts.role[nb:] == LIT_LAMP).nonzero()[0]
-            if len(lit):      # emissive: neither shaded nor lit by the time of day, lightly fogged
-                fcol[nb + lit] = parts.a_side[lit, None]
-                fog[nb + lit] *= EMISSIVE_FOG
-        fcol += fog[:, None, None] * (light.haze - fcol)
-        np.minimum(fcol, 255.0, out=fcol)          # colours and haze are >= 0
-        return vis, fcol.astype(np.uint8)
+        5 faces (4 sides, top) of every part (:func:`~ocdrive_env.sensors.shading.face_colours`)."""
+        nrm = edge_normals(parts.fp)
+        nb = parts.nb
+        a_side = parts.a_side if parts.na else np.zeros((0, 3))
+        a_top = parts.a_top if parts.na else np.zeros((0, 3))
+        return face_colours(parts.fp, nrm, nrm[nb:] @ light.sun[:2], cam, parts.z1, parts.role, nb,
+                            light.b_fcol[parts.bsel], a_side, a_top, float(light.ambient),
+                            float(light.diffuse), float(light.sun[2]), light.gain, light.haze,
+                            float(self.config.far_m))
 
     def _rasterise(self, parts: _Parts, vis: np.ndarray, fcol: np.ndarray, cam: np.ndarray) -> Paint:
         """Project the parts (those straddling the near plane are clipped face by face), order
         them for the painter and fill their visible faces into a face-index buffer."""
-        zc = parts.pc[..., 2]
-        behind = zc < self.config.near_m
-        straddle = behind.any(1)
-        vis &= ~behind.all(1)[:, None]
-        uvi, pb = self._screen(parts.pc, behind, straddle)
-        ob = _object_boxes(pb, parts.obj, parts.nb + parts.na)
+        uvi, pb, straddle, gone = screen_corners(parts.pc, self.config.near_m, self.fx, self.fy,
+                                                 self.cx - 0.5, self.cy - 0.5, self.W, self.H)
+        vis &= ~gone[:, None]
+        n_obj = parts.nb + parts.na
+        ob = pb if len(pb) == n_obj else object_boxes(pb, parts.obj, n_obj)
         rank, over = painter_order(parts.obj_fp, parts.obj_dist, parts.obj_rad, ob, cam, self._box_lim)
         polys, f_part, f_k = self._faces_in_order(parts, vis, straddle, uvi, rank, cam)
         fb = np.zeros((self.H, self.W), np.int32)
@@ -542,57 +500,17 @@ class Camera:
         return Paint(fb=fb, polys=polys, f_part=f_part, f_col=fcol[f_part, f_k], p_obj=parts.obj,
                      p_role=parts.role, nb=parts.nb, na=parts.na, rank=rank, over=over, obj_dist=parts.obj_dist, obj_box=ob)
 
-    def _screen(self, pc: np.ndarray, behind: np.ndarray, straddle: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
-        """Screen corners ``int32[P, 8, 2]`` (at ``SHIFT`` bits, pixel-centre origin) and screen
-        boxes ``float64[P, 4]`` (continuous xyxy) of the parts; straddling parts cover the image."""
-        P = len(pc)
-        zs = np.where(behind, 1.0, pc[..., 2])
-        u = self.fx * pc[..., 0] / zs + (self.cx - 0.5)
-        v = self.fy * pc[..., 1] / zs + (self.cy - 0.5)
-        uvi = np.empty((P, 8, 2), np.int32)
-        lim = 1e6 * ONE
-        np.rint(np.minimum(np.maximum(u * ONE, -lim), lim), out=uvi[..., 0], casting="unsafe")
-        np.rint(np.minimum(np.maximum(v * ONE, -lim), lim), out=uvi[..., 1], casting="unsafe")
-        pb = np.empty((P, 4))
-        pb[:, 0], pb[:, 1] = u.min(1) + 0.5, v.min(1) + 0.5
-        pb[:, 2], pb[:, 3] = u.max(1) + 0.5, v.max(1) + 0.5
-        pb[straddle] = (-1.0, -1.0, self.W + 1.0, self.H + 1.0)
-        return uvi, pb
-
     def _faces_in_order(self, parts: _Parts, vis: np.ndarray, straddle: np.ndarray, uvi: np.ndarray,
                         rank: np.ndarray, cam: np.ndarray) -> tuple[list, np.ndarray, np.ndarray]:
         """The visible faces in painting order: objects by ``rank``, the boxes of an object by
         height distance to the camera, a traffic light's lamps (front faces, drawn only when the
         camera is in front of them) after its housing. Returns the screen polygons, their part
         and face index."""
-        zkey = np.maximum(parts.z0 - cam[2], 0.0) + np.maximum(cam[2] - parts.z1, 0.0)
-        if parts.na:
-            zkey[parts.role >= DARK_LAMP] = -1.0
-        part_order = np.lexsort((-zkey, rank[parts.obj]))
-        sel = vis[part_order]
-        sel[straddle[part_order]] = False
-        pi, ki = np.nonzero(sel)
-        f_part = part_order[pi]
-        f_k = ki
-        polys: list[np.ndarray] = list(uvi[f_part[:, None], FACE_IDX[f_k]])
-        st = straddle[part_order].nonzero()[0]
+        part_order, f_part, f_k, f_key, quads, st = ordered_faces(
+            parts.z0, parts.z1, float(cam[2]), parts.role, rank[parts.obj], vis, straddle, uvi, DARK_LAMP)
+        polys: list[np.ndarray] = list(quads)
         if len(st):
-            polys, f_part, f_k = merge_clipped(polys, pi * 8 + ki, f_part, f_k, st, part_order, vis,
+            polys, f_part, f_k = merge_clipped(polys, f_key, f_part, f_k, st, part_order, vis,
                                                parts.pc, self.config.near_m,
                                                (self.fx, self.fy, self.cx, self.cy))
         return polys, f_part, f_k
-
-
-def _object_boxes(pb: np.ndarray, p_obj: np.ndarray, n_obj: int) -> np.ndarray:
-    """Screen boxes ``float64[n_obj, 4]`` of the objects: the union of their parts' boxes ``pb``."""
-    if len(pb) == n_obj:
-        return pb
-    ob = np.empty((n_obj, 4))
-    ob[:, :2] = np.inf
-    ob[:, 2:] = -np.inf
-    np.minimum.at(ob[:, 0], p_obj, pb[:, 0])
-    np.minimum.at(ob[:, 1], p_obj, pb[:, 1])
-    np.maximum.at(ob[:, 2], p_obj, pb[:, 2])
-    np.maximum.at(ob[:, 3], p_obj, pb[:, 3])
-    return ob

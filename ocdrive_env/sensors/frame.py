@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
+from numba import njit
 
 from ocdrive_env.world.scene import AgentArrays
 
@@ -108,26 +109,15 @@ def finish_frame(img: np.ndarray, paint: Paint | None, agents: AgentArrays, asel
     frame = CameraFrame.empty(img)
     if paint is None or not paint.polys:
         return frame
-    _paint_colours(img, paint)
-    if paint.na == 0:
-        return frame
-    f_obj = paint.p_obj[paint.f_part]
     nb, na = paint.nb, paint.na
-    f_role = paint.p_role[paint.f_part]
-    if (f_role == POLE).any():                              # poles belong to no box
-        f_obj = np.where(f_role == POLE, -1, f_obj)
-    slot_lut = np.zeros(len(paint.polys) + 1, np.int32)     # face -> agent slot 1..na (0: none)
-    slot_lut[1:] = np.where(f_obj >= nb, f_obj - nb + 1, 0)
     ids = np.zeros(na + 1, np.int32)
     ids[1:] = np.asarray(agents.ids)[asel]
-    id_lut = ids[slot_lut]
-    frame.instance = np.take(id_lut, paint.fb)
-    lit = f_role == LIT_LAMP
-    if lit.any():
-        lamp_lut = np.zeros_like(id_lut)
-        lamp_lut[1:][lit] = id_lut[1:][lit]
-        frame.lit_lamp = np.take(lamp_lut, paint.fb)
-    boxes = _tight_boxes(frame.instance, paint.fb, slot_lut, na, config.min_box_px)
+    f_obj, slot_lut, id_lut, lamp_lut = _face_luts(paint.f_part, paint.p_obj, paint.p_role, nb, ids)
+    counts, ext = _pixel_pass(paint.fb, paint.f_col, slot_lut, id_lut, lamp_lut, img, frame.instance,
+                              frame.lit_lamp, na)
+    if na == 0:
+        return frame
+    boxes = _tight_boxes(counts, ext, config.min_box_px)
     if boxes is None:
         return frame
     present, counts, r0, r1, c0, c1 = boxes
@@ -149,40 +139,86 @@ def finish_frame(img: np.ndarray, paint: Paint | None, agents: AgentArrays, asel
     return frame
 
 
-def _paint_colours(img: np.ndarray, paint: Paint) -> None:
-    """Copy each painted pixel's face colour into ``img``: one 32-bit gather per pixel (RGBA
-    packed), then a masked copy."""
-    H, W = paint.fb.shape
-    c4 = np.zeros((len(paint.polys) + 1, 4), np.uint8)
-    c4[1:, :3] = paint.f_col
-    packed = np.take(c4.view(np.uint32).reshape(-1), paint.fb).view(np.uint8).reshape(H, W, 4)
-    cv2.copyTo(cv2.cvtColor(packed, cv2.COLOR_RGBA2RGB), (paint.fb > 0).view(np.uint8), img)
+@njit(cache=True, nogil=True)
+def _face_luts(f_part: np.ndarray, p_obj: np.ndarray, p_role: np.ndarray, nb: int, ids: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per face (``f_part [F]``: its part), its object ``f_obj [F]`` (-1 for a pole: poles
+    belong to no box) and, 1-based (entry 0: no face), its agent slot ``1..na`` (0: a building
+    or a pole), its agent id (``ids int32[na + 1]``, ``ids[0] = 0``) and the id again where the
+    face is a lit lamp (else 0): ``f_obj, slot_lut, id_lut, lamp_lut``."""
+    F = len(f_part)
+    f_obj = np.empty(F, p_obj.dtype)
+    slot_lut = np.zeros(F + 1, np.int32)
+    id_lut = np.zeros(F + 1, np.int32)
+    lamp_lut = np.zeros(F + 1, np.int32)
+    agents = len(ids) > 1
+    for f in range(F):
+        p = f_part[f]
+        o = p_obj[p]
+        if agents:
+            if p_role[p] == POLE:
+                o = -1
+            if o >= nb:
+                slot_lut[f + 1] = o - nb + 1
+                id_lut[f + 1] = ids[o - nb + 1]
+                if p_role[p] == LIT_LAMP:
+                    lamp_lut[f + 1] = ids[o - nb + 1]
+        f_obj[f] = o
+    return f_obj, slot_lut, id_lut, lamp_lut
 
 
-def _tight_boxes(instance: np.ndarray, fb: np.ndarray, slot_lut: np.ndarray, na: int, min_box_px: int
-                 ) -> tuple[np.ndarray, ...] | None:
+@njit(cache=True, nogil=True)
+def _pixel_pass(fb: np.ndarray, f_col: np.ndarray, slot_lut: np.ndarray, id_lut: np.ndarray,
+                lamp_lut: np.ndarray, img: np.ndarray, instance: np.ndarray, lit_lamp: np.ndarray,
+                na: int) -> tuple[np.ndarray, np.ndarray]:
+    """One pass over the face buffer ``fb int32[H, W]`` (1-based face index, 0 for none): each
+    painted pixel takes its face's colour ``f_col uint8[F, 3]`` in ``img uint8[H, W, 3]``, its
+    agent id ``id_lut[face]`` in ``instance`` and ``lamp_lut[face]`` in ``lit_lamp`` (both
+    ``int32[H, W]``, zero-filled by the caller). Returns, per agent slot ``0..na`` (from
+    ``slot_lut``), the number of its pixels ``int64[na + 1]`` and their extent ``int64[na + 1, 4]``
+    (first row, last row, first column, last column; slot 0 and slots without pixels hold no
+    pixel: ``(H, -1, W, -1)``)."""
+    H, W = fb.shape
+    counts = np.zeros(na + 1, np.int64)
+    ext = np.empty((na + 1, 4), np.int64)
+    for k in range(na + 1):
+        ext[k, 0], ext[k, 1], ext[k, 2], ext[k, 3] = H, -1, W, -1
+    for r in range(H):
+        for c in range(W):
+            f = fb[r, c]
+            if f <= 0:
+                continue
+            img[r, c, 0] = f_col[f - 1, 0]
+            img[r, c, 1] = f_col[f - 1, 1]
+            img[r, c, 2] = f_col[f - 1, 2]
+            agent = id_lut[f]
+            if agent == 0:
+                continue
+            instance[r, c] = agent
+            lit_lamp[r, c] = lamp_lut[f]
+            sl = slot_lut[f]
+            counts[sl] += 1
+            if r < ext[sl, 0]:
+                ext[sl, 0] = r
+            if r > ext[sl, 1]:
+                ext[sl, 1] = r
+            if c < ext[sl, 2]:
+                ext[sl, 2] = c
+            if c > ext[sl, 3]:
+                ext[sl, 3] = c
+    return counts, ext
+
+
+def _tight_boxes(counts: np.ndarray, ext: np.ndarray, min_box_px: int) -> tuple[np.ndarray, ...] | None:
     """Per agent slot with visible pixels and a box at least ``min_box_px`` wide and high: the
     slots ``present [m]`` (1-based), the pixel ``counts [na + 1]`` of every slot and the box
-    rows ``r0, r1`` and columns ``c0, c1`` ``[m]`` (end exclusive). None when no agent pixel."""
-    H, W = fb.shape
-    pix = (instance.reshape(-1) != 0).nonzero()[0]   # (a bool mask finds them 3x faster)
-    if len(pix) == 0:
-        return None
-    sl = slot_lut.take(fb.reshape(-1).take(pix))
-    r = pix // W
-    cc = pix - r * W
-    counts = np.bincount(sl, minlength=na + 1)
+    rows ``r0, r1`` and columns ``c0, c1`` ``[m]`` (end exclusive), from :func:`_pixel_pass`'s
+    counts and extents. None when no agent pixel."""
     present = counts[1:].nonzero()[0] + 1
-    rows = np.zeros((na + 1) * H, bool)
-    cols = np.zeros((na + 1) * W, bool)
-    rows[sl * H + r] = True
-    cols[sl * W + cc] = True
-    rp = rows.reshape(na + 1, H)[present]
-    cp = cols.reshape(na + 1, W)[present]
-    r0 = rp.argmax(1)
-    r1 = H - rp[:, ::-1].argmax(1)
-    c0 = cp.argmax(1)
-    c1 = W - cp[:, ::-1].argmax(1)
+    if len(present) == 0:
+        return None
+    e = ext[present]
+    r0, r1, c0, c1 = e[:, 0], e[:, 1] + 1, e[:, 2], e[:, 3] + 1
     keep = (c1 - c0 >= min_box_px) & (r1 - r0 >= min_box_px)
     return present[keep], counts, r0[keep], r1[keep], c0[keep], c1[keep]
 

@@ -12,8 +12,10 @@ footprints (see :func:`painter_order` and the pipeline in :mod:`ocdrive_env.sens
 from __future__ import annotations
 
 import heapq
+import math
 
 import numpy as np
+from numba import njit
 
 SHIFT = 4                       # sub-pixel bits for OpenCV drawing
 ONE = float(1 << SHIFT)
@@ -31,29 +33,32 @@ _SF = np.array([1.0, 1.0, -1.0, -1.0])
 _SL = np.array([-1.0, 1.0, 1.0, -1.0])
 
 
+@njit(cache=True, nogil=True)
 def prism_points(fp: np.ndarray, z0: np.ndarray, z1: np.ndarray) -> np.ndarray:
     """``float64[N, 8, 3]``: footprint ``fp[N, 4, 2]`` at ``z0`` (corners 0-3) and ``z1`` (4-7)."""
-    n = len(fp)
-    pts = np.empty((n, 8, 3))
-    pts[:, :4, :2] = fp
-    pts[:, 4:, :2] = fp
-    pts[:, :4, 2] = np.asarray(z0)[:, None]
-    pts[:, 4:, 2] = np.asarray(z1)[:, None]
+    pts = np.empty((len(fp), 8, 3))
+    for i in range(len(fp)):
+        for k in range(4):
+            pts[i, k, 0] = pts[i, k + 4, 0] = fp[i, k, 0]
+            pts[i, k, 1] = pts[i, k + 4, 1] = fp[i, k, 1]
+            pts[i, k, 2], pts[i, k + 4, 2] = z0[i], z1[i]
     return pts
 
 
+@njit(cache=True, nogil=True)
 def footprint_corners(x: np.ndarray, y: np.ndarray, c: np.ndarray, s: np.ndarray, length: np.ndarray,
                       width: np.ndarray) -> np.ndarray:
     """Same as :func:`~ocdrive_env.world.scene.box_corners` (FR, FL, RL, RR), from cos/sin.
 
     Args: ``float[N]`` each. Returns ``float64[N, 4, 2]``.
     """
-    hl, hw = 0.5 * length, 0.5 * width
-    fx, fy = (c * hl)[:, None], (s * hl)[:, None]
-    lx, ly = (-s * hw)[:, None], (c * hw)[:, None]
     out = np.empty((len(x), 4, 2))
-    out[..., 0] = x[:, None] + fx * _SF + lx * _SL
-    out[..., 1] = y[:, None] + fy * _SF + ly * _SL
+    for i in range(len(x)):
+        hl, hw = 0.5 * length[i], 0.5 * width[i]
+        fx, fy, lx, ly = c[i] * hl, s[i] * hl, -s[i] * hw, c[i] * hw
+        for k in range(4):
+            out[i, k, 0] = x[i] + fx * _SF[k] + lx * _SL[k]
+            out[i, k, 1] = y[i] + fy * _SF[k] + ly * _SL[k]
     return out
 
 
@@ -84,6 +89,150 @@ def frustum_cull(pts: np.ndarray, R: np.ndarray, tvec: np.ndarray, tan_x: float,
     np.less(ty, y, out=q[:, 3])
     np.less(y, -ty, out=q[:, 4])
     return ~q.all(2).any(1), P
+
+
+@njit(cache=True, nogil=True)
+def screen_corners(pc: np.ndarray, near: float, fx: float, fy: float, cu: float, cv: float, W: int, H: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Screen corners and boxes of prisms (camera-frame corners ``pc[P, 8, 3]``).
+
+    ``fx``, ``fy``: focal lengths; ``cu``, ``cv``: the principal point minus half a pixel (pixel
+    centre origin). A corner nearer than ``near`` is projected as if at depth 1. Returns the
+    corners ``int32[P, 8, 2]`` (at ``SHIFT`` bits, clamped to +-1e6 px), the screen boxes
+    ``float64[P, 4]`` (continuous xyxy; a prism straddling the near plane covers the image,
+    ``(-1, -1, W + 1, H + 1)``), ``straddle bool[P]`` (some corner nearer than ``near``) and
+    ``gone bool[P]`` (every corner nearer)."""
+    P = len(pc)
+    lim = 1e6 * ONE
+    uvi = np.empty((P, 8, 2), np.int32)
+    pb = np.empty((P, 4))
+    straddle = np.zeros(P, np.bool_)
+    gone = np.ones(P, np.bool_)
+    for p in range(P):
+        u0 = v0 = np.inf
+        u1 = v1 = -np.inf
+        for k in range(8):
+            z = pc[p, k, 2]
+            if z < near:
+                straddle[p] = True
+                z = 1.0
+            else:
+                gone[p] = False
+            u = fx * pc[p, k, 0] / z + cu
+            v = fy * pc[p, k, 1] / z + cv
+            for d, w in ((0, u), (1, v)):
+                w = w * ONE
+                if w < -lim:
+                    w = -lim
+                elif w > lim:
+                    w = lim
+                uvi[p, k, d] = np.int32(np.rint(w))
+            u0, u1, v0, v1 = min(u0, u), max(u1, u), min(v0, v), max(v1, v)
+        if straddle[p]:
+            pb[p, 0], pb[p, 1], pb[p, 2], pb[p, 3] = -1.0, -1.0, W + 1.0, H + 1.0
+        else:
+            pb[p, 0], pb[p, 1], pb[p, 2], pb[p, 3] = u0 + 0.5, v0 + 0.5, u1 + 0.5, v1 + 0.5
+    return uvi, pb, straddle, gone
+
+
+@njit(cache=True, nogil=True)
+def ordered_faces(z0: np.ndarray, z1: np.ndarray, cam_z: float, role: np.ndarray, obj_rank: np.ndarray,
+                  vis: np.ndarray, straddle: np.ndarray, uvi: np.ndarray, lamp_role: int) -> tuple:
+    """The visible faces of ``P`` parts in painting order: parts by the rank of their object
+    ``obj_rank [P]``, then farthest first by height distance to the camera (``z0``, ``z1`` the
+    parts' bottoms and tops, ``cam_z`` the camera height), lamps (``role >= lamp_role``) last,
+    ties in part order; straddling parts (``straddle bool[P]``) are left to the near-plane clip.
+
+    Returns the part order ``[P]``, per face its part ``f_part [F]``, its face index ``f_k [F]``
+    (:data:`FACE_IDX`) and sort key ``f_key = row * 8 + face`` (row in the part order), its
+    screen quad ``int32[F, 4, 2]`` (from ``uvi [P, 8, 2]``), and the rows of the part order
+    that straddle."""
+    P = len(z0)
+    zkey = np.empty(P)
+    for i in range(P):
+        zkey[i] = -1.0 if role[i] >= lamp_role else (max(z0[i] - cam_z, 0.0) + max(cam_z - z1[i], 0.0))
+    by_z = np.argsort(-zkey, kind="mergesort")
+    order = by_z[np.argsort(obj_rank[by_z], kind="mergesort")]
+    n_f = 0
+    for row in range(P):
+        p = order[row]
+        if not straddle[p]:
+            for k in range(5):
+                n_f += vis[p, k]
+    f_part = np.empty(n_f, np.intp)
+    f_k = np.empty(n_f, np.intp)
+    f_key = np.empty(n_f, np.intp)
+    quads = np.empty((n_f, 4, 2), np.int32)
+    st = np.empty(P, np.intp)
+    n_st = 0
+    f = 0
+    for row in range(P):
+        p = order[row]
+        if straddle[p]:
+            st[n_st] = row
+            n_st += 1
+            continue
+        for k in range(5):
+            if vis[p, k]:
+                f_part[f], f_k[f], f_key[f] = p, k, row * 8 + k
+                for c in range(4):
+                    quads[f, c, 0] = uvi[p, FACE_IDX[k, c], 0]
+                    quads[f, c, 1] = uvi[p, FACE_IDX[k, c], 1]
+                f += 1
+    return order, f_part, f_k, f_key, quads, st[:n_st]
+
+
+@njit(cache=True, nogil=True)
+def in_reach(ctr: np.ndarray, height: np.ndarray, rad: np.ndarray, cam: np.ndarray, c: float, s: float,
+             far: float, ahead_tan: float, view: np.ndarray) -> np.ndarray:
+    """Rows (``intp[m]``, ascending) of the prisms standing on the ground (footprint centre
+    ``ctr [n, 2]``, ``height``, bounding radius ``rad``) that may be in view of a camera at
+    ``cam [3]`` looking along ``(c, s)``, within ``far`` m; ``view = (cos pitch, sin pitch,
+    tan of half the horizontal field of view, |gradient| of the side planes)``.
+
+    ``ahead_tan < 0``: buildings, kept when their footprint circle reaches within ``far``.
+    Otherwise agents, kept when not behind the camera (by their radius plus their height and
+    the camera's times ``ahead_tan``, the tangent of the pitch) and their centre within
+    ``far + rad``. Then both only when their bounding sphere is not wholly beyond the left or
+    right plane of the view frustum (conservative: what this rejects, the frustum test of the
+    corners would reject too)."""
+    cp, sp, tan_x, side_norm = view[0], view[1], view[2], view[3]
+    out = np.empty(len(ctr), np.intp)
+    m = 0
+    for i in range(len(ctr)):
+        dx, dy = ctr[i, 0] - cam[0], ctr[i, 1] - cam[1]
+        r = rad[i]
+        if ahead_tan < 0:
+            if not math.hypot(dx, dy) - r <= far:
+                continue
+        else:
+            t = far + r
+            if not (dx * c + dy * s > -(r + (cam[2] + height[i]) * ahead_tan) and dx * dx + dy * dy <= t * t):
+                continue
+        h = height[i]
+        dz = 0.5 * h - cam[2]
+        x = s * dx - c * dy                                       # camera frame, x right
+        z = cp * (c * dx + s * dy) - sp * dz                      # forward
+        if abs(x) - tan_x * z <= (math.sqrt(r * r + 0.25 * h * h) + 1e-3) * side_norm:
+            out[m] = i
+            m += 1
+    return out[:m]
+
+
+@njit(cache=True, nogil=True)
+def object_boxes(pb: np.ndarray, p_obj: np.ndarray, n_obj: int) -> np.ndarray:
+    """Screen boxes ``float64[n_obj, 4]`` of the objects: the union of their parts' boxes ``pb``
+    (``[P, 4]`` xyxy; ``p_obj [P]`` the object of each part)."""
+    ob = np.empty((n_obj, 4))
+    ob[:, :2] = np.inf
+    ob[:, 2:] = -np.inf
+    for p in range(len(pb)):
+        o = p_obj[p]
+        ob[o, 0] = min(ob[o, 0], pb[p, 0])
+        ob[o, 1] = min(ob[o, 1], pb[p, 1])
+        ob[o, 2] = max(ob[o, 2], pb[p, 2])
+        ob[o, 3] = max(ob[o, 3], pb[p, 3])
+    return ob
 
 
 def clip_near(poly: np.ndarray, near: float) -> np.ndarray | None:
@@ -154,28 +303,81 @@ def sat_front(fp: np.ndarray, I: np.ndarray, J: np.ndarray, dist: np.ndarray, ca
     nrm = (Q.take(_NEXT, 1) - Q)[..., ::-1] * _FLIP                     # (2p, 4, 2) normals
     p = len(I)
     Qp = np.concatenate([Q[:p], Q[p:]], 1)                              # (p, 8, 2)
-    proj = np.matmul(np.concatenate([nrm[:p], nrm[p:]], 1), Qp.transpose(0, 2, 1))
-    proj = proj.transpose(2, 1, 0)                                      # (corner, axis, p)
-    amin = np.minimum(np.minimum(proj[0], proj[1]), np.minimum(proj[2], proj[3]))
-    amax = np.maximum(np.maximum(proj[0], proj[1]), np.maximum(proj[2], proj[3]))
-    bmin = np.minimum(np.minimum(proj[4], proj[5]), np.minimum(proj[6], proj[7]))
-    bmax = np.maximum(np.maximum(proj[4], proj[5]), np.maximum(proj[6], proj[7]))
-    c = np.concatenate([nrm[:p], nrm[p:]], 1) @ cam[:2]
-    c = c.T
-    a_low = amax < bmin - 1e-6
-    sep = a_low | (bmax < amin - 1e-6)
-    first = np.argmax(sep, 0)
-    ar = np.arange(len(I))
-    has, al, c_ = sep[first, ar], a_low[first, ar], c[first, ar]
-    lo_max = np.where(al, amax[first, ar], bmax[first, ar])   # max of the low-side object
-    hi_min = np.where(al, bmin[first, ar], amin[first, ar])   # min of the high-side object
-    # +1 if the low-side object is in front, -1 if the high-side one, 0 if neither can hide
-    low_front = np.where(c_ <= lo_max, 1, np.where(c_ >= hi_min, -1, 0))
-    rel = np.where(has, np.where(al, low_front, -low_front), np.where(dist[I] <= dist[J], 1, -1))
-    m = rel != 0
-    front = np.where(rel > 0, I, J)[m]
-    back = np.where(rel > 0, J, I)[m]
-    return front, back
+    axes = np.concatenate([nrm[:p], nrm[p:]], 1)                        # (p, 8, 2)
+    proj = np.matmul(axes, Qp.transpose(0, 2, 1))                       # (p, axis, corner)
+    return _sat_pick(proj, axes @ cam[:2], I, J, dist)
+
+
+@njit(cache=True, nogil=True)
+def _sat_pick(proj: np.ndarray, c: np.ndarray, I: np.ndarray, J: np.ndarray, dist: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The end of :func:`sat_front`: per pair ``q``, the first of its 8 axes along which the
+    projections ``proj[q, axis, corner]`` (corners 0-3 of ``I[q]``, 4-7 of ``J[q]``) are apart by
+    more than 1e-6 and the camera's projection ``c[q, axis]`` on it tell the front object; no
+    such axis: the nearer centre (``dist``). Returns ``(front, back)`` of the related pairs."""
+    p = len(I)
+    front = np.empty(p, I.dtype)
+    back = np.empty(p, I.dtype)
+    m = 0
+    for q in range(p):
+        rel = 0
+        found = False
+        for ax in range(8):
+            pr = proj[q, ax]
+            amin = min(min(pr[0], pr[1]), min(pr[2], pr[3]))
+            amax = max(max(pr[0], pr[1]), max(pr[2], pr[3]))
+            bmin = min(min(pr[4], pr[5]), min(pr[6], pr[7]))
+            bmax = max(max(pr[4], pr[5]), max(pr[6], pr[7]))
+            a_low = amax < bmin - 1e-6
+            if a_low or bmax < amin - 1e-6:
+                found = True
+                c_ = c[q, ax]
+                lo_max = amax if a_low else bmax        # max of the low-side object
+                hi_min = bmin if a_low else amin        # min of the high-side object
+                # +1 if the low-side object is in front, -1 if the high-side one, 0 if neither
+                low_front = 1 if c_ <= lo_max else (-1 if c_ >= hi_min else 0)
+                rel = low_front if a_low else -low_front
+                break
+        if not found:
+            rel = 1 if dist[I[q]] <= dist[J[q]] else -1
+        if rel != 0:
+            front[m] = I[q] if rel > 0 else J[q]
+            back[m] = J[q] if rel > 0 else I[q]
+            m += 1
+    return front[:m], back[:m]
+
+
+@njit(cache=True, nogil=True)
+def _overlapping_pairs(ob: np.ndarray, box_lim: np.ndarray, dist: np.ndarray, rad: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The screen-box overlap matrix ``bool[n, n]`` of the boxes ``ob[n, 4]`` (xyxy, clamped to
+    ``[-1, box_lim]``), and its pairs ``i < j`` (row-major order) split by whether their distance
+    ranges ``dist -/+ rad`` overlap: ``(over, I_amb, J_amb, I_clear, J_clear)``."""
+    n = len(ob)
+    obc = np.empty((n, 4))
+    for i in range(n):
+        for k in range(4):
+            v = ob[i, k]
+            if v < -1.0:
+                v = -1.0
+            if v > box_lim[k]:
+                v = box_lim[k]
+            obc[i, k] = v
+    over = np.zeros((n, n), np.bool_)
+    pairs = np.empty((n * (n - 1) // 2 if n > 1 else 0, 2), np.intp)
+    amb = np.empty(len(pairs), np.bool_)
+    m = 0
+    for i in range(n):
+        for j in range(n):
+            if i != j and (obc[i, 0] < obc[j, 2] and obc[j, 0] < obc[i, 2]
+                           and obc[i, 1] < obc[j, 3] and obc[j, 1] < obc[i, 3]):
+                over[i, j] = True
+                if i < j:
+                    pairs[m, 0], pairs[m, 1] = i, j
+                    amb[m] = (dist[i] - rad[i] < dist[j] + rad[j]) and (dist[j] - rad[j] < dist[i] + rad[i])
+                    m += 1
+    a, c = pairs[:m][amb[:m]], pairs[:m][~amb[:m]]
+    return over, a[:, 0].copy(), a[:, 1].copy(), c[:, 0].copy(), c[:, 1].copy()
 
 
 def painter_order(fp: np.ndarray, dist: np.ndarray, rad: np.ndarray, ob: np.ndarray, cam: np.ndarray,
@@ -195,24 +397,14 @@ def painter_order(fp: np.ndarray, dist: np.ndarray, rad: np.ndarray, ob: np.ndar
     n = len(fp)
     rank = np.empty(n, np.intp)
     rank[np.lexsort((np.arange(n), -dist))] = np.arange(n)
-    obc = np.minimum(np.maximum(ob, -1.0), box_lim)
-    x0, y0, x1, y1 = obc[:, 0], obc[:, 1], obc[:, 2], obc[:, 3]
-    over = ((x0[:, None] < x1[None, :]) & (x0[None, :] < x1[:, None])
-            & (y0[:, None] < y1[None, :]) & (y0[None, :] < y1[:, None]))
-    np.fill_diagonal(over, False)
-    I, J = np.nonzero(over)
-    m = I < J
-    I, J = I[m], J[m]
-    lo, hi = dist - rad, dist + rad
-    amb = (lo[I] < hi[J]) & (lo[J] < hi[I])
-    if not amb.any():
+    over, Ia, Ja, Ic, Jc = _overlapping_pairs(ob, box_lim, dist, rad)
+    if not len(Ia):
         return rank, over
-    front, back = sat_front(fp, I[amb], J[amb], dist, cam)
+    front, back = sat_front(fp, Ia, Ja, dist, cam)
     if len(front) == 0 or (rank[back] < rank[front]).all():
         return rank, over
     # the other overlapping pairs keep the distance order (the nearer object is nearer along
     # every ray: what sat_front would find for them)
-    Ic, Jc = I[~amb], J[~amb]
     near_i = dist[Ic] <= dist[Jc]
     front = np.concatenate([front, np.where(near_i, Ic, Jc)])
     back = np.concatenate([back, np.where(near_i, Jc, Ic)])

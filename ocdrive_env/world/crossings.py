@@ -11,6 +11,7 @@ lit crossings then still let turning cars through behind them.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from .lanes import LaneInfo, LaneTable
 
@@ -18,9 +19,6 @@ STEP_IN_S = 2.0
 """A pedestrian who will reach a lane's stretch within this many seconds makes it busy."""
 BAND_MARGIN_M = 1.0
 """Clearance beyond each edge of the lane (a car body and a step)."""
-
-
-_NONE = np.zeros(0, np.intp)
 
 
 class CrosswalkBands:
@@ -53,9 +51,6 @@ class CrosswalkBands:
             self.normal = np.stack([-np.sin(h), np.cos(h)], -1)
         else:
             self.centre = self.normal = np.zeros((0, 2))
-        self._of_cw: dict[int, np.ndarray] = {}   # crosswalk -> its bands
-        for c in np.unique(self.cw).tolist():
-            self._of_cw[c] = np.nonzero(self.cw == c)[0]
 
     def __len__(self) -> int:
         return len(self.cw)
@@ -67,22 +62,28 @@ class CrosswalkBands:
             xy, heading, speed, crosswalk: ``[P, ...]`` the pedestrians on a zebra crossing
                 (position, walking direction, walking speed, crosswalk index).
         """
-        out = np.zeros(len(self.cw), bool)
         if not len(xy) or not len(self.cw):
-            return out
-        # only the bands of crosswalks with someone on them can be busy
-        sel = np.concatenate([self._of_cw.get(c, _NONE) for c in set(np.asarray(crosswalk).tolist())])
-        if not len(sel):
-            return out
-        sel.sort()
-        cw, centre, normal, half = self.cw[sel], self.centre[sel], self.normal[sel], self.half[sel]
-        same = cw[:, None] == crosswalk[None, :]                             # [b, P]
-        d = xy[None, :, :] - centre[:, None, :]
-        # [b, P] along the walking axis (the two-term sum written out: the same additions, fewer calls)
-        lat = d[..., 0] * normal[:, None, 0] + d[..., 1] * normal[:, None, 1]
-        step = speed[None, :] * STEP_IN_S * (np.cos(heading)[None, :] * normal[:, None, 0] +
-                                             np.sin(heading)[None, :] * normal[:, None, 1])
-        lo, hi = np.minimum(lat, lat + step), np.maximum(lat, lat + step)
-        inside = (hi > -half[:, None]) & (lo < half[:, None])
-        out[sel] = (same & inside).any(axis=1)
-        return out
+            return np.zeros(len(self.cw), bool)
+        heading = np.asarray(heading)
+        return _bands_busy(self.cw, self.centre, self.normal, self.half, np.asarray(xy, np.float64),
+                           np.cos(heading), np.sin(heading), np.asarray(speed, np.float64),
+                           np.asarray(crosswalk, np.int64))
+
+
+@njit(cache=True, nogil=True)
+def _bands_busy(cw, centre, normal, half, xy, cos_h, sin_h, speed, crosswalk):
+    """``bool[B]``: the bands (crosswalk ``cw``, lane centre ``centre``, walking axis
+    ``normal``, half width ``half``) with one of the pedestrians (``xy [P, 2]``, heading
+    cosine and sine, walking ``speed``, ``crosswalk``) of their crosswalk in them now or
+    within :data:`STEP_IN_S` seconds, along the walking axis."""
+    out = np.zeros(len(cw), np.bool_)
+    for b in range(len(cw)):
+        for p in range(len(xy)):
+            if cw[b] != crosswalk[p]:
+                continue
+            lat = (xy[p, 0] - centre[b, 0]) * normal[b, 0] + (xy[p, 1] - centre[b, 1]) * normal[b, 1]
+            end = lat + speed[p] * STEP_IN_S * (cos_h[p] * normal[b, 0] + sin_h[p] * normal[b, 1])
+            if max(lat, end) > -half[b] and min(lat, end) < half[b]:
+                out[b] = True
+                break
+    return out

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 
 def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -19,18 +20,32 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if len(b) == 0:
         return np.zeros(0, bool)
     a = np.asarray(a)
-    ea = a[_NEXT] - a                                     # [4, 2] edges
-    eb = b[:, _NEXT] - b                                  # [N, 4, 2]
-    # the 4 axes (2 edge normals of each box) as x and y components, [N, 4] each
-    ax = np.empty((len(b), 4))
-    ay = np.empty((len(b), 4))
-    ax[:, :2], ay[:, :2] = -ea[:2, 1], ea[:2, 0]
-    ax[:, 2:], ay[:, 2:] = -eb[:, :2, 1], eb[:, :2, 0]
-    ax, ay = ax[:, :, None], ay[:, :, None]
-    pa = ax * a[:, 0] + ay * a[:, 1]                      # [N, 4 axes, 4 points]
-    pb = ax * b[:, None, :, 0] + ay * b[:, None, :, 1]
-    sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
-    return ~sep.any(axis=1)
+    ea = a[_NEXT] - a                                     # [4, 2] edges (in a's own precision)
+    return _quads_overlap(np.asarray(a, np.float64), np.asarray(ea, np.float64), b)
+
+
+@njit(cache=True, nogil=True)
+def _quads_overlap(a, ea, b):
+    """:func:`boxes_overlap` of quad ``a [4, 2]`` (edges ``ea``) with the quads ``b [N, 4, 2]``:
+    on each of the 4 axes (the normals of the first two edges of either box) the corners'
+    projections must overlap."""
+    out = np.empty(len(b), np.bool_)
+    pa = np.empty(4)
+    pb = np.empty(4)
+    for i in range(len(b)):
+        out[i] = True
+        for k in range(4):
+            if k < 2:
+                ax, ay = -ea[k, 1], ea[k, 0]
+            else:
+                ax, ay = -(b[i, k - 1, 1] - b[i, k - 2, 1]), b[i, k - 1, 0] - b[i, k - 2, 0]
+            for j in range(4):
+                pa[j] = ax * a[j, 0] + ay * a[j, 1]
+                pb[j] = ax * b[i, j, 0] + ay * b[i, j, 1]
+            if pa.max() < pb.min() or pb.max() < pa.min():
+                out[i] = False
+                break
+    return out
 
 
 _NEXT = np.array([1, 2, 3, 0])

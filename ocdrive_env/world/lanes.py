@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 @dataclass
@@ -97,15 +98,9 @@ class LaneTable:
     # ------------------------------------------------------------------ queries along lanes
     def locate(self, lane: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Point index and fraction for arc-length ``s`` on ``lane`` (both ``[N]``)."""
-        lane = np.asarray(lane, dtype=np.int64)
-        s = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.length[lane])
-        g = self.start_s[lane] + s
-        i = np.searchsorted(self.cum, g, side="right") - 1
-        hi = self.point_offset[lane + 1] - 2
-        i = np.clip(i, self.point_offset[lane], hi)
-        seg = self.cum[i + 1] - self.cum[i]
-        frac = np.where(seg > 0, (g - self.cum[i]) / np.where(seg > 0, seg, 1.0), 0.0)
-        return i, np.clip(frac, 0.0, 1.0)
+        lane, s = np.broadcast_arrays(np.asarray(lane, dtype=np.int64), np.asarray(s, dtype=np.float64))
+        i, frac = _locate(self.cum, self.start_s, self.length, self.point_offset, lane.ravel(), s.ravel())
+        return i.reshape(lane.shape), frac.reshape(lane.shape)
 
     def pose(self, lane: np.ndarray, s: np.ndarray, lateral: np.ndarray | float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Positions ``[N, 2]`` and headings ``[N]`` at ``s`` along ``lane``, ``lateral`` metres to the left."""
@@ -195,3 +190,22 @@ class LaneTable:
         c, sn = np.cos(hd[k]), np.sin(hd[k])
         lateral = float(-sn * d[k, 0] + c * d[k, 1])
         return lane, s, lateral, float(hd[k])
+
+
+@njit(cache=True, nogil=True)
+def _locate(cum, start_s, length, point_offset, lane, s):
+    """:meth:`LaneTable.locate` of ``lane``, ``s`` (``[N]`` each): ``s`` clamped to the lane,
+    the last point at or before it on the table's cumulative abscissa ``cum`` (kept within the
+    lane's segments) and the fraction ``[0, 1]`` of that segment."""
+    n = len(lane)
+    idx = np.empty(n, np.int64)
+    frac = np.empty(n)
+    for k in range(n):
+        ln = lane[k]
+        g = start_s[ln] + min(max(s[k], 0.0), length[ln])
+        i = np.searchsorted(cum, g, side="right") - 1
+        i = min(max(i, point_offset[ln]), point_offset[ln + 1] - 2)
+        seg = cum[i + 1] - cum[i]
+        f = (g - cum[i]) / seg if seg > 0 else 0.0
+        idx[k], frac[k] = i, min(max(f, 0.0), 1.0)
+    return idx, frac

@@ -13,7 +13,10 @@ On a long sidewalk they now and then cross the road mid-block instead, after loo
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 from .scene import PEDESTRIAN, AgentArrays
 
@@ -143,34 +146,17 @@ class Pedestrians:
         ``(xy, heading, speed, held)`` of :meth:`step`."""
         goal, mode, cw, reach_node = legs
         veh_xy, veh_heading, veh_v, veh_held = vehicles
-        at_zebra = mode == CROSS
-        self.state[rows] = np.where(at_zebra, WAIT, WAIT_MID)
-        self.crosswalk[rows] = cw
-        self.v[rows] = 0.0
-        xy = self.xy[rows]
-        centre = self.cw_centres[np.maximum(cw, 0)] if len(self.cw_centres) else np.zeros_like(xy)
-        point = np.where(at_zebra[:, None], centre, (xy + goal) / 2)
-        d = goal - xy
+        d = goal - self.xy[rows]
         self.heading[rows] = np.arctan2(d[:, 1], d[:, 0])
-        lit = at_zebra & _per_crosswalk(self.lit, cw)
-        go = np.zeros(len(rows), bool)
-        if lit.any():
-            # the lights share the crossing out: walk phase, and no car moving onto it
-            walking = lit & (np.zeros(len(rows), bool) if walk is None else _per_crosswalk(np.asarray(walk, bool), cw))
-            go[walking] = gaps_ok(point[walking], veh_xy, veh_heading, veh_v, veh_held)
-        unlit = ~lit
-        if unlit.any():
-            # walkers may join others already crossing, for a while
-            closed = at_zebra & ((_per_crosswalk(self.closed_for > 0, cw) & ~_per_crosswalk(self._busy_before, cw))
-                                 | _per_crosswalk(self.busy_for > 10.0, cw))
-            free = unlit & ~closed
-            go[free] = gaps_ok(point[free], veh_xy, veh_heading, veh_v)
-        self.state[rows[go]] = mode[go]
-        self.waited[rows[go]] = 0.0
-        wait = rows[~go]
-        self.waited[wait] += dt
-        patience = np.where(lit, self.GIVE_UP_LIT_S, self.GIVE_UP_S)
-        give_up = ~go & at_zebra & (self.waited[rows] > patience)
+        n_veh = len(veh_xy)
+        veh = (np.asarray(veh_xy, np.float64), np.cos(veh_heading), np.sin(veh_heading),
+               np.asarray(veh_v, np.float64)) if n_veh else (np.zeros((0, 2)), _NO_F, _NO_F, _NO_F)
+        held = np.zeros(n_veh, bool) if veh_held is None else np.asarray(veh_held, bool)
+        centres = np.asarray(self.cw_centres, np.float64).reshape(-1, 2)
+        walk_cw = np.zeros(len(self.lit), bool) if walk is None else np.asarray(walk, bool)
+        go, give_up = _kerb_rows(rows, mode, cw, goal, self.xy, self.state, self.crosswalk, self.v, self.waited,
+                                 centres, self.lit, walk_cw, self.closed_for, self._busy_before, self.busy_for,
+                                 *veh, held, dt, self.GIVE_UP_LIT_S, self.GIVE_UP_S)
         for k, back in zip(rows[give_up].tolist(), reach_node[give_up].tolist()):
             # give up: walk back the way it came
             self.plan[k] = []
@@ -250,25 +236,18 @@ class Pedestrians:
         goal, mode, _, reach_node = legs
         d = goal - self.xy[rows]
         dist = np.hypot(d[:, 0], d[:, 1])
-        step = self.speed[rows] * dt * np.where(mode != WALK, CROSSING_PACE, 1.0)
         turn = dist > 1e-6
         self.heading[rows[turn]] = np.arctan2(d[turn, 1], d[turn, 0])
-        dirn = d / np.where(dist > 0, dist, 1.0)[:, None]
-        stop = np.zeros(len(rows), bool)
-        check = turn & (mode != WALK) if veh_size is not None else np.zeros(len(rows), bool)
-        if check.any():
-            ahead = self.xy[rows[check]] + dirn[check] * np.minimum(step[check] + BODY_CLEARANCE_M, dist[check])[:, None]
-            stop[check] = _blocked(ahead, veh_xy, veh_heading, veh_size)
-        self.v[rows[stop]] = 0.0          # a car stands in the way: wait on the road until it moves
-        far = ~stop & (dist > step)
-        self.xy[rows[far]] += dirn[far] * step[far, None]
-        self.v[rows[far]] = step[far] / dt
-        there = ~stop & ~far
+        check = veh_size is not None and len(veh_xy) > 0 and bool((turn & (mode != WALK)).any())
+        if check:
+            bodies = (np.cos(veh_heading), np.sin(veh_heading), np.asarray(veh_size[0], np.float64),
+                      np.asarray(veh_size[1], np.float64))
+            veh = np.asarray(veh_xy, np.float64)
+        else:
+            bodies, veh = (_NO_F, _NO_F, _NO_F, _NO_F), np.zeros((0, 2))
+        there = _walk_rows(self.xy, self.v, self.state, self.crosswalk, self.speed, rows, d, dist, goal, mode, dt,
+                           check, veh, *bodies)
         k = rows[there]
-        self.xy[k] = goal[there]
-        self.v[k] = dist[there] / dt
-        self.state[k] = WALK
-        self.crosswalk[k] = -1
         for kk, node in zip(k.tolist(), reach_node[there].tolist()):
             self.plan[kk].pop(0)
             if node >= 0:
@@ -287,15 +266,121 @@ def gaps_ok(points: np.ndarray, veh_xy: np.ndarray, veh_heading: np.ndarray, veh
     vehicles that do not count (held by their light)."""
     if len(veh_xy) == 0 or len(points) == 0:
         return np.ones(len(points), bool)
-    d = points[:, None, :] - veh_xy[None]
-    dist = np.hypot(d[..., 0], d[..., 1])
-    toward = d[..., 0] * np.cos(veh_heading) + d[..., 1] * np.sin(veh_heading) > -2.5
-    # a standing car may pull away: keep 6 m from it too
-    reach = np.where(veh_v > 0.5, veh_v * 3.5 + 6.0, 6.0)
-    near = toward & (dist < reach)
-    if ignore is not None:
-        near &= ~np.asarray(ignore, bool)
-    return ~near.any(axis=1)
+    skip = np.zeros(len(veh_xy), bool) if ignore is None else np.asarray(ignore, bool)
+    return _gaps_ok(np.asarray(points, np.float64), np.asarray(veh_xy, np.float64), np.cos(veh_heading),
+                    np.sin(veh_heading), np.asarray(veh_v, np.float64), skip)
+
+
+@njit(cache=True, nogil=True)
+def _gaps_ok(points, veh_xy, c, s, v, skip):
+    """:func:`gaps_ok` with the vehicles' heading cosines ``c`` and sines ``s`` and ``skip``
+    for ``ignore``: a vehicle not skipped is near a point when the point is less than 2.5 m
+    behind it along its heading and within ``3.5 v + 6`` m (6 m when ``v <= 0.5`` m/s: a
+    standing car may pull away)."""
+    out = np.ones(len(points), np.bool_)
+    for i in range(len(points)):
+        for j in range(len(veh_xy)):
+            if skip[j]:
+                continue
+            d0, d1 = points[i, 0] - veh_xy[j, 0], points[i, 1] - veh_xy[j, 1]
+            reach = v[j] * 3.5 + 6.0 if v[j] > 0.5 else 6.0
+            if d0 * c[j] + d1 * s[j] > -2.5 and math.hypot(d0, d1) < reach:
+                out[i] = False
+                break
+    return out
+
+
+_NO_F = np.zeros(0)
+
+
+@njit(cache=True, nogil=True)
+def _kerb_rows(rows, mode, cw, goal, xy, state, crosswalk, v, waited, centres, lit_cw, walk_cw, closed_for,
+               busy_before, busy_for, veh_xy, vc, vs, vv, held, dt, give_up_lit, give_up_s):
+    """The pedestrians ``rows`` at the kerb (legs ``mode``, ``cw``, ``goal``): each waits
+    (``state``, ``crosswalk``, ``v``, ``waited`` updated in place) or starts crossing.
+
+    At a lit crosswalk (``lit_cw [C]``) one starts on the walk phase (``walk_cw``) when no
+    vehicle that its light does not hold (``held``) is coming at the crosswalk's centre; at an
+    unlit one, when the crossing is not closed to newcomers (``closed_for > 0`` and not busy
+    before, or busy for over 10 s) and no vehicle comes; mid-block, when none comes at the
+    middle of the crossing (:func:`_gaps_ok`; vehicles ``veh_xy``, heading cosines ``vc``,
+    sines ``vs``, speeds ``vv``). Returns ``go`` and ``give_up`` (``bool[m]``: waited at a
+    zebra longer than ``give_up_lit`` or ``give_up_s`` seconds)."""
+    m = len(rows)
+    go = np.zeros(m, np.bool_)
+    give_up = np.zeros(m, np.bool_)
+    n_cw = len(lit_cw)
+    pt = np.empty((1, 2))
+    no_skip = np.zeros(len(veh_xy), np.bool_)
+    for i in range(m):
+        p = rows[i]
+        zebra = mode[i] == CROSS
+        c = cw[i]
+        state[p] = WAIT if zebra else WAIT_MID
+        crosswalk[p] = c
+        v[p] = 0.0
+        on = c >= 0 and n_cw > 0
+        k = c if c > 0 else 0
+        if zebra:
+            if len(centres):
+                pt[0, 0], pt[0, 1] = centres[k, 0], centres[k, 1]
+            else:
+                pt[0, 0], pt[0, 1] = 0.0, 0.0
+        else:
+            pt[0, 0], pt[0, 1] = (xy[p, 0] + goal[i, 0]) / 2, (xy[p, 1] + goal[i, 1]) / 2
+        lit = zebra and on and lit_cw[k]
+        if lit:
+            if on and walk_cw[k]:
+                go[i] = _gaps_ok(pt, veh_xy, vc, vs, vv, held)[0]
+        else:
+            closed = zebra and on and ((closed_for[k] > 0 and not busy_before[k]) or busy_for[k] > 10.0)
+            if not closed:
+                go[i] = _gaps_ok(pt, veh_xy, vc, vs, vv, no_skip)[0]
+        if go[i]:
+            state[p] = mode[i]
+            waited[p] = 0.0
+        else:
+            waited[p] += dt
+            give_up[i] = zebra and waited[p] > (give_up_lit if lit else give_up_s)
+    return go, give_up
+
+
+_NO_F = np.zeros(0)
+
+
+@njit(cache=True, nogil=True)
+def _walk_rows(xy, v, state, crosswalk, speed, rows, d, dist, goal, mode, dt, check, veh_xy, c, s, length,
+               width):
+    """The pedestrians ``rows`` walk ``dt`` towards their goals (``d [m, 2]`` goal - position,
+    ``dist`` its length, ``goal``, ``mode``): at their pace (:data:`CROSSING_PACE` faster when
+    not on a walk leg), the whole way if it is shorter; with ``check``, one crossing the road
+    stays put while its next step (plus :data:`BODY_CLEARANCE_M`) lies in a vehicle's body
+    (``veh_xy``, heading cosines ``c`` and sines ``s``, ``length``, ``width``). Updates ``xy``,
+    ``v``, and ``state``, ``crosswalk`` of those that arrive; returns ``bool[m]``: arrived."""
+    there = np.zeros(len(rows), np.bool_)
+    for i in range(len(rows)):
+        p = rows[i]
+        step = speed[p] * dt * (CROSSING_PACE if mode[i] != WALK else 1.0)
+        safe = dist[i] if dist[i] > 0 else 1.0
+        u0, u1 = d[i, 0] / safe, d[i, 1] / safe
+        if check and dist[i] > 1e-6 and mode[i] != WALK:
+            reach = min(step + BODY_CLEARANCE_M, dist[i])
+            blocked = _inside_bodies(np.array([[xy[p, 0] + u0 * reach, xy[p, 1] + u1 * reach]]), veh_xy, c, s,
+                                     length, width)[0]
+            if blocked:
+                v[p] = 0.0          # a car stands in the way: wait on the road until it moves
+                continue
+        if dist[i] > step:
+            xy[p, 0] += u0 * step
+            xy[p, 1] += u1 * step
+            v[p] = step / dt
+        else:
+            xy[p, 0], xy[p, 1] = goal[i, 0], goal[i, 1]
+            v[p] = dist[i] / dt
+            state[p] = WALK
+            crosswalk[p] = -1
+            there[i] = True
+    return there
 
 
 def _blocked(points: np.ndarray, veh_xy: np.ndarray, veh_heading: np.ndarray,
@@ -304,12 +389,24 @@ def _blocked(points: np.ndarray, veh_xy: np.ndarray, veh_heading: np.ndarray,
     the pedestrian's half size."""
     if len(veh_xy) == 0:
         return np.zeros(len(points), bool)
-    d = points[:, None, :] - veh_xy[None]
-    c, s_ = np.cos(veh_heading), np.sin(veh_heading)
-    lon = d[..., 0] * c + d[..., 1] * s_
-    lat = -d[..., 0] * s_ + d[..., 1] * c
     length, width = veh_size
-    return ((np.abs(lon) < length / 2 + 0.3) & (np.abs(lat) < width / 2 + 0.3)).any(axis=1)
+    return _inside_bodies(np.asarray(points, np.float64), np.asarray(veh_xy, np.float64), np.cos(veh_heading),
+                          np.sin(veh_heading), np.asarray(length, np.float64), np.asarray(width, np.float64))
+
+
+@njit(cache=True, nogil=True)
+def _inside_bodies(points, veh_xy, c, s, length, width):
+    """``bool[m]``: per point, whether it is within ``length / 2 + 0.3`` m along and
+    ``width / 2 + 0.3`` m across a vehicle (heading cosines ``c``, sines ``s``)."""
+    out = np.zeros(len(points), np.bool_)
+    for i in range(len(points)):
+        for j in range(len(veh_xy)):
+            d0, d1 = points[i, 0] - veh_xy[j, 0], points[i, 1] - veh_xy[j, 1]
+            if (abs(d0 * c[j] + d1 * s[j]) < length[j] / 2 + 0.3
+                    and abs(-d0 * s[j] + d1 * c[j]) < width[j] / 2 + 0.3):
+                out[i] = True
+                break
+    return out
 
 
 def _per_crosswalk(values: np.ndarray, cw: np.ndarray) -> np.ndarray:

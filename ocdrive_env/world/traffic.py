@@ -32,6 +32,7 @@ import numpy as np
 
 from .crossings import CrosswalkBands
 from .lanes import LaneInfo, LaneTable
+from .leaders import corridor, csr, fronts
 from .scene import VEHICLE, AgentArrays
 from .signals import GREEN, RED, YELLOW, held_by_light
 
@@ -137,6 +138,8 @@ class Traffic:
             cons = [c for c in li.successors if info[c].kind == "connector"]
             for c in cons:
                 self.siblings[c] = [o for o in cons if o != c]
+        self._sib_ptr, self._sib_flat = csr(self.siblings)
+        self._lane_length_arr = np.asarray(lanes.length, np.float64)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -349,50 +352,35 @@ class Traffic:
     def _fronts(self, by_lane: dict[int, list[int]], crosswalk_busy: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, float]]]:
         """Per vehicle, the gap (bumper to bumper, ``float[n]``, inf when free) to and the speed
-        (``float[n]``) of what it follows: the nearest of its leader along the route, the stop
-        line before a connector not yet reserved (the vehicle is then in the returned
-        ``approaching`` list of ``(vehicle, connector, time to stop line)``, by vehicle) and a
-        busy crosswalk stretch ahead."""
-        n = len(self.ids)
-        p, L = self.p, self._lane_length
-        s, half, v = self.s.tolist(), (self.length / 2).tolist(), self.v.tolist()
-        lanes = self.lane.tolist()
+        (``float[n]``) of what it follows: the nearest of its leader along the route (the first
+        vehicle ahead on its lane, then along its route, within ``lookahead_m``; vehicles still
+        in the shared first metres of a sibling connector count), the stop line before a
+        connector not yet reserved (the vehicle is then in the returned ``approaching`` list of
+        ``(vehicle, connector, time to stop line)``, by vehicle) and a busy crosswalk stretch
+        ahead. One compiled pass: :func:`~ocdrive_env.world.leaders.fronts`."""
         busy_on = self._busy_on = self._busy_stretches(crosswalk_busy)
-        gap, lead_v = [np.inf] * n, [0.0] * n
-        approaching: list[tuple[int, int, float]] = []
-        is_con, reserved, entering = self._is_con, self.reserved, {}
-        for k in range(n):
-            lane_k, s_k, half_k, route = lanes[k], s[k], half[k], self.routes[k]
-            g_k, v_k = np.inf, 0.0
-            leader = self._leader(k, lane_k, route, by_lane, (s, half, v), entering)
-            if leader is not None and leader[0] < g_k:
-                g_k, v_k = leader
-            nxt = route[0] if route else -1
-            if nxt >= 0 and is_con[nxt] and not is_con[lane_k] and reserved[k] != nxt:
-                to_line = L[lane_k] - s_k - half_k
-                approaching.append((k, nxt, to_line / max(v[k], 0.5)))
-                stop = to_line - self._stop_back[lane_k]
-                if stop < g_k:
-                    g_k, v_k = max(stop, 0.0), 0.0
-            if busy_on:
-                base = -s_k
-                for ln in [lane_k] + route:
-                    if base > p.lookahead_m:
-                        break
-                    for a, b in busy_on.get(ln, ()):
-                        d_front = base + a - half_k
-                        if base + b + half_k > 0 and d_front > -0.5:   # not yet on it
-                            g = d_front - 1.0
-                            if g < g_k:
-                                g_k, v_k = max(g, 0.0), 0.0
-                    base += L[ln]
-            gap[k], lead_v[k] = g_k, v_k
-        return np.array(gap, dtype=np.float64), np.array(lead_v, dtype=np.float64), approaching
+        n_lanes = len(self._lane_length)
+        keys = list(by_lane)
+        veh_ptr, veh_flat = csr(list(by_lane.values()), n_lanes, keys)
+        route_ptr, route_flat = csr(self.routes)
+        bkeys = sorted(busy_on)
+        busy_ptr = np.zeros(n_lanes + 1, np.int64)
+        for ln in bkeys:
+            busy_ptr[ln + 1] = len(busy_on[ln])
+        np.cumsum(busy_ptr, out=busy_ptr)
+        spans = np.array([ab for ln in bkeys for ab in busy_on[ln]], np.float64).reshape(-1, 2)
+        gap, lead_v, ak, ac, at = fronts(
+            self.lane, self.s, self.length / 2, self.v, route_ptr, route_flat, veh_ptr, veh_flat,
+            self._sib_ptr, self._sib_flat, busy_ptr, spans[:, 0].copy(), spans[:, 1].copy(),
+            self._lane_length_arr, self.is_connector, np.array(self.reserved, np.int64),
+            self.stop_back, float(self.p.lookahead_m))
+        return gap, lead_v, list(zip(ak.tolist(), ac.tolist(), at.tolist()))
 
     def _leader(self, k: int, lane_k: int, route: list[int], by_lane: dict[int, list[int]],
                 values: tuple[list[float], list[float], list[float]], entering: dict[int, list[int]]
                 ) -> tuple[float, float] | None:
-        """Gap to and speed of the first vehicle ahead of ``k`` along its lane ``lane_k``, then
+        """The rule that :func:`~ocdrive_env.world.leaders.fronts` compiles (kept as its
+        reference, for the tests): gap to and speed of the first vehicle ahead of ``k`` along its lane ``lane_k``, then
         its ``route``, within ``lookahead_m``; vehicles just entering a sibling connector count.
         ``values``: ``(s, half length, v)`` per vehicle, as lists. ``entering``: per connector,
         the vehicles still in the shared first metres of its siblings (filled as needed)."""
@@ -419,18 +407,10 @@ class Traffic:
     def _corridor(self, gap: np.ndarray, lead_v: np.ndarray, obstacles_xy: np.ndarray,
                   obstacles_radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``gap``, ``lead_v`` lowered for obstacles (the ego, jaywalkers) standing in a
-        vehicle's corridor ahead (vectorised)."""
-        p = self.p
-        c, s_ = np.cos(self.heading), np.sin(self.heading)
-        d = obstacles_xy[None, :, :] - self.xy[:, None, :]
-        lon = d[..., 0] * c[:, None] + d[..., 1] * s_[:, None]
-        lat = -d[..., 0] * s_[:, None] + d[..., 1] * c[:, None]
-        reach = self.width[:, None] / 2 + obstacles_radius[None, :] + 0.6
-        ahead = (lon > 0) & (lon < p.lookahead_m) & (np.abs(lat) < reach)
-        g = np.where(ahead, lon - self.length[:, None] / 2 - obstacles_radius[None, :], np.inf)
-        gmin = g.min(axis=1)
-        closer = gmin < gap
-        return np.where(closer, np.maximum(gmin - 1.0, 0.0), gap), np.where(closer, 0.0, lead_v)
+        vehicle's corridor ahead (:func:`~ocdrive_env.world.leaders.corridor`)."""
+        return corridor(gap, lead_v, self.xy, np.cos(self.heading), np.sin(self.heading), self.length,
+                        self.width, np.asarray(obstacles_xy, np.float64),
+                        np.asarray(obstacles_radius, np.float64), float(self.p.lookahead_m))
 
     def _reserve(self, approaching: list[tuple[int, int, float]], reserved: set[int], crosswalk_busy: np.ndarray,
                  by_lane: dict[int, list[int]], ego_xy: np.ndarray | None) -> None:
