@@ -18,6 +18,7 @@ only lightly fogged) and marks the camera's ``lit_lamp`` buffer.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from ocdrive_env.world.scene import PEDESTRIAN, TRAFFIC_LIGHT, AgentArrays
 from ocdrive_env.world.signal_heads import HEAD_SIZE_M, HEAD_HEIGHT_M, LAMP_DEPTH_M, LAMP_SIZE_M, POLE_WIDTH_M
@@ -87,48 +88,64 @@ _TPL_COUNT = np.array([len(TEMPLATES[k]) for k in range(len(TEMPLATES))])
 _TPL_START = np.cumsum(_TPL_COUNT) - _TPL_COUNT
 
 
-def _template_rows(agents: AgentArrays, sel: np.ndarray, pc: np.ndarray, fy: float, near_m: float,
-                   detail_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Template rows ``float64[P, 7]`` of the boxes of the selected agents, the index ``[P]``
-    (into ``sel``) of the agent each box belongs to and each agent's on-screen height ``[n]``
-    (px). That height decides its level of detail (``fy * height / depth`` against ``detail_px``)."""
-    kind = np.asarray(agents.kind)[sel]
-    Hh = np.asarray(agents.height, np.float64)[sel]
-    depth = np.maximum(pc[:, :, 2].sum(1) * 0.125, near_m)
-    screen_px = fy * Hh / depth
-    detailed = screen_px >= detail_px
-    typ = np.where(~detailed, FAR, np.where(kind == PEDESTRIAN, WALKER, np.where(Hh > TALL_VEHICLE_M, TALL, CAR)))
-    typ = np.where(kind == TRAFFIC_LIGHT, np.where(detailed, LIGHT, FAR_LIGHT), typ)
-    cnt = _TPL_COUNT[typ]
-    rep = np.repeat(np.arange(len(sel)), cnt)
-    first = np.cumsum(cnt) - cnt
-    row = _TPL_START[typ][rep] + np.arange(len(rep)) - first[rep]
-    return _TPL[row], rep, screen_px
-
-
-def _box_colours(agents: AgentArrays, ag: np.ndarray, tpl: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Side and top colours ``float64[P, 3]`` and roles ``int8[P]`` of boxes of agents ``ag``
-    made from template rows ``tpl``."""
-    col = np.asarray(agents.color, np.float64)[ag]
-    ms, mt = tpl[:, 5].astype(np.intp), tpl[:, 6].astype(np.intp)
-    side = _MIX_A[ms, None] * col + _MIX_B[ms]
-    top = _MIX_A[mt, None] * col + _MIX_B[mt]
-    role = np.zeros(len(ag), np.int8)
-    skin = ms == _SKIN_MODE
-    if skin.any():
-        sk = _SKIN[np.asarray(agents.ids)[ag[skin]] % len(_SKIN)]
-        side[skin] = sk
-        top[skin] = sk
-    if ms.max(initial=0) >= _POLE_MODE:
-        role[ms == _POLE_MODE] = POLE
-        state = agents.lights()[ag]
-        lamp = (ms >= _LAMP_MODE) & (ms < _FAR_LIGHT_MODE)
-        role[lamp] = DARK_LAMP
-        lit = (lamp & (ms - _LAMP_MODE == state)) | ((ms == _FAR_LIGHT_MODE) & (state >= 0))
-        role[lit] = LIT_LAMP
-        side[lit] = top[lit] = _LIT[state[lit]]
-    return side, top, role
+@njit(cache=True, nogil=True)
+def _boxes_of(kind: np.ndarray, height: np.ndarray, depth: np.ndarray, ids: np.ndarray, color: np.ndarray,
+              light: np.ndarray, fy: float, detail_px: float, tpl_all: np.ndarray, tpl_start: np.ndarray,
+              tpl_count: np.ndarray, mix_a: np.ndarray, mix_b: np.ndarray, skin: np.ndarray,
+              lit: np.ndarray) -> tuple:
+    """The boxes of ``n`` selected agents (their ``kind``, ``height``, ``ids [n]``, ``color
+    [n, 3]``, light state ``light int8[n]`` and camera depth ``[n]``): the template rows
+    ``float64[P, 7]`` and agent index ``rep [P]`` of each box (agent types by on-screen height
+    ``fy * height / depth`` against ``detail_px``), its side and top colours ``[P, 3]`` and
+    role ``int8[P]``; unlit lamps of heads under ``DARK_LAMP_PX`` on screen are left out."""
+    n = len(kind)
+    typ = np.empty(n, np.intp)
+    screen_px = np.empty(n)
+    total = 0
+    for i in range(n):
+        screen_px[i] = fy * height[i] / depth[i]
+        detailed = screen_px[i] >= detail_px
+        if kind[i] == TRAFFIC_LIGHT:
+            t = LIGHT if detailed else FAR_LIGHT
+        elif not detailed:
+            t = FAR
+        elif kind[i] == PEDESTRIAN:
+            t = WALKER
+        else:
+            t = TALL if height[i] > TALL_VEHICLE_M else CAR
+        typ[i] = t
+        total += tpl_count[t]
+    tpl = np.empty((total, 7))
+    rep = np.empty(total, np.intp)
+    side = np.empty((total, 3))
+    top = np.empty((total, 3))
+    role = np.zeros(total, np.int8)
+    P = 0
+    for i in range(n):
+        t = typ[i]
+        state = light[i]
+        for r in range(tpl_start[t], tpl_start[t] + tpl_count[t]):
+            ms, mt = int(tpl_all[r, 5]), int(tpl_all[r, 6])
+            lamp = ms >= _LAMP_MODE and ms < _FAR_LIGHT_MODE
+            lit_now = (lamp and ms - _LAMP_MODE == state) or (ms == _FAR_LIGHT_MODE and state >= 0)
+            if lamp and not lit_now and screen_px[i] < DARK_LAMP_PX:
+                continue
+            tpl[P] = tpl_all[r]
+            rep[P] = i
+            for c in range(3):
+                side[P, c] = mix_a[ms] * color[i, c] + mix_b[ms, c]
+                top[P, c] = mix_a[mt] * color[i, c] + mix_b[mt, c]
+            if ms == _SKIN_MODE:
+                side[P] = top[P] = skin[ids[i] % len(skin)]
+            if ms == _POLE_MODE:
+                role[P] = POLE
+            if lit_now:
+                role[P] = LIT_LAMP
+                side[P] = top[P] = lit[state]
+            elif lamp:
+                role[P] = DARK_LAMP
+            P += 1
+    return tpl[:P], rep[:P], side[:P], top[:P], role[:P]
 
 
 def agent_parts(agents: AgentArrays, sel: np.ndarray, pc: np.ndarray, R: np.ndarray, tvec: np.ndarray,
@@ -144,11 +161,11 @@ def agent_parts(agents: AgentArrays, sel: np.ndarray, pc: np.ndarray, R: np.ndar
         footprints ``[P, 4, 2]``, camera corners ``[P, 8, 3]``, z0, z1 ``[P]``, side and
         top colours ``[P, 3]``, object index ``[P]``, roles ``int8[P]`` (:data:`BODY` ...).
     """
-    tpl, rep, screen_px = _template_rows(agents, sel, pc, fy, near_m, detail_px)
-    side, top, role = _box_colours(agents, sel[rep], tpl)
-    if (role == DARK_LAMP).any():
-        keep = (role != DARK_LAMP) | (screen_px[rep] >= DARK_LAMP_PX)
-        tpl, rep, side, top, role = tpl[keep], rep[keep], side[keep], top[keep], role[keep]
+    depth = np.maximum(pc[:, :, 2].sum(1) * 0.125, near_m)
+    tpl, rep, side, top, role = _boxes_of(
+        np.asarray(agents.kind)[sel], np.asarray(agents.height, np.float64)[sel], depth,
+        np.asarray(agents.ids)[sel], np.asarray(agents.color, np.float64)[sel], agents.lights()[sel],
+        float(fy), float(detail_px), _TPL, _TPL_START, _TPL_COUNT, _MIX_A, _MIX_B, _SKIN, _LIT)
     ag = sel[rep]
     hd = np.asarray(agents.heading, np.float64)[ag]
     L = np.asarray(agents.length, np.float64)[ag]

@@ -48,7 +48,8 @@ Pipeline of :meth:`Camera.render`
    ray); if the distance order contradicts one of them, all overlapping pairs are
    topologically sorted instead (farthest first among the free ones). Within an object, its
    stacked boxes are painted by vertical distance to the camera height. Faces are filled with
-   ``cv2.fillConvexPoly`` (1/16 px sub-pixel precision) into a face-index buffer; colours and
+   OpenCV's convex fill (1/16 px sub-pixel precision; compiled in
+   :mod:`~ocdrive_env.sensors.polyfill`) into a face-index buffer; colours and
    instance ids are then looked up per pixel in one pass.
 4. **Boxes** (:mod:`~ocdrive_env.sensors.frame`): from the instance buffer, the tight box of
    each agent's visible pixels; its visible fraction is visible pixels / pixels of its
@@ -71,7 +72,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from ocdrive_env.errors import OCDriveError
@@ -81,6 +81,7 @@ from ocdrive_env.world.scene import AgentArrays, StaticScene
 from .bodies import DARK_LAMP, agent_parts
 from .frame import CameraFrame, Paint, finish_frame
 from .ground import GroundView
+from .polyfill import fill_faces
 from .lighting import GROUND_COLORS, Light, sun_light
 from .raster import (BOX_EDGES, SHIFT, edge_normals, footprint_corners, frustum_cull, in_reach,
                      merge_clipped, object_boxes, ordered_faces, painter_order, prism_points, screen_corners)
@@ -492,25 +493,23 @@ class Camera:
         n_obj = parts.nb + parts.na
         ob = pb if len(pb) == n_obj else object_boxes(pb, parts.obj, n_obj)
         rank, over = painter_order(parts.obj_fp, parts.obj_dist, parts.obj_rad, ob, cam, self._box_lim)
-        polys, f_part, f_k = self._faces_in_order(parts, vis, straddle, uvi, rank, cam)
+        verts, starts, f_part, f_k = self._faces_in_order(parts, vis, straddle, uvi, rank, cam)
         fb = np.zeros((self.H, self.W), np.int32)
-        fill = cv2.fillConvexPoly
-        for i, poly in enumerate(polys, 1):
-            fill(fb, poly, i, cv2.LINE_8, SHIFT)
-        return Paint(fb=fb, polys=polys, f_part=f_part, f_col=fcol[f_part, f_k], p_obj=parts.obj,
+        fill_faces(fb, verts, starts, SHIFT)
+        return Paint(fb=fb, verts=verts, starts=starts, f_part=f_part, f_col=fcol[f_part, f_k], p_obj=parts.obj,
                      p_role=parts.role, nb=parts.nb, na=parts.na, rank=rank, over=over, obj_dist=parts.obj_dist, obj_box=ob)
 
     def _faces_in_order(self, parts: _Parts, vis: np.ndarray, straddle: np.ndarray, uvi: np.ndarray,
-                        rank: np.ndarray, cam: np.ndarray) -> tuple[list, np.ndarray, np.ndarray]:
+                        rank: np.ndarray, cam: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The visible faces in painting order: objects by ``rank``, the boxes of an object by
         height distance to the camera, a traffic light's lamps (front faces, drawn only when the
-        camera is in front of them) after its housing. Returns the screen polygons, their part
-        and face index."""
+        camera is in front of them) after its housing. Returns the screen polygons' vertices
+        ``int32[V, 2]`` and bounds ``[F + 1]`` (:func:`~ocdrive_env.sensors.raster.merge_clipped`),
+        their part and face index."""
         part_order, f_part, f_k, f_key, quads, st = ordered_faces(
             parts.z0, parts.z1, float(cam[2]), parts.role, rank[parts.obj], vis, straddle, uvi, DARK_LAMP)
-        polys: list[np.ndarray] = list(quads)
-        if len(st):
-            polys, f_part, f_k = merge_clipped(polys, f_key, f_part, f_k, st, part_order, vis,
-                                               parts.pc, self.config.near_m,
-                                               (self.fx, self.fy, self.cx, self.cy))
-        return polys, f_part, f_k
+        if not len(st):
+            return quads.reshape(-1, 2), np.arange(0, 4 * len(quads) + 1, 4), f_part, f_k
+        return merge_clipped(quads, f_key, f_part, f_k, st, part_order, vis, parts.pc, self.config.near_m,
+                             (self.fx, self.fy, self.cx, self.cy))

@@ -19,13 +19,13 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-import cv2
 import numpy as np
 from numba import njit
 
 from ocdrive_env.world.scene import AgentArrays
 
 from .bodies import LIT_LAMP, POLE
+from .polyfill import fill_listed
 from .raster import SHIFT
 
 if TYPE_CHECKING:
@@ -74,8 +74,9 @@ class Paint:
     """The rasterised faces of one frame.
 
     Attributes:
-        fb: ``int32[H, W]`` face buffer, 1-based index into ``polys`` (0 where no face).
-        polys: screen polygons of the faces in painting order. f_part: ``[F]`` part of each face;
+        fb: ``int32[H, W]`` face buffer, 1-based index of the face (0 where no face).
+        verts, starts: screen polygons of the faces in painting order (``int32[V, 2]`` at
+        ``SHIFT`` bits; face ``i`` is ``verts[starts[i]:starts[i + 1]]``). f_part: ``[F]`` part of each face;
         f_col: ``uint8[F, 3]`` its colour. p_obj: ``[P]`` object of each part (buildings
         ``0 .. nb-1``, then agents). p_role: ``int8[P]`` role of each part
         (:data:`~ocdrive_env.sensors.bodies.BODY` ...). nb, na: numbers of buildings and agents drawn.
@@ -84,7 +85,8 @@ class Paint:
     """
 
     fb: np.ndarray
-    polys: list
+    verts: np.ndarray
+    starts: np.ndarray
     f_part: np.ndarray
     f_col: np.ndarray
     p_obj: np.ndarray
@@ -107,7 +109,7 @@ def finish_frame(img: np.ndarray, paint: Paint | None, agents: AgentArrays, asel
             reusable buffer for silhouettes.
     """
     frame = CameraFrame.empty(img)
-    if paint is None or not paint.polys:
+    if paint is None or len(paint.starts) < 2:
         return frame
     nb, na = paint.nb, paint.na
     ids = np.zeros(na + 1, np.int32)
@@ -227,28 +229,43 @@ def _visible_fractions(paint: Paint, f_obj: np.ndarray, present: np.ndarray, cou
                        scratch: np.ndarray) -> np.ndarray:
     """``float64[m]`` visible pixels / silhouette pixels of the agents in slots ``present``, in
     [0, 1]; silhouettes are drawn only for agents that something painted later overlaps on screen."""
-    H, W = paint.fb.shape
-    nb = paint.nb
+    return _silhouette_fractions(paint.over, paint.rank, paint.obj_box, paint.verts, paint.starts, f_obj,
+                                 present, counts, paint.nb, scratch, SHIFT)
+
+
+@njit(cache=True, nogil=True)
+def _silhouette_fractions(over: np.ndarray, rank: np.ndarray, obj_box: np.ndarray, verts: np.ndarray,
+                          starts: np.ndarray, f_obj: np.ndarray, present: np.ndarray, counts: np.ndarray,
+                          nb: int, scratch: np.ndarray, shift: int) -> np.ndarray:
+    """:func:`_visible_fractions` on the paint's arrays: ``over bool[n, n]``, ``rank [n]``,
+    ``obj_box [n, 4]``, the faces' polygons ``verts, starts`` and objects ``f_obj [F]``; each
+    silhouette is filled into ``scratch`` (``uint8[H, W]``) within its box plus 2 px."""
+    H, W = scratch.shape
     frac = np.ones(len(present))
-    objs = present - 1 + nb
-    later = paint.over[objs] & (paint.rank[None, :] > paint.rank[objs][:, None])
-    redraw = later.any(1).nonzero()[0]
-    if not len(redraw):
-        return np.minimum(frac, 1.0)
-    # the faces of each object, in painting order: one sort instead of a search per object
-    by_obj = np.argsort(f_obj, kind="stable")
-    bounds = np.searchsorted(f_obj[by_obj], objs[redraw]), np.searchsorted(f_obj[by_obj], objs[redraw], "right")
-    fill = cv2.fillConvexPoly
-    for q, f0, f1 in zip(redraw.tolist(), bounds[0].tolist(), bounds[1].tolist()):
-        o = objs[q]
-        bx = paint.obj_box[o]
-        xa = int(max(0, math.floor(bx[0]) - 2))
-        xb = int(min(W, math.ceil(bx[2]) + 2))
-        ya = int(max(0, math.floor(bx[1]) - 2))
-        yb = int(min(H, math.ceil(bx[3]) + 2))
+    faces = np.empty(len(f_obj), np.intp)
+    for q in range(len(present)):
+        o = present[q] - 1 + nb
+        later = False
+        for j in range(len(rank)):
+            if over[o, j] and rank[j] > rank[o]:
+                later = True
+                break
+        if not later:
+            continue
+        xa = max(0, math.floor(obj_box[o, 0]) - 2)
+        xb = min(W, math.ceil(obj_box[o, 2]) + 2)
+        ya = max(0, math.floor(obj_box[o, 1]) - 2)
+        yb = min(H, math.ceil(obj_box[o, 3]) + 2)
         scratch[ya:yb, xa:xb] = 0
-        for fi in by_obj[f0:f1].tolist():
-            fill(scratch, paint.polys[fi], 1, cv2.LINE_8, SHIFT)
-        sil = int(np.count_nonzero(scratch[ya:yb, xa:xb]))
+        n = 0
+        for fi in range(len(f_obj)):
+            if f_obj[fi] == o:
+                faces[n] = fi
+                n += 1
+        fill_listed(scratch, verts, starts, faces[:n], 1, shift)
+        sil = 0
+        for y in range(ya, yb):
+            for x in range(xa, xb):
+                sil += scratch[y, x] != 0
         frac[q] = counts[present[q]] / max(sil, 1)
     return np.minimum(frac, 1.0)

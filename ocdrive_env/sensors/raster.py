@@ -252,16 +252,20 @@ def clip_near(poly: np.ndarray, near: float) -> np.ndarray | None:
     return np.array(out)
 
 
-def merge_clipped(polys: list, f_key: np.ndarray, f_part: np.ndarray, f_k: np.ndarray, st: np.ndarray,
+def merge_clipped(quads: np.ndarray, f_key: np.ndarray, f_part: np.ndarray, f_k: np.ndarray, st: np.ndarray,
                   part_order: np.ndarray, vis: np.ndarray, pc: np.ndarray, near: float,
-                  intrinsics: tuple[float, float, float, float]) -> tuple[list, np.ndarray, np.ndarray]:
+                  intrinsics: tuple[float, float, float, float]
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Near-clip the visible faces of the straddling parts ``part_order[st]`` and merge them into
     the face list (painting order kept by the sort key ``f_key = rank * 8 + face``).
 
     Args:
-        polys: the unclipped faces' screen polygons (``int32[4, 2]`` at ``SHIFT`` bits); f_part,
+        quads: the unclipped faces' screen quads (``int32[F, 4, 2]`` at ``SHIFT`` bits); f_part,
             f_k: their part and face index. vis: ``bool[P, 5]`` visible faces. pc: ``float[P, 8, 3]``
             camera-frame corners. intrinsics: ``(fx, fy, cx, cy)``.
+    Returns:
+        the polygons' vertices ``int32[V, 2]`` and their bounds ``starts [F' + 1]`` (polygon ``i``
+        is ``verts[starts[i]:starts[i + 1]]``), in painting order, and each one's part and face.
     """
     fx, fy, cx, cy = intrinsics
     ex_polys, ex_part, ex_k, ex_key = [], [], [], []
@@ -279,13 +283,17 @@ def merge_clipped(polys: list, f_key: np.ndarray, f_part: np.ndarray, f_k: np.nd
             ex_k.append(k)
             ex_key.append(j * 8 + k)
     if not ex_polys:
-        return polys, f_part, f_k
-    polys = polys + ex_polys
+        return quads.reshape(-1, 2), np.arange(0, 4 * len(quads) + 1, 4), f_part, f_k
+    count = np.concatenate([np.full(len(quads), 4), [len(q) for q in ex_polys]])
+    first = np.cumsum(count) - count
+    verts = np.concatenate([quads.reshape(-1, 2)] + ex_polys)
     f_part = np.concatenate([f_part, np.array(ex_part, np.intp)])
     f_k = np.concatenate([f_k, np.array(ex_k, np.intp)])
     f_key = np.concatenate([f_key, np.array(ex_key, np.intp)])
     o = np.argsort(f_key, kind="stable")
-    return [polys[i] for i in o], f_part[o], f_k[o]
+    starts = np.concatenate([[0], np.cumsum(count[o])])
+    take = np.repeat(first[o] - starts[:-1], count[o]) + np.arange(starts[-1])
+    return verts[take], starts, f_part[o], f_k[o]
 
 
 def sat_front(fp: np.ndarray, I: np.ndarray, J: np.ndarray, dist: np.ndarray, cam: np.ndarray
