@@ -9,8 +9,11 @@ A *group* is what one side of a comparison pools: ``{model: [evaluation of train
 seed 1, ...]}`` (one model, or a family such as the four object models). Its rate over a set of
 starts is ``100 * (events over every member and start) / (metres over the same)``: interventions
 (or collisions) per 100 m. :func:`paired_rate` bootstraps the difference of two groups' rates at
-two levels: the starts (shared by both sides, so the pairing is kept) and, within each model,
-its training seeds (so the interval also covers what another training run would have done).
+two levels: the starts (shared by both sides, so the pairing is kept) and the training seeds (so
+the interval also covers what another training run would have done). Training seed k of every
+model draws the same validation split and starts from the same seed, so when every model of both
+sides has the same seeds they are paired too (one draw of seeds for all); otherwise each model's
+seeds are drawn on their own.
 
 :func:`detectable` is the smallest true difference a comparison of that standard error finds at
 80 % power with a two-sided 5 % test, ``(z_0.975 + z_0.8) * se``; :func:`power_table` scales the
@@ -53,11 +56,14 @@ def _arrays(group: dict, scene: str, events: str) -> tuple[list[str], list[np.nd
                     for per_seed in tables.values()]
 
 
-def _boot_totals(arrays: list[np.ndarray], start_idx: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """``float[B, 2]``: events and metres of a group over resampled starts and resampled seeds."""
+def _boot_totals(arrays: list[np.ndarray], start_idx: np.ndarray, rng: np.random.Generator,
+                 seed_picks: np.ndarray | None = None) -> np.ndarray:
+    """``float[B, 2]``: events and metres of a group over resampled starts and resampled seeds
+    (``seed_picks [B, seeds]``, shared by every model, or drawn per model when None)."""
     total = np.zeros((start_idx.shape[0], 2))
     for a in arrays:                                   # a: [seeds, starts, 2]
-        picks = rng.integers(0, a.shape[0], size=(start_idx.shape[0], a.shape[0]))   # [B, seeds]
+        picks = seed_picks if seed_picks is not None else \
+            rng.integers(0, a.shape[0], size=(start_idx.shape[0], a.shape[0]))   # [B, seeds]
         per_start = a[picks]                           # [B, seeds, starts, 2]
         chosen = np.take_along_axis(per_start, start_idx[:, None, :, None], axis=2)
         total += chosen.sum(axis=(1, 2))
@@ -92,7 +98,11 @@ def paired_rate(a: dict, b: dict, scene: str = "urban", events: str = "intervent
     ra, rb = float(_rate(ta[0], ta[1])), float(_rate(tb[0], tb[1]))
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, len(common), size=(n_boot, len(common)))
-    ba, bb = _boot_totals(xa, idx, rng), _boot_totals(xb, idx, rng)
+    counts = {x.shape[0] for x in xa + xb}
+    # every model trained with the same seeds: seed k of each shares the data split and the seed,
+    # so the seeds are paired like the starts (one draw for all); otherwise each model draws its own
+    picks = rng.integers(0, counts.pop(), size=(n_boot, xa[0].shape[0])) if len(counts) == 1 else None
+    ba, bb = _boot_totals(xa, idx, rng, picks), _boot_totals(xb, idx, rng, picks)
     diff = _rate(ba[:, 0], ba[:, 1]) - _rate(bb[:, 0], bb[:, 1])
     lo, hi = np.percentile(diff, [2.5, 97.5])
     se = float(diff.std(ddof=1)) if n_boot > 1 else float("nan")

@@ -86,26 +86,37 @@ def _entries(doc: dict) -> list[tuple[str, str, dict]]:
     return [(m, b, first[(m, b)]) for b in BOX_STREAMS for m in OBJECT_MODELS if (m, b) in first]
 
 
+def _over_seeds(doc: dict, model: str, boxes: str, part: str, key: str) -> str:
+    """The per-seed means of ``part[key]`` of one model and box stream, e.g. ``0.28 / 0.41 / 0.20``
+    (one seed: empty)."""
+    vals = [e[part][key]["mean"] for e in sorted(doc["results"].values(), key=lambda e: e["seed"])
+            if e["model"] == model and e["boxes"] == boxes]
+    return " / ".join(f"{v:.2f}" for v in vals) if len(vals) > 1 else ""
+
+
 def relevance_table(doc: dict) -> str:
-    """Top-1 / top-5 hit rates of the relevant object per model and box stream (first seed),
-    beside chance and the size heuristic on the same frames."""
-    lines = ["| model | boxes | frames with it in view | top-1 | chance top-1 | largest box | top-5 | chance top-5 "
-             "| 5 largest |", "|---|---|---:|---|---:|---:|---|---:|---:|"]
+    """Top-1 / top-5 hit rates of the relevant object per model and box stream (first seed, with
+    each training seed's rate beside it), against chance and the size heuristic on the same frames."""
+    lines = ["| model | boxes | frames with it in view | top-1 | top-1, each seed | chance top-1 | largest box | top-5 "
+             "| top-5, each seed | chance top-5 | 5 largest |", "|---|---|---:|---|---|---:|---:|---|---|---:|---:|"]
     for model, boxes, e in _entries(doc):
         r = e["relevance"]
         lines.append(f"| {LABELS[model]} | {boxes} | {r['frames_in_view']:,} | {_ci(r['top1'])} | "
-                     f"{r['chance_top1']:.2f} | {r['size_top1']['mean']:.2f} | {_ci(r['top5'])} | "
-                     f"{r['chance_top5']:.2f} | {r['size_top5']['mean']:.2f} |")
+                     f"{_over_seeds(doc, model, boxes, 'relevance', 'top1')} | {r['chance_top1']:.2f} | "
+                     f"{r['size_top1']['mean']:.2f} | {_ci(r['top5'])} | {_over_seeds(doc, model, boxes, 'relevance', 'top5')} "
+                     f"| {r['chance_top5']:.2f} | {r['size_top5']['mean']:.2f} |")
     return "\n".join(lines)
 
 
 def counterfactual_table(doc: dict) -> str:
     """How often the greedy action changes when the model's own top box (top k) is removed,
-    against a random box (k random boxes), per model and box stream (first seed)."""
-    lines = ["| model | boxes | frames | top box removed | random box removed | top k removed | k random removed |",
-             "|---|---|---:|---|---|---|---|"]
+    against a random box (k random boxes), per model and box stream (first seed, with each
+    training seed's rate beside it)."""
+    lines = ["| model | boxes | frames | top box removed | each seed | random box removed | top k removed | "
+             "k random removed |", "|---|---|---:|---|---|---|---|---|"]
     for model, boxes, e in _entries(doc):
         c = e["counterfactual"]
-        lines.append(f"| {LABELS[model]} | {boxes} | {c['frames']:,} | {_ci(c['top1'])} | {_ci(c['random1'])} | "
+        lines.append(f"| {LABELS[model]} | {boxes} | {c['frames']:,} | {_ci(c['top1'])} | "
+                     f"{_over_seeds(doc, model, boxes, 'counterfactual', 'top1')} | {_ci(c['random1'])} | "
                      f"{_ci(c['topk'])} (k={c['k']}) | {_ci(c['randomk'])} |")
     return "\n".join(lines)

@@ -48,8 +48,10 @@ def power_section(ev: Evaluations, scale: Scale) -> tuple[list[str], list[dict]]
     md = ["## What this study can detect", "",
           f"The paired difference {LABELS[a]} minus {LABELS[b]} (town, GT boxes) measured here has a bootstrap standard "
           f"error of {d['se']:.2f} interventions per 100 m over {d['starts']} starts. A scale detects, at 80 % power "
-          "with a two-sided 5 % test, a true difference of 2.8 standard errors; the standard error falls as the "
-          "square root of the town driving per model (starts x seeds x minutes), so for each scale:", "",
+          "with a two-sided 5 % test, a true difference of 2.8 standard errors. Assuming the standard error falls as "
+          "the square root of the town driving per model (starts x seeds x minutes), each scale detects the "
+          "difference below. The assumption is optimistic where training seeds disagree by more than their "
+          "rollouts do (the table above): that part of the variance only more training seeds reduce.", "",
           "| scale | town starts | training seeds | minutes per start | detectable difference (/100 m) | "
           "share of the mean rate |", "|---|---:|---:|---:|---:|---:|"]
     for r in rows:

@@ -89,3 +89,17 @@ def test_seed_spread_reports_each_seed_over_the_same_starts():
     assert s["per_seed"] == pytest.approx([1.0, 2.0, 1.0])       # the start only one seed drove is left out
     assert s["starts"] == 12 and s["sd"] == pytest.approx(np.std([1, 2, 1], ddof=1))
     assert s["rollout_ci_width"] == pytest.approx(0.0)
+
+
+def test_seeds_shared_by_both_sides_are_paired():
+    # seed 1 is worse for both models by the same amount (a shared data split): paired over
+    # seeds, the difference is exact; drawn on their own, the seed effect would widen it
+    rng = np.random.default_rng(2)
+    base = _random_starts(rng, 24, 2.0)
+    worse = {i: (n + 4, m) for i, (n, m) in base.items()}
+    a = {"a": [Ev(base), Ev(worse)]}
+    b = {"b": [Ev({i: (n + 1, m) for i, (n, m) in base.items()}), Ev({i: (n + 5, m) for i, (n, m) in base.items()})]}
+    d = paired_rate(a, b)
+    assert d["mean"] == pytest.approx(-0.5)
+    assert d["ci_low"] == pytest.approx(-0.5) and d["ci_high"] == pytest.approx(-0.5)
+    assert d["seeds"] == (2, 2)

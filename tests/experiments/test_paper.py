@@ -71,8 +71,21 @@ def test_tables_hold_every_model_scene_and_box_stream(study):
         assert [r["round"] for r in rows_] == [0, 1]
     md = (out / "results.md").read_text()
     for title in ("Closed loop, town", "Closed loop, highway", "The paper's claims", "Offline (Table I shape)",
-                  "DAgger", "Where the time went"):
+                  "DAgger", "Where the time went", "Training seeds (town, GT boxes)", "What this study can detect",
+                  "What the selectors select", "Removing what it selected", "Driving without the top k boxes"):
         assert title in md, title
+    # the town claims are paired over the shared starts, every seed of each model on GT boxes
+    assert "minus" in doc["claims"][0]["evidence"] and doc["claims"][0]["paired"]
+    scale = SCALES["tiny"]
+    assert [len(s["per_seed"]) for s in doc["seed_spread"].values()] == [scale.seeds] * 6
+    assert {r["scale"] for r in doc["power"]} >= {"tiny", "small", "medium"}
+    sel = doc["selection"]["results"]
+    assert len(sel) == 4 * (scale.seeds + 1)          # object models: every GT seed and the noisy run
+    for e in sel.values():
+        r = e["relevance"]
+        assert r["frames_in_view"] <= r["frames_with_relevant"] <= r["frames"]
+        assert 0.0 <= r["chance_top1"] <= r["chance_top5"] <= 1.0
+    assert set(doc["closed_loop"]) == {str(k) for k in scale.drop_top} or set(doc["closed_loop"]) == set(scale.drop_top)
     for model in MODEL_NAMES:
         assert f"| {LABELS[model]} |" in md
     # the paper's Table I sits beside ours
