@@ -80,15 +80,26 @@ def frustum_cull(pts: np.ndarray, R: np.ndarray, tvec: np.ndarray, tan_x: float,
     ``tan_y``: half the field of view's tangents. Returns ``keep bool[N]`` and the camera-frame
     corners ``float[N, 8, 3]``."""
     P = pts @ R.T + tvec
-    x, y, z = P[..., 0], P[..., 1], P[..., 2]
-    tx, ty = z * tan_x, z * tan_y
-    q = np.empty((len(P), 5, 8), bool)               # outside plane k, per corner
-    np.less(z, near, out=q[:, 0])
-    np.less(tx, x, out=q[:, 1])
-    np.less(x, -tx, out=q[:, 2])
-    np.less(ty, y, out=q[:, 3])
-    np.less(y, -ty, out=q[:, 4])
-    return ~q.all(2).any(1), P
+    return _in_frustum(P, float(tan_x), float(tan_y), float(near)), P
+
+
+@njit(cache=True, nogil=True)
+def _in_frustum(P, tan_x, tan_y, near):
+    """:func:`frustum_cull`'s ``keep`` of the camera-frame corners ``P [N, 8, 3]``: not all
+    corners outside any one plane."""
+    keep = np.empty(len(P), np.bool_)
+    for i in range(len(P)):
+        o0 = o1 = o2 = o3 = o4 = True                # every corner so far outside plane k
+        for k in range(8):
+            x, y, z = P[i, k, 0], P[i, k, 1], P[i, k, 2]
+            tx, ty = z * tan_x, z * tan_y
+            o0 &= z < near
+            o1 &= tx < x
+            o2 &= x < -tx
+            o3 &= ty < y
+            o4 &= y < -ty
+        keep[i] = not (o0 or o1 or o2 or o3 or o4)
+    return keep
 
 
 @njit(cache=True, nogil=True)

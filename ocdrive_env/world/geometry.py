@@ -26,26 +26,57 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 @njit(cache=True, nogil=True)
 def _quads_overlap(a, ea, b):
-    """:func:`boxes_overlap` of quad ``a [4, 2]`` (edges ``ea``) with the quads ``b [N, 4, 2]``:
-    on each of the 4 axes (the normals of the first two edges of either box) the corners'
-    projections must overlap."""
+    """:func:`boxes_overlap` of quad ``a [4, 2]`` (edges ``ea``) with the quads ``b [N, 4, 2]``."""
     out = np.empty(len(b), np.bool_)
-    pa = np.empty(4)
-    pb = np.empty(4)
     for i in range(len(b)):
-        out[i] = True
-        for k in range(4):
-            if k < 2:
-                ax, ay = -ea[k, 1], ea[k, 0]
-            else:
-                ax, ay = -(b[i, k - 1, 1] - b[i, k - 2, 1]), b[i, k - 1, 0] - b[i, k - 2, 0]
-            for j in range(4):
-                pa[j] = ax * a[j, 0] + ay * a[j, 1]
-                pb[j] = ax * b[i, j, 0] + ay * b[i, j, 1]
-            if pa.max() < pb.min() or pb.max() < pa.min():
-                out[i] = False
-                break
+        out[i] = _quad_overlaps(a, ea, b[i])
     return out
+
+
+@njit(cache=True, nogil=True)
+def _quad_overlaps(a, ea, q):
+    """Whether quads ``a`` (edges ``ea``) and ``q`` (``[4, 2]`` each) overlap: on each of the 4
+    axes (the normals of the first two edges of either quad) the corners' projections must overlap."""
+    for k in range(4):
+        if k < 2:
+            ax, ay = -ea[k, 1], ea[k, 0]
+        else:
+            ax, ay = -(q[k - 1, 1] - q[k - 2, 1]), q[k - 1, 0] - q[k - 2, 0]
+        amin = amax = ax * a[0, 0] + ay * a[0, 1]
+        qmin = qmax = ax * q[0, 0] + ay * q[0, 1]
+        for j in range(1, 4):
+            pa = ax * a[j, 0] + ay * a[j, 1]
+            pq = ax * q[j, 0] + ay * q[j, 1]
+            amin, amax = min(amin, pa), max(amax, pa)
+            qmin, qmax = min(qmin, pq), max(qmax, pq)
+        if amax < qmin or qmax < amin:
+            return False
+    return True
+
+
+def overlapping_near(a: np.ndarray, centre: np.ndarray, reach: float, centres: np.ndarray,
+                     radius: np.ndarray, quads: np.ndarray) -> np.ndarray:
+    """The rows of ``quads`` (``float64[N, 4, 2]``, around ``centres [N, 2]`` within ``radius [N]``)
+    that overlap the quad ``a [4, 2]`` (around ``centre [2]`` within ``reach``), ascending:
+    ``int64[M]``. The same rows as culling by ``hypot(centres - centre) < reach + radius`` and
+    testing the rest with :func:`boxes_overlap` (the cull here keeps a superset of those, the
+    per-axis distances, and the exact test decides)."""
+    a = np.asarray(a, np.float64)
+    return _overlapping_near(a, a[_NEXT] - a, float(centre[0]), float(centre[1]), float(reach),
+                             centres, radius, quads)
+
+
+@njit(cache=True, nogil=True)
+def _overlapping_near(a, ea, x, y, reach, centres, radius, quads):
+    """:func:`overlapping_near` (``ea``: the edges of ``a``)."""
+    out = np.empty(len(quads), np.int64)
+    n = 0
+    for i in range(len(quads)):
+        lim = reach + radius[i]
+        if abs(centres[i, 0] - x) < lim and abs(centres[i, 1] - y) < lim and _quad_overlaps(a, ea, quads[i]):
+            out[n] = i
+            n += 1
+    return out[:n]
 
 
 _NEXT = np.array([1, 2, 3, 0])

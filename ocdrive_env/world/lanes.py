@@ -150,12 +150,7 @@ class LaneTable:
         cand = self._grid.get((int(np.floor(xy[0] / self._cell)), int(np.floor(xy[1] / self._cell))))
         if cand is not None:
             p0 = self.seg_start[cand]
-            a, b = self.points[p0], self.points[p0 + 1]
-            ab = b - a
-            L2 = np.maximum((ab * ab).sum(1), 1e-12)
-            t = np.clip(((xy - a) * ab).sum(1) / L2, 0.0, 1.0)
-            d = xy - (a + ab * t[:, None])
-            geom = (cand, p0, L2, t, d, np.hypot(d[:, 0], d[:, 1]), self.seg_heading[p0])
+            geom = (cand, p0) + project_segments(self.points, self.seg_heading, p0, xy[0], xy[1])
         self._near_key, self._near_geom = key, geom
         return geom
 
@@ -179,11 +174,9 @@ class LaneTable:
                     ) -> tuple[int, float, float, float] | None:
         """:meth:`nearest` among the segments ``geom`` of :meth:`_near_segments`."""
         cand, p0, L2, t, d, dist, hd = geom
-        if heading is not None:
-            diff = np.abs((hd - heading + np.pi) % (2 * np.pi) - np.pi)
-            dist = np.where(diff <= max_heading_diff, dist, np.inf)
-        k = int(np.argmin(dist))
-        if not np.isfinite(dist[k]):
+        k = closest(dist, hd, heading is not None, 0.0 if heading is None else float(heading),
+                     float(max_heading_diff))
+        if k < 0:
             return None
         lane = int(self.seg_lane[cand[k]])
         s = float(self.cum[p0[k]] - self.start_s[lane] + t[k] * np.sqrt(L2[k]))
@@ -209,3 +202,60 @@ def _locate(cum, start_s, length, point_offset, lane, s):
         f = (g - cum[i]) / seg if seg > 0 else 0.0
         idx[k], frac[k] = i, min(max(f, 0.0), 1.0)
     return idx, frac
+
+
+@njit(cache=True, nogil=True)
+def project_segments(points, seg_heading, p0, x, y):
+    """The point ``(x, y)`` projected on the segments from ``points[p0]`` to ``points[p0 + 1]``
+    (``p0 [m]``): ``(L2 [m] squared lengths (at least 1e-12), t [m] the projection's fraction in
+    [0, 1], d [m, 2] the offset from the projection, dist [m] its length, hd [m] the segments'
+    headings)``, as the numpy expressions ``np.maximum``, ``np.clip`` and ``np.hypot`` would."""
+    m = len(p0)
+    L2, t, dist, hd = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    d = np.empty((m, 2))
+    for k in range(m):
+        i = p0[k]
+        ax, ay = points[i, 0], points[i, 1]
+        abx, aby = points[i + 1, 0] - ax, points[i + 1, 1] - ay
+        l2 = max(abx * abx + aby * aby, 1e-12)
+        f = ((x - ax) * abx + (y - ay) * aby) / l2
+        f = f if f > 0.0 else 0.0                  # as np.clip: +0.0 for -0.0
+        f = f if f < 1.0 else 1.0
+        dx, dy = x - (ax + abx * f), y - (ay + aby * f)
+        L2[k], t[k], hd[k] = l2, f, seg_heading[i]
+        d[k, 0], d[k, 1], dist[k] = dx, dy, np.hypot(dx, dy)
+    return L2, t, d, dist, hd
+
+
+@njit(cache=True, nogil=True)
+def closest(dist, hd, by_heading, heading, max_heading_diff):
+    """The first index of the smallest finite ``dist [m]`` (only where ``hd [m]`` is within
+    ``max_heading_diff`` of ``heading`` if ``by_heading``), or -1 where there is none."""
+    best, k_best = np.inf, -1
+    for k in range(len(dist)):
+        if by_heading and not abs((hd[k] - heading + np.pi) % (2 * np.pi) - np.pi) <= max_heading_diff:
+            continue
+        if dist[k] < best:
+            best, k_best = dist[k], k
+    return k_best
+
+
+@njit(cache=True, nogil=True)
+def paths_passing(cons, pts, starts, counts, seg_heading, point_offset, x, y, heading, max_diff):
+    """The connectors ``cons [c]`` (their polylines end to end: points ``pts [M, 2]``, the first
+    point ``starts [c]`` and number of points ``counts [c]`` of each) passing within 2.5 m of
+    ``(x, y)`` with their segment at the first nearest point heading strictly within
+    ``max_diff`` of ``heading``: ``int64[k]``, in order (the ego's claim in an intersection)."""
+    out = np.empty(len(cons), np.int64)
+    n = 0
+    for c in range(len(cons)):
+        best, i_best = np.inf, 0
+        for j in range(counts[c]):
+            d = np.hypot(pts[starts[c] + j, 0] - x, pts[starts[c] + j, 1] - y)
+            if d < best:
+                best, i_best = d, j
+        hd = seg_heading[point_offset[cons[c]] + min(i_best, counts[c] - 2)]
+        if best < 2.5 and abs((hd - heading + np.pi) % (2 * np.pi) - np.pi) < max_diff:
+            out[n] = cons[c]
+            n += 1
+    return out[:n]

@@ -103,7 +103,7 @@ class ParkedCars:
     Attributes:
         ids, slot: ``int64[N]``. xy: ``float64[N, 2]`` footprint centres. heading, length, width,
         height: ``float64[N]``. color: ``uint8[N, 3]``. radius: ``float64[N]`` half the
-        diagonal of each footprint.
+        diagonal of each footprint. footprints: ``float64[N, 4, 2]`` their corners (:meth:`corners`).
     """
 
     def __init__(self, ids: np.ndarray, slot: np.ndarray, xy: np.ndarray, heading: np.ndarray, length: np.ndarray,
@@ -111,6 +111,7 @@ class ParkedCars:
         self.ids, self.slot, self.xy, self.heading = ids, slot, xy, heading
         self.length, self.width, self.height, self.color = length, width, height, color
         self.radius = np.hypot(length, width) / 2   # of each footprint (the collision check's cull)
+        self.footprints = box_corners(xy, heading, length, width)   # they never move
         self._arrays = AgentArrays(ids=ids, kind=np.full(len(ids), VEHICLE, np.int64), xy=xy, heading=heading,
                                    length=length, width=width, height=height, color=color,
                                    speed=np.zeros(len(ids)))
@@ -148,8 +149,8 @@ class ParkedCars:
         return self._arrays
 
     def corners(self) -> np.ndarray:
-        """``float64[N, 4, 2]`` footprints."""
-        return box_corners(self.xy, self.heading, self.length, self.width)
+        """``float64[N, 4, 2]`` footprints (a copy of :attr:`footprints`)."""
+        return self.footprints.copy()
 
 
 def _parked_dims(rng: np.random.Generator, max_width: float) -> tuple[float, float, float]:

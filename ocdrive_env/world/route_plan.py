@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..spec import COMMAND_DISTANCE_M, COMMANDS, FOLLOW, ROUTE_INFO_LANES
-from .lanes import LaneInfo, LaneTable
+from .lanes import LaneInfo, LaneTable, closest, project_segments
 
 _MASK = (1 << 64) - 1
 STAY_ON_FRACTION = 0.75
@@ -55,13 +55,9 @@ def project_on_lane(lanes: LaneTable, lane: int, xy: np.ndarray, lo: int, hi: in
     ``point_offset[lane]``, ``point_offset[lane + 1]``): arc length on the lane, distance to it,
     heading of the nearest segment and the table index ``k`` of that segment's first point."""
     L = lanes
-    a, b = L.points[lo:hi - 1], L.points[lo + 1:hi]
-    ab = b - a
-    l2 = np.maximum((ab * ab).sum(1), 1e-12)
-    t = np.clip(((xy - a) * ab).sum(1) / l2, 0.0, 1.0)
-    d = xy - (a + ab * t[:, None])
-    dist = np.hypot(d[:, 0], d[:, 1])
-    i = int(np.argmin(dist))
+    l2, t, _, dist, hd = project_segments(L.points, L.seg_heading, np.arange(lo, hi - 1), float(xy[0]),
+                                          float(xy[1]))
+    i = closest(dist, hd, False, 0.0, 0.0)
     s = float(L.cum[lo + i] - L.start_s[lane] + t[i] * np.sqrt(l2[i]))
     return s, float(dist[i]), float(L.seg_heading[lo + i]), lo + i
 

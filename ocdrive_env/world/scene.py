@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 # Agent kinds (also the box classes of the observation).
 VEHICLE = 0
@@ -156,6 +157,10 @@ def box_corners(xy: np.ndarray, heading: np.ndarray, length: np.ndarray, width: 
     """
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     c, s = np.cos(heading), np.sin(heading)
+    if (isinstance(length, np.ndarray) and isinstance(width, np.ndarray) and np.ndim(c) == 1
+            and c.dtype == length.dtype == width.dtype == np.float64
+            and len(c) == len(xy) == len(length) == len(width) and length.ndim == width.ndim == 1):
+        return _box_corners(xy, c, s, length, width)    # the same arithmetic, compiled
     half_l, half_w = np.asarray(length) / 2, np.asarray(width) / 2
     fx, fy = c * half_l, s * half_l                        # forward half-length vector
     lx, ly = -s * half_w, c * half_w                       # leftward half-width vector
@@ -166,4 +171,20 @@ def box_corners(xy: np.ndarray, heading: np.ndarray, length: np.ndarray, width: 
     out[:, 1, 0], out[:, 1, 1] = xf + lx, yf + ly
     out[:, 2, 0], out[:, 2, 1] = xb + lx, yb + ly
     out[:, 3, 0], out[:, 3, 1] = xb - lx, yb - ly
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _box_corners(xy, c, s, length, width):
+    """:func:`box_corners` of ``N`` boxes from their centres ``xy [N, 2]``, heading cosines
+    ``c`` and sines ``s``, ``length`` and ``width`` (``[N]`` each), operation for operation."""
+    out = np.empty((len(xy), 4, 2))
+    for i in range(len(xy)):
+        hl, hw = length[i] / 2, width[i] / 2
+        fx, fy, lx, ly = c[i] * hl, s[i] * hl, -s[i] * hw, c[i] * hw
+        xf, yf, xb, yb = xy[i, 0] + fx, xy[i, 1] + fy, xy[i, 0] - fx, xy[i, 1] - fy
+        out[i, 0, 0], out[i, 0, 1] = xf - lx, yf - ly
+        out[i, 1, 0], out[i, 1, 1] = xf + lx, yf + ly
+        out[i, 2, 0], out[i, 2, 1] = xb + lx, yb + ly
+        out[i, 3, 0], out[i, 3, 1] = xb - lx, yb - ly
     return out

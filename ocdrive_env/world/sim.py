@@ -14,9 +14,10 @@ import numpy as np
 
 from ..spec import COLLISION_KINDS, NO_COLLISION, frames_for
 from .ego import Ego, EgoParams
-from .geometry import boxes_overlap, points_in_convex, polygon_edges
+from .geometry import boxes_overlap, overlapping_near, points_in_convex, polygon_edges
 from .highway import Highway, HighwayLayout, generate_highway
 from .infractions import RedLightWatch, ego_held, ego_lane, governing
+from .lanes import paths_passing
 from .parked import ParkedCars
 from .pedestrians import Pedestrians
 from .route_plan import RoutePlan
@@ -82,6 +83,9 @@ def _connector_points(lanes, cons: list[int]) -> tuple[np.ndarray, np.ndarray, n
     counts = np.array([lanes.point_offset[c + 1] - lanes.point_offset[c] for c in cons], np.int64)
     pts = np.concatenate([lanes.polyline(c) for c in cons]) if cons else np.zeros((0, 2))
     return np.array(cons, np.int64), pts, np.cumsum(counts) - counts, counts
+
+
+_SIXTY_DEG = float(np.radians(60))
 
 
 class World:
@@ -427,13 +431,8 @@ class World:
         if off[0] < ext[0] + 2.5 and off[1] < ext[1] + 2.5 and self._node_connectors[node]:
             # the node's connectors passing within 2.5 m of the ego, running its way there
             cons, pts, starts, counts = self._node_paths[node]
-            dist = np.hypot(pts[:, 0] - e.x, pts[:, 1] - e.y)
-            dmin = np.minimum.reduceat(dist, starts)
-            at = np.where(dist == np.repeat(dmin, counts), np.arange(len(dist)), len(dist))
-            i = np.minimum.reduceat(at, starts) - starts       # the first nearest point of each
-            hd = self.lanes.seg_heading[self.lanes.point_offset[cons] + np.minimum(i, counts - 2)]
-            ok = (dmin < 2.5) & (np.abs((hd - e.heading + np.pi) % (2 * np.pi) - np.pi) < np.radians(60))
-            claim.update(cons[ok].tolist())
+            claim.update(paths_passing(cons, pts, starts, counts, self.lanes.seg_heading, self.lanes.point_offset,
+                                       float(e.x), float(e.y), float(e.heading), _SIXTY_DEG).tolist())
         waiting = False
         self._ego_light_held = False
         near = self.lanes.nearest(e.xy, e.heading, max_heading_diff=np.radians(45))
@@ -485,10 +484,13 @@ class World:
                             (PEDESTRIAN_COLLISION, self.pedestrians)):
             if group is None or len(group) == 0:
                 continue
+            if group is self.parked:
+                rows = overlapping_near(corners, e.xy, reach, group.xy, group.radius, group.footprints)
+                hits[kind] += group.ids[rows].tolist()
+                continue
             d = np.hypot(group.xy[:, 0] - e.x, group.xy[:, 1] - e.y)
             if kind == VEHICLE_COLLISION:
-                r = group.radius if group is self.parked else np.hypot(group.length, group.width) / 2
-                near = np.nonzero(d < reach + r)[0]
+                near = np.nonzero(d < reach + np.hypot(group.length, group.width) / 2)[0]
                 if len(near):
                     bc = box_corners(group.xy[near], group.heading[near], group.length[near], group.width[near])
                     hits[kind] += [int(group.ids[i]) for i in near[boxes_overlap(corners, bc)]]
@@ -502,9 +504,7 @@ class World:
         if hits[VEHICLE_COLLISION]:
             return VEHICLE_COLLISION, tuple(hits[VEHICLE_COLLISION])
         if len(self._static):
-            d = np.hypot(self._static_centre[:, 0] - e.x, self._static_centre[:, 1] - e.y)
-            near = np.nonzero(d < reach + self._static_radius)[0]
-            if len(near) and boxes_overlap(corners, self._static[near]).any():
+            if len(overlapping_near(corners, e.xy, reach, self._static_centre, self._static_radius, self._static)):
                 return STATIC_COLLISION, ()
         return NO_COLLISION, ()
 

@@ -34,7 +34,8 @@ from .crossings import CrosswalkBands
 from .lanes import LaneInfo, LaneTable
 from .leaders import corridor, csr, fronts
 from .scene import VEHICLE, AgentArrays
-from .signals import GREEN, RED, YELLOW, held_by_light
+from .signals import GREEN, RED, YELLOW
+from .traffic_drive import advance, desired_speeds, green_wait, light_holds
 
 CAR_COLORS = np.array([
     [200, 30, 30], [30, 60, 170], [230, 230, 230], [25, 25, 25], [150, 150, 155], [200, 170, 20],
@@ -270,10 +271,11 @@ class Traffic:
         that waited at its line on green (:meth:`clearing`)."""
         if lane_light is None or len(self.ids) == 0:
             return np.zeros(len(self.ids), bool)
-        light = lane_light[self.lane]
-        held = held_by_light(light, self.v, self.to_stop_line(), self.p.decel_comfort)
+        p = self.p
+        held = light_holds(lane_light, self.lane, self.v, self.s, self.length, self.lanes.length, self.stop_back,
+                           float(p.decel_comfort), self.waited_green, self.since_green, RED, YELLOW,
+                           float(p.clear_after_s), float(p.clear_window_s))
         if held.any():
-            held &= ~self.clearing(light)
             held &= np.asarray(self.reserved) != self._next_lanes()
         return held
 
@@ -289,21 +291,6 @@ class Traffic:
         light = np.asarray(light)
         return (((light == YELLOW) | (light == RED)) & (self.waited_green >= self.p.clear_after_s)
                 & (self.since_green < self.p.clear_window_s))
-
-    def _count_green_wait(self, dt: float) -> None:
-        """Advance :attr:`waited_green` (seconds at the stop line, stopped, on green; kept
-        through the clearing window after the green, reset after it, on a connector, and when not
-        waiting at the line on green) and :attr:`since_green`."""
-        if self._lane_light is None:
-            return
-        light = self._lane_light[self.lane]
-        green = light == GREEN
-        self.since_green = np.where(green, 0.0, self.since_green + dt)
-        road = ~self.is_connector[self.lane]
-        at_line = (self.v < 0.1) & (self.to_stop_line() < self.p.at_line_m) & road
-        keep = ~green & road & (self.since_green < self.p.clear_window_s)
-        self.waited_green = np.where(green & at_line, self.waited_green + dt,
-                                     np.where(keep, self.waited_green, 0.0))
 
     def _by_lane(self) -> dict[int, list[int]]:
         """Vehicles on each lane, sorted by s; half-way through a lane change, a body still
@@ -434,26 +421,19 @@ class Traffic:
         a path but then had to stop before it (someone stepped onto the zebra) gives the path
         back after a while instead of blocking the intersection."""
         p, L = self.p, self.lanes.length
-        v0 = self.v0.copy()
-        turning = self.is_turn[self.lane]
-        v0[turning] *= p.turn_speed_factor
-        nxt = self._next_lanes()
-        before_turn = (nxt >= 0) & (L[self.lane] - self.s < 15)
-        before_turn[before_turn] = self.is_turn[nxt[before_turn]]
-        v0[before_turn] = np.minimum(v0[before_turn], self.v0[before_turn] * p.turn_speed_factor)
-        dv = self.v - lead_v
-        a = idm(self.v, v0, gap, dv, p)
+        v0 = desired_speeds(self.v0, self.lane, self.s, self._next_lanes(), L, self.is_turn,
+                            float(p.turn_speed_factor))
+        a = idm(self.v, v0, gap, self.v - lead_v, p)
         self.accel = a
-        self.v = np.maximum(self.v + a * dt, 0.0)
-        self.s = self.s + self.v * dt
-        self.stopped_for = np.where(self.v < 0.1, self.stopped_for + dt, 0.0)
-        self.waited_go = np.where((self.v < 0.1) & ~self.held, self.waited_go + dt, 0.0)
-        self._count_green_wait(dt)
-        res = np.asarray(self.reserved, np.int64)
-        waiting = (res >= 0) & (self.lane != res) & (self.v < 0.3)
-        self.held_stopped[waiting] += dt
-        give_back = waiting & (self.held_stopped > 2.0)
-        self.held_stopped[give_back] = 0.0
+        self.v, self.s, self.stopped_for, self.waited_go, give_back = advance(
+            self.v, self.s, a, float(dt), self.stopped_for, self.waited_go, self.held,
+            np.asarray(self.reserved, np.int64), self.lane, self.held_stopped)
+        if self._lane_light is not None:
+            # seconds at the stop line, stopped, on green (kept through the clearing window after
+            # the green, reset after it, on a connector, and when not waiting at the line on green)
+            self.since_green, self.waited_green = green_wait(
+                self._lane_light, self.lane, self.v, self.s, self.length, L, self.stop_back, self.is_connector,
+                self.since_green, self.waited_green, float(dt), GREEN, float(p.at_line_m), float(p.clear_window_s))
         for k in np.nonzero(give_back)[0].tolist():
             self.reserved[k] = -1
         self.lat = self.lat * np.exp(-dt / (p.lane_change_duration_s / 4))
