@@ -85,19 +85,21 @@ def test_the_layout_grid_sees_where_things_are():
 
 def test_every_lever_off_is_the_paper_policy():
     """Defaults build the same modules and weights as before the levers (a seed gives the same
-    net), and the shipped checkpoints still load and drive."""
+    net), and the shipped checkpoints (the small study's, trained with the drive recipe) load and
+    act on an observation with its route command."""
     config = ModelConfig("sparse")
     assert (config.command, config.speed_head, config.layout, config.lateral) == ("none", False, (0, 0), "argmax")
     torch.manual_seed(0)
     model = build_model("sparse")
     assert model.layout_proj is None and model.speed_out is None and model.action_head.out_features == 9
-    keys = set(model.state_dict())
     shipped = sorted(p for p in SHIPPED.iterdir() if (p / "config.json").exists())
     assert shipped
     net, _ = load_checkpoint(shipped[0])
-    assert net.config.command == "none" and net.config.lateral == "argmax"
-    if net.config.name == "sparse":
-        assert set(net.state_dict()) == keys
+    assert net.config.command == "branch" and net.config.lateral == "argmax" and net.config.use_speed
+    h, w = net.config.image_size
+    out = net(torch.zeros(1, h, w, 3, dtype=torch.uint8), torch.zeros(1, 32, 4), torch.zeros(1, 32, dtype=torch.bool),
+              speed=torch.zeros(1), command=torch.tensor([2]))
+    assert out.logits.shape == (1, 9) and torch.isfinite(out.logits).all()
 
 
 # ------------------------------------------------------------------------------ soft lateral control
