@@ -114,14 +114,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import NamedTuple
-
 import numpy as np
 
 from ocdrive_env.spec import MAX_BOXES
 from ocdrive_env.world.scene import KIND_NAMES, PEDESTRIAN, VEHICLE
 
 from .detector_draws import FalsePositiveDraws, ObjectDraws, draw_false_positives, draw_objects, logit
+from .detector_kernels import candidates, firing_probability, select
 
 __all__ = ["VEHICLE", "PEDESTRIAN", "DetectorConfig", "Detections", "NoisyDetector"]
 
@@ -330,10 +329,6 @@ class Detections:
         )
 
 
-_IDX_LO = np.array([0, 1, 0, 1])
-_IDX_HI = np.array([2, 3, 2, 3])
-
-
 class NoisyDetector:
     """Turns ground-truth boxes into noisy detections, frame by frame (see the module docstring).
 
@@ -342,7 +337,8 @@ class NoisyDetector:
 
     Speed: the random numbers, and everything derived from them that does not depend on the
     frame, are drawn in blocks and consumed in order (:mod:`~ocdrive_env.sensors.detector_draws`),
-    so a frame costs a few dozen small numpy operations; the firing-probability curve is
+    and the per-frame arithmetic is compiled (:mod:`~ocdrive_env.sensors.detector_kernels`; the
+    exponential stays in numpy), so a frame costs a few calls; the firing-probability curve is
     tabulated (error < 1e-5).
     """
 
@@ -368,7 +364,6 @@ class NoisyDetector:
             self._max_gap = max(1, int(math.ceil(math.log(1e-3) / math.log(self._rho))))
         else:
             self._max_gap = 1
-        self._hi_wh = (-1.0, -1.0)
         self._rng = np.random.default_rng(seed)
         self._clear_state()
 
@@ -393,13 +388,6 @@ class NoisyDetector:
     def n_tracked(self) -> int:
         """Number of object ids with a remembered detectability state."""
         return len(self._state)
-
-    def _hi(self, W: float, H: float) -> np.ndarray:
-        """Upper clip bounds (W - 1, H - 1, W, H), cached per image size."""
-        if self._hi_wh != (W, H):
-            self._hi_arr = np.array([W - 1.0, H - 1.0, W, H])
-            self._hi_wh = (W, H)
-        return self._hi_arr
 
     def _latent(self, ids: np.ndarray, r_keep: np.ndarray, r_new: np.ndarray, t: int) -> np.ndarray:
         """Step 2: each object's persistent latent detectability (updates the state)."""
@@ -448,15 +436,17 @@ class NoisyDetector:
         t = self._t
         self._t = t + 1
         n_fp, j0 = self._take_false_positives()                     # 6. (pre-drawn)
-        obj = self._score_objects(gt, ids, cls, vis, t) if M else None
-        n_dup = M if obj is not None and obj.any_duplicate else 0
-        n_c = M + n_dup + n_fp
-        if n_c == 0:
+        if M == 0 and n_fp == 0:
             if self._state and t % self._max_gap == 0:
                 self._prune(t)
             return Detections.empty()
-        cb, cs, ci = self._candidates(obj, ids, cls, n_c, n_dup, n_fp, j0, W, H)
-        return self._output(cb, cs, ci, W, H)
+        obj, i0, p, u, e = self._score_objects(gt, ids, cls, vis, t)
+        fp = self._fp if n_fp else _NO_FALSE_POSITIVES
+        cb, cs, ci = candidates(gt, ids, cls, p, u, e, i0, obj.u, obj.c, obj.d, obj.dq, obj.dupc,
+                                j0, n_fp, fp.boxes(W, H), fp.score, fp.meta)
+        c = self.config
+        boxes, box_class, score, source, dup = select(cb, cs, ci, c.score_threshold, c.max_detections, W, H)
+        return Detections(boxes=boxes, box_class=box_class, box_score=score, source_id=source, is_duplicate=dup)
 
     def _take_false_positives(self) -> tuple[int, int]:
         """Step 6: this frame's number of false positives and the row of the first in the block."""
@@ -473,110 +463,37 @@ class NoisyDetector:
         return n_fp, j0
 
     def _score_objects(self, gt: np.ndarray, ids: np.ndarray, cls: np.ndarray, vis: np.ndarray, t: int
-                       ) -> _Scored:
-        """Steps 1, 2, 4 and 5 for the M ground-truth objects of frame ``t``."""
+                       ) -> tuple[ObjectDraws, int, np.ndarray, np.ndarray, np.ndarray]:
+        """Steps 1, 2 and the exponential of step 4 for the M ground-truth objects of frame ``t``:
+        the object draws and this frame's first row in them, the firing probabilities ``p``, the
+        latent detectabilities ``u`` and ``exp(p * score_slope)`` (each ``[M]``). With M = 0 no
+        draws are consumed."""
         c = self.config
         M = gt.shape[0]
+        if M == 0:
+            return _NO_OBJECTS, 0, _EMPTY, _EMPTY, _EMPTY
         i0 = self._obj_i
         if self._obj is None or i0 + M > len(self._obj):
             self._obj = draw_objects(self._rng, c, M)
             i0 = 0
-        i1 = self._obj_i = i0 + M
-        U = self._obj.u[:, i0:i1]
-        lo = gt.take(_IDX_LO, axis=1)
-        wh = gt.take(_IDX_HI, axis=1)
-        wh -= lo  # (w, h, w, h); an invalid GT box (x2 < x1) gives a 1 px detection
-        # 1. firing probability
-        p = np.interp(wh[:, 0] * wh[:, 1], self._curve_x, self._curve_y)
+        self._obj_i = i0 + M
+        U = self._obj.u
         if c.occlusion_exponent == 1.0:
-            p *= vis
+            vis_term = vis
         elif c.occlusion_exponent != 0.0:
-            p *= np.clip(vis, 0.0, 1.0) ** c.occlusion_exponent
-        if c.pedestrian_recall_factor != 1.0:
-            p *= self._class_factor.take(cls, mode="clip")
-        # 2. flicker
-        miss = self._latent(ids, U[0], U[1], t) >= p
-        # 4. scores: sigmoid(logit mean + noise), logit mean linear in p
-        s = p * self._score_slope
-        np.exp(s, out=s)
-        s *= U[2]
-        s += 1.0
-        np.reciprocal(s, out=s)  # in (0, 1)
-        s -= miss  # a missed object's score is negative: never output
-        # 5. duplicates (decided here, built in _candidates)
-        dup = self._obj.dupc[i0:i1] > miss
-        return _Scored(i0=i0, i1=i1, lo=lo, wh=wh, score=s, any_duplicate=bool(np.count_nonzero(dup)))
-
-    def _candidates(self, obj: _Scored | None, ids: np.ndarray, cls: np.ndarray, n_c: int, n_dup: int,
-                    n_fp: int, j0: int, W: float, H: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Candidate boxes ``[n_c, 4]``, scores ``[n_c]`` and ``(class, source id, is duplicate)``
-        rows ``[3, n_c]``: the M primaries (step 3, jittered), then M duplicates (if any), then the
-        false positives. Disabled candidates have negative scores."""
-        cb = np.empty((n_c, 4))
-        cs = np.empty(n_c)
-        ci = np.zeros((3, n_c), np.int64)  # rows: class, source id, is duplicate
-        M = 0
-        if obj is not None:
-            M = len(ids)
-            i0, i1, s = obj.i0, obj.i1, obj.score
-            # 3. jitter (precomputed corner coefficients)
-            b = obj.wh * self._obj.c[i0:i1]
-            b += obj.lo
-            cb[:M] = b
-            cs[:M] = s
-            ci[0, :M] = cls
-            ci[1, :M] = ids
-            if n_dup:
-                b = obj.wh * self._obj.d[i0:i1]
-                b += obj.lo
-                cb[M:2 * M] = b
-                dq = self._obj.dq[:, i0:i1]
-                s *= dq[0]
-                s += dq[1]  # negative unless this object fired and has a duplicate
-                cs[M:2 * M] = s
-                ci[:2, M:2 * M] = ci[:2, :M]
-                ci[2, M:2 * M] = 1
-        if n_fp:
-            k = M + n_dup
-            j1 = j0 + n_fp
-            cb[k:] = self._fp.boxes(W, H)[j0:j1]
-            cs[k:] = self._fp.score[j0:j1]
-            ci[:, k:] = self._fp.meta[:, j0:j1]
-        return cb, cs, ci
-
-    def _output(self, cb: np.ndarray, cs: np.ndarray, ci: np.ndarray, W: float, H: float) -> Detections:
-        """Step 7: threshold (disabled candidates have negative scores), sort, cap, clip."""
-        c = self.config
-        neg = -cs
-        order = neg.argsort(kind="stable")
-        neg = neg.take(order)
-        n_keep = min(int(neg.searchsorted(-c.score_threshold, side="right")), c.max_detections)
-        order = order[:n_keep]
-        b = cb.take(order, axis=0)
-        np.maximum(b, 0.0, out=b)
-        np.minimum(b, self._hi(W, H), out=b)
-        b[:, 2:] = np.maximum(b[:, 2:], b[:, :2] + 1.0)
-        meta = ci.take(order, axis=1)
-        return Detections(
-            boxes=b.astype(np.float32),
-            box_class=meta[0],
-            box_score=np.negative(neg[:n_keep], dtype=np.float32),
-            source_id=meta[1],
-            is_duplicate=meta[2].astype(bool),
-        )
+            vis_term = np.clip(vis, 0.0, 1.0) ** c.occlusion_exponent
+        else:
+            vis_term = np.ones(M)
+        p = firing_probability(gt, vis_term, cls, self._class_factor, self._curve_x, self._curve_y)
+        u = self._latent(ids, U[0, i0:i0 + M], U[1, i0:i0 + M], t)   # 2. flicker
+        return self._obj, i0, p, u, np.exp(p * self._score_slope)
 
 
-class _Scored(NamedTuple):
-    """Steps 1-5 of one frame's ground-truth objects: rows ``i0:i1`` of the random blocks, box
-    corners ``lo`` and sizes ``wh`` ``[M, 4]`` (``x1, y1, x1, y1`` and ``w, h, w, h``), scores
-    ``[M]`` (negative when missed), and whether any object gets a duplicate."""
-
-    i0: int
-    i1: int
-    lo: np.ndarray
-    wh: np.ndarray
-    score: np.ndarray
-    any_duplicate: bool
+_EMPTY = np.zeros(0)
+_NO_OBJECTS = ObjectDraws(u=np.zeros((3, 0)), c=np.zeros((0, 4)), d=np.zeros((0, 4)), dupc=np.zeros(0, bool),
+                          dq=np.zeros((2, 0)))
+_NO_FALSE_POSITIVES = FalsePositiveDraws(counts=[], geom=np.zeros((0, 4)), score=np.zeros(0),
+                                         meta=np.zeros((3, 0), np.int64))
 
 
 def _frame_arrays(boxes, box_ids, box_class, visible_fraction

@@ -2,9 +2,9 @@
 
 Everything random that does not depend on the frame (jitter and duplicate geometry as corner
 coefficients, score noise, false-positive boxes) is drawn for many objects / frames at once, so
-a frame of :meth:`~ocdrive_env.sensors.detector.NoisyDetector.detect` costs a few dozen small
-numpy operations. The order of the draws is part of the detector's determinism: the same seed
-and inputs give bit-identical detections.
+a frame of :meth:`~ocdrive_env.sensors.detector.NoisyDetector.detect` costs a few small numpy
+operations and compiled calls. The order of the draws is part of the detector's determinism: the
+same seed and inputs give bit-identical detections.
 """
 
 from __future__ import annotations

@@ -30,6 +30,42 @@ def csr(rows: list, n_rows: int | None = None, keys: list | None = None) -> tupl
 
 
 @njit(cache=True, nogil=True)
+def lane_rows(order, lane, lat, left, right, n_lanes):
+    """The CSR ``(ptr int64[n_lanes + 1], flat int64[...])`` of the vehicles on each lane in the
+    order ``order`` (by s): vehicle ``k`` on ``lane[k]``, and half-way through a lane change
+    (``|lat[k]| > 0.6``) also on the lane it left (``left`` / ``right`` per lane, -1 for none),
+    as ``csr`` of ``Traffic._by_lane``'s rows gives it."""
+    n = order.shape[0]
+    ent_lane = np.empty(2 * n, np.int64)
+    ent_k = np.empty(2 * n, np.int64)
+    m = 0
+    for i in range(n):
+        k = order[i]
+        ln = lane[k]
+        ent_lane[m] = ln
+        ent_k[m] = k
+        m += 1
+        if abs(lat[k]) > 0.6:
+            o = left[ln] if lat[k] > 0 else right[ln]
+            if o >= 0:
+                ent_lane[m] = o
+                ent_k[m] = k
+                m += 1
+    ptr = np.zeros(n_lanes + 1, np.int64)
+    for j in range(m):
+        ptr[ent_lane[j] + 1] += 1
+    for ln in range(n_lanes):
+        ptr[ln + 1] += ptr[ln]
+    fill = ptr[:n_lanes].copy()
+    flat = np.empty(m, np.int64)
+    for j in range(m):
+        ln = ent_lane[j]
+        flat[fill[ln]] = ent_k[j]
+        fill[ln] += 1
+    return ptr, flat
+
+
+@njit(cache=True, nogil=True)
 def _leader(k, s, half, v, lane_k, route, veh_ptr, veh_flat, sib_ptr, sib_flat, L, lookahead):
     """``(found, gap, speed)`` of the first vehicle ahead of ``k`` along its lane ``lane_k``,
     then its ``route`` (``int64[r]``), within ``lookahead`` m; vehicles in the first metres of a

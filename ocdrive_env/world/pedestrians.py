@@ -23,6 +23,8 @@ from .scene import PEDESTRIAN, AgentArrays
 WALK, WAIT, CROSS, WAIT_MID, CROSS_MID = 0, 1, 2, 3, 4
 CROSSING_PACE = 1.25
 """Pedestrians cross the road this much faster than they walk."""
+PED_LENGTH_M, PED_WIDTH_M = 0.45, 0.55
+"""A pedestrian's footprint along and across its heading, metres (as an agent)."""
 
 CLOTHES = np.array([
     [40, 40, 60], [180, 30, 40], [30, 90, 160], [220, 200, 60], [60, 120, 60], [200, 200, 200],
@@ -71,6 +73,8 @@ class Pedestrians:
         self.prev_node: list[int] = []  # the one before it (not walked straight back to)
         # legs still to walk: (goal xy, mode WALK | CROSS | CROSS_MID, crosswalk, graph point reached)
         self.plan: list[list[tuple[np.ndarray, int, int, int]]] = []
+        self._legs_seen: list = []   # the first legs the arrays of _current_legs were made from
+        self._legs: tuple | None = None
         # after a crosswalk empties, it stays closed to new walkers for a while so that the
         # waiting cars get their turn (otherwise a stream of pedestrians starves them)
         self.closed_for = np.zeros(len(crosswalk_centres))
@@ -112,7 +116,7 @@ class Pedestrians:
         n = len(self.ids)
         c = np.ndarray.copy if copy else np.asarray
         return AgentArrays(ids=c(self.ids), kind=np.full(n, PEDESTRIAN, np.int64), xy=c(self.xy),
-                           heading=c(self.heading), length=np.full(n, 0.45), width=np.full(n, 0.55),
+                           heading=c(self.heading), length=np.full(n, PED_LENGTH_M), width=np.full(n, PED_WIDTH_M),
                            height=c(self.height), color=c(self.color), speed=c(self.v))
 
     def crossing_mask(self) -> np.ndarray:
@@ -223,11 +227,27 @@ class Pedestrians:
         self._walk(rows, dt, tuple(a[rows] for a in legs), veh_xy, veh_heading, veh_size)
 
     def _current_legs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The first leg of every plan: ``(goal [N, 2], mode [N], crosswalk [N], graph point [N])``."""
-        goal, mode, cw, reach = zip(*(legs[0] for legs in self.plan))
+        """The first leg of every plan: ``(goal [N, 2], mode [N], crosswalk [N], graph point [N])``.
+        Only the rows whose first leg changed since the last call (another leg object) are
+        rebuilt; the arrays may be the last call's: do not modify them."""
+        firsts = [legs[0] for legs in self.plan]
+        seen = self._legs_seen
+        if self._legs is not None and len(seen) == len(firsts):
+            changed = [k for k, (a, b) in enumerate(zip(firsts, seen)) if a is not b]
+            if not changed:
+                return self._legs
+            if len(changed) * 4 < len(firsts):
+                goal, mode, cw, reach = (a.copy() for a in self._legs)
+                for k in changed:
+                    goal[k], mode[k], cw[k], reach[k] = firsts[k]
+                self._legs, self._legs_seen = (goal, mode, cw, reach), firsts
+                return self._legs
+        goal, mode, cw, reach = zip(*firsts)
         # one concatenation of the 2-vectors is several times cheaper than np.array of a list of arrays
-        return (np.concatenate(goal).astype(np.float64, copy=False).reshape(-1, 2), np.array(mode, np.int64),
-                np.array(cw, np.int64), np.array(reach, np.int64))
+        self._legs = (np.concatenate(goal).astype(np.float64, copy=False).reshape(-1, 2), np.array(mode, np.int64),
+                      np.array(cw, np.int64), np.array(reach, np.int64))
+        self._legs_seen = firsts
+        return self._legs
 
     def _walk(self, rows: np.ndarray, dt: float, legs: tuple, veh_xy: np.ndarray, veh_heading: np.ndarray,
               veh_size: tuple[np.ndarray, np.ndarray] | None) -> None:

@@ -117,11 +117,16 @@ def _build_table(signals) -> HeadTable:
 def head_agents(signals, t: float) -> AgentArrays:
     """Every head of ``signals`` as an agent of kind ``TRAFFIC_LIGHT`` at time ``t`` (seconds
     since the episode start), ``light`` its signal's state (``Signals.states(t)``)."""
-    tab = head_table(signals)
-    a = tab.agents
-    light = signals.states(t).astype(np.int8)[tab.signal] if len(a) else np.zeros(0, np.int8)
+    a = head_table(signals).agents
+    light = head_lights(signals, t)
     return AgentArrays(ids=a.ids, kind=a.kind, xy=a.xy, heading=a.heading, length=a.length, width=a.width,
                        height=a.height, color=a.color, speed=a.speed, light=light)
+
+
+def head_lights(signals, t: float) -> np.ndarray:
+    """``int8[H]``: the lit lamp of every head of ``signals`` at time ``t`` (its signal's state)."""
+    tab = head_table(signals)
+    return signals.states(t).astype(np.int8)[tab.signal] if len(tab.agents) else np.zeros(0, np.int8)
 
 
 def stop_lines(town, signals) -> np.ndarray:

@@ -20,9 +20,9 @@ from .infractions import RedLightWatch, ego_held, ego_lane, governing
 from .lanes import paths_passing
 from .parked import ParkedCars
 from .pedestrians import Pedestrians
+from .roster import AgentRoster
 from .route_plan import RoutePlan
 from .scene import AgentArrays, StaticScene, box_corners
-from .signal_heads import head_agents
 from .signals import GREEN, NO_LIGHT, Signals
 from .town import Town, TownLayout, generate_town
 from .traffic import Traffic, params_for_lights
@@ -100,6 +100,7 @@ class World:
         self.config = config
         self.location_spec = location
         self.ego_params = EgoParams()
+        self._roster = AgentRoster()
         self.rng = np.random.default_rng(0)
         self.location: Location | None = None
         self.geometry: Town | Highway | None = None
@@ -333,14 +334,7 @@ class World:
     def agents(self) -> AgentArrays:
         """Every road user but the ego (vehicles first: traffic, then parked cars; then pedestrians),
         then the traffic light heads in their current state (:func:`.signal_heads.head_agents`)."""
-        parts = [self.traffic.arrays(copy=False)]
-        if len(self.parked):
-            parts.append(self.parked.arrays())
-        if self.pedestrians is not None and len(self.pedestrians):
-            parts.append(self.pedestrians.arrays(copy=False))
-        if self.signals is not None and len(self.signals):
-            parts.append(head_agents(self.signals, self.time_s))
-        return AgentArrays.concat(parts, views=True)
+        return self._roster.join(self.traffic, self.parked, self.pedestrians, self.signals, self.time_s)
 
     def ego_corners(self) -> np.ndarray:
         e, p = self.ego, self.ego_params

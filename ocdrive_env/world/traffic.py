@@ -32,7 +32,7 @@ import numpy as np
 
 from .crossings import CrosswalkBands
 from .lanes import LaneInfo, LaneTable
-from .leaders import corridor, csr, fronts
+from .leaders import corridor, csr, fronts, lane_rows
 from .scene import VEHICLE, AgentArrays
 from .signals import GREEN, RED, YELLOW
 from .traffic_drive import advance, desired_speeds, green_wait, light_holds
@@ -141,6 +141,9 @@ class Traffic:
                 self.siblings[c] = [o for o in cons if o != c]
         self._sib_ptr, self._sib_flat = csr(self.siblings)
         self._lane_length_arr = np.asarray(lanes.length, np.float64)
+        self._left = np.array([li.left for li in info], np.int64)
+        self._right = np.array([li.right for li in info], np.int64)
+        self._lane_csr: tuple = (None, None, None)  # (by_lane dict, its CSR ptr, flat) of the last _by_lane
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -294,10 +297,14 @@ class Traffic:
 
     def _by_lane(self) -> dict[int, list[int]]:
         """Vehicles on each lane, sorted by s; half-way through a lane change, a body still
-        blocks the lane it left."""
+        blocks the lane it left. Its CSR (:func:`~ocdrive_env.world.leaders.lane_rows`) is kept
+        for :meth:`_fronts`."""
         by_lane: dict[int, list[int]] = {}
         lanes, lat = self.lane.tolist(), self.lat.tolist()
-        for k in np.argsort(self.s, kind="stable").tolist():
+        order = np.argsort(self.s, kind="stable")
+        self._lane_csr = (by_lane, *lane_rows(order, self.lane, self.lat, self._left, self._right,
+                                                   len(self._lane_length)))
+        for k in order.tolist():
             by_lane.setdefault(lanes[k], []).append(k)
             if abs(lat[k]) > 0.6:
                 li = self.info[lanes[k]]
@@ -347,8 +354,10 @@ class Traffic:
         ahead. One compiled pass: :func:`~ocdrive_env.world.leaders.fronts`."""
         busy_on = self._busy_on = self._busy_stretches(crosswalk_busy)
         n_lanes = len(self._lane_length)
-        keys = list(by_lane)
-        veh_ptr, veh_flat = csr(list(by_lane.values()), n_lanes, keys)
+        if self._lane_csr[0] is by_lane:   # made with it by _by_lane (not modified since)
+            veh_ptr, veh_flat = self._lane_csr[1:]
+        else:
+            veh_ptr, veh_flat = csr(list(by_lane.values()), n_lanes, list(by_lane))
         route_ptr, route_flat = csr(self.routes)
         bkeys = sorted(busy_on)
         busy_ptr = np.zeros(n_lanes + 1, np.int64)
