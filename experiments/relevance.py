@@ -94,29 +94,38 @@ def _over_seeds(doc: dict, model: str, boxes: str, part: str, key: str) -> str:
     return " / ".join(f"{v:.2f}" for v in vals) if len(vals) > 1 else ""
 
 
+def _table(doc: dict, head: list[str], cells) -> str:
+    """A Markdown table: one row per first-seed entry (:func:`_entries`), ``cells(model, boxes,
+    entry)`` giving the cells after the model and box-stream columns; columns right-aligned
+    where ``head`` marks them with a leading ``>``."""
+    titles = ["model", "boxes"] + [h.lstrip(">") for h in head]
+    align = ["---", "---"] + ["---:" if h.startswith(">") else "---" for h in head]
+    lines = ["| " + " | ".join(titles) + " |", "|" + "|".join(align) + "|"]
+    lines += [f"| {LABELS[m]} | {b} | " + " | ".join(cells(m, b, e)) + " |" for m, b, e in _entries(doc)]
+    return "\n".join(lines)
+
+
 def relevance_table(doc: dict) -> str:
     """Top-1 / top-5 hit rates of the relevant object per model and box stream (first seed, with
     each training seed's rate beside it), against chance and the size heuristic on the same frames."""
-    lines = ["| model | boxes | frames with it in view | top-1 | top-1, each seed | chance top-1 | largest box | top-5 "
-             "| top-5, each seed | chance top-5 | 5 largest |", "|---|---|---:|---|---|---:|---:|---|---|---:|---:|"]
-    for model, boxes, e in _entries(doc):
+    def cells(m, b, e):
         r = e["relevance"]
-        lines.append(f"| {LABELS[model]} | {boxes} | {r['frames_in_view']:,} | {_ci(r['top1'])} | "
-                     f"{_over_seeds(doc, model, boxes, 'relevance', 'top1')} | {r['chance_top1']:.2f} | "
-                     f"{r['size_top1']['mean']:.2f} | {_ci(r['top5'])} | {_over_seeds(doc, model, boxes, 'relevance', 'top5')} "
-                     f"| {r['chance_top5']:.2f} | {r['size_top5']['mean']:.2f} |")
-    return "\n".join(lines)
+        return [f"{r['frames_in_view']:,}", _ci(r["top1"]), _over_seeds(doc, m, b, "relevance", "top1"),
+                f"{r['chance_top1']:.2f}", f"{r['size_top1']['mean']:.2f}", _ci(r["top5"]),
+                _over_seeds(doc, m, b, "relevance", "top5"), f"{r['chance_top5']:.2f}", f"{r['size_top5']['mean']:.2f}"]
+
+    return _table(doc, [">frames with it in view", "top-1", "top-1, each seed", ">chance top-1", ">largest box",
+                        "top-5", "top-5, each seed", ">chance top-5", ">5 largest"], cells)
 
 
 def counterfactual_table(doc: dict) -> str:
     """How often the greedy action changes when the model's own top box (top k) is removed,
     against a random box (k random boxes), per model and box stream (first seed, with each
     training seed's rate beside it)."""
-    lines = ["| model | boxes | frames | top box removed | each seed | random box removed | top k removed | "
-             "k random removed |", "|---|---|---:|---|---|---|---|---|"]
-    for model, boxes, e in _entries(doc):
+    def cells(m, b, e):
         c = e["counterfactual"]
-        lines.append(f"| {LABELS[model]} | {boxes} | {c['frames']:,} | {_ci(c['top1'])} | "
-                     f"{_over_seeds(doc, model, boxes, 'counterfactual', 'top1')} | {_ci(c['random1'])} | "
-                     f"{_ci(c['topk'])} (k={c['k']}) | {_ci(c['randomk'])} |")
-    return "\n".join(lines)
+        return [f"{c['frames']:,}", _ci(c["top1"]), _over_seeds(doc, m, b, "counterfactual", "top1"),
+                _ci(c["random1"]), f"{_ci(c['topk'])} (k={c['k']})", _ci(c["randomk"])]
+
+    return _table(doc, [">frames", "top box removed", "each seed", "random box removed", "top k removed",
+                        "k random removed"], cells)

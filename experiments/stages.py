@@ -27,7 +27,7 @@ from ocdrive_agents.names import BOX_STREAMS, FRAME_HZ, MODEL_NAMES, OBJECT_MODE
 from ocdrive_env.errors import OCDriveError
 
 from .study import (DAGGER_MODELS, DROP_MODEL, REFERENCE, STATE_FILE, Scale, StudyError, dagger_dir, data_dir,
-                    drop_agent, eval_dir, foreign_entries, offline_dir, run_dir, selection_dir)
+                    drop_agent, drop_run_dir, eval_dir, foreign_entries, offline_dir, run_dir, selection_dir)
 
 @dataclass
 class Task:
@@ -102,7 +102,7 @@ class Study:
                 t.append(Task(f"train/{run_dir(self.work, 'urban', model, 'gt', k).name}", "train", cost,
                               lambda m=model, k=k: self._train("urban", m, "gt", k)))
         per_loc = s.rollouts * s.minutes * 60 * FRAME_HZ / (150 * min(self.workers, 2))
-        per_eval = 8 * per_loc + 6
+        per_eval, town_eval = 8 * per_loc + 6, 6.6 * per_loc + 6      # every held-out location; the towns
         for agent in REFERENCE:
             t.append(Task(f"evaluate/{agent}-gt", "evaluate", per_eval, lambda a=agent: self._evaluate(a, "gt")))
         for boxes in BOX_STREAMS:
@@ -111,11 +111,11 @@ class Study:
                               lambda m=model, b=boxes: self._evaluate(m, b)))
         for k in range(1, s.seeds):
             for model in MODEL_NAMES:
-                t.append(Task(f"evaluate/{eval_dir(self.work, model, 'gt', k).name}", "evaluate", 6.6 * per_loc + 6,
+                t.append(Task(f"evaluate/{eval_dir(self.work, model, 'gt', k).name}", "evaluate", town_eval,
                               lambda m=model, k=k: self._evaluate(m, "gt", k)))
         for k in s.drop_top:
-            t.append(Task(f"evaluate/{drop_agent(DROP_MODEL, k)}-gt", "evaluate", 6.6 * per_loc + 6,
-                          lambda k=k: self._evaluate_dropped(DROP_MODEL, k)))
+            t.append(Task(f"evaluate/{drop_agent(DROP_MODEL, k)}-gt", "evaluate", town_eval,
+                          lambda k=k: self._evaluate_dropped(k)))
         n_sel = min(s.selection_frames or s.test_frames, s.test_frames)
         t.append(Task("selection/urban", "selection", 4 + len(OBJECT_MODELS) * (s.seeds + 1) * n_sel / 300,
                       self._selection))
@@ -226,13 +226,13 @@ class Study:
         self._drive(agent, boxes, scenes, ck, eval_dir(self.work, agent, boxes, seed_index),
                     video=agent in self.s.video and seed_index == 0)
 
-    def _evaluate_dropped(self, model: str, k: int) -> None:
-        """``model`` (town, GT boxes, first seed) driving without its ``k`` highest-weight boxes."""
+    def _evaluate_dropped(self, k: int) -> None:
+        """:data:`~experiments.study.DROP_MODEL` (town, GT boxes, first seed) driving without its ``k``
+        highest-weight boxes."""
         from ocdrive_agents.policies.checkpoint import with_drop_top
 
-        run = run_dir(self.work, "urban", model, "gt")
-        ck = with_drop_top(run, k, run.with_name(f"{run.name}-drop{k}"))
-        self._drive(model, "gt", ("urban",), {"urban": ck}, eval_dir(self.work, drop_agent(model, k), "gt"))
+        ck = with_drop_top(run_dir(self.work, "urban", DROP_MODEL, "gt"), k, drop_run_dir(self.work, k))
+        self._drive(DROP_MODEL, "gt", ("urban",), {"urban": ck}, eval_dir(self.work, drop_agent(DROP_MODEL, k), "gt"))
 
     def _drive(self, agent: str, boxes: str, scenes, checkpoint, out: Path, video: bool = False) -> None:
         from ocdrive_agents.evaluation.protocol import Protocol

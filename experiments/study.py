@@ -42,6 +42,8 @@ STAGES: tuple[str, ...] = ("collect", "train", "evaluate", "selection", "offline
 """The study's stages, in the order they run."""
 MAX_SEEDS = 10
 """The most training seeds a scale may ask for (names of the runs the work folder may hold)."""
+MAX_DROP = 32
+"""The largest k of :attr:`Scale.drop_top` (every box slot; ``ModelConfig.drop_top``'s own limit)."""
 
 
 class StudyError(OCDriveError):
@@ -105,9 +107,9 @@ SCALES: dict[str, Scale] = {
                    dagger_eval_rollouts=3, seeds=3, offline_seeds=3, drop_top=(1, 3)),
 }
 """``tiny``: a smoke run of a few minutes; ``small``: about an hour on a 2-core CPU; ``medium``: about
-2.5 hours there, with enough paired starts (54 town starts x 3 seeds) to detect a difference of
-about a quarter in interventions per 100 m between two models (the power estimate is in
-:mod:`experiments.paired`); ``paper``: the paper's protocol, for a GPU machine."""
+2.5 hours there, as many paired starts as that allows (54 town starts x 3 seeds; from the small
+study's variance it detects a difference of about 64 % of the mean rate, not 25 %: see the report's
+power table, :func:`experiments.paired.power_table`); ``paper``: the paper's protocol, for a GPU machine."""
 
 
 # ------------------------------------------------------------------------------ the work folder
@@ -143,6 +145,13 @@ def drop_agent(model: str, k: int) -> str:
     return f"{model}-drop{k}"
 
 
+def drop_run_dir(work: Path, k: int) -> Path:
+    """The copy of :data:`DROP_MODEL`'s first town run on GT boxes executed without its top ``k``
+    boxes, ``runs/urban-<model>-gt-drop<k>`` (the same weights)."""
+    run = run_dir(work, "urban", DROP_MODEL, "gt")
+    return run.with_name(f"{run.name}-drop{k}")
+
+
 def selection_dir(work: Path) -> Path:
     """The relevance and counterfactual tables of the selector models (``selection.json``)."""
     return Path(work) / "selection"
@@ -164,10 +173,10 @@ def _own_folders(work: Path) -> dict[str, set[str] | None]:
     data = {data_dir(work, n).name for scene in SCENES for n in (scene, f"{scene}-test")}
     seeds = range(MAX_SEEDS)
     runs = {run_dir(work, sc, m, b, k).name for sc in SCENES for m in MODEL_NAMES for b in BOX_STREAMS for k in seeds}
-    runs |= {f"{run_dir(work, 'urban', DROP_MODEL, 'gt').name}-drop{k}" for k in range(1, 33)}
+    runs |= {drop_run_dir(work, k).name for k in range(1, MAX_DROP + 1)}
     evals = {eval_dir(work, a, "gt").name for a in REFERENCE}
     evals |= {eval_dir(work, m, b, k).name for m in MODEL_NAMES for b in BOX_STREAMS for k in seeds}
-    evals |= {eval_dir(work, drop_agent(DROP_MODEL, k), "gt").name for k in range(1, 33)}
+    evals |= {eval_dir(work, drop_agent(DROP_MODEL, k), "gt").name for k in range(1, MAX_DROP + 1)}
     return {"logs": {f"{s}.log" for s in STAGES}, "data": data, "runs": runs, "eval": evals,
             offline_dir(work).name: None, selection_dir(work).name: None,
             "dagger": {dagger_dir(work, m).name for m in DAGGER_MODELS}}

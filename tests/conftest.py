@@ -18,6 +18,22 @@ def one_thread():
     torch.set_num_threads(n)
 
 
+@pytest.fixture(scope="session")
+def collect_urban(tmp_path_factory):
+    """``collect_urban(name, frames, seed, episode_s, workers=2, image_size=(48, 80))``: a small
+    expert dataset of the town, collected for real into a fresh temporary folder ``<name>/urban``
+    (what a test module's dataset fixture returns)."""
+    from ocdrive_agents.data.collect import Settings, collect
+
+    def make(name: str, frames: int, seed: int, episode_s: float, workers: int = 2, image_size=(48, 80)):
+        out = tmp_path_factory.mktemp(name) / "urban"
+        collect(Settings(env_id="OCDrive-Urban-v0", frames=frames, seed=seed, episode_s=episode_s,
+                         image_size=image_size), out, n_workers=workers, quiet=True)
+        return out
+
+    return make
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _compiled_kernels():
     """Compile the world's and the camera's numba kernels once, in this process, before any test

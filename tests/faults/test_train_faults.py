@@ -20,7 +20,6 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from ocdrive_agents.data.collect import Settings, collect
 from ocdrive_agents.policies import CheckpointError, build_model, load_checkpoint, save_checkpoint
 from ocdrive_agents.training.train import main
 
@@ -34,11 +33,8 @@ RUN = ["--model", "baseline", "--epochs", "3", "--batch-size", "16", "--save-eve
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("faults-train") / "urban"
-    collect(Settings(env_id="OCDrive-Urban-v0", frames=240, seed=5, episode_s=5.0, image_size=(48, 80)),
-            out, n_workers=1, quiet=True)
-    return out
+def data(collect_urban):
+    return collect_urban("faults-train", frames=240, seed=5, episode_s=5.0, workers=1)
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import torch
 
-from ocdrive_agents.data.collect import Settings, collect
 from ocdrive_agents.data.dataset import open_dataset
 from ocdrive_agents.drivers import PolicyDriver, execution, top_boxes
 from ocdrive_agents.evaluation import selection as sel
@@ -30,11 +29,8 @@ RELEVANCE = ("relevant_id", "gt_relevant", "noisy_relevant")
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sel") / "urban"
-    collect(Settings(env_id="OCDrive-Urban-v0", frames=480, seed=3, episode_s=20.0, image_size=(48, 80)),
-            out, n_workers=2, quiet=True)
-    return out
+def data(collect_urban):
+    return collect_urban("sel", frames=480, seed=3, episode_s=20.0)
 
 
 @pytest.fixture(scope="module")

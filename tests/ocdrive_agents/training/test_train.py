@@ -7,18 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from ocdrive_agents.data.collect import Settings, collect
 from ocdrive_agents.data.dataset import open_dataset
 from ocdrive_agents.policies import MODEL_NAMES, load_checkpoint
 from ocdrive_agents.training.train import InMemoryFrames, TrainConfig, TrainError, evaluate, main, select_frames, train
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("bc") / "urban"
-    collect(Settings(env_id="OCDrive-Urban-v0", frames=2400, seed=3, episode_s=20.0, image_size=(48, 80)),
-            out, n_workers=2, quiet=True)
-    return out
+def data(collect_urban):
+    return collect_urban("bc", frames=2400, seed=3, episode_s=20.0)
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
