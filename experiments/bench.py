@@ -36,12 +36,18 @@ def _pin_one_core() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+"""``--clock``: wall-clock time, or this process's CPU time (steadier on a shared machine)."""
+clock = time.perf_counter
+"""The clock the frame rates are timed with (set from ``--clock``)."""
+
+
 def _median_rate(fn, frames: int, repeats: int) -> float:
     rates = []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t = clock()
         fn(frames)
-        rates.append(frames / (time.perf_counter() - t))
+        rates.append(frames / (clock() - t))
     return statistics.median(rates)
 
 
@@ -193,9 +199,9 @@ def bench_env_town(frames: int, repeats: int) -> dict:
             spent = 0.0
             for _ in range(frames):
                 action = expert.label(env)
-                t = time.perf_counter()
+                t = clock()
                 env.step(action)
-                spent += time.perf_counter() - t
+                spent += clock() - t
             rates.append(frames / spent)
         out[f"{SCENE_ENV_IDS['urban']}/{boxes}, expert"] = statistics.median(rates)
     return out
@@ -483,11 +489,16 @@ def build_parser() -> Parser:
     ap.add_argument("--frames", type=positive_int, default=600, help="frames per timed run (default 600)")
     ap.add_argument("--repeats", type=positive_int, default=3,
                     help="timed runs per figure; the median is reported (default 3)")
+    ap.add_argument("--clock", choices=tuple(CLOCKS), default="wall",
+                    help="time the frame rates by the wall clock or by this process's CPU time (cpu: steadier "
+                         "beside other jobs; default wall)")
     ap.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
     return ap
 
 
 def _run(args) -> int:
+    global clock
+    clock = CLOCKS[args.clock]
     sections = set(args.only.split(","))
     if not {"expert", "train"} & sections:   # rollout: one core, as the target says
         _pin_one_core()
