@@ -28,7 +28,9 @@ need ``import torchvision`` before loading (RoIAlign is torchvision's registered
 ``torchvision::roi_align``); nothing of this package is needed. ``onnx`` is refused (not
 implemented: the install this was written on had no ``onnx`` package to build or check such a
 file with). Every export is read back and compared with the Python policy on frames with 0, 1,
-some and K boxes before it is renamed into place.
+some and K boxes before it is renamed into place. A checkpoint executed with ``drop_top`` (the
+counterfactual ablation's copy, :func:`~ocdrive_agents.policies.checkpoint.with_drop_top`) is
+refused: its second pass without the top boxes is not part of the exported graph.
 """
 
 from __future__ import annotations
@@ -201,6 +203,11 @@ def export_policy(policy: OCDrivePolicy, out: str | os.PathLike, export_format: 
     if export_format not in EXPORT_FORMATS:
         raise ExportError(f"unknown export format {export_format!r}; choose one of {', '.join(EXPORT_FORMATS)}")
     check_layout(layout)
+    if policy.config.drop_top:
+        k = policy.config.drop_top
+        raise ExportError(f"this checkpoint acts without its top {k} boxes (drop_top={k}, the counterfactual "
+                          f"ablation's variant), a second pass an exported file does not make; export the "
+                          f"checkpoint it was copied from")
     if any(p.device.type != "cpu" for p in policy.parameters()):
         raise ExportError("export a policy on the CPU (policy.cpu()); the exported file is traced and checked there")
     if export_format == "onnx":

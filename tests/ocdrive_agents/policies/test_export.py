@@ -21,6 +21,7 @@ from ocdrive_env.spec import MAX_BOXES
 from ocdrive_agents.drivers import SHIPPED, ExpertPID, PolicyDriver
 from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.policies import build_model, load_checkpoint, save_checkpoint
+from ocdrive_agents.policies.checkpoint import with_drop_top
 from ocdrive_agents.policies.export import (METADATA_FILE, ExportError, FixedShapePolicy, check_inputs, compare,
                                             export_policy, load_exported, main, observation_inputs)
 
@@ -242,12 +243,14 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys):
     assert "invalid choice" in _one_line_error(capsys, base + ["--format", "tflite"], 2)
     assert "onnx" in _one_line_error(capsys, base + ["--format", "onnx"], 1)
     assert "is a directory" in _one_line_error(capsys, ["--checkpoint", str(ckpt), "--out", str(tmp_path)], 2)
+    dropped = with_drop_top(ckpt, 2, tmp_path / "dropped")
+    assert "drop_top=2" in _one_line_error(capsys, ["--checkpoint", str(dropped), "--out", str(out)], 1)
     blocker = tmp_path / "a-file"
     blocker.write_text("")
     _one_line_error(capsys, ["--checkpoint", str(ckpt), "--out", str(blocker / "out.pt")], 1)
     if Path("/proc/self").is_dir():                      # a folder nobody, root included, can write in
         assert "check the path" in _one_line_error(capsys, ["--checkpoint", str(ckpt), "--out", "/proc/p.pt"], 1)
-    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["a-file", "broken", "ckpt"]
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["a-file", "broken", "ckpt", "dropped"]
 
 
 def test_a_damaged_exported_file_is_one_clear_error(tmp_path):
