@@ -28,7 +28,7 @@ Stages (each one resumable; a rerun of the same command skips what is finished):
    figure (Figs. 4-8 shapes, Table I, DAgger).
 
 Scales (see :data:`SCALES`): ``tiny`` is a smoke run of a few minutes (the tests run it),
-``small`` fits about an hour on a 2-core CPU, ``medium`` about 2.5 hours there (as many paired
+``small`` fits about an hour on a 2-core CPU, ``medium`` about 2 hours there (as many paired
 starts as that allows; its report says what difference they detect), ``paper`` is the paper's protocol (1.6 M frames,
 3 epochs at batch 128, 10 rollouts x 10 minutes per location) for a GPU machine (``--device cuda``).
 

@@ -107,9 +107,9 @@ SCALES: dict[str, Scale] = {
                    dagger_eval_rollouts=3, seeds=3, offline_seeds=3, drop_top=(1, 3)),
 }
 """``tiny``: a smoke run of a few minutes; ``small``: about an hour on a 2-core CPU; ``medium``: about
-2.5 hours there, as many paired starts as that allows (54 town starts x 3 seeds; from the small
-study's variance it detects a difference of about 64 % of the mean rate, not 25 %: see the report's
-power table, :func:`experiments.paired.power_table`); ``paper``: the paper's protocol, for a GPU machine."""
+2 hours there (7342 s measured), as many paired starts as that allows (54 town starts x 3 seeds;
+measured, it detects a paired difference of 0.65 interventions per 100 m, about 92 % of its mean
+rate, not 25 %: see the report's power table, :func:`experiments.paired.power_table`); ``paper``: the paper's protocol, for a GPU machine."""
 
 
 # ------------------------------------------------------------------------------ the work folder
