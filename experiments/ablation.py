@@ -26,10 +26,9 @@ import hashlib
 import json
 from pathlib import Path
 
-import numpy as np
-
 from ocdrive_agents import console
 from ocdrive_agents.cli import Parser, UsageError, positive_int, run_main, seed
+from ocdrive_agents.evaluation.paired import paired_difference as paired
 from ocdrive_agents.evaluation.protocol import Protocol, add_protocol_arguments
 from ocdrive_agents.files import atomic_write_text, write_json
 from ocdrive_agents.names import SCENE_ENV_IDS, SCENES
@@ -116,21 +115,23 @@ def train_row(work: Path, data: Path, scene: str, model: str, levers: dict, epoc
     return with_execution(out, lateral, out.with_name(f"{out.name}-{lateral}"))
 
 
-def eval_folder(work: Path, scene: str, model: str, row: str) -> Path:
-    """Where one row's evaluation is written."""
-    return work / "eval" / f"{scene}-{model}-{slug(row)}"
+def eval_folder(work: Path, scene: str, model: str, row: str, locations: str = "test") -> Path:
+    """Where one row's evaluation on ``locations`` is written."""
+    where = "" if locations == "test" else "-at-" + hashlib.sha256(locations.encode()).hexdigest()[:8]
+    return work / "eval" / f"{scene}-{model}-{slug(row)}{where}"
 
 
 def evaluate_row(work: Path, run: Path, scene: str, model: str, row: str, protocol: Protocol, workers: int,
-                 seed: int) -> dict:
-    """Drive one row's model on the held-out locations of ``scene``; returns its ``metrics.json``."""
+                 seed: int, locations: str = "test") -> dict:
+    """Drive one row's model on ``locations`` of ``scene`` (``test``: its held-out ones); returns
+    its ``metrics.json``."""
     from ocdrive_agents.evaluation.rollout import resolve_locations, run_evaluation
 
-    out = eval_folder(work, scene, model, row)
+    out = eval_folder(work, scene, model, row, locations)
     done = out / "metrics.json"
     if done.exists():
         return json.loads(done.read_text())
-    return run_evaluation(model, resolve_locations("test", SCENE_ENV_IDS[scene]), "gt", protocol, out,
+    return run_evaluation(model, resolve_locations(locations, SCENE_ENV_IDS[scene]), "gt", protocol, out,
                           checkpoint=run, seed=seed, workers=workers, progress=False)
 
 
@@ -152,22 +153,8 @@ def summary_row(doc: dict, train_summary: dict) -> dict:
 def paired_difference(a: dict, b: dict, n_boot: int = 2000, seed: int = 0) -> dict | None:
     """Interventions per 100 m of row ``a`` minus row ``b`` over the starts both drove (the same
     location and rollout, so the same seed), with a 95 % bootstrap interval over those starts;
-    None where they share none."""
-    common = sorted(set(a.get("starts", {})) & set(b.get("starts", {})))
-    if not common:
-        return None
-    x = np.array([a["starts"][k] for k in common], float)
-    y = np.array([b["starts"][k] for k in common], float)
-
-    def rate(v, idx):
-        return 100.0 * v[idx, 0].sum(-1) / np.maximum(v[idx, 1].sum(-1), 1e-9)
-
-    everything = np.arange(len(common))
-    idx = np.random.default_rng(seed).integers(0, len(common), size=(n_boot, len(common)))
-    diff = rate(x, idx) - rate(y, idx)
-    lo, hi = np.percentile(diff, [2.5, 97.5])
-    return {"mean": float(rate(x, everything) - rate(y, everything)), "ci_low": float(lo), "ci_high": float(hi),
-            "starts": len(common)}
+    None where they share none (:func:`ocdrive_agents.evaluation.paired.paired_difference`)."""
+    return paired(a.get("starts", {}), b.get("starts", {}), n_boot=n_boot, seed=seed)
 
 
 def _ci(v: dict, fmt: str = "{:.0f}") -> str:

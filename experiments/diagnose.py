@@ -1,6 +1,7 @@
 """Why a model is taken over: ``python -m experiments.diagnose --checkpoint RUN --scene urban``.
 
-Drives the model through the rollout protocol on the held-out locations and, beside the protocol, records every frame's context: the route
+Drives the model through the rollout protocol on the held-out locations (or ``--locations``) and,
+beside the protocol, records every frame's context: the route
 command, the distance to the next stop line, the governing light, the speed, the model's
 longitudinal choice and what the privileged expert would have chosen there. Each incident is then
 put in a context class:
@@ -155,7 +156,7 @@ def load_name(checkpoint: str) -> str:
 def run(args: argparse.Namespace) -> int:
     from ocdrive_agents.evaluation.rollout import resolve_locations
 
-    locations = [loc for _, loc in resolve_locations("test", SCENE_ENV_IDS[args.scene])]
+    locations = [loc for _, loc in resolve_locations(args.locations, SCENE_ENV_IDS[args.scene])]
     jobs = [(str(args.checkpoint), args.scene, loc, 1000 * i + r, args.minutes, str(Path(args.out) / "frames"))
             for i, loc in enumerate(locations) for r in range(args.rollouts)]
     if args.workers > 1:
@@ -186,6 +187,9 @@ def build_parser() -> Parser:
     ap = Parser(prog="python -m experiments.diagnose", description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", required=True, type=Path, help="a trained run (ocdrive_agents.train --out)")
     ap.add_argument("--scene", choices=SCENES, default="urban")
+    ap.add_argument("--locations", default="test",
+                    help="test (the scene's held-out locations), names like urban/test-2, or fresh seeds >= 10000, "
+                         "comma-separated (default: test)")
     add_protocol_arguments(ap)
     ap.add_argument("--out", type=Path, default=Path("runs/diagnose"))
     console.add_verbosity(ap)

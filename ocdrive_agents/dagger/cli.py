@@ -77,6 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"closed-loop rollouts per held-out location per round, 0 = none (default: {d.eval_rollouts})")
     p.add_argument("--eval-minutes", type=cli.number(0.0, 24 * 60.0, "minutes", low_open=True),
                    default=d.eval_minutes, metavar="M", help=f"minutes per evaluation rollout (default: {d.eval_minutes:g})")
+    p.add_argument("--takeover-s", type=cli.seconds(0.0, 3600.0, allow_zero=True), default=d.takeover_s, metavar="S",
+                   help="the expert takes over where the closed-loop protocol would (a collision, leaving the road, "
+                        "stuck) for at least S seconds and until recovered, then the learner drives again; 0: never "
+                        f"(the learner drives on after any incident) (default: {d.takeover_s:g})")
+    p.add_argument("--eval-locations", default=d.eval_locations, metavar="LOCS",
+                   help="where each round is evaluated: test (the held-out locations), names like urban/test-2, or "
+                        f"fresh seeds >= 10000, comma-separated (default: {d.eval_locations})")
     p.add_argument("--recipe", choices=tuple(RECIPES), default=d.recipe,
                    help=f"training recipe of every round (see python -m ocdrive_agents.train --help; default: {d.recipe})")
     p.add_argument("--workers", type=cli.positive_int, default=cores, metavar="N",

@@ -41,7 +41,8 @@ def plan_round(cfg: DaggerConfig, round_index: int, first_episode: int) -> list[
     shorter), numbered from ``first_episode``."""
     beta = beta_schedule(cfg.beta, cfg.beta_param, round_index, cfg.rounds)
     specs = [MixtureSpec(env_id=cfg.env_id, index=first_episode + j, seed=episode_seed(cfg.seed, round_index, j),
-                         frames=frames, round=round_index, beta=beta, image_size=tuple(cfg.image_size), boxes=cfg.boxes)
+                         frames=frames, round=round_index, beta=beta, image_size=tuple(cfg.image_size), boxes=cfg.boxes,
+                         takeover_s=float(cfg.takeover_s))
              for j, frames in enumerate(episode_lengths(cfg.frames_per_round, cfg.episode_frames))]
     return group_shards(specs, cfg.episode_frames)
 
@@ -71,6 +72,8 @@ def _collect_shard(task: tuple[str, list[MixtureSpec]]) -> dict:
     if env is None:
         env = _WORKER["env"] = make_mixture_env(specs[0])
     learner_frames = collisions = 0
+    takeovers: dict[str, int] = {}
+    driven_m = 0.0
     t0 = time.perf_counter()
     with ShardWriter(path, attrs={"env_id": specs[0].env_id, "round": int(specs[0].round)}) as writer:
         for spec in specs:
@@ -78,9 +81,13 @@ def _collect_shard(task: tuple[str, list[MixtureSpec]]) -> dict:
             writer.write(ep)
             learner_frames += int((~ep.frames["expert_acted"]).sum())
             collisions += int(np.sum(np.diff(ep.frames["collision"].astype(np.int8), prepend=0) > 0))
+            for cause, n in ep.attrs.get("takeovers", {}).items():
+                takeovers[cause] = takeovers.get(cause, 0) + int(n)
+            driven_m += float(ep.attrs.get("driven_m", 0.0))
     return {"file": Path(path).name, "frames": sum(s.frames for s in specs), "episodes": len(specs),
             "first_episode": specs[0].index, "round": int(specs[0].round), "learner_frames": learner_frames,
-            "collisions": collisions, "seconds": time.perf_counter() - t0}
+            "collisions": collisions, "takeovers": takeovers, "driven_m": driven_m,
+            "seconds": time.perf_counter() - t0}
 
 
 def _relocate_shard(task: tuple[str, list[MixtureSpec]], folder: Path) -> tuple[str, list[MixtureSpec]]:
@@ -132,7 +139,9 @@ def collect_round(cfg: DaggerConfig, round_index: int, data_dir: Path, next_shar
     directory ``learner``; shards are numbered from ``next_shard``, episodes from ``next_episode``.
 
     Returns ``(manifest entries, stats, next_shard, next_episode)``; stats: ``frames``,
-    ``episodes``, ``learner_frames``, ``collisions`` (new contacts) and ``beta``.
+    ``episodes``, ``learner_frames``, ``collisions`` (new contacts), ``beta`` and, with take-overs
+    (``cfg.takeover_s > 0``), ``takeovers`` (the incidents of the mixture's driving, by cause)
+    and ``driven_m`` (its distance outside take-overs).
     """
     plan = plan_round(cfg, round_index, next_episode)
     tasks = [(str(data_dir / shard_name(next_shard + k)), specs) for k, specs in enumerate(plan)]
@@ -142,6 +151,10 @@ def collect_round(cfg: DaggerConfig, round_index: int, data_dir: Path, next_shar
              "learner_frames": sum(x["learner_frames"] for x in res),
              "collisions": sum(x["collisions"] for x in res),
              "beta": beta_schedule(cfg.beta, cfg.beta_param, round_index, cfg.rounds)}
+    if cfg.takeover_s > 0:
+        causes = sorted({c for x in res for c in x["takeovers"]})
+        stats["takeovers"] = {c: sum(x["takeovers"].get(c, 0) for x in res) for c in causes}
+        stats["driven_m"] = round(sum(x["driven_m"] for x in res), 2)
     return entries, stats, next_shard + len(plan), next_episode + sum(len(s) for s in plan)
 
 

@@ -7,6 +7,7 @@ import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from ocdrive_env.errors import OCDriveError
 from ocdrive_env.spec import BOX_STREAMS, ENV_SCENES, IMAGE_SIZE, frames_for
 
 from ocdrive_agents.cli import SEED_MAX, check_image_size, check_number, check_whole, command_line
@@ -30,11 +31,16 @@ CONFIG_FLAGS: dict[str, str] = {
     "beta": "--beta", "beta_param": "--beta-param", "max_frames": "--max-frames", "seed": "--seed",
     "boxes": "--boxes", "retrain": "--retrain", "epochs": "--epochs", "round_epochs": "--round-epochs",
     "round0_frames": "--round0-frames", "episode_s": "--episode-s", "image_size": "--image-size",
-    "eval_rollouts": "--eval-rollouts", "eval_minutes": "--eval-minutes", "recipe": "--recipe"}
+    "eval_rollouts": "--eval-rollouts", "eval_minutes": "--eval-minutes", "recipe": "--recipe",
+    "takeover_s": "--takeover-s", "eval_locations": "--eval-locations"}
 """The command-line flag of each field of :class:`DaggerConfig` (``workers`` is no setting)."""
 
 FLAGS: dict[str, str] = {**CONFIG_FLAGS, "data": "--data", "round0_checkpoint": "--round0-checkpoint"}
 """The flag of every setting recorded in ``dagger.json`` (the config's and round 0's inputs)."""
+
+LEGACY: dict[str, object] = {"takeover_s": 0.0, "eval_locations": "test"}
+"""What a setting that a run's ``dagger.json`` does not record was when that run was made (the
+settings added since): ``--resume`` of an older run compares against these."""
 
 
 def default_workers() -> int:
@@ -68,6 +74,8 @@ class DaggerConfig:
     eval_rollouts: int = 1
     eval_minutes: float = 2.0
     recipe: str = "paper"
+    takeover_s: float = 5.0
+    eval_locations: str = "test"
     workers: int = field(default_factory=default_workers)
 
     def __post_init__(self) -> None:
@@ -88,6 +96,9 @@ class DaggerConfig:
         self._check_image_size()
         self._whole("eval_rollouts", 0, 1000)
         check_number("eval_minutes", self.eval_minutes, 0.0, 24 * 60.0, low_open=True, error=DaggerError)
+        check_number("takeover_s", self.takeover_s, 0.0, 3600.0, error=DaggerError)
+        object.__setattr__(self, "takeover_s", float(self.takeover_s))
+        self._check_eval_locations()
         self._whole("workers", 1, 4096)
 
     def _whole(self, name: str, low: int, high: int) -> None:
@@ -99,6 +110,16 @@ class DaggerConfig:
                                      ("recipe", self.recipe, tuple(RECIPES))):
             if value not in choices:
                 raise DaggerError(f"{name}={value!r} is not valid; choose one of {', '.join(choices)}")
+
+    def _check_eval_locations(self) -> None:
+        from ocdrive_agents.evaluation.rollout import resolve_locations
+
+        if not isinstance(self.eval_locations, str):
+            raise DaggerError(f"eval_locations={self.eval_locations!r} must be a string such as test or 10001,10002")
+        try:
+            resolve_locations(self.eval_locations, self.env_id)
+        except OCDriveError as exc:
+            raise DaggerError(f"eval_locations: {exc}") from None
 
     def _check_image_size(self) -> None:
         """The env's range of sides (:data:`~ocdrive_env.spec.IMAGE_SIDE_PX`), then the models'
@@ -132,4 +153,4 @@ class DaggerConfig:
                             {"--out": out, "--data": data, "--round0-checkpoint": round0_checkpoint})
 
 
-__all__ = ["DaggerConfig", "CONFIG_FLAGS", "FLAGS", "RETRAIN", "PROG", "default_workers"]
+__all__ = ["DaggerConfig", "CONFIG_FLAGS", "FLAGS", "LEGACY", "RETRAIN", "PROG", "default_workers"]

@@ -6,6 +6,17 @@ records what a demonstration does plus :data:`DAGGER_FIELDS`. The episode is the
 loop (:func:`ocdrive_agents.driving.drive`) with the learner at the wheel, the beta coin
 (:class:`ExpertShare`) taking it back, and the demonstrations' recorder
 (:class:`~ocdrive_agents.data.episodes.EpisodeRecorder`).
+
+With ``takeover_s > 0`` the expert also takes over where the closed-loop protocol would
+(:class:`Takeover`, the protocol's :class:`~ocdrive_agents.evaluation.protocol.Intervener`): on a
+collision, an exit from the road or a stuck car (15 s without progress while nothing holds it),
+the bodies are separated (a car off the road is put back on its lane), the expert drives for at
+least ``takeover_s`` seconds and until it has recovered, then the learner drives again. Without
+it, a learner that leaves the road drives on off the road, and one that stands at a green light
+stands there for the rest of the episode: the aggregate fills with states no policy should be
+in, many times over. The episode's attributes count the incidents (``takeovers``, by cause) and
+the distance driven outside take-overs (``driven_m``): the round's on-policy interventions per
+100 m, measured on the training locations while collecting.
 """
 
 from __future__ import annotations
@@ -21,6 +32,7 @@ from ocdrive_env.spec import IMAGE_SIZE
 from ocdrive_agents.data.episodes import (ENV_SCENES, FRAME_FIELDS, FUTURE_FRAMES, Episode, EpisodeRecorder,
                                           episode_attrs, episode_seconds, fits, relevance_columns)
 from ocdrive_agents.driving import Hooks, SeparateCollisions, drive
+from ocdrive_agents.evaluation.protocol import Intervener, Protocol
 
 #: per-frame columns of the aggregate besides FRAME_FIELDS (and the writer's EXTRA_FIELDS)
 DAGGER_FIELDS: dict[str, str] = {"round": "int16", "expert_acted": "bool", "learner_action": "int8"}
@@ -44,6 +56,8 @@ class MixtureSpec:
         image_size: ``(height, width)`` of the camera.
         boxes: the box stream the learner sees (both are recorded).
         location: ``"train"`` (a random training location) or a fixed one.
+        takeover_s: > 0: the expert takes over where the protocol would, for at least this many
+            seconds (:class:`Takeover`); 0: never (the learner drives on after any incident).
     """
 
     env_id: str
@@ -55,6 +69,7 @@ class MixtureSpec:
     image_size: tuple[int, int] = IMAGE_SIZE
     boxes: str = "gt"
     location: str = "train"
+    takeover_s: float = 0.0
 
 
 def make_mixture_env(spec: MixtureSpec) -> OCDriveEnv:
@@ -94,6 +109,31 @@ class ExpertShare(Hooks):
         return None
 
 
+class Takeover(Intervener):
+    """The protocol's take-over inside a DAgger episode: an incident of the mixture's driving
+    (outside a take-over) is counted in ``log`` and the expert drives until it has recovered
+    (:class:`~ocdrive_agents.evaluation.protocol.Intervener`, with ``takeover_s`` as its shortest
+    take-over). The frame after a separation starts from a new observation of the separated
+    state, so that every recorded frame's label is the expert's for the image it shows."""
+
+    def __init__(self, env: OCDriveEnv, takeover_s: float, seed: int, learner, offroad: bool) -> None:
+        super().__init__(env, Protocol(takeover_min_s=float(takeover_s)), seed=int(seed) ^ 0x7A4E, agent=learner,
+                         offroad=offroad)
+
+    def stepped(self, t, obs, info):
+        started = not self.intervened and not self.active
+        obs, info = super().stepped(t, obs, info)
+        if (started and self.active) or (self.intervened and info["new_collision"]):
+            obs, fresh = self.env.separate_collision(observe=True)      # the state driven on from here
+            info = {**info, **fresh}
+        return obs, info
+
+    def summary(self) -> dict:
+        """``takeovers`` (incidents by cause) and ``driven_m`` (distance outside take-overs)."""
+        return {"takeovers": {k: int(v) for k, v in self.log.causes.items()},
+                "driven_m": round(float(self.log.distance_m), 3)}
+
+
 class _MixtureRecorder(EpisodeRecorder):
     def __init__(self, env: OCDriveEnv, spec: MixtureSpec, progress) -> None:
         fields = dict(FRAME_FIELDS)
@@ -128,7 +168,9 @@ def drive_mixture_episode(spec: MixtureSpec, learner, env: OCDriveEnv | None = N
     acted; ``executed_command``: what was executed; ``noise``/``after_noise`` false; the
     ``relevant_*`` fields: the expert's relevant object of that state) plus
     :data:`DAGGER_FIELDS`. On a collision the bodies are separated, the state observed again
-    (:func:`after_collision`) and driving goes on.
+    (:func:`after_collision`) and driving goes on; with ``spec.takeover_s > 0`` every incident
+    of the mixture's driving also hands the wheel to the expert until it has recovered
+    (:class:`Takeover`), and the attributes count them (``takeovers``, ``driven_m``).
 
     Args:
         spec: what to drive.
@@ -145,8 +187,14 @@ def drive_mixture_episode(spec: MixtureSpec, learner, env: OCDriveEnv | None = N
                           options={"location": spec.location, "episode_s": episode_seconds(spec.frames)})
     learner.reset(env, seed=int(spec.seed))
     recorder = _MixtureRecorder(env, spec, progress)
-    hooks = [ExpertShare(env, spec.beta, spec.seed), recorder, SeparateCollisions(env, observe=True)]
+    share = ExpertShare(env, spec.beta, spec.seed)
+    takeover = (Takeover(env, spec.takeover_s, spec.seed, learner, offroad=bool(info["offroad"]))
+                if spec.takeover_s > 0 else None)
+    hooks = ([takeover, share, recorder] if takeover is not None
+             else [share, recorder, SeparateCollisions(env, observe=True)])
     drive(env, learner, int(spec.frames) + FUTURE_FRAMES, obs, info, hooks)
     attrs = episode_attrs(env, spec.env_id, spec.index, spec.seed, spec.frames, f"dagger-round-{spec.round}")
     attrs.update({"round": int(spec.round), "beta": float(spec.beta)})
+    if takeover is not None:
+        attrs.update(takeover.summary())
     return Episode(frames=recorder.finish(), attrs=attrs)

@@ -48,11 +48,18 @@ def summary_line(row: dict) -> str:
     interventions, seconds spent collecting + training + evaluating)."""
     parts = [f"round {row['round']}: beta {row['beta']:.3f}, {row['frames_collected']} frames "
              f"({row['learner_share']:.0%} driven by the learner), aggregate {row['aggregate_frames']}"]
+    if row.get("collection_interventions_per_100m") is not None:
+        causes = ", ".join(f"{k} {v}" for k, v in row["collection_takeovers"].items() if v)
+        parts.append(f"while collecting {row['collection_interventions_per_100m']:.2f} take-overs/100m"
+                     f"{' (' + causes + ')' if causes else ''}")
     if row.get("val_loss") is not None:
         parts.append(f"val loss {row['val_loss']:.3f} acc {row['val_accuracy']:.3f}")
     iv = row.get("interventions_per_100m")
     if iv:
         parts.append(f"interventions/100m {iv['mean']:.3f} [{iv['ci_low']:.3f}, {iv['ci_high']:.3f}]")
+    d = row.get("vs_round0")
+    if d:
+        parts.append(f"vs round 0 {d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}] (paired)")
     s = row["seconds"]
     parts.append(f"{s['collect'] or 0:.0f}+{s['train']:.0f}+{s['eval']:.0f} s")
     return ", ".join(parts)
@@ -68,13 +75,18 @@ def _csv_row(r: dict) -> list:
         s = r.get(m)
         vals += ["", "", ""] if s is None else [f"{s[k]:.6g}" for k in _STATS]
     vals.append("" if r.get("eval_distance_m") is None else f"{r['eval_distance_m'] / 1000:.4f}")
+    c = r.get("collection_interventions_per_100m")
+    vals.append("" if c is None else f"{c:.6g}")
+    d = r.get("vs_round0")
+    vals += ["", "", ""] if d is None else [f"{d[k]:.6g}" for k in _STATS]
     return vals
 
 
 def write_table(out: Path, doc: dict) -> None:
     """``dagger.csv`` and ``dagger.png`` in ``out`` from the rows of ``dagger.json`` (``doc``)."""
     cols = ["round", "beta", "frames_collected", "learner_share", "aggregate_frames", "train_frames", "val_loss",
-            "val_accuracy"] + [f"{m}_{s}" for m in METRICS for s in _STATS] + ["eval_km"]
+            "val_accuracy"] + [f"{m}_{s}" for m in METRICS for s in _STATS] + ["eval_km",
+            "collection_interventions_per_100m"] + [f"vs_round0_{s}" for s in _STATS]
 
     def write(tmp: Path) -> None:
         with open(tmp, "w", newline="") as fh:

@@ -40,7 +40,9 @@ Output layout of ``--out``::
     dagger.json          settings + under "rounds" one row per finished round (beta, frames collected, share of
                          frames the learner drove, aggregate size, validation loss/accuracy,
                          interventions/collisions per 100 m and distance between interventions
-                         with 95% intervals)
+                         with 95% intervals, the paired difference to round 0 over the same
+                         evaluation starts, and, with take-overs, the incidents of the round's
+                         own collection per 100 m: the on-policy learning curve on training towns)
     dagger.csv, dagger.png  the rows as a table, interventions per 100 m against round
 
 Resume: a round is finished when its row is in ``dagger.json``'s ``rounds``. ``--resume`` checks that the
@@ -65,11 +67,12 @@ from ocdrive_env.spec import IMAGE_SIZE
 
 from ocdrive_agents.dagger.aggregate import Aggregate, clean, import_round0, remove_staging
 from ocdrive_agents.dagger.collection import collect_round, episode_seed, plan_round  # noqa: F401 (re-exported)
-from ocdrive_agents.dagger.config import FLAGS, DaggerConfig
+from ocdrive_agents.dagger.config import FLAGS, LEGACY, DaggerConfig
 from ocdrive_agents.dagger.mixture import DAGGER_FIELDS, DaggerError
 from ocdrive_agents.dagger.report import evaluation_columns, summary_line, training_columns, write_table
 from ocdrive_agents.data.dataset import TMP_SUFFIX, open_dataset, write_manifest
 from ocdrive_agents.data.episodes import FRAME_FIELDS
+from ocdrive_agents.evaluation.paired import paired_difference, start_table
 from ocdrive_agents.evaluation.protocol import Protocol
 from ocdrive_agents.evaluation.rollout import resolve_locations, run_evaluation
 from ocdrive_agents.files import lock_directory, unlock_directory, write_json
@@ -158,7 +161,7 @@ def _check_out(out: Path, settings: dict, resume: bool, overwrite: bool) -> tupl
         old = json.loads(summary_path.read_text())
     except (OSError, ValueError) as exc:
         raise DaggerError(f"{summary_path} cannot be read ({exc}); start again with --overwrite") from None
-    diff = _differences(old.get("settings", {}), settings)
+    diff = _differences({**LEGACY, **old.get("settings", {})}, settings)
     if diff:
         raise DaggerError(f"cannot --resume {out}: it was started with other settings ({'; '.join(diff)}); "
                           f"rerun with its settings ({old.get('command', 'see ' + SUMMARY_NAME)}) or pass --overwrite")
@@ -271,15 +274,37 @@ def _round(run: _Run, r: int, locations: list, protocol: Protocol) -> dict:
            "episodes_collected": int(stats.get("episodes", 0)),
            "learner_share": float(stats.get("learner_frames", 0)) / max(frames, 1),
            "collection_collisions": stats.get("collisions"),
+           **_collection_takeovers(stats),
            "aggregate_frames": agg.n_frames, "aggregate_by_round": agg.by_round(), **training_columns(summary),
            "checkpoint": f"round-{r}", "weights": how, "init_from": None if init_from is None else init_from.name}
     row.update(evaluation_columns(metrics))
+    row["vs_round0"] = _vs_round0(run, r, metrics)
     row["seconds"] = {"collect": stats.get("collect_s"), "train": round(t2 - t1, 2), "eval": round(t3 - t2, 2)}
     if r == 0:
         run.doc["round0"] = {"data": "given" if run.data is not None else "collected", "source": agg.source,
                              "checkpoint": None if run.round0_checkpoint is None else
                              {"source": str(run.round0_checkpoint.resolve()), "mode": "copied"}}
     return row
+
+
+def _vs_round0(run: _Run, r: int, metrics: dict | None) -> dict | None:
+    """Round ``r``'s interventions per 100 m minus round 0's over the evaluation starts both drove
+    (the same locations and seeds every round; :func:`~ocdrive_agents.evaluation.paired.paired_difference`);
+    None for round 0 or without an evaluation."""
+    first = run.out / "round-0" / EVAL_DIR / "metrics.json"
+    if r == 0 or metrics is None or not first.is_file():
+        return None
+    return paired_difference(start_table(metrics["rollouts"]), start_table(json.loads(first.read_text())["rollouts"]))
+
+
+def _collection_takeovers(stats: dict) -> dict:
+    """The on-policy interventions of a round's collection (with take-overs): by cause, the
+    distance driven outside them, and their rate per 100 m (None without distance)."""
+    if "takeovers" not in stats:
+        return {}
+    n, dist = sum(stats["takeovers"].values()), float(stats.get("driven_m", 0.0))
+    return {"collection_takeovers": stats["takeovers"], "collection_driven_m": dist,
+            "collection_interventions_per_100m": round(100.0 * n / dist, 4) if dist > 0 else None}
 
 
 def _record(run: _Run, row: dict) -> None:
@@ -365,7 +390,7 @@ def run_dagger(cfg: DaggerConfig, out: Path, data: Path | Sequence[Path] | None 
                    progress=progress, echo=echo, device=device, doc={},
                    command=cfg.command(out, None if data is None else data_record(data), round0_checkpoint))
         _start(run, settings, existing, old, resume, overwrite)
-        locations = resolve_locations("test", cfg.env_id)
+        locations = resolve_locations(cfg.eval_locations, cfg.env_id)
         protocol = Protocol(rollouts=max(cfg.eval_rollouts, 1), minutes=float(cfg.eval_minutes))
         finished = {r["round"] for r in run.doc["rounds"]}
         for r in range(cfg.rounds + 1):

@@ -144,6 +144,46 @@ def test_who_acts_and_every_label_is_the_experts(bc, beta):
         np.testing.assert_array_equal(f[k], again.frames[k])
 
 
+def test_the_expert_takes_over_where_the_protocol_would():
+    """A learner that steers hard left leaves its lane at once: with take-overs the expert drives
+    from each incident for at least ``takeover_s`` and the episode counts the incidents; without,
+    the learner drives every frame whatever happens. Labels stay the expert's either way."""
+    from ocdrive_agents.drivers import ConstantDriver
+    from ocdrive_env.control import FAST, LEFT, action_index
+
+    base = dict(env_id="OCDrive-Urban-v0", index=3, seed=5, frames=360, round=1, beta=0.0, image_size=SIZE)
+    left = action_index(LEFT, FAST)
+    never = drive_mixture_episode(MixtureSpec(**base), ConstantDriver(left))
+    assert not never.frames["expert_acted"].any() and (never.frames["learner_action"] == left).all()
+    assert "takeovers" not in never.attrs
+    ep = drive_mixture_episode(MixtureSpec(**base, takeover_s=5.0), ConstantDriver(left))
+    f, causes = ep.frames, ep.attrs["takeovers"]
+    n = sum(causes.values())
+    assert n >= 1 and causes["collision"] + causes["offroad"] >= 1, causes
+    acted = f["expert_acted"]
+    assert acted.any() and not acted.all()
+    starts = np.flatnonzero(np.diff(acted.astype(np.int8), prepend=0) == 1)
+    assert 1 <= len(starts) <= n
+    for s in starts[:-1]:                      # every finished take-over lasts at least 5 s (60 frames)
+        assert acted[s:s + 60].all(), s
+    assert (f["learner_action"][~acted] == left).all() and (f["learner_action"][acted] == -1).all()
+    assert 0 < ep.attrs["driven_m"] < 360 / 12 * 20
+    again = drive_mixture_episode(MixtureSpec(**base, takeover_s=5.0), ConstantDriver(left))
+    for k in ("label", "executed_command", "expert_acted", "pose", "image"):
+        np.testing.assert_array_equal(f[k], again.frames[k])
+    assert again.attrs["takeovers"] == causes
+
+
+def test_a_round_reports_its_on_policy_takeovers(clean_run):
+    doc = json.loads((clean_run / "dagger.json").read_text())
+    for row in doc["rounds"][1:]:
+        assert set(row["collection_takeovers"]) >= {"collision", "offroad", "stuck"}
+        assert row["collection_driven_m"] > 0
+        n = sum(row["collection_takeovers"].values())
+        assert row["collection_interventions_per_100m"] == pytest.approx(100 * n / row["collection_driven_m"], abs=1e-3)
+    assert "collection_takeovers" not in doc["rounds"][0]
+
+
 # ------------------------------------------------------------------------------ the aggregate
 def test_aggregate_respects_max_frames_dropping_the_oldest_round_first(clean_run, round0):
     doc = json.loads((clean_run / "dagger.json").read_text())
