@@ -97,7 +97,7 @@ class Settings:
                           "seed": self.seed, "episode_s": self.episode_s, "episode_frames": self.episode_frames,
                           "locations": self.locations,
                           "image_size": list(self.image_size), "driver": self.driver,
-                          "noise": _config_dict(self.noise), "expert": _config_dict(self.expert)})
+                          "noise": self.noise.record(), "expert": _config_dict(self.expert)})
 
     def digest(self) -> str:
         """SHA-256 (hex) of :meth:`record` without ``frames_requested``: of everything that decides
@@ -109,7 +109,10 @@ class Settings:
 
     def command(self, out: Path) -> str:
         """The command line that collects exactly this dataset into ``out``."""
-        return cli.command_line(PROG, self, FLAGS, extra={"--noise-every": float(self.noise.every_s),
+        n = self.noise
+        return cli.command_line(PROG, self, FLAGS, extra={"--noise-every": float(n.every_s),
+                                                          "--noise-throttle": n.throttle,
+                                                          "--noise-share": None if n.share == 1.0 else n.share,
                                                           "--out": str(out)})
 
 
@@ -525,7 +528,12 @@ def build_parser() -> argparse.ArgumentParser:
     shortest = NoiseConfig().duration_max_s      # a period must fit the longest impulse
     p.add_argument("--noise-every", type=cli.seconds(shortest, 3600.0, allow_zero=True), default=30.0, metavar="S",
                    help=f"seconds of driving between two injected steering impulses, {shortest:g}..3600, or 0 to "
-                        "disable noise (default: 30 s)")
+                        "disable noise (default: 30 s; recovery data in the way of CIL and Roach: a few seconds)")
+    p.add_argument("--noise-throttle", action="store_true",
+                   help="also inject longitudinal impulses (a throttle or brake pulse with each steering one)")
+    p.add_argument("--noise-share", type=cli.number(0.0, 1.0, "a fraction"), default=1.0, metavar="P",
+                   help="fraction of the episodes that are perturbed, each by its own seeded coin; the others are "
+                        "driven clean (default: 1, every episode)")
     p.add_argument("--episode-s", type=cli.seconds(1.0, 3600.0), default=60.0, metavar="S",
                    help="seconds per episode, 1..3600; each episode has a new training location, traffic and "
                         "route, and the last one is shorter when --frames does not divide evenly (default: 60 s)")
@@ -558,7 +566,9 @@ def _run(args: argparse.Namespace) -> int:
     try:
         settings = Settings(env_id=args.env, frames=args.frames, seed=args.seed, episode_s=args.episode_s,
                             image_size=tuple(args.image_size), driver=args.driver,
-                            noise=NoiseConfig(every_s=float(args.noise_every)), locations=args.locations)
+                            noise=NoiseConfig(every_s=float(args.noise_every), throttle=bool(args.noise_throttle),
+                                              share=float(args.noise_share)),
+                            locations=args.locations)
     except OCDriveError as exc:
         raise cli.UsageError(str(exc)) from None
     t0 = time.perf_counter()

@@ -7,11 +7,17 @@ drifts and the expert, still in control, steers it back; the dataset keeps the e
 label, so those recovery frames teach a policy how to come back to the lane. The frames under
 noise (their label was not what was executed) and the ``after_frames`` frames that follow (the
 car is still off its line) are flagged, and training drops them by default.
+
+The paper's schedule (one impulse every 30 s) shows a policy few states off the expert's line.
+Recovery data in the way of CIL and Roach perturbs far more often: ``every_s`` of a few seconds,
+``throttle`` pulses beside the steering ones, and ``share`` of the episodes perturbed (Roach:
+about 25 lateral spikes a minute on a fifth of its episodes); train with ``--keep-flagged`` to
+learn from the perturbed frames, whose labels are the expert's clean ones.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -30,6 +36,8 @@ class NoiseConfig:
         throttle: also perturb the longitudinal command (a triangular throttle-or-brake pulse).
         throttle_max: peak of that pulse (positive = extra throttle, negative = brake).
         after_frames: frames after an impulse flagged as ``after_noise``.
+        share: the fraction of episodes that are perturbed (each episode's own coin, from its
+            seed); the others are driven clean. 1: every episode (the paper).
     """
 
     every_s: float = 30.0
@@ -40,6 +48,7 @@ class NoiseConfig:
     throttle: bool = False
     throttle_max: float = 0.5
     after_frames: int = 7
+    share: float = 1.0
 
     def __post_init__(self) -> None:
         check_range("noise every_s", self.every_s, 0.0, 3600.0)
@@ -49,9 +58,19 @@ class NoiseConfig:
         check_range("noise duration_min_s", self.duration_min_s, 0.0, self.duration_max_s, low_open=True)
         if not isinstance(self.after_frames, int) or self.after_frames < 0:
             raise OCDriveError(f"after_frames={self.after_frames!r} must be a non-negative integer")
+        check_range("noise share", self.share, 0.0, 1.0)
         if self.every_s and self.every_s < self.duration_max_s:
             raise OCDriveError(f"noise every_s={self.every_s} is shorter than an impulse "
                                f"(duration_max_s={self.duration_max_s}); give a longer period or 0 to disable")
+
+
+    def record(self) -> dict:
+        """The settings as a dataset's manifest stores them. ``share`` came later: at its default
+        it is left out, so that a dataset collected before it keeps its settings digest."""
+        d = asdict(self)
+        if d["share"] == 1.0:
+            d.pop("share")
+        return d
 
 
 class NoiseInjector:
@@ -66,7 +85,10 @@ class NoiseInjector:
         self.dt = float(dt)
         self.rng = np.random.default_rng(seed)
         self.frame = 0
-        self.period = int(round(config.every_s / dt)) if config.every_s > 0 else 0
+        # an episode outside the perturbed share is clean; its coin is a generator of its own, so
+        # that share=1 draws the impulses exactly as before
+        perturbed = config.share >= 1.0 or np.random.default_rng([int(seed), 0x5A4E]).random() < config.share
+        self.period = int(round(config.every_s / dt)) if config.every_s > 0 and perturbed else 0
         self._impulse: tuple[int, int, float, float] | None = None   # start, length, steer peak, throttle peak
         self._since_end = config.after_frames + 1
 

@@ -48,3 +48,20 @@ def test_noise_config_rejects_nonsense():
 
 
 # --------------------------------------------------------------------------- recorded episodes
+
+
+def test_share_perturbs_that_fraction_of_episodes_and_leaves_the_rest_clean():
+    from ocdrive_agents.data.noise import NoiseConfig, NoiseInjector
+
+    def impulses(cfg, seed):
+        inj = NoiseInjector(cfg, dt=1 / 12, seed=seed)
+        return [inj.apply((0.5, 0.0, 0.0))[1] for _ in range(12 * 20)]
+
+    dense = NoiseConfig(every_s=2.0, throttle=True)
+    for seed in range(5):      # share 1 draws exactly what the config without the field drew
+        assert impulses(dense, seed) == impulses(NoiseConfig(every_s=2.0, throttle=True, share=1.0), seed)
+        assert any(impulses(dense, seed))
+    assert not any(any(impulses(NoiseConfig(every_s=2.0, share=0.0), s)) for s in range(20))
+    perturbed = [any(impulses(NoiseConfig(every_s=2.0, share=0.3), s)) for s in range(200)]
+    assert 0.2 < np.mean(perturbed) < 0.4
+    assert "share" not in NoiseConfig().record() and NoiseConfig(share=0.3).record()["share"] == 0.3
