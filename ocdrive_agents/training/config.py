@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from ocdrive_env.control import LATERAL_MODES
 from ocdrive_env.errors import OCDriveError
 
-from ocdrive_agents.cli import check_number, check_whole, number
+from ocdrive_agents.cli import bounded_int, check_number, check_whole, number
 from ocdrive_agents.names import BOX_STREAMS, MODEL_NAMES
 from ocdrive_agents.policies import ModelConfig, ModelError
 from ocdrive_agents.policies.config import COMMAND_MODES
@@ -51,6 +51,8 @@ class TrainConfig:
     layout: tuple[int, int] = (0, 0)       # (rows, columns) of the layout grid appended to G; (0, 0) none
     wait_weight: float = 1.0               # loss weight of waiting frames (standing, labelled stop)
     turn_weight: float = 1.0               # loss weight of frames labelled left or right
+    keyframe_repeat: int = 1               # times each key frame (around a change between the expert's stop and
+                                           # go labels: setting off, stopping) is seen per epoch (frames.key_frames)
 
     def __post_init__(self) -> None:
         if self.target not in TARGETS:
@@ -72,6 +74,7 @@ class TrainConfig:
         check_number("speed_loss", self.speed_loss, 0.0, 1e6, error=TrainError)
         check_number("wait_weight", self.wait_weight, 0.0, 1e6, error=TrainError)
         check_number("turn_weight", self.turn_weight, 0.0, 1e6, error=TrainError)
+        check_whole("keyframe_repeat", self.keyframe_repeat, 1, 1000, error=TrainError)
         if self.speed_loss > 0 and self.target != "action":
             raise TrainError("speed_loss is for the action target; the future target has no speed head")
         if not isinstance(self.soft_lateral, bool):
@@ -146,6 +149,9 @@ def add_lever_arguments(ap: argparse.ArgumentParser) -> None:
                    help="loss weight of waiting frames (the ego standing, labelled stop; 1: as any frame)")
     g.add_argument("--turn-weight", type=number(0.0, 1e6, "a loss weight"), default=None,
                    help="loss weight of frames labelled left or right (1: as any frame)")
+    g.add_argument("--keyframe-repeat", type=bounded_int(1, 1000), default=None, metavar="N",
+                   help="each key frame (within half a second of a change between the expert's stop and go labels: "
+                        "setting off from a stop line, stopping) is seen N times per epoch (1: as any frame)")
 
 
 def _grid(text: str) -> tuple[int, int]:
@@ -160,7 +166,7 @@ def levers_of(args: argparse.Namespace) -> dict:
     """The :class:`TrainConfig` levers of parsed arguments: the recipe's, with each flag given on top."""
     levers = recipe(args.recipe)
     for name in ("command", "use_speed", "speed_loss", "soft_lateral", "lateral", "corner_accel", "layout",
-                 "wait_weight", "turn_weight"):
+                 "wait_weight", "turn_weight", "keyframe_repeat"):
         if getattr(args, name) is not None:
             levers[name] = getattr(args, name)
     return levers

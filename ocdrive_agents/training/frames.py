@@ -23,6 +23,7 @@ from typing import Iterator, NamedTuple
 
 import numpy as np
 
+from ocdrive_env.control import STOP
 from ocdrive_env.spec import MAX_BOXES
 
 from ocdrive_agents.training.config import TrainConfig, TrainError
@@ -40,9 +41,35 @@ def frame_fields(boxes: str, target: str = "action", extra: tuple[str, ...] = ()
     return base + tuple(f for f in extra if f not in base)
 
 
+KEYFRAME_WINDOW = 6
+"""Frames (half a second at 12 Hz) on either side of a change between the expert's stop and go
+labels that are key frames (:func:`key_frames`)."""
+
+
+def key_frames(label: np.ndarray, row_episode: np.ndarray, window: int = KEYFRAME_WINDOW) -> np.ndarray:
+    """``bool [n]``: the rows within ``window`` frames of a frame where the expert's label turns
+    from stop to go or from go to stop (its longitudinal part, ``label % 3``, becomes or stops
+    being ``STOP``) inside one episode: where the expert sets off from a stop line or stops at
+    one. In a town's demonstrations there are about 250 such changes in 40,000 frames (their
+    windows hold 7 %), against 13,000 frames of standing: the decision a policy must get right at
+    every stop line is rare in the data (Wen et al. 2021 weight such key frames up)."""
+    stop = np.asarray(label).astype(np.int64) % 3 == STOP
+    ep = np.asarray(row_episode)
+    n = len(stop)
+    change = np.flatnonzero((stop[1:] != stop[:-1]) & (ep[1:] == ep[:-1])) + 1   # first frame after a change
+    if n == 0 or len(change) == 0:
+        return np.zeros(n, bool)
+    pos = np.arange(n)
+    j = np.searchsorted(change, pos)
+    after, before = change[np.minimum(j, len(change) - 1)], change[np.maximum(j - 1, 0)]
+    return (((after - pos <= window) & (after >= pos) & (ep[after] == ep))
+            | ((pos - before <= window) & (before <= pos) & (ep[before] == ep)))
+
+
 def select_frames(ds, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, dict]:
     """Training and validation row indices: validation by whole episodes, then ``data_fraction`` of
-    the training episodes; flagged frames dropped unless ``keep_flagged``."""
+    the training episodes; flagged frames dropped unless ``keep_flagged``; with
+    ``keyframe_repeat`` N > 1 every training key frame (:func:`key_frames`) N times."""
     train, val = ds.split(val_fraction=cfg.val_fraction, seed=cfg.seed, drop_flagged=not cfg.keep_flagged)
     row_ep = np.repeat(np.arange(len(ds.episodes)), ds.episodes["length"])
     train_eps = np.unique(row_ep[train])
@@ -52,6 +79,10 @@ def select_frames(ds, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, dict]:
         keep = np.random.default_rng([cfg.seed, 0xF4AC]).permutation(train_eps)[:n]
         train = train[np.isin(row_ep[train], keep)]
         train_eps = np.sort(keep)
+    if cfg.keyframe_repeat > 1 and len(train):
+        key = train[key_frames(ds.get(np.arange(len(ds)), fields=("label",))["label"], row_ep)[train]]
+        info["key_frames"] = int(len(key))
+        train = np.sort(np.concatenate([train] + [key] * (cfg.keyframe_repeat - 1)))
     info.update(train_episodes=int(len(train_eps)), train_frames=int(len(train)), val_frames=int(len(val)),
                 val_episodes=int(len(np.unique(row_ep[val]))))
     if len(train) == 0:
@@ -227,4 +258,4 @@ def open_stores(ds, train_idx: np.ndarray, val_idx: np.ndarray, cfg: TrainConfig
     return Stores(store, val_store, time.perf_counter() - t0, True)
 
 
-__all__ = ["frame_fields", "select_frames", "shard_rows", "InMemoryFrames", "StreamedFrames", "epoch_order", "Stores", "open_stores"]
+__all__ = ["KEYFRAME_WINDOW", "key_frames", "frame_fields", "select_frames", "shard_rows", "InMemoryFrames", "StreamedFrames", "epoch_order", "Stores", "open_stores"]

@@ -125,3 +125,33 @@ def test_a_dataset_without_commands_is_refused_for_a_command_model(data, tmp_pat
               echo=lambda *a: None)
     assert json.loads((tmp_path / "paper" / "train.json").read_text())["settings"]["config"]["command"] == "none"
     assert s["history"][-1]["val"]["frames"] > 0
+
+
+def test_key_frames_are_the_stop_go_changes_of_one_episode():
+    from ocdrive_agents.training.frames import key_frames
+
+    # labels: 0 left-fast, 2 left-stop, 4 straight-slow, 5 straight-stop (label % 3 == 2 is stop)
+    label = np.array([3, 3, 4, 3, 5, 5, 5, 5, 3, 3, 3, 3, 5, 5])
+    ep = np.array([0] * 12 + [1] * 2)
+    key = key_frames(label, ep, window=1)
+    # fast->slow (frame 2) is no key frame; stop at 4 and go at 8 are; the change 11->12 is a new episode
+    assert np.flatnonzero(key).tolist() == [3, 4, 5, 7, 8, 9]
+    assert not key_frames(label[:4], ep[:4]).any() and key_frames(label[:0], ep[:0]).shape == (0,)
+
+
+def test_keyframe_repeat_shows_each_training_key_frame_that_many_times(data):
+    from ocdrive_agents.training.frames import key_frames, select_frames
+
+    ds = open_dataset(data)
+    plain, val, _ = select_frames(ds, TrainConfig())
+    more, val3, info = select_frames(ds, TrainConfig(keyframe_repeat=3))
+    row_ep = np.repeat(np.arange(len(ds.episodes)), ds.episodes["length"])
+    key = key_frames(ds.get(np.arange(len(ds)), fields=("label",))["label"], row_ep)
+    counts = np.bincount(more, minlength=len(ds))
+    assert np.array_equal(val, val3) and set(more) == set(plain)
+    assert info["key_frames"] == int(key[plain].sum()) > 0
+    assert (counts[plain] == np.where(key[plain], 3, 1)).all() and len(more) == len(plain) + 2 * info["key_frames"]
+    with pytest.raises(TrainError):
+        TrainConfig(keyframe_repeat=0)
+    assert levers_of(build_parser().parse_args(["--model", "sparse", "--data", "d", "--out", "o",
+                                                "--keyframe-repeat", "4"]))["keyframe_repeat"] == 4
