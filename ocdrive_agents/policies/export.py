@@ -21,6 +21,17 @@ The exported file takes the env's observation as it is, batched, and returns the
   trained with it);
 * -> ``logits``: ``float32 [B, 9]``; the action is their argmax (names in the file's metadata).
 
+The file refuses (raises) what the package's policy refuses, and what its fixed shapes cannot
+take, in the exported graph itself: an image of another size, layout or dtype, inputs of other
+shapes or dtypes than the list above, a real box (``box_mask`` nonzero) that is NaN or infinite
+(torchvision's RoIAlign kernel crashes the process on one), and, in a model that reads it, a
+command outside 0..3 (it used to be clipped onto command 3). A ``torchscript`` file checks them in
+a scripted wrapper around the traced network (:class:`TorchScriptInputCheck`, a ``RuntimeError``
+naming the input); an ``exported-program`` file by ``torch.export``'s own shape and dtype guards
+and the policy's value checks recorded as graph operators
+(:func:`~ocdrive_agents.policies.policy.require`). Files of format version 2 had none of these
+checks; they still load.
+
 Formats: ``torchscript`` (``torch.jit.trace``; load with ``torch.jit.load``) and
 ``exported-program`` (``torch.export``; load with ``torch.export.load(...).module()``). Both
 record the metadata (:data:`METADATA_FILE`, JSON: model, image size, K, action names, inputs) and
@@ -28,7 +39,7 @@ need ``import torchvision`` before loading (RoIAlign is torchvision's registered
 ``torchvision::roi_align``); nothing of this package is needed. ``onnx`` is refused (not
 implemented: the install this was written on had no ``onnx`` package to build or check such a
 file with). Every export is read back and compared with the Python policy on frames with 0, 1,
-some and K boxes before it is renamed into place. A checkpoint executed with ``drop_top`` (the
+some and K boxes, and shown bad inputs that it must refuse, before it is renamed into place. A checkpoint executed with ``drop_top`` (the
 counterfactual ablation's copy, :func:`~ocdrive_agents.policies.checkpoint.with_drop_top`) is
 refused: its second pass without the top boxes is not part of the exported graph.
 """
@@ -44,7 +55,7 @@ import os
 import warnings
 import zipfile
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, List, Mapping
 
 import numpy as np
 import torch
@@ -59,7 +70,7 @@ from ocdrive_agents.cli import EXIT_OK, Parser, UsageError, run_main
 from ocdrive_agents.files import atomic_write
 from ocdrive_agents.policies.bench import synthetic_batch
 from ocdrive_agents.policies.checkpoint import WEIGHTS_FILE, file_sha256, load_checkpoint
-from ocdrive_agents.policies.config import ModelError
+from ocdrive_agents.policies.config import N_COMMANDS, ModelError
 from ocdrive_agents.policies.policy import OCDrivePolicy
 
 EXPORT_FORMATS: tuple[str, ...] = ("torchscript", "exported-program", "onnx")
@@ -70,7 +81,9 @@ IMAGE_LAYOUTS: dict[str, str] = {"hwc": "uint8 [B, H, W, 3], 0..255 (the env's i
 METADATA_FILE = "ocdrive.json"
 """The extra file of the exported archive that holds its metadata (JSON)."""
 EXPORT_FORMAT = "ocdrive-exported-policy"
-EXPORT_VERSION = 2
+EXPORT_VERSION = 3
+"""3: the files refuse bad inputs in their graph (:class:`TorchScriptInputCheck`); 2: the route command as
+the fifth input. :func:`load_exported` reads every version."""
 TOLERANCE = 1e-5
 """An export's logits may differ from the Python policy's by this much times ``1 + |logit|`` (:func:`compare`)."""
 INPUT_KEYS = ("image", "boxes", "box_mask", "speed", "command")
@@ -103,6 +116,56 @@ class FixedShapePolicy(nn.Module):
                 speed: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
         x, _ = self.policy.encode(image, boxes, box_mask, speed, head=self.head, command=command)
         return self.policy.action_logits(self.policy.dropout(x), command)
+
+
+class TorchScriptInputCheck(nn.Module):
+    """The top module of a ``torchscript`` export: checks the five inputs against what the file
+    takes (shapes, dtypes, finite real boxes, the command's range where the model reads it) and
+    raises a ``RuntimeError`` naming the input, then calls ``traced`` (the traced
+    :class:`FixedShapePolicy`). Compiled with ``torch.jit.script``, so that the checks are code
+    of the file: a trace records neither Python's ``if`` nor an operator whose result nothing
+    reads. ``torch.export`` checks shapes and dtypes itself (guards of the exported program)."""
+
+    def __init__(self, traced: nn.Module, policy: OCDrivePolicy, layout: str) -> None:
+        super().__init__()
+        check_layout(layout)
+        H, W = (int(v) for v in policy.config.image_size)
+        self.traced = traced
+        self.float_image = layout == "chw"
+        self.frame_shape: List[int] = [3, H, W] if self.float_image else [H, W, 3]
+        self.max_boxes = MAX_BOXES
+        self.reads_command = bool(policy.config.uses_command)
+        self.n_commands = N_COMMANDS
+        self.image_error = (f"image must be {IMAGE_LAYOUTS[layout].replace('H, W', f'{H}, {W}')} for this exported "
+                            f"{policy.config.name!r} policy (its image size and layout are fixed)")
+        self.boxes_error = f"boxes must be float32 [B, {MAX_BOXES}, 4], xyxy pixels, B as the image's"
+        self.mask_error = f"box_mask must be uint8 or bool [B, {MAX_BOXES}], B as the image's"
+        self.speed_error = "speed must be float32 [B, 1] (m/s), B as the image's"
+        self.command_error = "command must be uint8 [B, 1], route command 0..3, B as the image's"
+        self.finite_error = "boxes must be finite where box_mask marks a real box (xyxy pixels); got NaN or inf"
+        self.range_error = (f"command must hold route commands 0..{N_COMMANDS - 1} (the env's 'command' "
+                            "observation: 0 follow, 1 left, 2 straight, 3 right); got another value")
+
+    def forward(self, image: torch.Tensor, boxes: torch.Tensor, box_mask: torch.Tensor,
+                speed: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+        image_dtype_ok = image.dtype == torch.float32 if self.float_image else image.dtype == torch.uint8
+        if image.dim() != 4 or not image_dtype_ok or image.shape[1:] != self.frame_shape:
+            raise RuntimeError(self.image_error + "; got " + ("" if image_dtype_ok else "another dtype, ")
+                               + "shape " + str(image.shape))
+        B = image.shape[0]
+        if boxes.dtype != torch.float32 or boxes.shape != [B, self.max_boxes, 4]:
+            raise RuntimeError(self.boxes_error + "; got shape " + str(boxes.shape))
+        if (box_mask.dtype != torch.uint8 and box_mask.dtype != torch.bool) or box_mask.shape != [B, self.max_boxes]:
+            raise RuntimeError(self.mask_error + "; got shape " + str(box_mask.shape))
+        if speed.dtype != torch.float32 or speed.shape != [B, 1]:
+            raise RuntimeError(self.speed_error + "; got shape " + str(speed.shape))
+        if command.dtype != torch.uint8 or command.shape != [B, 1]:
+            raise RuntimeError(self.command_error + "; got shape " + str(command.shape))
+        if not bool((torch.isfinite(boxes).all(dim=2) | (box_mask == 0)).all()):
+            raise RuntimeError(self.finite_error)
+        if self.reads_command and not bool((command < self.n_commands).all()):
+            raise RuntimeError(self.range_error)
+        return self.traced(image, boxes, box_mask, speed, command)
 
 
 def observation_inputs(obs: Mapping[str, Any]) -> tuple[torch.Tensor, ...]:
@@ -165,15 +228,17 @@ def _trace_quietly(fn: Callable[[], Any]) -> Any:
     ``torch.jit.trace`` is deprecated in favour of ``torch.export`` (both formats are offered)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
-        warnings.filterwarnings("ignore", message=r".*torch\.jit\.(trace|trace_method|save|load).* deprecated")
+        warnings.filterwarnings("ignore", message=r".*torch\.jit\.(trace|trace_method|script|save|load).* deprecated")
         warnings.filterwarnings("ignore", category=DeprecationWarning)
         return fn()
 
 
 def _torchscript_bytes(module: FixedShapePolicy, example: tuple[torch.Tensor, ...], meta: str) -> bytes:
     traced = _trace_quietly(lambda: torch.jit.trace(module, example, check_trace=False))
+    layout = json.loads(meta)["image_layout"]
+    checked = _trace_quietly(lambda: torch.jit.script(TorchScriptInputCheck(traced, module.policy, layout)))
     buffer = io.BytesIO()
-    _trace_quietly(lambda: torch.jit.save(traced, buffer, _extra_files={METADATA_FILE: meta}))
+    _trace_quietly(lambda: torch.jit.save(checked, buffer, _extra_files={METADATA_FILE: meta}))
     return buffer.getvalue()
 
 
@@ -223,7 +288,9 @@ def export_policy(policy: OCDrivePolicy, out: str | os.PathLike, export_format: 
         with torch.no_grad():
             blob = WRITERS[export_format](FixedShapePolicy(policy).eval(), example, json.dumps(meta, indent=2))
         tmp.write_bytes(blob)
-        result["max_abs_diff"] = compare(policy, load_exported(tmp)[0], checks)
+        module = load_exported(tmp)[0]
+        result["max_abs_diff"] = compare(policy, module, checks)
+        check_refusals(policy, module, checks)
 
     was_training = policy.training
     try:
@@ -257,6 +324,45 @@ def compare(policy: OCDrivePolicy, exported: Callable[..., torch.Tensor], inputs
                           f"(largest logit difference {diff:.3g}, allowed {TOLERANCE:g} x (1 + |logit|)); "
                           "nothing was written")
     return diff
+
+
+def bad_inputs(policy: OCDrivePolicy, inputs: tuple[torch.Tensor, ...]) -> dict[str, tuple[torch.Tensor, ...]]:
+    """Inputs that an exported file of ``policy`` must refuse, made from good ``inputs`` (one
+    layout's :func:`check_inputs`), by what is wrong with them: the image at twice and half its
+    size, as the other dtype, NaN and infinite real boxes and, for a model that reads the command,
+    commands 4, 7 and 255."""
+    image, boxes, mask, speed, command = inputs
+    chw = image.is_floating_point()
+    hw = (2, 3) if chw else (1, 2)
+    big = image.repeat_interleave(2, dim=hw[0]).repeat_interleave(2, dim=hw[1])
+    small = image[:, :, ::2, ::2] if chw else image[:, ::2, ::2]
+    other = image.mul(255).to(torch.uint8) if chw else image.float()
+    real = mask.bool()
+    cases = {"image twice the size": (big, boxes, mask, speed, command),
+             "image half the size": (small.contiguous(), boxes, mask, speed, command),
+             "image of the other dtype": (other, boxes, mask, speed, command),
+             "NaN real boxes": (image, boxes.masked_fill(real[:, :, None], float("nan")), mask, speed, command),
+             "infinite real box": (image, boxes.masked_fill(real[:, :, None], float("inf")), mask, speed, command)}
+    if policy.config.uses_command:
+        for value in (N_COMMANDS, 7, 255):
+            cases[f"command {value}"] = (image, boxes, mask, speed, torch.full_like(command, value))
+    return cases
+
+
+def check_refusals(policy: OCDrivePolicy, exported: Callable[..., torch.Tensor],
+                   inputs: tuple[torch.Tensor, ...]) -> None:
+    """:class:`ExportError` unless ``exported`` raises on every one of :func:`bad_inputs`."""
+    taken = []
+    with torch.no_grad():
+        for what, args in bad_inputs(policy, inputs).items():
+            try:
+                exported(*args)
+            except Exception:
+                continue
+            taken.append(what)
+    if taken:
+        raise ExportError(f"the exported {policy.config.name!r} policy takes inputs the policy refuses "
+                          f"({', '.join(taken)}); nothing was written")
 
 
 # ------------------------------------------------------------------------------ reading
@@ -334,6 +440,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 __all__ = ["EXPORT_FORMATS", "IMAGE_LAYOUTS", "METADATA_FILE", "EXPORT_FORMAT", "EXPORT_VERSION", "TOLERANCE",
-           "INPUT_KEYS", "ExportError", "FixedShapePolicy", "observation_inputs", "check_inputs", "check_layout",
-           "layout_image",
-           "metadata", "export_policy", "compare", "load_exported", "exported_kind", "build_parser", "main"]
+           "INPUT_KEYS", "ExportError", "FixedShapePolicy", "TorchScriptInputCheck", "observation_inputs",
+           "check_inputs", "check_layout", "layout_image", "metadata", "export_policy", "compare", "bad_inputs",
+           "check_refusals", "load_exported", "exported_kind", "build_parser", "main"]

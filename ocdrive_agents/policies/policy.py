@@ -18,7 +18,7 @@ classes for the offline future-speed task. Every lever is off by default: the pa
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import torch
 import torch.nn as nn
@@ -47,6 +47,23 @@ class PolicyOutput(NamedTuple):
     speed: torch.Tensor | None = None       #: [B] predicted ego speed in m/s (``speed_head``), or None
 
 
+def require(ok: torch.Tensor, message: str, got: Callable[[], str] | None = None) -> None:
+    """:class:`ModelError` ``message`` unless the one-element bool tensor ``ok`` is true: a check of
+    an input's *values* (finite boxes, the command's range).
+
+    Traced by ``torch.export`` (or compiled) the check is an operator of the graph
+    (``aten._assert_async.msg``, a ``RuntimeError`` with ``message`` when the program runs), so an
+    exported program refuses what the policy refuses. ``torch.jit.trace`` cannot record one (it
+    drops an operator whose result nothing reads): the TorchScript export checks its inputs in a
+    scripted wrapper instead (:class:`~ocdrive_agents.policies.export.TorchScriptInputCheck`).
+    ``got()``, called only for a refused input in eager mode, says what was wrong (``"got 7"``).
+    """
+    if torch.compiler.is_compiling():
+        torch._assert_async(ok, message)
+    elif not torch.jit.is_tracing() and not bool(ok):
+        raise ModelError(f"{message}; {got()}" if got is not None else message)
+
+
 class OCDrivePolicy(nn.Module):
     """One of the six policies of :data:`~ocdrive_agents.names.MODEL_NAMES` (built by :func:`build_model`).
 
@@ -57,10 +74,15 @@ class OCDrivePolicy(nn.Module):
       Stable-Baselines3 hands a features extractor after ``VecTransposeImage`` and its /255).
       A uint8 ``[B, 3, H, W]`` is read as 0..255.
     * ``boxes``: ``Tensor[B, K, 4]`` xyxy in input pixels (any K, 0 included); ``None`` = no boxes.
+      A real box must be finite (NaN or inf is refused; padding rows may hold anything).
     * ``box_mask``: ``Tensor[B, K]`` of any int, float or bool dtype; nonzero marks a real box.
     * ``speed``: ``Tensor[B]`` or ``Tensor[B, 1]`` ego speed in m/s (required iff ``use_speed``).
     * ``command``: ``Tensor[B]`` or ``Tensor[B, 1]`` route command 0..3 (the env's ``command``
-      observation, any number dtype; required iff the config's ``command`` is not ``none``).
+      observation, any number dtype; required iff the config's ``command`` is not ``none``); any
+      other value is refused, never clipped onto a command.
+
+    A bad input raises :class:`~ocdrive_agents.policies.config.ModelError`; traced by
+    ``torch.export`` the value checks stay in the graph (:func:`require`).
 
     Its modules: ``backbone``, the head's layers (``roi_proj``, ``selector``, ``attention``, as
     the head has them; :attr:`head` is the head itself), ``layout_proj`` (None without
@@ -136,7 +158,12 @@ class OCDrivePolicy(nn.Module):
             raise ModelError(f"box_mask must be a Tensor[B, K] = {tuple(boxes.shape[:2])} like boxes, "
                              f"got {tuple(box_mask.shape)}")
         mask = box_mask if box_mask.dtype == torch.bool else box_mask != 0
-        return boxes.to(device=device, dtype=torch.float32), mask.to(device)
+        boxes, mask = boxes.to(device=device, dtype=torch.float32), mask.to(device)
+        # a NaN box crashes RoIAlign (torchvision's kernel reads outside the feature map)
+        finite = torch.isfinite(boxes).all(dim=2) | ~mask
+        require(finite.all(), "boxes must be finite where box_mask marks a real box (xyxy pixels)",
+                lambda: f"got {boxes[~finite][0].tolist()} in {int((~finite).sum())} real row(s)")
+        return boxes, mask
 
     # -- the forward pass ----------------------------------------------------------------------
 
@@ -167,13 +194,24 @@ class OCDrivePolicy(nn.Module):
         return torch.cat(parts, dim=1), head
 
     def _command_index(self, command: torch.Tensor | None, batch: int) -> torch.Tensor:
-        """``command`` as ``int64 [B]`` in 0..N_COMMANDS-1 (values outside are clipped)."""
+        """``command`` as ``int64 [B]`` in 0..N_COMMANDS-1; :class:`ModelError` for any other
+        value (a whole number outside, a fraction, NaN), which used to be clipped onto command 3."""
         if command is None:
             raise ModelError(f"model {self.name!r} reads the route command (command={self.config.command!r}): "
                              "pass command (Tensor[B], the env's 'command' observation)")
         if command.numel() != batch:
             raise ModelError(f"command must be a Tensor[B={batch}] or [B, 1], got {tuple(command.shape)}")
-        return command.reshape(batch).to(self.action_head.weight.device).long().clamp(0, N_COMMANDS - 1)
+        if command.dtype == torch.bool:
+            raise ModelError("command must be a number tensor of route commands 0..3, got a bool tensor")
+        command = command.reshape(batch).to(self.action_head.weight.device)
+        idx = command.long()
+        ok = (idx >= 0) & (idx < N_COMMANDS)
+        if command.is_floating_point():
+            ok = ok & (command == idx)                  # 1.5 or NaN is no command
+        require(ok.all(), f"command must hold route commands 0..{N_COMMANDS - 1} (the env's 'command' "
+                          "observation: 0 follow, 1 left, 2 straight, 3 right)",
+                lambda: f"got {sorted(set(command[~ok].tolist()))[:4]}")
+        return idx
 
     def action_logits(self, h: torch.Tensor, command: torch.Tensor | None = None) -> torch.Tensor:
         """The final layer on ``h [B, feature_size]``: ``[B, n_actions]`` (with branches, the
@@ -217,4 +255,4 @@ def build_model(config_or_name: ModelConfig | str, **overrides: Any) -> OCDriveP
     return OCDrivePolicy(config)
 
 
-__all__ = ["PolicyOutput", "OCDrivePolicy", "build_model"]
+__all__ = ["PolicyOutput", "OCDrivePolicy", "build_model", "require"]
