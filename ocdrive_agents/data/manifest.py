@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 from pathlib import Path
 from typing import Mapping
 
@@ -145,11 +146,39 @@ def manifest_kind(manifest: Mapping, path: Path | str = MANIFEST_NAME) -> str:
 
 
 def resume_hint(manifest: Mapping, directory) -> str:
-    """The command that finishes or repairs the collection of ``directory``."""
+    """The command that finishes or repairs the collection of ``directory``.
+
+    The manifest records the command that collected the dataset, with the ``--out`` it was
+    collected into; a copied or moved dataset is repaired where it is now, so a collection's
+    hint names ``directory`` (a copy's hint used to name the original folder, which that command
+    would have "repaired" instead). A DAgger aggregate lives inside its run (``<out>/data``) and
+    is remade by the run: the hint of a copy says where that run is."""
     command = manifest.get("command")
-    if command:
+    if not command:
+        return (f"python -m ocdrive_agents.collect --out {shlex.quote(str(directory))} --resume "
+                "(with the original settings)")
+    try:
+        words = shlex.split(command)
+        at = words.index("--out") + 1
+        out = Path(words[at])
+    except (ValueError, IndexError):
         return f"{command} --resume"
-    return f"python -m ocdrive_agents.collect --out {directory} --resume (with the original settings)"
+    here = Path(directory)
+    dagger = manifest.get("kind") == KIND_DAGGER or manifest.get("dagger") is True
+    if _same_place(out / "data" if dagger else out, here):
+        return f"{command} --resume"
+    if dagger:
+        return (f"{command} --resume (it remakes the aggregate of the run in {out}; {here} is a copy of it, "
+                "copy it again from there)")
+    words[at] = str(here)
+    return f"{shlex.join(words)} --resume"
+
+
+def _same_place(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve()
+    except OSError:
+        return os.path.abspath(a) == os.path.abspath(b)
 
 
 # --------------------------------------------------------------------------- the plan and counts
