@@ -20,6 +20,7 @@ from pathlib import Path
 from ocdrive_agents import console
 from ocdrive_agents.cli import Parser, UsageError, run_main
 from ocdrive_agents.evaluation.paired import paired_difference, start_table
+from ocdrive_agents.files import write_json
 
 
 
@@ -97,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
     result = compare(args.folders, args.expert)
     print_table(result)
     if args.json is not None:
-        args.json.write_text(json.dumps(result, indent=1))
+        write_json(args.json, result, indent=1)
     return 0
 
 

@@ -21,7 +21,6 @@ camera frame about 1 s before each incident (``frames/<location>-<seed>-<k>-<cau
 from __future__ import annotations
 
 import argparse
-import json
 from collections import Counter
 from pathlib import Path
 from typing import NamedTuple, Sequence
@@ -36,6 +35,7 @@ from ocdrive_agents import console
 from ocdrive_agents.cli import Parser, run_main
 from ocdrive_agents.driving import Hooks
 from ocdrive_agents.evaluation.protocol import add_protocol_arguments
+from ocdrive_agents.files import write_json
 from ocdrive_agents.names import SCENE_ENV_IDS, SCENES
 
 TURN_WINDOW_S = 3.0
@@ -176,10 +176,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {cause:<10} {context:<28} {n}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "diagnose.json").write_text(json.dumps({"checkpoint": str(args.checkpoint), "km": km,
-                                                    "intersections": entered, "route_deviations": left,
-                                                    "counts": {f"{c}|{x}": n for (c, x), n in counts.items()},
-                                                    "incidents": incidents}, indent=1))
+    write_json(out / "diagnose.json", {"checkpoint": str(args.checkpoint), "km": km,
+                                       "intersections": entered, "route_deviations": left,
+                                       "counts": {f"{c}|{x}": n for (c, x), n in counts.items()},
+                                       "incidents": incidents}, indent=1)
     return 0
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ocdrive_agents.files import atomic_write, atomic_write_text
 from ocdrive_agents.names import COLLISION_KINDS, INCIDENT_CAUSES
 
 from .load import Evaluation, protocol_note
@@ -72,12 +73,15 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 def _write_csv(rows: list[dict], path: Path) -> Path:
-    with path.open("w", newline="") as f:
-        wr = csv.DictWriter(f, fieldnames=list(rows[0]))
-        wr.writeheader()
-        for r in rows:
-            wr.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
-    return path
+    """``rows`` as CSV, written atomically (a kill leaves the old table or the new one, never half of one)."""
+    def write(tmp: Path) -> None:
+        with tmp.open("w", newline="") as f:
+            wr = csv.DictWriter(f, fieldnames=list(rows[0]))
+            wr.writeheader()
+            for r in rows:
+                wr.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
+
+    return atomic_write(path, write)
 
 
 def write_tables(evals: list[Evaluation], out: Path) -> tuple[Path, Path, str]:
@@ -94,5 +98,5 @@ def write_tables(evals: list[Evaluation], out: Path) -> tuple[Path, Path, str]:
     if loc_rows:
         md += ["## Per location", "", markdown_table(loc_rows), ""]
     md_path = out / "table.md"
-    md_path.write_text("\n".join(md))
+    atomic_write_text(md_path, "\n".join(md))
     return md_path, csv_path, printed
