@@ -34,3 +34,38 @@ def wait_gone(pids: list[int], seconds: float) -> list[int]:
     while any(alive(p) for p in pids) and time.monotonic() - t0 < seconds:
         time.sleep(0.05)
     return [p for p in pids if alive(p)]
+
+
+def descendants(pid: int) -> list[int]:
+    """The live processes below ``pid``: its children, theirs, and so on."""
+    found, todo = [], [pid]
+    while todo:
+        kids = children(todo.pop())
+        found += kids
+        todo += kids
+    return found
+
+
+def cmdline(pid: int) -> bytes:
+    """``pid``'s command line (NUL-separated; empty once it is gone)."""
+    try:
+        return (Path("/proc") / str(pid) / "cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
+def environ(pid: int) -> dict[str, str]:
+    """``pid``'s environment as it started (empty once it is gone)."""
+    try:
+        items = (Path("/proc") / str(pid) / "environ").read_bytes().split(b"\0")
+    except OSError:
+        return {}
+    return dict(item.decode(errors="replace").split("=", 1) for item in items if b"=" in item)
+
+
+def wait_for(find, seconds: float, proc=None):
+    """Call ``find()`` until it returns something truthy (or ``seconds`` pass, or ``proc`` ends); its last value."""
+    t0 = time.monotonic()
+    while not (found := find()) and time.monotonic() - t0 < seconds and (proc is None or proc.poll() is None):
+        time.sleep(0.05)
+    return found

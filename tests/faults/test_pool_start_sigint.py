@@ -24,7 +24,7 @@ CHILD = """
 import os, signal, sys, time
 from ocdrive_agents.workers import start_pool
 pool = start_pool(1)
-pid = pool._pool[0].pid
+pid = pool.pids[0]
 time.sleep(1.0)
 blocked = int(open(f"/proc/{pid}/status").read().split("SigBlk:")[1].split()[0], 16)
 ignored = int(open(f"/proc/{pid}/status").read().split("SigIgn:")[1].split()[0], 16)

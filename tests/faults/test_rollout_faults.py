@@ -2,8 +2,9 @@
 ``python -m ocdrive_agents.rollout`` at seeded random moments then the same command again (the
 uninterrupted ``metrics.json``, but for timings), workers that must die with their parent, two
 evaluations into one ``--out``, folders that hold another agent's rollouts, damaged rollout
-records, and requests that are bad, unbounded or of the wrong place. Every case recovers exactly
-or stops with one line, a non-zero exit code, and nothing already written lost."""
+records, a worker killed under a rollout (driven again, once; a second loss is one line), and
+requests that are bad, unbounded or of the wrong place. Every case recovers exactly or stops with
+one line, a non-zero exit code, and nothing already written lost."""
 
 import json
 import os
@@ -22,7 +23,7 @@ from ocdrive_agents.evaluation.protocol import Protocol
 from ocdrive_agents.evaluation.records import TIMING_KEYS
 from ocdrive_agents.evaluation.rollout import main
 from ocdrive_env.errors import OCDriveError
-from processes import children, wait_gone  # tests/faults/processes.py
+from processes import children, wait_for, wait_gone  # tests/faults/processes.py
 
 REPO = Path(__file__).resolve().parents[2]
 EVAL = ["--expert-pid", "--locations", "urban/test-4,highway/test-1", "--rollouts", "2", "--minutes", "0.2",
@@ -171,6 +172,60 @@ def test_watch_parent_exits_at_once_when_the_parent_is_already_gone():
     code = "from ocdrive_agents.workers import watch_parent; watch_parent(1); import time; time.sleep(30)"
     done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=20)
     assert done.returncode == 0 and done.stderr == ""
+
+
+# ------------------------------------------------------------------------------ a worker killed under a rollout
+def test_a_worker_killed_under_a_rollout_is_replaced_and_the_rollout_driven_again(full, tmp_path):
+    # multiprocessing.Pool lost the killed worker's task: imap_unordered waited for it for ever
+    ref, _ = full
+    out = tmp_path / "ev"
+    proc = subprocess.Popen(rollout_cmd(out, *EVAL, "--workers", "2"), cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        kids = wait_for(lambda: workers_of(proc.pid) if len(workers_of(proc.pid)) == 2 else [], 60, proc)
+        assert len(kids) == 2
+        os.kill(kids[0], signal.SIGKILL)                    # each worker holds a rollout from its start
+        _, stderr = proc.communicate(timeout=240)           # the hang guard
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 0, stderr
+    assert "Traceback" not in stderr, stderr
+    warnings = [line for line in stderr.splitlines() if line.startswith("warning:")]
+    assert warnings == [f"warning: worker process {kids[0]} died (killed by SIGKILL) running a task; running it "
+                        "again in a new worker (tasks are seeded: the same result)"], stderr
+    assert untimed(metrics(out)) == untimed(metrics(ref))          # the same rollouts, the killed one driven again
+
+
+LOSES_ITS_WORKER = """
+import os, sys
+from ocdrive_agents import cli
+from ocdrive_agents.workers import start_pool
+
+if __name__ == "__main__":
+    with start_pool(2) as pool:
+        assert sorted(pool.map(abs, [-1, -2, 3])) == [1, 2, 3]
+        rc = cli.run_main(cli.Parser(), [], lambda args: list(pool.imap_unordered(os._exit, [7])))
+        assert sorted(pool.imap_unordered(abs, [-4, 5])) == [4, 5]      # new workers took the dead ones' place
+    try:
+        start_pool(1, initializer=int, initargs=("x",)).map(abs, [1])
+    except ValueError as exc:                        # raised here once, not a worker started again and again
+        print("initializer:", exc)
+    sys.exit(rc)
+"""
+
+
+def test_a_task_that_loses_its_worker_twice_stops_in_one_line(tmp_path):
+    script = tmp_path / "loses.py"
+    script.write_text(LOSES_ITS_WORKER)
+    done = subprocess.run([sys.executable, str(script)], cwd=REPO, capture_output=True, text=True, timeout=120)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 1 and len(lines) == 2, done.stderr
+    assert lines[0].startswith("warning: worker process ") and "died (exit code 7) running a task; running it " \
+        "again" in lines[0], lines
+    assert lines[1].startswith("error: worker process ") and "died (exit code 7) running a task that had already " \
+        "lost a worker" in lines[1] and "0 of 1 task(s) finished" in lines[1], lines
+    assert done.stdout.strip() == "initializer: invalid literal for int() with base 10: 'x'"
 
 
 # ------------------------------------------------------------------------------ another agent's folder
