@@ -27,13 +27,17 @@ and the reader are in :mod:`ocdrive_agents.data.dataset`.
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import gc
 import hashlib
 import json
 import os
 import re
 import shutil
+import sys
 from pathlib import Path
-from typing import Mapping
+from typing import Iterator, Mapping
 
 import h5py
 import numpy as np
@@ -127,6 +131,52 @@ def _reason(exc: Exception) -> str:
     return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 
 
+_HDF5_OS_ERROR = re.compile(r"errno = (\d+), error message = '([^']*)'")
+
+
+def _write_failure(path: Path, exc: BaseException, doing: str = "write",
+                   fix: str = "check the disk and the folder") -> DatasetError:
+    """One line for an HDF5 write that failed (a full disk, an I/O error): what the system said,
+    and what to do (HDF5's own message spans lines and names its buffers)."""
+    code = exc.errno if isinstance(exc, OSError) and exc.errno else None
+    found = _HDF5_OS_ERROR.search(str(exc))
+    if found:
+        code, why = int(found.group(1)), found.group(2)
+    else:
+        why = os.strerror(code) if code else _reason(exc)
+    if code == errno.ENOSPC:
+        fix = "free some space or choose another folder"
+    return DatasetError(f"cannot {doing} shard {path}: {why}; {fix}")
+
+
+@contextlib.contextmanager
+def _hdf5_teardown_errors(failures: list) -> Iterator[None]:
+    """Collect into ``failures``, instead of printing them, the errors h5py reports while it
+    frees an object: a dataset handle that is let go flushes its chunks, and when that write
+    fails (a full disk) h5py cannot raise it; it prints it twice (a traceback through
+    ``sys.excepthook``, then ``Exception ignored`` through ``sys.unraisablehook``), dozens of
+    times for one full disk. Other reports pass through."""
+    hook, unraisable_hook = sys.excepthook, sys.unraisablehook
+
+    def excepthook(kind, value, tb):
+        if tb is not None and "h5py" in tb.tb_frame.f_code.co_filename:
+            failures.append(value)
+        else:
+            hook(kind, value, tb)
+
+    def unraisablehook(unraisable):
+        if str(getattr(unraisable, "object", "")).startswith("h5py."):
+            failures.append(unraisable.exc_value)
+        else:
+            unraisable_hook(unraisable)
+
+    sys.excepthook, sys.unraisablehook = excepthook, unraisablehook
+    try:
+        yield
+    finally:
+        sys.excepthook, sys.unraisablehook = hook, unraisable_hook
+
+
 def column_digest(name: str, values, kind) -> str:
     """SHA-256 (hex) of the ``episodes/`` column ``name``: its values as ``kind`` (a numpy scalar
     type, stored little-endian, or ``str``, stored as a JSON list), prefixed by its name."""
@@ -145,7 +195,9 @@ class ShardWriter:
     The file is written at ``path + ".tmp"`` and renamed to ``path`` by :meth:`close` (or on
     leaving a ``with`` block normally). Leaving the block by an exception closes the ``.tmp``
     file without marking it complete and leaves it there; :meth:`abort` does the same
-    explicitly (and removes it with ``remove=True``).
+    explicitly (and removes it with ``remove=True``). A write that fails (a full disk, an I/O
+    error) deletes the ``.tmp`` file and raises :class:`DatasetError`, in one line and once
+    (:func:`_hdf5_teardown_errors`).
 
     Args:
         path: final file name of the shard.
@@ -168,13 +220,46 @@ class ShardWriter:
             self.tmp_path.parent.mkdir(parents=True, exist_ok=True)
             self._file = h5py.File(self.tmp_path, "w", rdcc_nbytes=4 << 20, locking=False)
         except OSError as exc:
-            raise DatasetError(f"cannot create shard {self.tmp_path}: {exc}; check the directory "
-                               "exists and is writable") from None
+            self.tmp_path.unlink(missing_ok=True)
+            raise _write_failure(self.tmp_path, exc, "create", "check the directory exists and is writable") from None
+        self._writing(self._start, attrs or {})
+
+    def _start(self, attrs: Mapping) -> None:
         self._file.attrs["schema_version"] = SCHEMA_VERSION
         self._file.attrs["complete"] = False
-        for key, value in (attrs or {}).items():
+        for key, value in attrs.items():
             self._file.attrs[key] = value
         self._frames = self._file.create_group("frames")
+
+    def _writing(self, write, *args) -> None:
+        """``write(*args)``, HDF5 writes: if one fails, raised or reported by h5py as it let a
+        handle go (:func:`_hdf5_teardown_errors`), the ``.tmp`` file is deleted and the failure
+        raised in one line. (The handles a call opens are let go inside it, as it returns.)"""
+        failures: list = []
+        try:
+            with _hdf5_teardown_errors(failures):
+                write(*args)
+        except (OSError, RuntimeError) as exc:
+            failures.insert(0, exc)
+        if failures:
+            error = _write_failure(self.path, failures[0])
+            self._discard(failures)
+            raise error
+
+    def _discard(self, failures: list) -> None:
+        """Close and delete the ``.tmp`` file of a failed write (what closing reports is dropped).
+        Every HDF5 handle goes first (``failures``' frames hold some): freed after a failed close
+        of the file, one can crash h5py."""
+        self._closed = True
+        with _hdf5_teardown_errors([]):
+            for failure in failures:
+                failure.__traceback__ = None
+            del failures[:]
+            self._frames = None
+            gc.collect()
+            with contextlib.suppress(Exception):
+                self._file.close()
+        self.tmp_path.unlink(missing_ok=True)
 
     # -- layout
     def _create(self, frames: Mapping[str, np.ndarray]) -> None:
@@ -212,6 +297,17 @@ class ShardWriter:
         ds[at:at + n] = data[:n]
         self._buffers[name] = [data[n:]] if n < buffered else []
 
+    def _append(self, columns: Mapping[str, np.ndarray], start: int, T: int) -> None:
+        for name, arr in columns.items():
+            if name in self._buffers:
+                self._buffers[name].append(arr)
+                self._flush(name, final=False)
+            else:
+                ds = self._frames[name]
+                ds.resize(start + T, axis=0)
+                if T:
+                    ds[start:start + T] = arr
+
     def write(self, episode) -> None:
         """Append one episode: an :class:`ocdrive_agents.episodes.Episode` (or anything with
         ``frames``, a dict of equal-length arrays, and ``attrs`` with ``index``, ``seed``,
@@ -225,7 +321,7 @@ class ShardWriter:
                                "every field needs one row per frame")
         T = next(iter(lengths.values()))
         if self._layout is None:
-            self._create(frames)
+            self._writing(self._create, frames)
         own = {k for k in self._layout if k not in EXTRA_FIELDS}
         if set(frames) != own:
             raise DatasetError(f"episode {attrs.get('index')} has fields {sorted(frames)}, the shard has "
@@ -241,16 +337,8 @@ class ShardWriter:
             if arr.shape[1:] != shape or arr.dtype != dtype:
                 raise DatasetError(f"episode {attrs.get('index')} field {name!r} is {arr.dtype}{list(arr.shape[1:])}, "
                                    f"the shard has {dtype}{list(shape)}; all episodes need the same image size and fields")
+        self._writing(self._append, columns, self.n_frames, T)
         start = self.n_frames
-        for name, arr in columns.items():
-            if name in self._buffers:
-                self._buffers[name].append(arr)
-                self._flush(name, final=False)
-            else:
-                ds = self._frames[name]
-                ds.resize(start + T, axis=0)
-                if T:
-                    ds[start:start + T] = arr
         row = {"index": int(attrs["index"]), "start": start, "length": T, "seed": int(attrs["seed"]),
                "location": str(attrs["location"]), "location_seed": int(attrs["location_seed"]),
                "time_of_day_h": float(attrs["time_of_day_h"]), "driver": str(attrs["driver"])}
@@ -264,9 +352,15 @@ class ShardWriter:
         rename ``.tmp`` to the final name. Returns the final path."""
         if self._closed:
             return self.path
-        f = self._file
         if self._layout is None:
             raise DatasetError(f"shard {self.path} has no episodes; write at least one before closing")
+        self._writing(self._finish)
+        os.replace(self.tmp_path, self.path)
+        files.fsync_dir(self.path.parent)
+        return self.path
+
+    def _finish(self) -> None:
+        f = self._file
         for name in self._buffers:
             self._flush(name, final=True)
         group = f.create_group("episodes")
@@ -284,9 +378,6 @@ class ShardWriter:
         f.close()
         self._closed = True
         files.fsync_path(self.tmp_path)
-        os.replace(self.tmp_path, self.path)
-        files.fsync_dir(self.path.parent)
-        return self.path
 
     def abort(self, remove: bool = False) -> None:
         """Close the ``.tmp`` file without marking it complete (deleting it with ``remove``)."""

@@ -1,8 +1,9 @@
 """Fault injection for datasets, with real processes and real bytes: ``kill -9`` of
 ``python -m ocdrive_agents.collect --workers 2`` at seeded random moments then ``--resume``;
 damaged, truncated and foreign shards kept by a resume; forged manifests (collections and DAgger
-aggregates); flipped bits in the episodes table. Every case recovers exactly (the dataset of an
-uninterrupted collection, byte for byte) or stops with one line naming the file."""
+aggregates); flipped bits in the episodes table; a disk that fills up. Every case recovers exactly
+(the dataset of an uninterrupted collection, byte for byte) or stops with one line naming the
+file."""
 
 import json
 import os
@@ -184,6 +185,46 @@ def test_kill_9_at_random_moments_then_resume_gives_the_uninterrupted_dataset(ba
         assert_same_dataset(out, baseline)
         open_dataset(out)
     assert cut >= KILLS - 1, f"only {cut} of {KILLS} kills cut the collection off: {moments}"
+
+
+# ------------------------------------------------------------------------------ a full disk
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 1 MB tmpfs (the baseline needs about 1.6 MB), grown by calling it; unmounted at the end."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    try:
+        mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)], capture_output=True,
+                                 text=True, timeout=30)
+    except OSError as exc:
+        pytest.skip(f"cannot mount a small tmpfs to fill (no mount command: {exc})")
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs to fill (needs root): {mounted.stderr.strip()}")
+
+    def grow():
+        subprocess.run(["mount", "-o", "remount,size=16m", str(disk)], check=True, capture_output=True, timeout=30)
+
+    try:
+        yield disk, grow
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True, timeout=30)
+
+
+def test_a_full_disk_is_one_line_and_resume_after_freeing_space_gives_the_uninterrupted_dataset(baseline,
+                                                                                                small_disk):
+    disk, grow = small_disk
+    out = disk / "data"
+    full = subprocess.run(collect_cmd(out), cwd=REPO, capture_output=True, text=True, timeout=300)
+    lines = full.stderr.strip().splitlines()
+    assert full.returncode == 1 and len(lines) == 1, full.stderr[-3000:]    # h5py's dozens of tracebacks before
+    assert lines[0].startswith("error: collecting shard ") and "No space left on device" in lines[0], lines
+    assert "free some space" in lines[0] and lines[0].endswith("rerun with --resume"), lines
+    with pytest.raises(DatasetError, match="is an unfinished collection"):
+        open_dataset(out)                                   # the partial dataset is not taken for a whole one
+    grow()                                                  # space freed
+    done = subprocess.run(collect_cmd(out, "--resume"), cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert_same_dataset(out, baseline)
 
 
 # ------------------------------------------------------------------------------ resume keeps only good shards
