@@ -18,8 +18,13 @@ cluster must be shared storage mounted at the same path on every node. Without o
 which the driver then writes into the output directory (temp file, then rename).
 
 A task's exception is raised again here (with the remote traceback as a note); on the way out
-(Ctrl-C, an error) the tasks still running are cancelled. Ray is imported only when the ``ray``
-backend is used; a Ray instance started here is shut down when the process ends.
+(Ctrl-C, an error) the tasks still running are cancelled. A task whose worker dies (``kill -9``,
+the out-of-memory killer, a lost node) is run again, once, with one warning line (tasks are pure
+and seeded: the same result); losing a worker a second time stops the run with one line
+(:class:`~ocdrive_agents.workers.WorkerError`), on both backends (the local pool's rule:
+:mod:`ocdrive_agents.workers`). Ray is imported only when the ``ray`` backend is used; a Ray
+instance started here is shut down when the process ends. :func:`from_args` connects at once, so
+a cluster that does not answer is refused in one line before a command writes anything.
 
 ``python -m ocdrive_agents.backends --bench`` measures collection and evaluation throughput with
 both backends at 1 and 2 workers, and the cost of one task (:mod:`ocdrive_agents.bench_backends`).
@@ -31,11 +36,11 @@ import argparse
 import contextlib
 import logging
 import os
-import pickle
 import re
 import socket
 import tempfile
 import traceback
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
@@ -43,7 +48,7 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 from ocdrive_env.errors import OCDriveError
 
 from ocdrive_agents.files import TMP_SUFFIX, atomic_write
-from ocdrive_agents.workers import sigint_held
+from ocdrive_agents.workers import RETRIES, lost_again, portable, retrying, sigint_held
 
 KINDS: tuple[str, ...] = ("local", "ray")
 """The backends: this host's process pool, or Ray."""
@@ -123,12 +128,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def from_args(args: argparse.Namespace) -> Backend:
-    """The :class:`Backend` the flags of :func:`add_arguments` ask for (a misuse is one line)."""
+    """The :class:`Backend` the flags of :func:`add_arguments` ask for (a misuse is one line).
+    With ``--backend ray`` it connects now (:func:`connect`, ``args.workers`` CPUs for a local
+    instance), so that a cluster that does not answer is refused, in one line, before the
+    command writes anything."""
     from ocdrive_agents.cli import UsageError
 
     if args.backend != "ray" and (args.ray_address is not None or args.ray_results_to_driver):
         raise UsageError("--ray-address and --ray-results-to-driver need --backend ray")
-    return Backend(args.backend, args.ray_address, bool(args.ray_results_to_driver))
+    backend = Backend(args.backend, args.ray_address, bool(args.ray_results_to_driver))
+    if backend.is_ray:
+        connect(backend, int(getattr(args, "workers", None) or 1))
+    return backend
 
 
 # ------------------------------------------------------------------------------ Ray
@@ -188,15 +199,6 @@ def _read_files(root: Path) -> dict[str, bytes]:
             if p.is_file() and not p.name.endswith(TMP_SUFFIX)}
 
 
-def _portable(exc: BaseException) -> BaseException:
-    """``exc`` if it survives pickling, else a :class:`RuntimeError` of its line."""
-    try:
-        pickle.loads(pickle.dumps(exc))
-        return exc
-    except Exception:  # noqa: BLE001 - any pickling failure
-        return RuntimeError(f"{type(exc).__name__}: {exc}")
-
-
 def _remote_call(spec: tuple, job: Any) -> tuple[str, Any, dict | None]:
     """The body of every Ray task: ``("ok", fn(job), files)`` or ``("error", exception, traceback)``.
     With a ``relocate`` in ``spec`` the job writes into a scratch folder whose files come back."""
@@ -209,7 +211,7 @@ def _remote_call(spec: tuple, job: Any) -> tuple[str, Any, dict | None]:
             value = fn(relocate(job, Path(tmp)))
             return "ok", value, _read_files(Path(tmp))
     except BaseException as exc:  # noqa: BLE001 - everything goes back to the driver
-        return "error", _portable(exc), traceback.format_exc()
+        return "error", portable(exc), traceback.format_exc()
 
 
 def _write_files(out: Path, files: dict[str, bytes]) -> None:
@@ -220,8 +222,8 @@ def _write_files(out: Path, files: dict[str, bytes]) -> None:
         atomic_write(dest, lambda tmp, data=data: tmp.write_bytes(data))
 
 
-def _result(ray, ref, out: Path | None) -> Any:
-    status, value, extra = ray.get(ref)
+def _result(reply: tuple, out: Path | None) -> Any:
+    status, value, extra = reply
     if status == "error":
         if hasattr(value, "add_note"):
             value.add_note(f"in a Ray task:\n{extra}")
@@ -231,24 +233,53 @@ def _result(ray, ref, out: Path | None) -> Any:
     return value
 
 
+def _worker_lost(ray) -> tuple[type, ...]:
+    """Ray's errors for a task whose worker process (or node) died under it."""
+    ex = ray.exceptions
+    return tuple(getattr(ex, name) for name in ("WorkerCrashedError", "NodeDiedError", "OutOfMemoryError",
+                                                "ObjectLostError") if hasattr(ex, name))
+
+
 def _ray_map(fn: Callable, jobs: Sequence, backend: Backend, workers: int, initializer, initargs: tuple,
              relocate, out: Path | None) -> Iterator:
     ray = connect(backend, workers)
-    task = ray.remote(num_cpus=1, max_retries=0)(_remote_call)
+    task = ray.remote(num_cpus=1, max_retries=0)(_remote_call)     # retried here, once, with a line
     ship = backend.results_to_driver and relocate is not None
     spec = ray.put((fn, initializer, tuple(initargs), relocate if ship else None))
-    pending, running = iter(jobs), []
+    pending, running, held = deque(enumerate(jobs)), [], {}
+    deaths: dict[int, int] = {}
+    n_done, log = 0, None
     try:
         while True:
-            for job in pending:
-                running.append(task.remote(spec, job))
-                if len(running) >= max(1, workers):
-                    break
+            while pending and len(running) < max(1, workers):
+                k, job = pending.popleft()
+                ref = task.remote(spec, job)
+                running.append(ref)
+                held[ref] = (k, job)
             if not running:
                 return
             ready, running = ray.wait(running, num_returns=1)
             for ref in ready:
-                yield _result(ray, ref, out)
+                k, job = held.pop(ref)
+                try:
+                    reply = ray.get(ref)
+                except _worker_lost(ray) as exc:
+                    how = type(exc).__name__
+                    deaths[k] = deaths.get(k, 0) + 1
+                    if deaths[k] > RETRIES:
+                        raise lost_again(f"a Ray worker died ({how})", n_done, len(jobs)) from None
+                    from ocdrive_agents import console
+
+                    log = log or console.get_logger("workers")
+                    log.warning(retrying(f"a Ray worker died ({how})"))
+                    pending.appendleft((k, job))
+                    continue
+                except ray.exceptions.RayError as exc:
+                    line = (str(exc).strip().splitlines() or [""])[0]
+                    raise BackendError(f"Ray could not run a task ({type(exc).__name__}: {line}); "
+                                       "run the command again") from None
+                n_done += 1
+                yield _result(reply, out)
     finally:
         for ref in running:
             with contextlib.suppress(Exception):

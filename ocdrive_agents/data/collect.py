@@ -409,6 +409,9 @@ def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: 
     say = console.get_logger("collect").info
     plans = plan_shards(settings)
     existing, old = _check_out(out, settings, plans, resume, overwrite)
+    backend = backend or backends.current()
+    if backend.is_ray:                    # a cluster that does not answer is refused before anything is written
+        backends.connect(backend, n_workers)
     out.mkdir(parents=True, exist_ok=True)
     lock_fd = _lock(out)
     try:

@@ -1,9 +1,9 @@
 """Fault injection for datasets, with real processes and real bytes: ``kill -9`` of
 ``python -m ocdrive_agents.collect --workers 2`` at seeded random moments then ``--resume``;
 damaged, truncated and foreign shards kept by a resume; forged manifests (collections and DAgger
-aggregates); flipped bits in the episodes table; a disk that fills up. Every case recovers exactly
-(the dataset of an uninterrupted collection, byte for byte) or stops with one line naming the
-file."""
+aggregates); flipped bits in the episodes table; a disk that fills up; a Ray worker killed under a
+shard, and a Ray cluster that does not answer. Every case recovers exactly (the dataset of an
+uninterrupted collection, byte for byte) or stops with one line naming the file."""
 
 import json
 import os
@@ -24,6 +24,7 @@ from ocdrive_agents.data.dataset import (DatasetError, open_dataset, read_manife
                                          write_manifest)
 from ocdrive_agents.data.noise import NoiseConfig
 from ocdrive_env.errors import OCDriveError
+from processes import cmdline, descendants, wait_for  # tests/faults/processes.py
 
 REPO = Path(__file__).resolve().parents[2]
 SIZE = (32, 48)
@@ -225,6 +226,43 @@ def test_a_full_disk_is_one_line_and_resume_after_freeing_space_gives_the_uninte
     done = subprocess.run(collect_cmd(out, "--resume"), cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert_same_dataset(out, baseline)
+
+
+# ------------------------------------------------------------------------------ Ray
+def ray_tasks(pid):
+    """The Ray worker processes running a task below process ``pid`` (the Ray instance it started)."""
+    return [k for k in descendants(pid) if cmdline(k).startswith(b"ray::_remote_call")]
+
+
+def test_a_killed_ray_worker_s_shard_is_collected_again(baseline, tmp_path):
+    pytest.importorskip("ray", reason="Ray is not installed (pip install 'ocdrive[ray]')")
+    out = tmp_path / "ray"
+    proc = subprocess.Popen(collect_cmd(out, "--backend", "ray"), cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        tasks = wait_for(lambda: ray_tasks(proc.pid), 120, proc)
+        assert tasks, "no Ray task started"
+        os.kill(tasks[0], signal.SIGKILL)
+        _, stderr = proc.communicate(timeout=300)           # the hang guard
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 0, stderr[-3000:]
+    assert "Traceback" not in stderr and "WorkerCrashedError:" not in stderr, stderr[-3000:]
+    warnings = [line for line in stderr.splitlines() if line.startswith("warning:")]
+    assert warnings == ["warning: a Ray worker died (WorkerCrashedError) running a task; running it again in a "
+                        "new worker (tasks are seeded: the same result)"], stderr[-3000:]
+    assert_same_dataset(out, baseline)
+
+
+def test_a_ray_cluster_that_does_not_answer_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "never"
+    assert main([*ARGS, "--backend", "ray", "--ray-address", "127.0.0.1:1", "--quiet", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "Ray" in err[0], err
+    assert not out.exists()                                 # no manifest.json left to refuse the next run
+    assert main([*ARGS, "--workers", "2", "--quiet", "--out", str(out)]) == 0
 
 
 # ------------------------------------------------------------------------------ resume keeps only good shards
