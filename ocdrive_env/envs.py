@@ -157,7 +157,13 @@ class OCDriveEnv(gym.Env):
       ``"test-K"`` (held out: urban 0-5, highway 0-1) or an integer seed outside the training
       range (a fresh location).
     * ``n_vehicles`` / ``n_pedestrians``: density (defaults: urban 40 / 40, highway 24 / 0).
-    * ``render_mode="rgb_array"``: the camera with its boxes beside a top-down map.
+    * ``render_mode="rgb_array"``: ``render()`` returns the camera with its boxes beside a
+      top-down map (:meth:`debug_view`). ``render_mode="human"``: the same view in a pygame window
+      (:mod:`ocdrive_env.viewer`), drawn by every ``reset`` and ``step`` at the env's frame rate
+      (``metadata["render_fps"]``, 12 Hz: the episode runs in real time) and by ``render()``,
+      which returns ``None``; ``close()`` closes the window, and so does its close button (the env
+      drives on without one). A machine without a display is refused when the env is made, in
+      one :class:`~ocdrive_env.errors.OCDriveError` line.
     * ``detector``: a :class:`~ocdrive_env.sensors.detector.DetectorConfig` for ``boxes="noisy"``.
 
     highway-env's configuration habit works too, with the same keys (:data:`ENV_OPTIONS`):
@@ -180,7 +186,7 @@ class OCDriveEnv(gym.Env):
     * v0: initial release.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": FRAME_HZ}
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": FRAME_HZ}
 
     def __init__(self, scene: str = "urban", *, location: str | int | None = _UNSET, boxes: str = _UNSET,
                  action_mode: str = _UNSET, image_size: tuple[int, int] = _UNSET, n_vehicles: int | None = _UNSET,
@@ -211,6 +217,12 @@ class OCDriveEnv(gym.Env):
         self._last_boxes = None
         self._noisy = None
         self._needs_reset = True
+        self._viewer = None
+        if self.render_mode == "human":           # a headless machine is refused now, in one line
+            from .viewer import Viewer
+
+            self._viewer = Viewer(f"OCDrive {scene}", fps=self.metadata["render_fps"], what="render_mode='human'",
+                                  instead="use render_mode='rgb_array' for the view as arrays")
 
     @property
     def config(self) -> dict[str, Any]:
@@ -275,7 +287,9 @@ class OCDriveEnv(gym.Env):
             self._expert = self._expert or Expert()
             self._expert.reset(self, seed=episode_seed ^ 0xE)
         obs = self._observe()
-        return obs, self._info()
+        info = self._info()
+        self._show(new_frame=True)
+        return obs, info
 
     def step(self, action):
         self._require_reset("step()")
@@ -285,13 +299,31 @@ class OCDriveEnv(gym.Env):
         reward = step_reward(ev.progress_m, ev.new_collision, ev.offroad, self.world_config.dt)
         terminated = self.terminate_on_collision and ev.collision != NO_COLLISION
         truncated = self.world.time_s >= self.episode_s - 1e-9
-        return obs, float(reward), bool(terminated), bool(truncated), self._info()
+        info = self._info()
+        self._show(new_frame=True)
+        return obs, float(reward), bool(terminated), bool(truncated), info
 
     def render(self):
+        """``rgb_array``: :meth:`debug_view`; ``human``: draws it in the window (``reset`` and
+        ``step`` already do) and returns ``None``; no render mode: ``None``."""
         self._require_reset("render()")
+        if self.render_mode == "human":
+            self._show(new_frame=False)
+            return None
         if self.render_mode != "rgb_array":
             return None
         return self.debug_view()
+
+    def close(self) -> None:
+        """Close the window of ``render_mode="human"`` (nothing else holds resources)."""
+        if self._viewer is not None:
+            self._viewer.close()
+
+    def _show(self, new_frame: bool) -> None:
+        """Draw :meth:`debug_view` in the ``human`` window, if there is one still open; a new
+        frame waits for its turn at ``render_fps``, the same frame drawn again does not."""
+        if self._viewer is not None and not self._viewer.closed:
+            self._viewer.show(self.debug_view(), wait=new_frame)
 
     def separate_collision(self, observe: bool = True):
         """Separate the bodies in contact with the ego (and put an ego that is off the road or
@@ -437,21 +469,28 @@ class OCDriveEnv(gym.Env):
                 **relevance_info(self._expert.last.relevant, f.box_ids, f.boxes, MAX_BOXES)}
 
     def debug_view(self, scale: int = 3) -> np.ndarray:
-        """The camera (scaled up) with its boxes, beside a top-down map around the ego."""
+        """The camera (scaled up) with its boxes, beside a top-down map around the ego
+        (:meth:`top_down`, as high as the camera)."""
         self._require_reset("debug_view()")
-        if self._map is None:
-            self._map = TopDownMap(self.world.scene, px_per_m=3.0)
         boxes, mask, cls, score = self._last_boxes
         real = mask.astype(bool)
         img = draw_boxes(self._last_frame.image, boxes[real], cls[real],
                          score[real] if self.boxes_mode == "noisy" else None, scale=scale)
         H = img.shape[0]
-        top = self._map.draw(self.world.agents(), self.world.ego_corners(), center=self.world.ego.xy, size_px=(H, H),
-                             stop_lines=signal_bars(self.world))
+        top = self.top_down(H)
         e = self.world.ego
         txt = f"{self.world.location.name}  {e.speed * 3.6:4.1f} km/h  {self.world.time_of_day_h:4.1f} h"
         cv2.putText(img, txt, (4, H - 6), cv2.FONT_HERSHEY_PLAIN, 0.9, (255, 255, 255), 1)
         return np.concatenate([img, top], axis=1)
+
+    def top_down(self, size_px: int) -> np.ndarray:
+        """``uint8 [size_px, size_px, 3]``: the top-down map around the ego (3 px a metre; the
+        ego red, vehicles, pedestrians, lights and the stop lines in their light's colour)."""
+        self._require_reset("top_down()")
+        if self._map is None:
+            self._map = TopDownMap(self.world.scene, px_per_m=3.0)
+        return self._map.draw(self.world.agents(), self.world.ego_corners(), center=self.world.ego.xy,
+                              size_px=(int(size_px), int(size_px)), stop_lines=signal_bars(self.world))
 
 
 BOX_CLASS_MAX = len(KIND_NAMES) - 1
