@@ -28,7 +28,10 @@ the single-process run, unchanged.
   are found before the process group starts; rank 0 says them and the other ranks leave
   quietly with the same exit code (:func:`quiet_unless_main`). The process group has a
   timeout (``--dist-timeout``), so a rank that dies unseen (another machine) does not keep the
-  others waiting forever; on one machine torchrun stops the others at once.
+  others waiting forever; on one machine torchrun stops the others at once. A rank whose
+  collective fails because another rank is gone (killed, out of memory) says so in one line
+  (:func:`joined`, :func:`lost_peer`) instead of gloo's or nccl's traceback; the last resume
+  state is kept, so ``--resume`` goes on from it.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ import argparse
 import contextlib
 import datetime
 import os
+import re
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Mapping, TypeVar
 
@@ -137,10 +141,30 @@ def check_batch_size(batch_size: int, world: World | None) -> None:
                          f"global batch: give a multiple of {world.size}, e.g. {hint}")
 
 
+_PEER_GONE = ("Connection closed by peer", "Connection reset by peer", "Broken pipe", "gloo/transport")
+"""What the message of a gloo collective that lost another rank says (a plain RuntimeError; nccl's
+errors are :class:`torch.distributed.DistBackendError`)."""
+
+
+def lost_peer(exc: BaseException) -> bool:
+    """Whether ``exc``, raised by a collective, says another rank is gone or did not answer."""
+    import torch.distributed as dist
+
+    return isinstance(exc, dist.DistError) or (isinstance(exc, RuntimeError)
+                                                and any(word in str(exc) for word in _PEER_GONE))
+
+
+def _peer_line(exc: BaseException) -> str:
+    """The gist of a collective's error: its first sentence, without the source location."""
+    text = re.sub(r"^\[[^\]]*\]\s*", "", (str(exc).strip().splitlines() or [type(exc).__name__])[0])
+    return text.split(". ")[0].rstrip(".")
+
+
 @contextlib.contextmanager
 def joined(world: World | None, timeout_s: float = DEFAULT_TIMEOUT_S) -> Iterator[None]:
     """The process group of ``world`` for the ``with`` block (nothing for None): every
-    collective fails after ``timeout_s`` seconds of waiting for a rank."""
+    collective fails after ``timeout_s`` seconds of waiting for a rank. A collective that fails
+    because another rank is gone (:func:`lost_peer`) is :class:`TrainError`, one line."""
     if world is None:
         yield
         return
@@ -157,8 +181,15 @@ def joined(world: World | None, timeout_s: float = DEFAULT_TIMEOUT_S) -> Iterato
                          f"({first}); check torchrun's --rdzv_endpoint and that every machine started") from None
     try:
         yield
+    except (RuntimeError, dist.DistError) as exc:
+        if not lost_peer(exc):
+            raise
+        raise TrainError(f"rank {world.rank} lost the other torchrun process(es) ({_peer_line(exc)}; one was "
+                         "killed or ran out of memory?); the last checkpoint is kept: run the same command with "
+                         "--resume to go on from it") from None
     finally:
-        dist.destroy_process_group()
+        with contextlib.suppress(RuntimeError):       # the group of a lost rank may not come down cleanly
+            dist.destroy_process_group()
 
 
 def on_main(world: World | None, fn: Callable[[], T], share: bool = True) -> T | None:
@@ -273,5 +304,5 @@ def silence_usage_errors(parser: argparse.ArgumentParser) -> None:
 
 
 __all__ = ["ENV_VARS", "DEFAULT_TIMEOUT_S", "PeerError", "World", "env_rank", "world_from_env", "check_batch_size",
-           "joined", "on_main", "check_same", "all_sum", "shard_loss", "wrap", "quiet_unless_main",
+           "lost_peer", "joined", "on_main", "check_same", "all_sum", "shard_loss", "wrap", "quiet_unless_main",
            "silence_usage_errors"]

@@ -1,8 +1,9 @@
 """Fault injection for training and checkpoints, with real processes and real bytes: ``kill -9``
 of ``python -m ocdrive_agents.train`` at seeded random moments then ``--resume`` (the same
-weights and logs as an uninterrupted run), two runs into one ``--out``, ``--overwrite`` of what is
-not a run, unwritable and damaged paths, damaged and NaN checkpoints. Every case recovers exactly
-or stops with one line, a non-zero exit code, and nothing already written lost."""
+weights and logs as an uninterrupted run), one torchrun rank killed, two runs into one ``--out``,
+``--overwrite`` of what is not a run, unwritable and damaged paths, damaged and NaN checkpoints.
+Every case recovers exactly or stops with one line, a non-zero exit code, and nothing already
+written lost."""
 
 import csv
 import hashlib
@@ -22,6 +23,7 @@ from safetensors.torch import load_file, save_file
 
 from ocdrive_agents.policies import CheckpointError, build_model, load_checkpoint, save_checkpoint
 from ocdrive_agents.training.train import main
+from processes import cmdline, descendants, environ, wait_for  # tests/faults/processes.py
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -138,6 +140,40 @@ def test_kill9_at_random_moments_resumes_to_the_uninterrupted_run(data, full, tm
     assert done.returncode == 0, done.stderr
     assert kills >= 3
     assert_same_run(full, out)
+
+
+def test_a_killed_torchrun_rank_leaves_the_other_one_line_and_resume_finishes(data, tmp_path):
+    """``kill -9`` of rank 1 mid-epoch: rank 0 says in one line that it lost it (gloo's traceback
+    before), and ``--resume`` under torchrun logs every step once to the end."""
+    out = tmp_path / "ddp"
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                "-m", "ocdrive_agents.train", "--data", str(data), "--out", str(out), *RUN, "--epochs", "10"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(torchrun, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        assert wait_for(lambda: stamp(out / STATE), 120, proc), "no resume state was saved"
+        rank1 = [k for k in descendants(proc.pid)
+                 if b"ocdrive_agents.train" in cmdline(k) and environ(k).get("RANK") == "1"]
+        assert len(rank1) == 1, rank1
+        os.kill(rank1[0], signal.SIGKILL)
+        _, stderr = proc.communicate(timeout=120)           # the hang guard
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode != 0 and not (out / "train.json").exists(), stderr[-3000:]
+    assert "ocdrive_agents/" not in stderr, stderr[-3000:]           # no traceback of ours (torchrun adds its report)
+    ours = [line for line in stderr.splitlines() if line.startswith(("error:", "interrupted"))]
+    assert len(ours) == 1 and "--resume" in ours[0], stderr[-3000:]
+    # rank 0 says it lost rank 1 (or that it was stopped, when torchrun's SIGTERM comes first)
+    assert "lost the other torchrun process" in ours[0] or ours[0].startswith("interrupted"), ours
+    done = subprocess.run(torchrun + ["--resume"], cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    _, rows = metrics_rows(out)
+    steps = [int(r[1]) for r in rows if r[2] == "train"]
+    last = json.loads((out / "train.json").read_text())["history"][-1]["step"]
+    assert steps == list(range(1, last + 1)), steps                   # every step once, to the end
 
 
 def test_two_runs_into_one_out_the_second_gets_one_line(data, tmp_path):
