@@ -20,7 +20,7 @@ from pathlib import Path
 from ocdrive_agents import console
 from ocdrive_agents.cli import Parser, UsageError, run_main
 from ocdrive_agents.evaluation.paired import paired_difference, start_table
-from ocdrive_agents.files import write_json
+from ocdrive_agents.files import atomic_write_text, write_json
 
 
 
@@ -78,10 +78,12 @@ def _fmt(v, spec: str) -> str:
     return "n/a" if v is None else format(v, spec)
 
 
-def print_table(result: dict) -> None:
+def print_table(result: dict, names: dict[str, str] | None = None) -> None:
+    names = names or {}
     for scene, rows in result.items():
         print(f"{scene}:")
-        for name, r in rows.items():
+        for folder, r in rows.items():
+            name = names.get(folder, folder)
             if r is None:
                 print(f"  {name}: no rollouts here")
                 continue
@@ -94,19 +96,55 @@ def print_table(result: dict) -> None:
                   f"vs reference {vs}")
 
 
+def markdown(result: dict, names: dict[str, str] | None = None) -> str:
+    """The figures as a Markdown table, one line per (scene, evaluation); ``names`` maps a folder
+    to the label its line shows (default: the folder)."""
+    names = names or {}
+    lines = ["| scene | agent | km | m between interventions | interventions /100 m | vs reference (paired) "
+             "| collision / stuck / off-road | m/min | of the expert's m/min |", "|---|---|---|---|---|---|---|---|---|"]
+    for scene, rows in result.items():
+        for name, r in rows.items():
+            if r is None:
+                continue
+            d, c = r["vs_reference"], r["by_cause"]
+            vs = "reference" if d is None else f"{d['mean']:+.2f} [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}]"
+            prog = "" if r["progress_vs_expert"] is None else f"{r['progress_vs_expert']:.0%}"
+            lines.append(f"| {scene} | {names.get(name, name)} | {r['km']:.2f} | {_fmt(r['m_between'], '.0f')} | "
+                         f"{_fmt(r['per_100m'], '.2f')} | {vs} | {c.get('collision', 0)} / {c.get('stuck', 0)} / "
+                         f"{c.get('offroad', 0)} | {r['m_per_min']:.0f} | {prog} |")
+    return "\n".join(lines) + "\n"
+
+
+def _labelled(items: list[str]) -> tuple[list[Path], dict[str, str]]:
+    """``LABEL=FOLDER`` or ``FOLDER`` arguments -> the folders and their labels."""
+    folders, names = [], {}
+    for item in items:
+        label, sep, folder = item.partition("=")
+        path = Path(folder if sep else item)
+        folders.append(path)
+        if sep:
+            names[str(path)] = label
+    return folders, names
+
+
 def run(args: argparse.Namespace) -> int:
-    result = compare(args.folders, args.expert)
-    print_table(result)
+    folders, names = _labelled(args.folders)
+    result = compare(folders, args.expert)
+    print_table(result, names)
     if args.json is not None:
         write_json(args.json, result, indent=1)
+    if args.md is not None:
+        atomic_write_text(args.md, markdown(result, names))
     return 0
 
 
 def build_parser() -> Parser:
     ap = Parser(prog="python -m experiments.compare", description=__doc__.split("\n\n")[0])
-    ap.add_argument("folders", nargs="+", type=Path, help="evaluation folders; the first is the reference")
+    ap.add_argument("folders", nargs="+", help="evaluation folders, each optionally as LABEL=FOLDER; the first is "
+                                               "the reference")
     ap.add_argument("--expert", type=Path, default=None, help="the expert's evaluation on the same starts (progress)")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
+    ap.add_argument("--md", type=Path, default=None, help="also write them as a Markdown table to this file")
     console.add_verbosity(ap)
     return ap
 

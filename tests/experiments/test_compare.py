@@ -44,9 +44,11 @@ def test_paired_difference_is_the_records_own(evaluations, tmp_path):
     assert d["ci_low"] <= d["mean"] <= d["ci_high"]
     assert ex["progress_vs_expert"] == pytest.approx(1.0)
     assert st["progress_vs_expert"] == pytest.approx(st["m_per_min"] / ex["m_per_min"])
-    assert compare.main([str(evaluations["expert"]), str(evaluations["straight"]), "--json", str(tmp_path / "c.json"),
-                         "-q"]) == 0
+    assert compare.main([str(evaluations["expert"]), f"constant={evaluations['straight']}", "--json",
+                         str(tmp_path / "c.json"), "--md", str(tmp_path / "c.md"), "-q"]) == 0
     assert json.loads((tmp_path / "c.json").read_text())["urban"][str(evaluations["straight"])]["interventions"] == n
+    line = [x for x in (tmp_path / "c.md").read_text().splitlines() if "| constant |" in x]
+    assert len(line) == 1 and f"| {100 * n / m:.2f} |" in line[0] and f"{d['mean']:+.2f} [" in line[0]
 
 
 def test_paired_difference_needs_shared_starts_and_metres():
