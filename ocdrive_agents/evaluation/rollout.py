@@ -278,7 +278,7 @@ def _relocate(job: RolloutJob, folder: Path) -> RolloutJob:
 def _n_workers(workers: int, n_jobs: int, pool) -> int:
     """How many processes drive the rollouts (1: this one)."""
     if pool is not None and n_jobs:
-        return getattr(pool, "_processes", workers)
+        return getattr(pool, "processes", workers)
     return min(workers, n_jobs) if workers > 1 and n_jobs > 1 else 1
 
 
