@@ -28,10 +28,20 @@ def top_k_mask(ranking: torch.Tensor, mask: torch.Tensor, k: int) -> tuple[torch
 
     Returns ``order [B, k']`` (box indices, best first; k' = min(k, K)), ``valid [B, k']`` (the
     slot holds a real box; false for frames with fewer than k boxes) and ``kept [B, K]`` bool.
+    Equal rankings go to the lower index: ``torch.topk`` leaves their order unspecified (and
+    ONNX's ``TopK`` takes the lower index), while the heuristic head's box areas tie on the pixel
+    grid and an exported file must keep the boxes the policy keeps. Each box's place is counted
+    (the boxes ranked above it, or equal with a lower index: a permutation of ``0..K-1``), and
+    ``order`` is the first k' places.
     """
-    k_eff = min(k, ranking.shape[1])
+    B, K = ranking.shape
+    k_eff = min(k, K)
     ranked = ranking.masked_fill(~mask, float("-inf"))
-    order = torch.topk(ranked, k_eff, dim=1, sorted=True).indices
+    index = torch.arange(K, device=ranking.device)
+    other, this = ranked[:, None, :], ranked[:, :, None]                 # [B, K (this box), K (the other)]
+    above = (other > this) | ((other == this) & (index[None, :] < index[:, None]))
+    place = above.sum(dim=2)                                              # [B, K], 0 = the best
+    order = torch.zeros_like(place).scatter(1, place, index.expand(B, K))[:, :k_eff]
     valid = mask.gather(1, order)
     kept = torch.zeros_like(mask).scatter(1, order, valid)
     return order, valid, kept

@@ -15,6 +15,7 @@ from ocdrive_agents.policies import (HEADS, MODEL_NAMES, OBJECT_MODELS, SELECTOR
                                     ModelConfig, ModelError, OCDrivePolicy, benchmark, build_model, fast_roi_align,
                                     load_checkpoint, masked_softmax, save_checkpoint, synthetic_batch)
 from ocdrive_agents.policies.heads import ObjectHead, SelectorHead
+from ocdrive_agents.policies.ops import top_k_mask
 from ocdrive_env.errors import OCDriveError
 
 H, W = 96, 160
@@ -245,6 +246,25 @@ def test_heuristic_keeps_the_largest_boxes():
     out = model(image, boxes, mask)
     assert out.kept[0, :3].all() and not out.kept[0, 3:].any()
     assert torch.allclose(out.weights[0, :3], torch.full((3,), 1 / 3))
+    # equal areas (boxes on the pixel grid tie): the lower rows, in every batch position and export
+    boxes, mask = _boxes([[2 + 12 * i, 2, 12 + 12 * i, 12] for i in range(8)])
+    out = model(image, boxes, mask)
+    assert torch.nonzero(out.kept[0])[:, 0].tolist() == [0, 1, 2, 3, 4]
+
+
+def test_top_k_breaks_ties_by_the_lower_index():
+    g = _gen()
+    ranking = torch.randint(0, 4, (64, 32), generator=g).float()        # many ties
+    ranking[:, 7] = float("inf")
+    mask = torch.rand(64, 32, generator=g) > 0.3
+    order, valid, kept = top_k_mask(ranking, mask, 6)
+    for b in range(64):
+        want = sorted(range(32), key=lambda i: (-(ranking[b, i] if mask[b, i] else float("-inf")), i))[:6]
+        assert order[b].tolist() == want and valid[b].tolist() == mask[b, want].tolist()
+        assert kept[b].tolist() == [i in want and bool(mask[b, i]) for i in range(32)]
+    distinct = torch.randn(64, 32, generator=g)                         # no ties: torch.topk's choice
+    assert torch.equal(top_k_mask(distinct, mask, 6)[0],
+                       torch.topk(distinct.masked_fill(~mask, float("-inf")), 6, dim=1).indices)
 
 
 # --------------------------------------------------------------------------------------------
