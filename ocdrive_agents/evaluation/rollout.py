@@ -435,6 +435,10 @@ def _parser() -> Parser:
                     help="delete the rollouts of another evaluation found in --out (another model, checkpoint, box "
                          "stream, protocol or seed) and drive them again; nothing else is deleted")
     ap.add_argument("--video", action="store_true", help="also write a video and frames of each location's first rollout")
+    ap.add_argument("--watch", action="store_true",
+                    help="instead of an evaluation, watch rollout 0 of the first location live in a window, in this "
+                         "process, with the policy's action and selected boxes; writes nothing "
+                         "(ocdrive_agents.evaluation.watch)")
     console.add_verbosity(ap)
     backends.add_arguments(ap)
     ap.add_argument("--no-report", dest="report", action="store_false",
@@ -475,6 +479,14 @@ def _settings(args) -> tuple[str, Protocol, list[tuple[str, str]]]:
 
 def _run(args) -> int:
     model, protocol, locations = _settings(args)
+    if args.watch:
+        from ocdrive_agents.evaluation.watch import watch
+
+        if args.video:
+            raise UsageError("--watch shows one rollout in a window and writes nothing; drop --video (or --watch)")
+        watch(model, *locations[0], args.boxes, protocol.minutes, checkpoint=args.checkpoint, seed=args.seed,
+              any_boxes=args.any_boxes)
+        return 0
     out = _out(args)
     with backends.using(backends.from_args(args)):
         doc = run_evaluation(model, locations, args.boxes, protocol, out, checkpoint=args.checkpoint, seed=args.seed,
