@@ -1,5 +1,6 @@
 """``python -m ocdrive_agents.export_policy``: a trained policy as a TorchScript (or ``torch.export``)
-file that runs with torch and torchvision alone.
+file that runs with torch and torchvision alone, or (``--format onnx``) as an ONNX file that runs
+with onnxruntime alone (docs/onnx.md).
 
 The code lives in :mod:`ocdrive_agents.policies.export`; this module is the command.
 """

@@ -1,5 +1,6 @@
 """A trained policy as one file that runs without the training code:
-``python -m ocdrive_agents.export_policy --checkpoint runs/urban-sparse-gt --format torchscript --out sparse.pt``.
+``python -m ocdrive_agents.export_policy --checkpoint runs/urban-sparse-gt --format torchscript --out sparse.pt``
+(or ``--format onnx --out sparse.onnx``, for onnxruntime alone).
 
 ``torch.jit.trace`` and ``torch.export`` fail on :class:`~ocdrive_agents.policies.policy.OCDrivePolicy`
 itself: its object heads gather the *real* boxes of a batch before RoIAlign, a shape that depends
@@ -36,9 +37,14 @@ Formats: ``torchscript`` (``torch.jit.trace``; load with ``torch.jit.load``) and
 ``exported-program`` (``torch.export``; load with ``torch.export.load(...).module()``). Both
 record the metadata (:data:`METADATA_FILE`, JSON: model, image size, K, action names, inputs) and
 need ``import torchvision`` before loading (RoIAlign is torchvision's registered operator
-``torchvision::roi_align``); nothing of this package is needed. ``onnx`` is refused (not
-implemented: the install this was written on had no ``onnx`` package to build or check such a
-file with). Every export is read back and compared with the Python policy on frames with 0, 1,
+``torchvision::roi_align``); nothing of this package is needed. ``onnx`` (opset 18, through
+torch's ``torch.export``-based exporter; needs ``pip install -e ".[onnx]"``) runs in onnxruntime
+with neither torch nor this package; it takes the same inputs but a ``uint8`` ``box_mask`` only,
+records the metadata as its ``ocdrive.json`` metadata entry, and refuses the same bad inputs in
+onnxruntime: shapes and dtypes by onnxruntime's own input checks, NaN boxes and the command's
+range by checks built into the graph (:mod:`ocdrive_agents.policies.onnx_file` says how, and
+what a runtime other than onnxruntime may not refuse; ``docs/onnx.md`` drives the env with it).
+Every export is read back and compared with the Python policy on frames with 0, 1,
 some and K boxes, and shown bad inputs that it must refuse, before it is renamed into place. A checkpoint executed with ``drop_top`` (the
 counterfactual ablation's copy, :func:`~ocdrive_agents.policies.checkpoint.with_drop_top`) is
 refused: its second pass without the top boxes is not part of the exported graph.
@@ -48,7 +54,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import importlib.util
 import io
 import json
 import os
@@ -251,8 +256,14 @@ def _exported_program_bytes(module: FixedShapePolicy, example: tuple[torch.Tenso
     return buffer.getvalue()
 
 
+def _onnx_bytes(module: FixedShapePolicy, example: tuple[torch.Tensor, ...], meta: str) -> bytes:
+    from ocdrive_agents.policies.onnx_file import onnx_bytes
+
+    return onnx_bytes(module, example, meta)
+
+
 WRITERS: dict[str, Callable[[FixedShapePolicy, tuple[torch.Tensor, ...], str], bytes]] = {
-    "torchscript": _torchscript_bytes, "exported-program": _exported_program_bytes}
+    "torchscript": _torchscript_bytes, "exported-program": _exported_program_bytes, "onnx": _onnx_bytes}
 """Each format's file, as bytes (so that a path's suffix, or a folder that cannot be written, is
 the file system's business: an ``OSError``)."""
 
@@ -276,9 +287,12 @@ def export_policy(policy: OCDrivePolicy, out: str | os.PathLike, export_format: 
     if any(p.device.type != "cpu" for p in policy.parameters()):
         raise ExportError("export a policy on the CPU (policy.cpu()); the exported file is traced and checked there")
     if export_format == "onnx":
-        why = ("this install has no onnx package to write and check ONNX files with"
-               if importlib.util.find_spec("onnx") is None else "ONNX export is not implemented yet")
-        raise ExportError(f"--format onnx is not available: {why}; use --format torchscript or exported-program")
+        from ocdrive_agents.policies.onnx_file import missing_packages
+
+        missing = missing_packages()
+        if missing:
+            raise ExportError(f"--format onnx needs the onnx extra (pip install -e \".[onnx]\"); this install has no "
+                              f"{', '.join(missing)}; or use --format torchscript or exported-program")
     meta = metadata(policy, export_format, layout, checkpoint)
     example = check_inputs(policy, layout, counts=(3, 5), seed=1)   # the batch size stays free
     checks = check_inputs(policy, layout)
@@ -368,7 +382,8 @@ def check_refusals(policy: OCDrivePolicy, exported: Callable[..., torch.Tensor],
 # ------------------------------------------------------------------------------ reading
 def load_exported(path: str | os.PathLike) -> tuple[Callable[..., torch.Tensor], dict[str, Any]]:
     """An exported file as ``(module, metadata)``: ``module(image, boxes, box_mask, speed, command) ->
-    logits``. What a deployment needs is only this much (torch and torchvision)::
+    logits`` (an ``.onnx`` file: an :class:`~ocdrive_agents.policies.onnx_file.OnnxPolicy` in
+    onnxruntime). What a deployment needs is only this much (torch and torchvision)::
 
         import json, torch, torchvision          # torchvision registers roi_align
         extra = {"ocdrive.json": ""}
@@ -377,6 +392,8 @@ def load_exported(path: str | os.PathLike) -> tuple[Callable[..., torch.Tensor],
     """
     path = Path(path)
     kind = exported_kind(path)
+    if kind == "onnx":
+        return _load_onnx(path)
     extra = {METADATA_FILE: ""}
     try:
         if kind == "torchscript":
@@ -389,9 +406,28 @@ def load_exported(path: str | os.PathLike) -> tuple[Callable[..., torch.Tensor],
         raise ExportError(f"{str(path)!r} is a damaged {kind} file ({type(exc).__name__}: {first[:200]})") from None
 
 
+def _load_onnx(path: Path) -> tuple[Callable[..., torch.Tensor], dict[str, Any]]:
+    """An ``.onnx`` export as ``(OnnxPolicy, metadata)`` (:func:`load_exported`)."""
+    from ocdrive_agents.policies.onnx_file import OnnxPolicy, missing_packages, read_metadata
+
+    if missing_packages(("onnxruntime",)):
+        raise ExportError(f"{str(path)!r} is an ONNX file; running it needs onnxruntime (pip install -e \".[onnx]\")")
+    try:
+        return OnnxPolicy(path), read_metadata(path)
+    except Exception as exc:  # onnxruntime's own errors on a file it cannot load
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        raise ExportError(f"{str(path)!r} is a damaged onnx file ({type(exc).__name__}: {first[:200]})") from None
+
+
 def exported_kind(path: str | os.PathLike) -> str:
-    """``"torchscript"`` or ``"exported-program"``: what an exported file is, from its zip members;
-    :class:`ExportError` for a file that is neither."""
+    """``"torchscript"``, ``"exported-program"`` (zip archives, told apart by their members) or
+    ``"onnx"`` (an ONNX model holding the metadata entry; known where the ``onnx`` package is
+    installed); :class:`ExportError` for a file that is none of them."""
+    if Path(path).is_file() and not zipfile.is_zipfile(path):
+        from ocdrive_agents.policies.onnx_file import read_metadata
+
+        if read_metadata(path) is not None:
+            return "onnx"
     try:
         with zipfile.ZipFile(path) as archive:
             names = archive.namelist()
@@ -412,6 +448,7 @@ def build_parser() -> Parser:
                     help="a checkpoint directory (ocdrive_agents.train --out, or ocdrive_agents/checkpoints/...)")
     ap.add_argument("--format", default="torchscript", choices=tuple(EXPORT_FORMATS),
                     help="torchscript (torch.jit.load), exported-program (torch.export.load) or onnx "
+                         "(onnxruntime alone, no torch; needs pip install -e \".[onnx]\"; see docs/onnx.md) "
                          "(default: torchscript)")
     ap.add_argument("--out", required=True, type=Path, metavar="FILE", help="the file to write (replaced if it exists)")
     ap.add_argument("--image", default="hwc", choices=tuple(IMAGE_LAYOUTS),

@@ -230,7 +230,7 @@ def _one_line_error(capsys, argv: list[str], code: int) -> str:
     return err
 
 
-def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys):
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, monkeypatch):
     ckpt = save_checkpoint(tmp_path / "ckpt", _tiny("sparse"))
     out = tmp_path / "out.pt"
     base = ["--checkpoint", str(ckpt), "--out", str(out)]
@@ -241,7 +241,10 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys):
     (broken / "config.json").write_text("{not json")
     assert "not valid JSON" in _one_line_error(capsys, ["--checkpoint", str(broken), "--out", str(out)], 1)
     assert "invalid choice" in _one_line_error(capsys, base + ["--format", "tflite"], 2)
-    assert "onnx" in _one_line_error(capsys, base + ["--format", "onnx"], 1)
+    import ocdrive_agents.policies.onnx_file as onnx_file                 # an install without the onnx extra
+    monkeypatch.setattr(onnx_file, "missing_packages", lambda names=(): ["onnxscript"])
+    assert "needs the onnx extra" in _one_line_error(capsys, base + ["--format", "onnx"], 1)
+    monkeypatch.undo()
     assert "is a directory" in _one_line_error(capsys, ["--checkpoint", str(ckpt), "--out", str(tmp_path)], 2)
     dropped = with_drop_top(ckpt, 2, tmp_path / "dropped")
     assert "drop_top=2" in _one_line_error(capsys, ["--checkpoint", str(dropped), "--out", str(out)], 1)
