@@ -26,7 +26,8 @@ code) is noticed at once, not waited for forever as ``multiprocessing.Pool`` doe
 again, once, in a new worker (the package's tasks are pure and seeded, so the result is the same),
 with one warning line that says so. A task that loses a worker a second time stops the run with
 one line (:class:`WorkerError`). Nothing is shared between the workers (no queue lock a killed
-worker could leave held), so the others drive on undisturbed.
+worker could leave held), so the others drive on undisturbed. A task may tell the parent how far
+it has got while it runs (:func:`report`, over the same pipe: a progress bar by frame, say).
 """
 
 from __future__ import annotations
@@ -63,7 +64,12 @@ _PR_SET_PDEATHSIG = 1
 
 
 class WorkerError(OCDriveError):
-    """A worker process died while running a task that had already lost a worker once."""
+    """A worker process died while running a task that had already lost a worker once (made by
+    :func:`lost_again`, whose arguments it keeps as ``what``, ``n_done`` and ``n_jobs``)."""
+
+    what: str = "a worker process died"
+    n_done: int = 0
+    n_jobs: int = 0
 
 
 def retrying(what: str) -> str:
@@ -71,12 +77,13 @@ def retrying(what: str) -> str:
     return f"{what} running a task; running it again in a new worker (tasks are seeded: the same result)"
 
 
-def lost_again(what: str, n_done: int, n_jobs: int) -> WorkerError:
+def lost_again(what: str, n_done: int, n_jobs: int, rerun: str = "run the command again") -> WorkerError:
     """The one-line error for a task whose worker died again after its retry (``what`` as for
-    :func:`retrying`)."""
-    return WorkerError(f"{what} running a task that had already lost a worker (out of memory?); stopped with "
-                       f"{n_done} of {n_jobs} task(s) finished: fix the cause and run the command again (what it "
-                       "finished is kept)")
+    :func:`retrying`; ``rerun``: how to go on, for a command whose plain rerun is not it)."""
+    exc = WorkerError(f"{what} running a task that had already lost a worker (out of memory?); stopped with "
+                      f"{n_done} of {n_jobs} task(s) finished: fix the cause and {rerun} (what it finished is kept)")
+    exc.what, exc.n_done, exc.n_jobs = what, n_done, n_jobs
+    return exc
 
 
 def context() -> mp.context.BaseContext:
@@ -168,6 +175,25 @@ def _failure(exc: BaseException) -> tuple[str, BaseException, str]:
     return "error", portable(exc), traceback.format_exc()
 
 
+_TASK_CONN: list = [None]
+"""The pipe to the parent while this worker of :class:`WorkerPool` runs a task (else None)."""
+
+
+def report(message: Any) -> None:
+    """From a task that a :class:`WorkerPool` worker runs: send ``message`` (anything that pickles,
+    not None) to the parent at once, where the ``progress`` callback of
+    :meth:`WorkerPool.imap_unordered` gets it while the task runs. A no-op anywhere else (a task
+    run in the calling process, or by Ray). A worker whose parent is gone, or stopped it, exits
+    here at once and quietly (as :func:`watch_parent` makes it)."""
+    conn = _TASK_CONN[0]
+    if conn is None:
+        return
+    try:
+        conn.send(("progress", message))
+    except (OSError, EOFError):           # BrokenPipeError: the parent is gone or closed this worker's pipe
+        os._exit(0)
+
+
 def _serve(conn, parent: int, initializer: Callable[..., Any] | None, initargs: Sequence[Any]) -> None:
     """A worker of :class:`WorkerPool`: run ``(fn, job)`` tasks from ``conn`` until ``None`` (or the
     pipe closes), answering ``("ok", fn(job))`` or ``("error", exception, traceback)``. A failing
@@ -189,10 +215,13 @@ def _serve(conn, parent: int, initializer: Callable[..., Any] | None, initargs: 
             reply = broken
         else:
             fn, job = task
+            _TASK_CONN[0] = conn
             try:
                 reply = ("ok", fn(job))
             except BaseException as exc:  # noqa: BLE001 - everything goes back to the parent
                 reply = _failure(exc)
+            finally:
+                _TASK_CONN[0] = None
         try:
             conn.send(reply)
         except (BrokenPipeError, EOFError):
@@ -313,22 +342,30 @@ class WorkerPool:
         self.terminate()
 
     # ------------------------------------------------------------------ running tasks
-    def imap_unordered(self, fn: Callable[[Any], Any], jobs: Iterable[Any], chunksize: int = 1) -> Iterator[Any]:
+    def imap_unordered(self, fn: Callable[[Any], Any], jobs: Iterable[Any], chunksize: int = 1,
+                       progress: Callable[[int, Any], Any] | None = None) -> Iterator[Any]:
         """Yield ``fn(job)`` for every job as each finishes (``chunksize`` is accepted and ignored:
         one task at a time). A task's exception is raised here, with the worker's traceback as
-        its cause; leaving the loop early stops the tasks still running."""
-        for _, value in self._run(fn, jobs):
+        its cause; leaving the loop early stops the tasks still running.
+
+        ``progress(k, message)`` is called here, between the results, for each ``message`` that
+        the task of job ``k`` (its index in ``jobs``) sends with :func:`report`, in the order sent
+        and before its result; and with ``message`` None when that task lost its worker and
+        starts again in a new one (what it reported so far no longer counts)."""
+        for _, value in self._run(fn, jobs, progress):
             yield value
 
-    def map(self, fn: Callable[[Any], Any], jobs: Iterable[Any], chunksize: int = 1) -> list[Any]:
-        """``[fn(job) for job in jobs]``, run in the workers."""
+    def map(self, fn: Callable[[Any], Any], jobs: Iterable[Any], chunksize: int = 1,
+            progress: Callable[[int, Any], Any] | None = None) -> list[Any]:
+        """``[fn(job) for job in jobs]``, run in the workers (``progress`` as for :meth:`imap_unordered`)."""
         jobs = list(jobs)
         out: list[Any] = [None] * len(jobs)
-        for k, value in self._run(fn, jobs):
+        for k, value in self._run(fn, jobs, progress):
             out[k] = value
         return out
 
-    def _run(self, fn: Callable[[Any], Any], jobs: Iterable[Any]) -> Iterator[tuple[int, Any]]:
+    def _run(self, fn: Callable[[Any], Any], jobs: Iterable[Any],
+             progress: Callable[[int, Any], Any] | None = None) -> Iterator[tuple[int, Any]]:
         from ocdrive_agents import console
 
         todo = deque(enumerate(jobs))
@@ -353,6 +390,10 @@ class WorkerPool:
                     if w.task is not None and w.conn in ready:
                         with contextlib.suppress(EOFError, OSError):
                             reply = w.conn.recv()
+                    if reply is not None and reply[0] == "progress":
+                        if progress is not None:
+                            progress(w.task[0], reply[1])
+                        continue                         # the task runs on
                     if reply is not None:
                         (k, _), w.task = w.task, None
                         status, value, *remote = reply
@@ -375,6 +416,8 @@ class WorkerPool:
                             raise lost_again(f"worker process {pid} died ({how})", n_done, n_jobs)
                         console.get_logger("workers").warning(retrying(f"worker process {pid} died ({how})"))
                         todo.appendleft(task)
+                        if progress is not None:
+                            progress(k, None)
         finally:
             for w in [w for w in self._workers if w.task is not None]:
                 self._drop(w, signal.SIGTERM)            # cut off (Ctrl-C, an error, a consumer that left)
@@ -389,4 +432,4 @@ def start_pool(processes: int, initializer: Callable[..., Any] | None = None,
 
 
 __all__ = ["START_METHOD", "POLL_S", "RETRIES", "STOP_S", "WorkerError", "WorkerPool", "context", "watch_parent",
-           "sigint_held", "portable", "retrying", "lost_again", "start_pool"]
+           "sigint_held", "portable", "report", "retrying", "lost_again", "start_pool"]

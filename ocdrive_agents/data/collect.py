@@ -4,10 +4,13 @@ The job is a deterministic list of episodes: ``--frames`` is cut into episodes o
 ``--episode-s`` seconds (12 frames a second; the last one shorter), episode ``i`` is driven from
 the seed ``SeedSequence([--seed, i])`` at a random training location, and consecutive episodes
 are grouped into shards of a fixed size (:func:`plan_shards`, by the rule of
-:mod:`ocdrive_agents.data.plan`). Worker processes take shards
-from a queue, each reusing one environment, and write them through :class:`ShardWriter` (a
-``.tmp`` file renamed when complete). What is collected depends only on the settings, never on
-``--workers``.
+:mod:`ocdrive_agents.data.plan`). Worker processes (:func:`ocdrive_agents.workers.start_pool`)
+take the shards one at a time, each reusing one environment, and write them through
+:class:`ShardWriter` (a ``.tmp`` file renamed when complete), reporting every frame to the
+progress bar. What is collected depends only on the settings, never on ``--workers``. A shard
+whose worker dies (``kill -9``, the out-of-memory killer) is collected again, once, in a new
+worker, with one warning line (a shard is seeded: the same bytes); a second loss stops the
+collection with one line.
 
 ``manifest.json`` is written at the start with ``complete: false`` and rewritten at the end with
 the counts and ``complete: true``. An interrupted run (Ctrl-C, a kill, a crash) keeps its
@@ -24,10 +27,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import multiprocessing as mp
 import os
-import queue
-import signal
 import sys
 import time
 import traceback
@@ -194,47 +194,15 @@ def verify_kept(path: Path, plan: ShardPlan, settings: Settings) -> None:
 
 
 # ------------------------------------------------------------------------------------ workers
-def _worker(tasks, results, parent_pid: int, lock_fd: int | None) -> None:
-    """Worker process: take shards from ``tasks`` until ``None``, write them, report to ``results``."""
-    workers.watch_parent(parent_pid)                 # Ctrl-C is the main process's; die with it, even on kill -9
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)     # the main process stops workers with SIGTERM: die quietly
-    if lock_fd is not None:
-        try:
-            os.close(lock_fd)                            # the lock belongs to the main process
-        except OSError:
-            pass
-
-    def report(n: int) -> None:
-        if os.getppid() != parent_pid:                   # the main process is gone: stop at once
-            os._exit(3)
-        results.put(("progress", int(n)))
-
-    env = None
-    while True:
-        task = tasks.get()
-        if task is None:
-            return
-        plan, path, attrs = task
-        try:
-            with ShardWriter(path, attrs=attrs) as writer:
-                for spec in plan.episodes:
-                    if env is None:
-                        env = make_env(spec)
-                    writer.write(drive_episode(spec, progress=report, env=env))
-            results.put(("done", plan.index, writer.n_frames, writer.n_episodes))
-        except BaseException as exc:  # noqa: BLE001 - everything goes back to the main process
-            results.put(("error", plan.index, f"{type(exc).__name__}: {exc}", traceback.format_exc(),
-                         isinstance(exc, OCDriveError)))
-            return
-
-
 _TASK_ENV: list = [None]
 
 
 def _shard_task(task: tuple) -> tuple:
-    """One shard as a task of :func:`ocdrive_agents.backends.map_unordered` (the Ray backend):
-    drive and write it (reusing the worker's environment), returning the message
-    :func:`_worker` would send: ``("done", ...)`` or ``("error", ...)``."""
+    """One shard as a task of a worker (:class:`ocdrive_agents.workers.WorkerPool`, or Ray's,
+    :func:`ocdrive_agents.backends.map_unordered`): drive and write it, reusing the worker's
+    environment, telling the parent the frames recorded as it goes (:func:`ocdrive_agents.workers.report`:
+    the pool's workers only). Returns ``("done", index, frames, episodes)`` or, for an exception,
+    ``("error", index, line, traceback, is an OCDriveError)``."""
     plan, path, attrs = task
     try:
         with ShardWriter(path, attrs=attrs) as writer:
@@ -242,9 +210,9 @@ def _shard_task(task: tuple) -> tuple:
                 env = _TASK_ENV[0]
                 if env is None or not fits(env, spec.env_id, spec.image_size):
                     env = _TASK_ENV[0] = make_env(spec)
-                writer.write(drive_episode(spec, env=env))
+                writer.write(drive_episode(spec, progress=workers.report, env=env))
         return ("done", plan.index, writer.n_frames, writer.n_episodes)
-    except Exception as exc:  # noqa: BLE001 - reported as the local workers report it
+    except Exception as exc:  # noqa: BLE001 - raised in the main process as one line (_handle)
         return ("error", plan.index, f"{type(exc).__name__}: {exc}", traceback.format_exc(),
                 isinstance(exc, OCDriveError))
 
@@ -283,69 +251,42 @@ def _run_ray(todo: list[ShardPlan], out: Path, settings: Settings, n_workers: in
         _handle(msg, bar, remaining, len(todo))
 
 
-def _mp_context():
-    # fork is cheap (no re-import per worker) and safe here: the main process starts its workers
-    # before it has any thread or open HDF5 file. Elsewhere, spawn.
-    if sys.platform.startswith("linux"):
-        return mp.get_context("fork")
-    return mp.get_context("spawn")
+def _run_pool(todo: list[ShardPlan], out: Path, settings: Settings, n_workers: int, bar) -> None:
+    """The shards of ``todo`` in this machine's worker processes (:func:`ocdrive_agents.workers.start_pool`),
+    the bar moved by every frame they report; a shard whose worker dies is collected again, once,
+    in a new worker (:class:`~ocdrive_agents.workers.WorkerPool`)."""
+    tasks = [(plan, str(out / plan.file), shard_attrs(settings, plan)) for plan in todo]
+    remaining = {plan.index for plan in todo}
+    shown = [0] * len(todo)                 # the frames of each shard's attempt now on the bar
 
+    def progress(k: int, frames: int | None) -> None:
+        if frames is None:                  # its worker died: the shard starts again from its first frame
+            frames = -shown[k]
+        shown[k] += frames
+        bar.update(frames)
 
-class _Interrupted(Exception):
-    pass
+    with workers.start_pool(max(1, min(n_workers, len(todo)))) as pool:
+        for msg in pool.imap_unordered(_shard_task, tasks, progress=progress):
+            _handle(msg, bar, remaining, len(todo))
 
 
 def _run_workers(todo: list[ShardPlan], out: Path, settings: Settings, n_workers: int, total_frames: int,
-                 done_frames: int, lock_fd: int | None, quiet: bool = False,
-                 backend: backends.Backend | None = None) -> None:
+                 done_frames: int, quiet: bool = False, backend: backends.Backend | None = None) -> None:
+    """Collect the shards of ``todo`` on ``backend`` with one progress bar (by frame) of the whole
+    collection. A shard that loses its worker twice stops the collection with one line
+    (:class:`~ocdrive_agents.workers.WorkerError`, saying to rerun with ``--resume``)."""
     from tqdm import tqdm
 
     backend = backend or backends.current()
-    if backend.is_ray:
+    try:
         with tqdm(total=total_frames, initial=done_frames, unit="frame", desc=f"collect {ENV_SCENES[settings.env_id]}",
                   dynamic_ncols=True, smoothing=0.05, mininterval=0.5, file=sys.stderr, disable=quiet) as bar:
-            _run_ray(todo, out, settings, n_workers, bar, backend)
-        return
-    ctx = _mp_context()
-    tasks, results = ctx.Queue(), ctx.Queue()
-    n_workers = max(1, min(n_workers, len(todo)))
-    procs = [ctx.Process(target=_worker, args=(tasks, results, os.getpid(), lock_fd), daemon=True,
-                         name=f"collect-worker-{w}") for w in range(n_workers)]
-    for p in procs:          # before the first put: no queue feeder thread exists at fork time
-        p.start()
-    for plan in todo:
-        tasks.put((plan, str(out / plan.file), shard_attrs(settings, plan)))
-    for _ in range(n_workers):
-        tasks.put(None)
-    remaining = {plan.index for plan in todo}
-    bar = tqdm(total=total_frames, initial=done_frames, unit="frame", desc=f"collect {ENV_SCENES[settings.env_id]}",
-               dynamic_ncols=True, smoothing=0.05, mininterval=0.5, file=sys.stderr, disable=quiet)
-    try:
-        while remaining:
-            try:
-                msg = results.get(timeout=0.5)
-            except queue.Empty:
-                for p in procs:
-                    if p.exitcode not in (None, 0):
-                        raise DatasetError(f"a collection worker died (exit code {p.exitcode}, out of memory?); "
-                                           f"complete shards are kept, rerun with --resume")
-                if all(p.exitcode is not None for p in procs) and results.empty():
-                    raise DatasetError(f"the collection workers stopped with {len(remaining)} shards left; "
-                                       "rerun with --resume")
-                continue
-            _handle(msg, bar, remaining, len(todo))
-    finally:
-        bar.close()
-        for p in procs:
-            if p.is_alive() and remaining:
-                p.terminate()
-        for p in procs:
-            p.join(timeout=10)
-            if p.is_alive():
-                p.kill()
-                p.join()
-        tasks.cancel_join_thread()
-        results.cancel_join_thread()
+            if backend.is_ray:
+                _run_ray(todo, out, settings, n_workers, bar, backend)
+            else:
+                _run_pool(todo, out, settings, n_workers, bar)
+    except workers.WorkerError as exc:      # the same command again would be refused: it needs --resume
+        raise workers.lost_again(exc.what, exc.n_done, exc.n_jobs, rerun="rerun with --resume") from None
 
 
 # ------------------------------------------------------------------------------ the directory
@@ -429,7 +370,7 @@ def collect(settings: Settings, out: str | os.PathLike, n_workers: int, resume: 
         total = sum(p.frames for p in plans)
         done_frames = sum(p.frames for p in plans if p.index in done)
         if todo:
-            _run_workers(todo, out, settings, n_workers, total, done_frames, lock_fd, quiet, backend)
+            _run_workers(todo, out, settings, n_workers, total, done_frames, quiet, backend)
         elapsed = time.perf_counter() - t0
         collected = total - done_frames
         stats = {"last_run": {"n_workers": min(n_workers, max(len(todo), 1)), "frames": collected,

@@ -1,8 +1,9 @@
 """Fault injection for datasets, with real processes and real bytes: ``kill -9`` of
 ``python -m ocdrive_agents.collect --workers 2`` at seeded random moments then ``--resume``;
 damaged, truncated and foreign shards kept by a resume; forged manifests (collections and DAgger
-aggregates); flipped bits in the episodes table; a disk that fills up; a Ray worker killed under a
-shard, and a Ray cluster that does not answer. Every case recovers exactly (the dataset of an
+aggregates); flipped bits in the episodes table; a disk that fills up; a worker killed under a shard
+(collected again, once; a second loss is one line), a Ray worker killed under a shard, and a Ray
+cluster that does not answer. Every case recovers exactly (the dataset of an
 uninterrupted collection, byte for byte) or stops with one line naming the file."""
 
 import json
@@ -24,7 +25,7 @@ from ocdrive_agents.data.dataset import (DatasetError, open_dataset, read_manife
                                          write_manifest)
 from ocdrive_agents.data.noise import NoiseConfig
 from ocdrive_env.errors import OCDriveError
-from processes import cmdline, descendants, wait_for  # tests/faults/processes.py
+from processes import children, cmdline, descendants, wait_for  # tests/faults/processes.py
 
 REPO = Path(__file__).resolve().parents[2]
 SIZE = (32, 48)
@@ -223,6 +224,67 @@ def test_a_full_disk_is_one_line_and_resume_after_freeing_space_gives_the_uninte
     with pytest.raises(DatasetError, match="is an unfinished collection"):
         open_dataset(out)                                   # the partial dataset is not taken for a whole one
     grow()                                                  # space freed
+    done = subprocess.run(collect_cmd(out, "--resume"), cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert_same_dataset(out, baseline)
+
+
+# ------------------------------------------------------------------------------ a worker killed under a shard
+def collect_workers(pid):
+    """The worker processes of the collection ``pid``: its children but multiprocessing's resource tracker."""
+    return [k for k in children(pid) if b"resource_tracker" not in cmdline(k)]
+
+
+RETRYING = "running a task; running it again in a new worker (tasks are seeded: the same result)"
+
+
+def test_a_killed_worker_s_shard_is_collected_again_to_the_uninterrupted_dataset(baseline, tmp_path):
+    # the collection's own workers stopped the command (one line, exit 1): the shard was not run again
+    out = tmp_path / "killed-worker"
+    proc = subprocess.Popen(collect_cmd(out), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        assert wait_for(lambda: list(out.glob("shard-*.tmp")), 120, proc), "no shard was being written"
+        kids = wait_for(lambda: k if len(k := collect_workers(proc.pid)) == 2 else [], 60, proc)
+        assert len(kids) == 2, kids                          # each holds a shard from its start
+        os.kill(kids[0], signal.SIGKILL)
+        _, stderr = proc.communicate(timeout=300)            # the hang guard
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 0, stderr[-3000:]
+    assert "Traceback" not in stderr, stderr[-3000:]
+    warnings = [line for line in stderr.splitlines() if line.startswith("warning:")]
+    assert warnings == [f"warning: worker process {kids[0]} died (killed by SIGKILL) {RETRYING}"], stderr[-3000:]
+    assert_same_dataset(out, baseline)
+    open_dataset(out)
+
+
+def test_a_shard_that_loses_its_worker_twice_stops_in_one_line_and_resume_finishes(baseline, tmp_path):
+    out = tmp_path / "killed-twice"
+    proc = subprocess.Popen(collect_cmd(out, "--workers", "1"), cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    killed = []
+    try:
+        for _ in range(2):                                   # the one worker, then the one that runs its shard again
+            kids = wait_for(lambda: [k for k in collect_workers(proc.pid) if k not in killed], 120, proc)
+            assert len(kids) == 1, (kids, killed, proc.poll())
+            os.kill(kids[0], signal.SIGKILL)
+            killed.append(kids[0])
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    lines = stderr.strip().splitlines()
+    assert proc.returncode == 1 and len(lines) == 2, stderr[-3000:]
+    assert lines[0] == f"warning: worker process {killed[0]} died (killed by SIGKILL) {RETRYING}", lines
+    assert lines[1].startswith(f"error: worker process {killed[1]} died (killed by SIGKILL) running a task that had "
+                               "already lost a worker"), lines
+    assert "0 of 10 task(s) finished" in lines[1] and "rerun with --resume" in lines[1], lines
+    with pytest.raises(DatasetError, match="is an unfinished collection"):
+        open_dataset(out)                                    # nothing half-written taken for a whole dataset
     done = subprocess.run(collect_cmd(out, "--resume"), cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert_same_dataset(out, baseline)
