@@ -4,7 +4,8 @@ Drives the model through the rollout protocol on the held-out locations (or ``--
 beside the protocol, records every frame's context: the route
 command, the distance to the next stop line, the governing light, the speed, the model's
 longitudinal choice and what the privileged expert would have chosen there. Each incident is then
-put in a context class:
+put in a context class (:func:`ocdrive_agents.evaluation.incidents.classify`, which the
+evaluation's incident report uses too):
 
 * ``stuck``: ``red light`` (the light that governs the ego was red or yellow), ``expert would go``
   (the expert's own label was fast or slow, on green or without a light: the go cue was there),
@@ -23,38 +24,23 @@ from __future__ import annotations
 import argparse
 from collections import Counter
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import Sequence
 
 import numpy as np
 
-from ocdrive_env.control import STOP
 from ocdrive_env.expert import Expert
-from ocdrive_env.spec import COMMANDS, FRAME_HZ
+from ocdrive_env.spec import COMMANDS
 
 from ocdrive_agents import console
 from ocdrive_agents.cli import Parser, run_main
 from ocdrive_agents.driving import Hooks
+# the context classes have one home, the package's (the evaluation's incident report uses them too)
+from ocdrive_agents.evaluation.incidents import TURN_WINDOW_S, WRONG_WAY_WINDOW_S, Frame, classify, frames_of  # noqa: F401
 from ocdrive_agents.evaluation.protocol import add_protocol_arguments
 from ocdrive_agents.files import write_json
 from ocdrive_agents.names import SCENE_ENV_IDS, SCENES
 
-TURN_WINDOW_S = 3.0
-WRONG_WAY_WINDOW_S = 5.0
 IMAGE_EVERY = 6
-
-
-class Frame(NamedTuple):
-    """What :class:`Context` keeps of one frame."""
-
-    t: int
-    command: int            #: route command index (:data:`~ocdrive_env.spec.COMMANDS`)
-    intersection_m: float   #: to the next stop line (negative: past it, in the box)
-    light: str              #: the governing light's state, or "none"
-    speed: float
-    lon: int                #: the driver's longitudinal action, -1 while the expert drives
-    driver_acted: bool
-    expert_lon: int         #: the expert's longitudinal label here
-    deviations: int         #: route deviations so far
 
 
 class Context(Hooks):
@@ -75,24 +61,6 @@ class Context(Hooks):
                                int(info["route_deviations"])))
         if t % IMAGE_EVERY == 0:
             self.images[t] = obs["image"]
-
-
-def frames_of(seconds: float) -> int:
-    return int(round(seconds * FRAME_HZ))
-
-
-def classify(incident: dict, rows: Sequence[Frame]) -> str:
-    """The context class of one incident (``rows``: the :class:`Context` frames up to it)."""
-    now = rows[-1]
-    if incident["cause"] == "stuck":
-        if now.light in ("red", "yellow"):
-            return "red light"
-        return "expert would go" if now.expert_lon != STOP else "expert waits too"
-    t = len(rows) - 1
-    commands = {COMMANDS[r.command] for r in rows[max(0, t - frames_of(TURN_WINDOW_S)):]}
-    where = "turn" if commands & {"left", "right"} else "straight through" if "straight" in commands else "lane"
-    before = rows[max(0, t - frames_of(WRONG_WAY_WINDOW_S))].deviations
-    return where + (", wrong way" if now.deviations > before else "")
 
 
 def diagnose_one(job: tuple) -> dict:

@@ -16,7 +16,8 @@
 reused only when its record names the same agent and the planned seed; a damaged one of the plan
 is driven again. A record of another evaluation (another agent, protocol or seed, or one written
 before records named their agent, which cannot be verified) stops the evaluation with one line,
-unless ``overwrite``: then those records, with the video and frames of a first rollout, and
+unless ``overwrite``: then those records, with their incident strips
+(:mod:`~ocdrive_agents.evaluation.incidents`), the video and frames of a first rollout, and
 ``metrics.json`` / ``metrics.csv`` are deleted (nothing else is: only rollout records this tool
 wrote) and the rollouts are driven again.
 """
@@ -146,10 +147,14 @@ def _conflict(rec: dict, planned: tuple[int, dict] | None, agents: dict[str, dic
 
 
 def _remove(out: Path, paths: list[Path]) -> None:
-    """Delete rollout records of another evaluation, the video and frames of a first rollout, and
-    the metrics written from them."""
+    """Delete rollout records of another evaluation, their incident strips, the video and frames
+    of a first rollout, and the metrics written from them."""
+    from ocdrive_agents.evaluation.incidents import rollout_files
+
     for path in paths:
         path.unlink(missing_ok=True)
+        for strip in rollout_files(out, path.stem):
+            strip.unlink(missing_ok=True)
         m = _NAME.fullmatch(path.name)
         if m and int(m.group("k")) == 0:
             (out / "videos" / f"{m.group('stem')}.mp4").unlink(missing_ok=True)

@@ -18,6 +18,9 @@ Reads one or more evaluation directories written by ``python -m ocdrive_agents.r
   map, and the chosen action (see :func:`draw_attention_frame`).
 * ``table.md`` and ``table.csv``: every metric as mean [ci_low, ci_high], overall, per scene
   and per location; the overall and per-scene rows are also printed.
+* ``index.html`` (:mod:`.html`): the incident report to open in a browser, no server needed: the
+  table, the figures, each location's map and every incident with its context class and the
+  strip of the frames before it (copied under ``incidents/``), filtered by cause and location.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from ocdrive_agents.cli import Parser, bounded_int, positive_int, run_main
 
 from .figures import plot_interventions, plot_performance
 from .frames import plot_frames
+from .html import write_html
 from .load import Evaluation, ReportError, load_evaluation, unique_names
 from .maps import plot_maps
 from .style import slug
@@ -58,7 +62,7 @@ def write_report(eval_dirs: list[str | Path], out: str | Path, max_frames: int =
     """Every figure and table of the given evaluation directories, written into ``out``.
 
     Returns:
-        ``{"evaluations": [Evaluation], "figures": [Path], "tables": [Path], "table": str}``.
+        ``{"evaluations": [Evaluation], "figures": [Path], "tables": [Path], "table": str, "html": Path}``.
     Raises:
         ReportError: an evaluation directory cannot be read (nothing is written then).
     """
@@ -75,7 +79,8 @@ def write_report(eval_dirs: list[str | Path], out: str | Path, max_frames: int =
                plot_interventions(evals, out / "fig6_interventions.png", dpi)]
     figures += plot_maps(evals, out, dpi)
     figures += _frame_sheets(evals, out, max_frames, dpi)
-    return {"evaluations": evals, "figures": figures, "tables": [md, csv_path], "table": printed}
+    page = write_html(evals, out, figures)
+    return {"evaluations": evals, "figures": figures, "tables": [md, csv_path], "table": printed, "html": page}
 
 
 def build_parser() -> Parser:
@@ -104,7 +109,7 @@ def _run(args) -> int:
     out = args.out if args.out is not None else Path(args.evals[0]) / "report"
     res = write_report(args.evals, out, max_frames=args.max_frames, dpi=args.dpi)
     print(res["table"])
-    print(f"\nwrote {len(res['figures'])} figures and table.md, table.csv to {out}")
+    print(f"\nwrote {len(res['figures'])} figures, table.md, table.csv and index.html (open it in a browser) to {out}")
     return 0
 
 
