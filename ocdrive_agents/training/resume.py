@@ -86,7 +86,10 @@ def save_resume(out: Path, model: OCDrivePolicy, opt: torch.optim.Optimizer, sta
 
 
 def has_resume(out: Path) -> bool:
-    """Whether ``out`` holds a resume state (of this version or the previous one)."""
+    """Whether ``out`` holds a resume state (of this version or the previous one). Only the state
+    file counts, never the folder: :func:`save_resume` creates ``resume/`` before it writes the
+    first state, so a kill in between leaves the folder empty or holding only the state's
+    ``.tmp``: a run that never saved (train starts it again), not one to resume."""
     d = out / RESUME_DIR
     return (d / STATE_FILE).is_file() or (d / LEGACY_STATE_FILE).is_file()
 

@@ -14,7 +14,9 @@ learning rate 1e-3, weight decay 1e-4, batch 128, 3 epochs, softmax cross-entrop
   ``<out>/resume/state.safetensors`` holds the model, optimizer and position every ``--save-every``
   steps, in one file renamed into place at once, so ``--resume`` continues an interrupted (even
   ``kill -9``-ed) run where it was last saved, with the same batches, to the same weights bit for
-  bit; the logs go on from that step too.
+  bit; the logs go on from that step too. A run cut off before its first resume state was in
+  place (even one that holds its first epoch's checkpoint, or a ``resume/`` without the state)
+  starts again from the beginning, to the same result.
 * ``--overwrite`` deletes only what train writes, in a directory that is a training run; a lock
   keeps a second run out of the same ``<out>`` (:mod:`~ocdrive_agents.training.rundir`).
 * The frames are read into memory once when they fit in ``--cache-gb``; otherwise they are
@@ -134,7 +136,7 @@ def _start(out: Path, model: OCDrivePolicy, opt: torch.optim.Optimizer, settings
            echo: Callable[[str], Any], world: World | None = None) -> _Start:
     """The beginning, or with ``resume`` the saved position (model, optimizer and RNG restored;
     under torchrun rank 0 reads the state and every rank restores it).
-    A run cut off before its first save (logs, no resume state, no checkpoint) starts again."""
+    A run cut off before its first resume state was in place starts again (:func:`_never_saved`)."""
     if not resume:
         return _Start(0, 0, 0, [])
     saved = on_main(world, lambda: _read_resume(out, settings, echo))
@@ -149,10 +151,10 @@ def _start(out: Path, model: OCDrivePolicy, opt: torch.optim.Optimizer, settings
 
 def _read_resume(out: Path, settings: dict[str, Any], echo: Callable[[str], Any]) -> Saved | None:
     """The resume state of ``out`` if it was started with ``settings`` (None: cut off before its
-    first save, so the run starts again); :class:`TrainError` otherwise."""
+    first resume state was in place, so the run starts again: :func:`_never_saved`);
+    :class:`TrainError` otherwise."""
     if not has_resume(out):
-        if (out / SUMMARY_FILE).exists() or (out / CONFIG_FILE).exists():
-            raise TrainError(f"{out} has no {RESUME_DIR}/{STATE_FILE} to resume from; start again with --overwrite")
+        _never_saved(out, settings)
         echo(f"{out} has no resume state yet (cut off before its first save); starting from the beginning")
         return None
     saved = load_resume(out)
@@ -161,6 +163,32 @@ def _read_resume(out: Path, settings: dict[str, Any], echo: Callable[[str], Any]
         raise TrainError(f"--resume with other settings than {out} was started with ({'; '.join(diff)}); "
                          "use the same flags or --overwrite")
     return saved
+
+
+def _never_saved(out: Path, settings: dict[str, Any]) -> None:
+    """Check that ``out``, which holds no resume state (:func:`~ocdrive_agents.training.resume.has_resume`),
+    is a run of ``settings`` cut off before its first resume state was in place; :class:`TrainError`
+    otherwise. Only the state file counts: a ``resume/`` without it (a kill while the first state
+    was written leaves it empty or with the state's ``.tmp``) is an attempt that never saved. The
+    end of an epoch writes the checkpoint, then the resume state, each renamed into place, so a
+    run killed before its first resume state may already hold the first epoch's checkpoint: with
+    the config recorded there, it is this run, and it starts again (seeded: the same result). A
+    finished run (``train.json``), or a checkpoint of another config or none that reads, is refused."""
+    if (out / SUMMARY_FILE).exists():
+        raise TrainError(f"{out} has no {RESUME_DIR}/{STATE_FILE} to resume from; start again with --overwrite")
+    if not (out / CONFIG_FILE).exists():
+        return
+    try:
+        _, extra = read_checkpoint_config(out)
+    except (OSError, ValueError):         # a CheckpointError or ModelError: not a checkpoint that reads
+        extra = {}
+    trained = extra.get("train")
+    if not isinstance(trained, dict):
+        raise TrainError(f"{out} has no {RESUME_DIR}/{STATE_FILE} to resume from; start again with --overwrite")
+    diff = settings_differences(trained, settings["config"])
+    if diff:
+        raise TrainError(f"--resume with other settings than {out} was started with ({'; '.join(diff[:3])}); "
+                         "use the same flags or --overwrite")
 
 
 # --------------------------------------------------------------------------- the loop

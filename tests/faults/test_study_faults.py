@@ -24,7 +24,7 @@ import pytest
 
 from experiments import paper
 from experiments.stages import Study
-from experiments.study import SCALES, STATE_FILE
+from experiments.study import SCALES, STATE_FILE, Scale, data_dir, run_dir
 from ocdrive_agents.evaluation.records import DIGEST_KEY, TIMING_KEYS
 from processes import children, wait_gone  # tests/faults/processes.py
 from ocdrive_agents.policies.checkpoint import file_sha256
@@ -228,6 +228,43 @@ def test_kill9_at_random_moments_then_resume_equals_the_uninterrupted_study(unin
     assert sorted(got) == sorted(want), f"killed in {hit}"
     differ = [k for k in want if got[k] != want[k]]
     assert not differ, f"killed in {hit}; {len(differ)} differ: {differ[:5]}; {_first_difference(got, want, differ)}"
+
+
+def test_a_kill_at_a_run_s_first_resume_save_then_the_study_trains_it_to_the_uninterrupted_weights(
+        collect_urban, tmp_path, monkeypatch):
+    """The moment that made the kill test flaky, made on purpose: a kill while a training run
+    writes its first resume state (after its first epoch's checkpoint) leaves ``config.json``
+    and a ``resume/`` holding only part of ``state.safetensors.tmp``; the study's next start
+    trains that run again from its beginning (it stopped: "has no resume/state.safetensors to
+    resume from"), to the weights of the uninterrupted run."""
+    from ocdrive_agents.training import train as train_module
+
+    micro = Scale("micro", frames={"urban": 240, "highway": 120}, episode_s=10.0, test_frames=120, epochs=1,
+                  rollouts=1, minutes=0.02, fractions=(1.0,), offline_epochs=1, dagger_rounds=1, dagger_frames=120,
+                  dagger_round_epochs=1, dagger_eval_minutes=0.02, video=(), maps=())      # RUNNER's
+    data = collect_urban("study-train", frames=240, seed=5, episode_s=10.0, workers=1)
+    studies = {}
+    for name in ("whole", "cut"):
+        shutil.copytree(data, data_dir(tmp_path / name, "urban"))
+        studies[name] = Study(micro, tmp_path / name, tmp_path / f"{name}-out", workers=1, device="cpu")
+    studies["whole"]._train("urban", "baseline", "gt")
+
+    def killed_writing_it(out, *args):
+        (out / "resume").mkdir(exist_ok=True)
+        (out / "resume" / "state.safetensors.tmp").write_bytes(b"the first 15 bytes")
+        raise KeyboardInterrupt                                          # as the kill stops the study
+
+    run = run_dir(studies["cut"].work, "urban", "baseline", "gt")
+    with monkeypatch.context() as patch:
+        patch.setattr(train_module, "save_resume", killed_writing_it)
+        with pytest.raises(KeyboardInterrupt):
+            studies["cut"]._train("urban", "baseline", "gt")
+    assert (run / "config.json").is_file() and sorted(p.name for p in (run / "resume").iterdir()) == [
+        "state.safetensors.tmp"]
+    studies["cut"]._train("urban", "baseline", "gt")
+    whole = run_dir(studies["whole"].work, "urban", "baseline", "gt")
+    assert _safetensors(run / "model.safetensors") == _safetensors(whole / "model.safetensors")
+    assert sorted(p.name for p in (run / "resume").iterdir()) == ["state.safetensors"]
 
 
 # ------------------------------------------------------------------------------ orphans

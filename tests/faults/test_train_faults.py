@@ -205,6 +205,48 @@ def test_two_runs_into_one_out_the_second_gets_one_line(data, tmp_path):
     assert steps == list(range(1, len(steps) + 1))   # one writer: each step once, in order
 
 
+def killed_saving_the_first_resume_state(monkeypatch, moment):
+    """Make train's first resume save leave what a ``kill -9`` at ``moment`` leaves, then stop
+    the run as that kill would: ``"before"`` it (the epoch's checkpoint in place, no ``resume/``),
+    ``"while"`` it is written (``resume/`` holding part of the state's ``.tmp``)."""
+    from ocdrive_agents.training import train as train_module
+
+    def dies(out, *args):
+        if moment == "while":
+            (out / "resume").mkdir(exist_ok=True)
+            (out / "resume" / "state.safetensors.tmp").write_bytes(b"the first 15 bytes")
+        raise KeyboardInterrupt
+    monkeypatch.setattr(train_module, "save_resume", dies)
+
+
+@pytest.mark.parametrize("moment", ["before", "while"])
+def test_a_kill_at_the_first_resume_save_then_resume_gives_the_uninterrupted_run(moment, data, full, tmp_path,
+                                                                                  capsys, monkeypatch):
+    # --resume refused it: "has no resume/state.safetensors to resume from; start again with --overwrite"
+    out = tmp_path / "cut"
+    with monkeypatch.context() as patch:
+        killed_saving_the_first_resume_state(patch, moment)
+        rc, err = cli(capsys, "--data", data, "--out", out, *RUN, "--save-every", "1000")   # first save: epoch 1's end
+    assert rc == 130, err
+    assert (out / "config.json").is_file() and not (out / STATE).exists()
+    assert (out / "resume").is_dir() == (moment == "while")
+    rc, err = cli(capsys, "--data", data, "--out", out, *RUN, "--resume")
+    assert rc == 0, err
+    assert not (out / "resume" / "state.safetensors.tmp").exists()
+    assert_same_run(full, out)
+
+
+def test_a_checkpoint_of_another_config_without_resume_state_is_refused(data, tmp_path, capsys, monkeypatch):
+    out = tmp_path / "other"
+    with monkeypatch.context() as patch:
+        killed_saving_the_first_resume_state(patch, "before")
+        assert cli(capsys, "--data", data, "--out", out, *RUN, "--save-every", "1000")[0] == 130
+    before = (out / "config.json").read_bytes()
+    rc, err = cli(capsys, "--data", data, "--out", out, *RUN, "--lr", "0.01", "--resume")
+    assert rc == 1 and len(err) == 1 and "--resume with other settings" in err[0] and "lr" in err[0], err
+    assert (out / "config.json").read_bytes() == before
+
+
 # ------------------------------------------------------------------------------ damaged resume state
 def test_damaged_resume_state_is_one_line_and_kept(data, tmp_path, capsys):
     """A truncated resume state, or one with a flipped byte, is refused in one line and kept."""
