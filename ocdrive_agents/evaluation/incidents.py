@@ -30,10 +30,11 @@ evaluation's videos draw it
 
 Every file is written atomically; nothing here touches the world, the driver or the rollout's
 record, so the metrics are those of a rollout without the recorder. What it costs is nearly all
-the expert's label, about 0.7 ms a frame (the expert plans the frame as it would drive it; it
-keeps timers, so it is asked every frame, not only on the strip's): asked only on the frames the
-agent drives, that is about a fifth of a learned model's frame on one core, nothing while the
-expert has taken over. The strips themselves are drawn only at an incident (about 50 kB each).
+the expert's label (0.7-1.3 ms, the expert planning the frame as it would drive it, about a
+fifth of a learned model's whole frame on one core): so the expert is asked only on the frames
+the agent drives and there every :data:`LABEL_EVERY` th frame (a quarter of a second), its label
+carried in between, and its timers run at the world's pace (:class:`_EveryKth`). The strips are
+drawn only at an incident (about 50 kB each).
 """
 
 from __future__ import annotations
@@ -61,6 +62,9 @@ agent acted on before the incident), followed by the frame of the incident itsel
 STRIP_SCALE = 2
 JPEG_QUALITY = 80
 INCIDENT_DIR = "incidents"
+LABEL_EVERY = 3
+"""The expert is asked for its label every this many frames the agent drives (its label carried
+in between): the label is nearly all the recorder's cost."""
 
 
 class Frame(NamedTuple):
@@ -200,6 +204,28 @@ def encode_jpeg(image: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
 
 
 # ------------------------------------------------------------------------------ the recorder
+class _Config:
+    """A world's config whose frame lasts ``k`` frames (``dt`` times ``k``)."""
+
+    def __init__(self, config, k: int) -> None:
+        self._config, self.dt = config, config.dt * k
+
+    def __getattr__(self, name):
+        return getattr(self._config, name)
+
+
+class _EveryKth:
+    """The world as an expert asked every ``k``-th frame sees it: the same world, each of its
+    frames ``k`` frames long, so that the expert's timers (how long it waited at a stop line, a
+    lane change) run at the world's pace."""
+
+    def __init__(self, world, k: int) -> None:
+        self._world, self.config = world, _Config(world.config, k)
+
+    def __getattr__(self, name):
+        return getattr(self._world, name)
+
+
 def _top(weights, kept) -> list[float]:
     """The weights of the selected boxes, largest first (rounded)."""
     if weights is None:
@@ -217,7 +243,7 @@ class IncidentRecorder(Hooks):
     incidents the :class:`~ocdrive_agents.evaluation.protocol.Intervener` has just counted."""
 
     def __init__(self, env, agent, log, seed: int, out: str | Path, location: str, k: int) -> None:
-        from ocdrive_env.expert import Expert
+        from ocdrive_env.expert import Expert, world_of
 
         from ocdrive_agents.evaluation.watch import model_view
 
@@ -226,6 +252,8 @@ class IncidentRecorder(Hooks):
         self.out, self.location, self.k = Path(out), location, int(k)
         self.expert = Expert()
         self.expert.reset(env, seed=self.seed)
+        self.world = _EveryKth(world_of(env), LABEL_EVERY)
+        self.agent_frames, self.label = 0, -1
         self.rows: deque[Frame] = deque(maxlen=frames_of(WRONG_WAY_WINDOW_S) + 1)
         self.frames: deque[dict] = deque(maxlen=frames_of(STRIP_SECONDS) + 1)
         self.entries: list[dict] = []
@@ -235,7 +263,11 @@ class IncidentRecorder(Hooks):
         if driver_acted:
             if self.rows and not self.rows[-1].driver_acted:
                 self.expert.reset(self.env, seed=self.seed)     # after a take-over, as the protocol's own expert
-            expert = int(self.expert.label(self.env))
+                self.agent_frames = 0
+            if self.agent_frames % LABEL_EVERY == 0:
+                self.label = int(self.expert.label(self.world))
+            self.agent_frames += 1
+            expert = self.label
         else:
             expert = -1
         act = int(action) if driver_acted and isinstance(action, (int, np.integer)) else None
