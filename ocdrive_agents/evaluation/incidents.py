@@ -142,8 +142,9 @@ def read_incidents(out: str | Path, record: dict) -> list[dict] | None:
         doc = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, ValueError):
         return None
-    entries = doc.get("incidents") if isinstance(doc, dict) else None
-    incidents = record.get("incidents") or []
+    if not isinstance(doc, dict):
+        return None
+    entries, incidents = doc.get("incidents"), record.get("incidents") or []
     if doc.get("seed") != record.get("seed") or not isinstance(entries, list) or len(entries) != len(incidents):
         return None
     for e, inc in zip(entries, incidents):
