@@ -3,9 +3,9 @@
 Each argument is an evaluation folder (``python -m ocdrive_agents.rollout --out``, a DAgger
 round's ``round-<i>/eval``, a study's evaluation); the first is the reference. For every scene the
 evaluations drove, it prints one line per evaluation: kilometres, metres between interventions
-and interventions per 100 m (95 % bootstrap intervals over rollouts), the interventions by cause,
-the distance per minute as a share of ``--expert``'s (when given: progress, which a policy that
-stands still does not make), and the paired difference of interventions per 100 m to the
+and interventions per 100 m (pooled over the rollouts; with no intervention, the whole distance
+is shown as a lower bound), the interventions by cause, the distance per minute as a share of
+``--expert``'s (when given: progress, which a policy that stands still does not make), and the paired difference of interventions per 100 m to the
 reference over the starts both drove (the same location, rollout and seed; bootstrapped over
 those starts: negative is fewer interventions than the reference, and an interval that excludes 0
 is a difference this design detects). ``--json`` writes the same figures to a file.
@@ -49,7 +49,7 @@ def scene_row(doc: dict, scene: str) -> dict | None:
     n = sum(causes.values())
     return {"rollouts": len(rolls), "km": metres / 1000.0, "m_per_min": metres / minutes,
             "interventions": n, "by_cause": causes,
-            "m_between": metres / n if n else None,
+            "m_between": metres / max(n, 1),      # the protocol's: the whole distance when there were none
             "per_100m": 100.0 * n / metres if metres > 0 else None,
             "starts": start_table(rolls)}
 
@@ -91,7 +91,8 @@ def print_table(result: dict, names: dict[str, str] | None = None) -> None:
             vs = "reference" if d is None else f"{d['mean']:+.2f} [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}] over {d['starts']} starts"
             causes = ", ".join(f"{k} {v}" for k, v in r["by_cause"].items() if v) or "none"
             prog = "" if r["progress_vs_expert"] is None else f", {r['progress_vs_expert']:.0%} of the expert's m/min"
-            print(f"  {name}: {r['km']:.2f} km in {r['rollouts']} rollouts, {_fmt(r['m_between'], '.0f')} m between "
+            at_least = "" if r["interventions"] else ">= "
+            print(f"  {name}: {r['km']:.2f} km in {r['rollouts']} rollouts, {at_least}{r['m_between']:.0f} m between "
                   f"interventions, {_fmt(r['per_100m'], '.2f')} /100 m ({causes}), {r['m_per_min']:.0f} m/min{prog}; "
                   f"vs reference {vs}")
 
@@ -109,7 +110,8 @@ def markdown(result: dict, names: dict[str, str] | None = None) -> str:
             d, c = r["vs_reference"], r["by_cause"]
             vs = "reference" if d is None else f"{d['mean']:+.2f} [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}]"
             prog = "" if r["progress_vs_expert"] is None else f"{r['progress_vs_expert']:.0%}"
-            lines.append(f"| {scene} | {names.get(name, name)} | {r['km']:.2f} | {_fmt(r['m_between'], '.0f')} | "
+            at_least = "" if r["interventions"] else ">= "
+            lines.append(f"| {scene} | {names.get(name, name)} | {r['km']:.2f} | {at_least}{r['m_between']:.0f} | "
                          f"{_fmt(r['per_100m'], '.2f')} | {vs} | {c.get('collision', 0)} / {c.get('stuck', 0)} / "
                          f"{c.get('offroad', 0)} | {r['m_per_min']:.0f} | {prog} |")
     return "\n".join(lines) + "\n"
