@@ -158,6 +158,8 @@ def paired_difference(a: dict, b: dict, n_boot: int = 2000, seed: int = 0) -> di
 
 
 def _ci(v: dict, fmt: str = "{:.0f}") -> str:
+    if v.get("mean") is None:           # a rate of no distance driven
+        return "n/a"
     return f"{fmt.format(v['mean'])} [{fmt.format(v['ci_low'])}, {fmt.format(v['ci_high'])}]"
 
 

@@ -12,6 +12,7 @@ and box stream, plus each town model's further seeds on GT boxes.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES, OBJECT_AGNOSTIC, OBJECT_MODELS
@@ -98,20 +99,21 @@ def _claim_noisy_boxes(ev: Evaluations) -> dict:
 
 def _claim_highway(ev: Evaluations) -> dict:
     """The highway is easier than the town for every model (different locations: not paired)."""
-    from ocdrive_agents.evaluation.protocol import summarize
+    from ocdrive_agents.evaluation.protocol import format_stat, summarize
 
     def town(agent, boxes, scene):
         return ev.first[(agent, boxes)].metrics["per_scene"][scene]["interventions_per_100m"]
 
-    easier = [town(x, b, "highway")["mean"] <= town(x, b, "urban")["mean"] for x in MODEL_NAMES for b in BOX_STREAMS]
+    # a scene a model drove no distance in has no rate (None): that pair is left out
+    pairs = [(town(x, b, "highway")["mean"], town(x, b, "urban")["mean"]) for x in MODEL_NAMES for b in BOX_STREAMS]
+    easier = [h <= u for h, u in pairs if h is not None and u is not None and math.isfinite(h) and math.isfinite(u)]
     rs = {sc: [r for x in MODEL_NAMES for b in BOX_STREAMS for r in ev.first[(x, b)].rollouts if r["scene"] == sc]
           for sc in ("highway", "urban")}
     hw, ur = (summarize(rs[sc], 2000)["interventions_per_100m"] for sc in ("highway", "urban"))
     return {"claim": "The highway is easier than the town, for every model",
-            "verdict": "holds" if all(easier) else "does not hold",
+            "verdict": ("holds" if all(easier) else "does not hold") if easier else "inconclusive",
             "evidence": f"{sum(easier)} of {len(easier)} model/box pairs have no more interventions per 100 m on the "
-                        f"highway; all models pooled: highway {hw['mean']:.2f} [{hw['ci_low']:.2f}, "
-                        f"{hw['ci_high']:.2f}] vs town {ur['mean']:.2f} [{ur['ci_low']:.2f}, {ur['ci_high']:.2f}] "
+                        f"highway; all models pooled: highway {format_stat(hw)} vs town {format_stat(ur)} "
                         "(other locations: not a paired comparison)", "paired": False}
 
 

@@ -11,12 +11,14 @@ from __future__ import annotations
 import csv
 import datetime as _dt
 import json
+import os
 import re
 import shutil
 from pathlib import Path
 
 import numpy as np
 
+from ocdrive_agents.evaluation.protocol import format_stat
 from ocdrive_agents.files import atomic_write, atomic_write_text
 from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES, SCENES
 
@@ -34,8 +36,7 @@ IPM = "interventions_per_100m"
 
 
 def fmt(stat: dict, p: int = 2) -> str:
-    m, lo, hi = stat["mean"], stat["ci_low"], stat["ci_high"]
-    return f"{m:.{p}f} [{lo:.{p}f}, {hi:.{p}f}]"
+    return format_stat(stat, p)           # n/a for a rate of no distance driven
 
 
 # ------------------------------------------------------------------------------ tables
@@ -210,7 +211,9 @@ def main_rows(ev: dict) -> list[dict]:
             row = {"scene": scene, "boxes": boxes, "model": agent, "rollouts": ms["n_rollouts"],
                    "km": round(ms["distance_m"]["mean"] * ms["n_rollouts"] / 1000, 3)}
             for k, _, _ in METRICS:
-                row.update({f"{k}_{s}": round(ms[k][s], 5) for s in ("mean", "ci_low", "ci_high")})
+                # a rate of no distance driven is undefined: an empty cell, not a number
+                row.update({f"{k}_{s}": None if ms[k][s] is None or not np.isfinite(ms[k][s]) else round(ms[k][s], 5)
+                            for s in ("mean", "ci_low", "ci_high")})
             row.update({f"interventions_{c}": n for c, n in ms["interventions_by_cause"].items()})
             rows.append(row)
     return rows
@@ -341,20 +344,19 @@ README_START = "<!-- results:start (written by python -m experiments.paper --rea
 README_END = "<!-- results:end -->"
 
 
-def update_readme(readme: Path, results_dir: Path) -> bool:
-    """Replace the block between the README's result markers with ``results.md`` (headings one
-    level down, figure paths from the repository root). Returns False when there are no markers."""
+def update_readme(readme: Path, results_dir: Path, *, shift: int = 1) -> bool:
+    """Replace the block between the page's result markers with ``results.md`` (headings
+    ``shift`` levels down, figure paths relative to the page's folder). Returns False when there
+    are no markers. The study writes ``docs/results.md`` (``shift=0``: its title is the page's)."""
     text = readme.read_text()
     if README_START not in text or README_END not in text:
         return False
     md = (results_dir / "results.md").read_text()
-    try:
-        rel = results_dir.resolve().relative_to(readme.parent.resolve()).as_posix()
-    except ValueError:
-        rel = results_dir.as_posix()
+    rel = Path(os.path.relpath(results_dir.resolve(), readme.parent.resolve())).as_posix()
     md = re.sub(r"\]\(((?:fig|table|dagger)[^)/]*\.(?:png|csv|md))\)", lambda m: f"]({rel}/{m.group(1)})", md)
-    md = re.sub(r"^(#+) ", lambda m: "#" * (len(m.group(1)) + 1) + " ", md, flags=re.M)
-    md = md.split("\n", 1)[1].lstrip()          # its own title: the README section has one
+    if shift:
+        md = re.sub(r"^(#+) ", lambda m: "#" * (len(m.group(1)) + shift) + " ", md, flags=re.M)
+    md = md.split("\n", 1)[1].lstrip()          # its own title: the page has one
     head, rest = text.split(README_START, 1)
     _, tail = rest.split(README_END, 1)
     atomic_write_text(readme, head + README_START + "\n" + md.rstrip() + "\n" + README_END + tail)

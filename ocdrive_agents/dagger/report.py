@@ -37,7 +37,8 @@ def evaluation_columns(metrics: dict | None) -> dict:
     if metrics is None:
         return {m: None for m in METRICS}
     o = metrics["overall"]
-    row = {m: {k: float(o[m][k]) for k in _STATS} for m in METRICS}
+    # a rate of no distance driven is None (JSON null), not a number
+    row = {m: None if o[m]["mean"] is None else {k: float(o[m][k]) for k in _STATS} for m in METRICS}
     row["eval_distance_m"] = float(o["distance_m"]["mean"]) * int(o["n_rollouts"])
     row["eval_rollouts"] = int(o["n_rollouts"])
     return row
@@ -57,6 +58,8 @@ def summary_line(row: dict) -> str:
     iv = row.get("interventions_per_100m")
     if iv:
         parts.append(f"interventions/100m {iv['mean']:.3f} [{iv['ci_low']:.3f}, {iv['ci_high']:.3f}]")
+    elif "interventions_per_100m" in row and row.get("eval_rollouts"):
+        parts.append("interventions/100m n/a (no distance driven)")
     d = row.get("vs_round0")
     if d:
         parts.append(f"vs round 0 {d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}] (paired)")

@@ -43,7 +43,9 @@ mean over rollouts with a 95% percentile-bootstrap interval over rollouts. Rates
 much as a long one. ``distance_between_interventions_m`` is the distance driven per
 intervention (total distance / number of interventions, or the whole distance when there were
 none); its list holds the completed stretches between consecutive interventions.
-``red_lights`` and ``red_lights_per_100m`` count the red lights run like collisions.
+A rate of rollouts that drove no distance is undefined: its mean and interval are None (JSON
+null; the tables print n/a), and bootstrap resamples without distance are left out of the
+interval. ``red_lights`` and ``red_lights_per_100m`` count the red lights run like collisions.
 ``driving_score``, ``route_completion`` and ``infraction_penalty`` are a leaderboard-style score
 beside the paper's metrics (:mod:`ocdrive_agents.evaluation.score`). With a
 single rollout the interval is the point itself (there is nothing to resample).
@@ -313,11 +315,28 @@ def drive_rollout(env, agent, seed: int, protocol: Protocol, obs, info: dict, on
 
 
 # --------------------------------------------------------------------------- metrics
+#: a statistic that is undefined (a rate of no distance driven): JSON null, n/a in the tables
+UNDEFINED = {"mean": None, "ci_low": None, "ci_high": None}
+
+
 def _stat(values: np.ndarray, boot: np.ndarray) -> dict:
     m = float(values)
+    if not np.isfinite(m):
+        return dict(UNDEFINED)
+    boot = np.asarray(boot, float)
+    boot = boot[np.isfinite(boot)]          # resamples where the statistic is undefined say nothing
     # one rollout has no spread to resample: its interval is the point itself
     lo, hi = (np.percentile(boot, [2.5, 97.5]) if len(boot) else (m, m))
     return {"mean": m, "ci_low": float(min(lo, m)), "ci_high": float(max(hi, m))}
+
+
+def format_stat(stat: dict | None, digits: int = 2, sign: str = "") -> str:
+    """``mean [ci_low, ci_high]`` with ``digits`` decimals (``sign="+"`` for differences), or
+    ``n/a`` for an undefined statistic (a rate of no distance driven, a metric not measured)."""
+    if not stat or stat.get("mean") is None or not np.isfinite(stat["mean"]):   # NaN: a loaded null
+        return "n/a"
+    f = f"{{:{sign}.{digits}f}}"
+    return f"{f.format(stat['mean'])} [{f.format(stat['ci_low'])}, {f.format(stat['ci_high'])}]"
 
 
 def summarize(rollouts: list[dict], n_boot: int = 2000, seed: int = 0) -> dict:
@@ -332,11 +351,12 @@ def summarize(rollouts: list[dict], n_boot: int = 2000, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, n, size=(n_boot, n)) if n > 1 else np.zeros((0, 1), int)
 
-    def pooled(num, den, per=100.0):
-        return num.sum() / max(den.sum(), 1e-9) * per
+    def pooled(num, den, per=100.0):         # undefined (NaN, then None) without distance
+        return num.sum() / den.sum() * per if den.sum() > 0 else np.nan
 
     def pooled_boot(num, den, per=100.0):
-        return num[idx].sum(1) / np.maximum(den[idx].sum(1), 1e-9) * per
+        n, d = num[idx].sum(1), den[idx].sum(1)
+        return np.divide(n, d, out=np.full(len(d), np.nan), where=d > 0) * per
 
     def dbi(d, k):
         return d.sum() / max(k.sum(), 1.0)

@@ -47,7 +47,7 @@ from ocdrive_agents.drivers import (DEFAULT_IMAGE_SIZE, PolicyDriver, SHIPPED, c
                                     checkpoint_path, default_checkpoint, execution, load_agent, shipped_checkpoint,
                                     weights_sha256)
 from ocdrive_agents.evaluation.protocol import (MAX_MINUTES, MAX_ROLLOUTS, MIN_MINUTES, PAPER, Protocol, aggregate,
-                                                protocol_dict, rollout_protocol, run_rollout)
+                                                format_stat, protocol_dict, rollout_protocol, run_rollout)
 from ocdrive_agents.evaluation.records import agent_record, rollout_file, seal, survey
 from ocdrive_agents.evaluation.video import H264Writer
 from ocdrive_agents.files import atomic_write, lock_directory, unlock_directory, write_json
@@ -365,7 +365,8 @@ def _csv_rows(doc: dict) -> list[list]:
     groups = [("overall", "all", doc["overall"])] + [("scene", k, v) for k, v in doc["per_scene"].items()] + \
              [("location", k, v) for k, v in doc["per_location"].items()]
     for g, name, m in groups:
-        rows.append([g, name, m["n_rollouts"]] + [f"{m[k][s]:.4f}" if k in m else "" for k in STAT_KEYS for s in stats])
+        rows.append([g, name, m["n_rollouts"]] + [f"{m[k][s]:.4f}" if k in m and m[k][s] is not None else ""
+                                                  for k in STAT_KEYS for s in stats])
     return rows
 
 
@@ -384,7 +385,7 @@ def write_metrics(out: Path, rollouts: list[dict], header: dict) -> dict:
 
 def format_table(doc: dict) -> str:
     def f(s, p=2):
-        return f"{s['mean']:.{p}f} [{s['ci_low']:.{p}f}, {s['ci_high']:.{p}f}]"
+        return format_stat(s, p)
 
     lines = [f"{'':16s} {'n':>3s} {'km':>6s}  {'collisions/100m':>22s}  {'red lights/100m':>22s}  "
              f"{'interventions/100m':>22s}  {'m between interventions':>26s}  {'driving score':>20s}  "

@@ -59,7 +59,11 @@ def test_tables_hold_every_model_scene_and_box_stream(study):
         for ref in REFERENCE:
             assert (scene, "gt", ref) in keys
     for r in rows:
-        lo, m, hi = (float(r[f"interventions_per_100m_{s}"]) for s in ("ci_low", "mean", "ci_high"))
+        cells = [r[f"interventions_per_100m_{s}"] for s in ("ci_low", "mean", "ci_high")]
+        if cells[1] == "":                    # no distance driven (a tiny rollout): the rate is n/a, not a number
+            assert cells == ["", "", ""] and float(r["km"]) < 0.001, r
+            continue
+        lo, m, hi = map(float, cells)
         assert lo <= m <= hi and np.isfinite(m)
         assert int(r["rollouts"]) >= 1
     doc = json.loads((out / "results.json").read_text())

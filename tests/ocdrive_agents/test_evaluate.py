@@ -175,3 +175,35 @@ def test_checkpoint_of_another_model_is_refused(tmp_path, capsys):
     rc = rollout_main(["--model", "sparse", "--checkpoint", str(tmp_path / "ck"), "--out", str(tmp_path / "x")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc != 0 and len(err) == 1 and "'baseline' model, not 'sparse'" in err[0]
+
+
+def test_a_rate_of_no_distance_driven_is_undefined_not_a_made_up_number():
+    """A car that collided without moving has no rate per 100 m: JSON null and n/a in the table,
+    the DAgger log and its CSV (it printed 100000000000.000 [..., 500000000000.000]); a resample
+    without distance leaves the interval of the rollouts that drove."""
+    from ocdrive_agents.dagger.report import evaluation_columns, summary_line
+    from ocdrive_agents.evaluation.protocol import format_stat
+    from ocdrive_agents.evaluation.rollout import format_table
+
+    still = [_hand("urban/test-0", "urban", 0.0, {"vehicle": 1, "pedestrian": 0, "static": 0},
+                   {"collision": 1, "stuck": 0, "offroad": 0}, []) for _ in range(2)]
+    moved = [_hand("highway/test-0", "highway", d, {"vehicle": c, "pedestrian": 0, "static": 0},
+                   {"collision": c, "stuck": 0, "offroad": 0}, []) for d, c in ((300.0, 1), (0.0, 1), (500.0, 0))]
+    doc = aggregate(still + moved)
+    u = doc["per_scene"]["urban"]
+    for key in ("collisions_per_100m", "interventions_per_100m", "red_lights_per_100m"):
+        assert u[key] == {"mean": None, "ci_low": None, "ci_high": None}, key
+        assert '"mean": null' in json.dumps(u[key])
+    assert u["collisions"]["mean"] == 1.0 and u["distance_m"]["mean"] == 0.0     # the counts stay
+    h = doc["per_scene"]["highway"]["collisions_per_100m"]
+    assert h["mean"] == pytest.approx(100 * 2 / 800)
+    assert h["ci_low"] <= h["mean"] <= h["ci_high"] < 100        # resamples of the still rollout alone say nothing
+    table = format_table(doc)
+    assert "n/a" in table and "e+" not in table and "00000000" not in table
+    assert format_stat(u["interventions_per_100m"]) == "n/a"
+    row = {"round": 1, "beta": 0.5, "frames_collected": 10, "learner_share": 0.5, "aggregate_frames": 20,
+           "seconds": {"collect": 1, "train": 1, "eval": 1},
+           **evaluation_columns({"overall": doc["per_scene"]["urban"]})}
+    assert row["interventions_per_100m"] is None
+    line = summary_line(row)
+    assert "n/a" in line and "00000000" not in line
