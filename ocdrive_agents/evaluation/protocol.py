@@ -279,17 +279,21 @@ class FrameCallback(Hooks):
 
 
 def run_rollout(agent, scene: str, location: str, boxes: str, seed: int, protocol: Protocol,
-                on_frame=None, image_size: tuple[int, int] = (96, 160)) -> dict:
+                on_frame=None, image_size: tuple[int, int] = (96, 160), hooks=None) -> dict:
     """Drive ``agent`` (any :class:`~ocdrive_agents.drivers.Driver`) for one rollout; returns its record.
 
-    ``on_frame(env, obs, action, intervened)`` is called every frame (for videos).
+    ``on_frame(env, obs, action, intervened)`` is called every frame (for videos). ``hooks(env,
+    log)``: more hooks of the driving loop (after the protocol's own), made once the env and the
+    rollout's :class:`RolloutLog` exist (the incident strips,
+    :class:`~ocdrive_agents.evaluation.incidents.IncidentRecorder`).
     """
     p = protocol
     env = OCDriveEnv(scene=scene, location=location, boxes=boxes, action_mode="continuous",
                      image_size=image_size, episode_s=p.minutes * 60.0 + 1.0)
     obs, info = env.reset(seed=int(seed))
     agent.reset(env, seed=int(seed))
-    log = drive_rollout(env, agent, seed, p, obs, info, on_frame)
+    log = RolloutLog(env, p)
+    log = drive_rollout(env, agent, seed, p, obs, info, on_frame, hooks=hooks(env, log) if hooks else (), log=log)
     return log.to_record(scene, boxes, seed, p.minutes, rollout_frames(env, p))
 
 
@@ -299,14 +303,14 @@ def rollout_frames(env, protocol: Protocol) -> int:
 
 
 def drive_rollout(env, agent, seed: int, protocol: Protocol, obs, info: dict, on_frame=None,
-                  step=None, hooks: Sequence[Hooks] = ()) -> RolloutLog:
+                  step=None, hooks: Sequence[Hooks] = (), log: RolloutLog | None = None) -> RolloutLog:
     """The driving of one rollout, from ``(obs, info)`` of a fresh ``env.reset`` (and
     ``agent.reset``): the agent drives :func:`rollout_frames` frames under the :class:`Intervener`;
     returns the :class:`RolloutLog`. ``step``: as :func:`~ocdrive_agents.driving.drive`'s (a
     camera-less car's own, :class:`~ocdrive_agents.evaluation.quality.BareWorld`); ``hooks``
-    run after the protocol's own."""
+    run after the protocol's own; ``log``: the (fresh) :class:`RolloutLog` to record into."""
     p = protocol
-    log = RolloutLog(env, p)
+    log = log if log is not None else RolloutLog(env, p)
     own: list[Hooks] = [log, Intervener(env, p, seed=int(seed) ^ 0x1E5, agent=agent, log=log, offroad=info["offroad"])]
     if on_frame is not None:
         own.append(FrameCallback(env, on_frame))

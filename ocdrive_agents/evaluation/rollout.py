@@ -12,7 +12,14 @@ and writes to ``--out`` (default ``runs/eval/<model>-<boxes>``):
   ``--overwrite`` (which deletes only those rollout records and the metrics made from them);
 * ``metrics.json`` (schema in :mod:`ocdrive_agents.evaluation.protocol`) and ``metrics.csv``;
 * with ``--video``: the first rollout of each location as ``videos/<location>.mp4`` and a few
-  ``frames/*.npz`` (boxes coloured by the selector weight, or the attention map, and the action).
+  ``frames/*.npz`` (boxes coloured by the selector weight, or the attention map, and the action);
+* ``incidents/``: for every incident a strip of the frames of the 3 s before it (camera, boxes by
+  selector weight, the action, the expert's label) and its context class
+  (:mod:`ocdrive_agents.evaluation.incidents`);
+* ``report/``: the figures and tables (:mod:`ocdrive_agents.evaluation.report`) and
+  ``report/index.html``, the incident report to open in a browser (the metrics, the figures, each
+  location's map and every incident's strip, filtered by cause and location); ``--no-report``
+  writes neither, nor the incident strips.
 
 The agent is a learned model (``--model NAME``, weights from ``--checkpoint`` or the standard
 run directory ``runs/<scene>-<model>-<boxes>``, else the model shipped with the package), the
@@ -165,7 +172,8 @@ class _Video:
 class RolloutJob:
     """One rollout for a worker: rollout ``k`` of ``location`` (a ``scene`` location name) with
     ``seed``, by ``model`` from ``checkpoint`` (the resolved directory, ``None`` for a reference
-    driver), which is the ``agent`` (:func:`~ocdrive_agents.evaluation.records.agent_record`)."""
+    driver), which is the ``agent`` (:func:`~ocdrive_agents.evaluation.records.agent_record`);
+    ``incidents``: write the strips of its incidents (:mod:`ocdrive_agents.evaluation.incidents`)."""
 
     model: str
     checkpoint: str | None
@@ -179,6 +187,7 @@ class RolloutJob:
     video: bool
     any_boxes: bool
     agent: dict
+    incidents: bool = True
 
     @property
     def file(self) -> Path:
@@ -200,13 +209,24 @@ def _job(job: RolloutJob) -> tuple[str, dict]:
         agent.torch.set_num_threads(1)
     _same_agent(job, agent)
     recorder = _Video(agent, job.out, job.location) if job.video and job.k == 0 else None
+    strips: list = []
+
+    def incident_strips(env, log):
+        from ocdrive_agents.evaluation.incidents import IncidentRecorder
+
+        strips.append(IncidentRecorder(env, agent, log, job.seed, job.out, job.location, job.k))
+        return strips
+
     t0 = time.perf_counter()
     try:
         rec = run_rollout(agent, job.scene, _loc_arg(job.location), job.boxes, job.seed, job.protocol,
-                          on_frame=recorder, image_size=camera_size(agent))
+                          on_frame=recorder, image_size=camera_size(agent),
+                          hooks=incident_strips if job.incidents else None)
     finally:
         if recorder is not None:
             recorder.close()
+    for s in strips:
+        s.finish(rec)                # before the record: a record of this version has its incidents' files
     rec["rollout"] = job.k
     rec["agent"] = job.agent
     rec["wall_s"] = round(time.perf_counter() - t0, 2)
@@ -253,11 +273,12 @@ def _agents(model: str, scenes: list[str], checkpoint, boxes: str, any_boxes: bo
 
 
 def _plan(model: str, locations: list[tuple[str, str]], boxes: str, protocol: Protocol, out: Path, agents: _Agents,
-          seed: int, video: bool, any_boxes: bool) -> list[RolloutJob]:
+          seed: int, video: bool, any_boxes: bool, incidents: bool = True) -> list[RolloutJob]:
     """Every rollout of the evaluation, in plan order (location by location, ``k`` ascending)."""
     return [RolloutJob(model=model, checkpoint=agents.paths[scene], scene=scene, location=loc, k=k,
                        seed=int(np.random.SeedSequence([seed, li, k]).generate_state(1)[0]), boxes=boxes,
-                       protocol=protocol, out=out, video=video, any_boxes=any_boxes, agent=agents.records[scene])
+                       protocol=protocol, out=out, video=video, any_boxes=any_boxes, agent=agents.records[scene],
+                       incidents=incidents)
             for li, (scene, loc) in enumerate(locations) for k in range(protocol.rollouts)]
 
 
@@ -321,7 +342,7 @@ def _plan_line(model: str, boxes: str, locations: list, protocol: Protocol, out:
 def run_evaluation(model: str, locations: list[tuple[str, str]], boxes: str, protocol: Protocol, out: Path,
                    checkpoint: str | os.PathLike | dict | None = None, seed: int = 0, workers: int = 1, video: bool = False,
                    progress: bool = True, pool=None, allow_other_boxes: bool = False, overwrite: bool = False,
-                   echo: Callable[[str], None] | None = None) -> dict:
+                   echo: Callable[[str], None] | None = None, incident_frames: bool = True) -> dict:
     """Evaluate one agent on ``locations`` (from :func:`resolve_locations`) and write ``out``.
 
     ``checkpoint`` is one run directory, or ``{scene: run directory}`` for locations of both
@@ -334,7 +355,11 @@ def run_evaluation(model: str, locations: list[tuple[str, str]], boxes: str, pro
     to the same ``metrics.json``. Rollouts of another evaluation are refused
     (:class:`~ocdrive_env.errors.OCDriveError`, one line), or deleted with ``overwrite``
     (:func:`~ocdrive_agents.evaluation.records.survey`). ``echo`` is given the plan before the
-    first rollout. Returns the ``metrics.json`` document (also written, with ``metrics.csv``).
+    first rollout. ``incident_frames``: each rollout driven also writes the frames before each of
+    its incidents, with their context, into ``out/incidents``
+    (:mod:`~ocdrive_agents.evaluation.incidents`; they change no metric and cost about 6% of a
+    learned model's rollout, nearly all for the expert's label). Returns the ``metrics.json`` document (also written,
+    with ``metrics.csv``).
     """
     out = Path(out)
     scenes = sorted({s for s, _ in locations})
@@ -342,7 +367,7 @@ def run_evaluation(model: str, locations: list[tuple[str, str]], boxes: str, pro
     header = {"model": model, "label": f"{model} ({boxes})", "boxes": boxes,
               "checkpoint": None if isinstance(checkpoint, dict) or checkpoint is None else str(checkpoint),
               "checkpoints": agents.used, "agents": agents.records, "protocol": protocol_dict(protocol), "seed": seed}
-    plan = _plan(model, locations, boxes, protocol, out, agents, seed, video, allow_other_boxes)
+    plan = _plan(model, locations, boxes, protocol, out, agents, seed, video, allow_other_boxes, incident_frames)
     (out / "rollouts").mkdir(parents=True, exist_ok=True)
     lock = lock_directory(out / LOCK_FILE, f"{out} is being written by another evaluation; wait for it to finish "
                           "or choose another --out", OCDriveError)
@@ -443,7 +468,8 @@ def _parser() -> Parser:
     console.add_verbosity(ap)
     backends.add_arguments(ap)
     ap.add_argument("--no-report", dest="report", action="store_false",
-                    help="do not draw the figures (default: Figs. 5-7 shapes and the table in OUT/report)")
+                    help="do not draw the figures nor write the incident page and its frame strips (default: "
+                         "Figs. 5-7 shapes, the table and index.html in OUT/report, strips in OUT/incidents)")
     return ap
 
 
@@ -493,7 +519,7 @@ def _run(args) -> int:
         doc = run_evaluation(model, locations, args.boxes, protocol, out, checkpoint=args.checkpoint, seed=args.seed,
                              workers=args.workers, video=args.video, allow_other_boxes=args.any_boxes,
                              overwrite=args.overwrite, echo=console.get_logger("rollout").info,
-                             progress=console.progress_enabled(args))
+                             progress=console.progress_enabled(args), incident_frames=args.report)
     print(format_table(doc))
     fps = [r.get("frames_per_s") for r in doc["rollouts"] if r.get("frames_per_s")]
     print(f"metrics in {out / 'metrics.json'}" + (f"; {np.median(fps):.0f} frames/s per worker" if fps else ""))
@@ -502,6 +528,8 @@ def _run(args) -> int:
 
         rep = write_report([out], out / "report")
         print(f"figures in {out / 'report'}: " + ", ".join(f.name for f in rep["figures"]))
+        if rep.get("html") is not None:
+            print(f"incident report: {rep['html']}")
     return 0
 
 
