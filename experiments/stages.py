@@ -274,7 +274,7 @@ class Study:
 
     # ------------------------------------------------------------------ stage 4
     def _offline(self) -> None:
-        from ocdrive_agents import offline
+        from ocdrive_agents.training import offline
 
         offline.run(MODEL_NAMES, data_dir(self.work, "urban"), offline_dir(self.work), fractions=self.s.fractions,
                     test_data=data_dir(self.work, "urban-test"), epochs=self.s.offline_epochs, seed=self.seed,

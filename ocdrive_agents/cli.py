@@ -181,6 +181,23 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+def moved(old: str, new: str) -> Callable[[str], Any]:
+    """A module ``__getattr__`` for a command module whose code lives in module ``new``: ``old.NAME``
+    still gives ``new.NAME`` (the old import path, deprecated) with a :class:`DeprecationWarning`."""
+
+    def __getattr__(name: str) -> Any:
+        if name.startswith("__"):
+            raise AttributeError(name)
+        import importlib
+        import warnings
+
+        value = getattr(importlib.import_module(new), name)
+        warnings.warn(f"{old}.{name} is deprecated: import it from {new}", DeprecationWarning, stacklevel=2)
+        return value
+
+    return __getattr__
+
+
 def run_main(parser: argparse.ArgumentParser, argv: list[str] | None, run: Callable[[argparse.Namespace], int | None],
              interrupted: Callable[[argparse.Namespace], str] | None = None) -> int:
     """Parse ``argv`` and call ``run(args)``, turning every expected failure into one line on

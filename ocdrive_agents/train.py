@@ -1,11 +1,13 @@
-"""``python -m ocdrive_agents.train``: train a policy by behavioural cloning.
+"""``ocdrive-train``, or ``python -m ocdrive_agents.train``: train a policy by behavioural cloning.
 
-The code lives in :mod:`ocdrive_agents.training.train`; this module keeps the command (and the old
-import path, for one release).
+The command only: the code lives in :mod:`ocdrive_agents.training.train` (importing its names from
+here still works, with a DeprecationWarning).
 """
 
-from ocdrive_agents.training.train import *  # noqa: F401,F403
+from ocdrive_agents.cli import moved
 from ocdrive_agents.training.train import main
+
+__getattr__ = moved(__name__, "ocdrive_agents.training.train")
 
 if __name__ == "__main__":
     raise SystemExit(main())

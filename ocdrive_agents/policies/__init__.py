@@ -17,7 +17,9 @@ The room, one module per part:
 * :mod:`~ocdrive_agents.policies.policy`: :class:`OCDrivePolicy` (backbone + head + final layer), :func:`build_model`;
 * :mod:`~ocdrive_agents.policies.checkpoint`: :func:`save_checkpoint` / :func:`load_checkpoint`
   (``model.safetensors`` + ``config.json``, no pickle);
-* :mod:`~ocdrive_agents.policies.bench`: synthetic batches and the speed benchmark;
+* :mod:`~ocdrive_agents.policies.synthetic`: random batches shaped like the env's observations;
+* :mod:`~ocdrive_agents.policies.bench`: the speed benchmark (not imported with the package:
+  ``ocdrive_agents.policies.benchmark`` and ``format_benchmark`` load it when first used);
 * :mod:`~ocdrive_agents.policies.export`: :class:`FixedShapePolicy` (the same logits with no
   data-dependent shape) and :func:`export_policy`, a policy as a TorchScript or ``torch.export``
   file that needs only torch and torchvision (``python -m ocdrive_agents.export_policy``);
@@ -27,7 +29,6 @@ The room, one module per part:
 
 from ocdrive_agents.names import MODEL_NAMES, OBJECT_MODELS, SELECTOR_MODELS, TOPK_MODELS
 from ocdrive_agents.policies.backbones import SmallBackbone, TimmBackbone, build_backbone
-from ocdrive_agents.policies.bench import benchmark, format_benchmark, synthetic_batch
 from ocdrive_agents.policies.checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, CONFIG_FILE, WEIGHTS_FILE,
                                                 load_checkpoint, load_weights_into, read_checkpoint_config,
                                                 read_checkpoint_weights, save_checkpoint)
@@ -36,6 +37,7 @@ from ocdrive_agents.policies.export import ExportError, FixedShapePolicy, export
 from ocdrive_agents.policies.heads import HEADS, Head, HeadOutput, build_head
 from ocdrive_agents.policies.ops import box_areas, fast_roi_align, masked_softmax, top_k_mask
 from ocdrive_agents.policies.policy import OCDrivePolicy, PolicyOutput, build_model
+from ocdrive_agents.policies.synthetic import synthetic_batch
 
 __all__ = ["MODEL_NAMES", "OBJECT_MODELS", "SELECTOR_MODELS", "TOPK_MODELS", "ModelConfig", "ModelError",
            "CheckpointError", "SPEED_SCALE_MPS", "PolicyOutput", "OCDrivePolicy", "build_model", "Head", "HeadOutput",
@@ -44,3 +46,13 @@ __all__ = ["MODEL_NAMES", "OBJECT_MODELS", "SELECTOR_MODELS", "TOPK_MODELS", "Mo
            "save_checkpoint", "load_checkpoint", "read_checkpoint_config", "read_checkpoint_weights",
            "load_weights_into", "synthetic_batch", "benchmark", "format_benchmark", "FixedShapePolicy", "ExportError",
            "export_policy", "load_exported"]
+
+
+def __getattr__(name: str):
+    """``benchmark`` and ``format_benchmark``, from :mod:`~ocdrive_agents.policies.bench` when first
+    asked for (the package does not import its benchmark)."""
+    if name in ("benchmark", "format_benchmark"):
+        from ocdrive_agents.policies import bench
+
+        return getattr(bench, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -73,10 +73,11 @@ from ocdrive_env.spec import MAX_BOXES
 from ocdrive_agents import console
 from ocdrive_agents.cli import EXIT_OK, Parser, UsageError, run_main
 from ocdrive_agents.files import atomic_write
-from ocdrive_agents.policies.bench import synthetic_batch
+from ocdrive_agents.names import BOX_STREAMS, MODEL_NAMES, SCENES
 from ocdrive_agents.policies.checkpoint import WEIGHTS_FILE, file_sha256, load_checkpoint
 from ocdrive_agents.policies.config import N_COMMANDS, ModelError
 from ocdrive_agents.policies.policy import OCDrivePolicy
+from ocdrive_agents.policies.synthetic import synthetic_batch
 
 EXPORT_FORMATS: tuple[str, ...] = ("torchscript", "exported-program", "onnx")
 """The formats ``--format`` names (customary file suffixes: ``.pt``, ``.pt2``, ``.onnx``)."""
@@ -444,8 +445,15 @@ def build_parser() -> Parser:
     ap = Parser(prog="python -m ocdrive_agents.export_policy", description=__doc__.split("\n\n")[0].replace("``", ""),
                 formatter_class=argparse.RawDescriptionHelpFormatter,
                 epilog="Exit codes: 0 done, 1 error (one line), 2 bad arguments.")
-    ap.add_argument("--checkpoint", required=True, type=Path, metavar="DIR",
-                    help="a checkpoint directory (ocdrive_agents.train --out, or ocdrive_agents/checkpoints/...)")
+    which = ap.add_mutually_exclusive_group(required=True)
+    which.add_argument("--checkpoint", type=Path, metavar="DIR",
+                       help="a checkpoint directory (ocdrive_agents.train --out, or ocdrive_agents/checkpoints/...)")
+    which.add_argument("--model", choices=MODEL_NAMES,
+                       help="a model shipped with the package, with --scene and --boxes "
+                            "(ocdrive_agents/checkpoints/<scene>-<model>-<boxes>)")
+    ap.add_argument("--scene", choices=SCENES, default="urban", help="the shipped model's scene (default: urban)")
+    ap.add_argument("--boxes", choices=BOX_STREAMS, default="gt",
+                    help="the box stream the shipped model was trained on (default: gt)")
     ap.add_argument("--format", default="torchscript", choices=tuple(EXPORT_FORMATS),
                     help="torchscript (torch.jit.load), exported-program (torch.export.load) or onnx "
                          "(onnxruntime alone, no torch; needs pip install -e \".[onnx]\"; see docs/onnx.md) "
@@ -461,6 +469,13 @@ def build_parser() -> Parser:
 def _run(args: argparse.Namespace) -> int:
     if args.out.is_dir():
         raise UsageError(f"--out {str(args.out)!r} is a directory; give the file to write")
+    if args.checkpoint is None:                 # --model: the shipped model of that name
+        from ocdrive_agents.drivers import shipped_checkpoint
+
+        args.checkpoint = shipped_checkpoint(args.scene, args.model, args.boxes)
+        if not args.checkpoint.is_dir():
+            raise UsageError(f"no shipped model {args.checkpoint.name} (in {args.checkpoint.parent}); "
+                             "give --checkpoint DIR for a run of your own")
     policy, _ = load_checkpoint(args.checkpoint)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     info = export_policy(policy, args.out, args.format, args.image, checkpoint=args.checkpoint)

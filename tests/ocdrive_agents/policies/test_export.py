@@ -268,3 +268,18 @@ def test_a_damaged_exported_file_is_one_clear_error(tmp_path):
     (tmp_path / "other.zip").write_bytes(b"PK\x05\x06" + bytes(18))      # an empty zip
     with pytest.raises(ExportError, match=METADATA_FILE):
         load_exported(tmp_path / "other.zip")
+
+
+def test_a_shipped_model_is_named_by_model_scene_and_boxes(tmp_path, capsys):
+    """``--model NAME --scene S --boxes B`` exports ``ocdrive_agents/checkpoints/S-NAME-B`` (the
+    same file as ``--checkpoint`` of that folder); either one is required, not both."""
+    by_name, by_dir = tmp_path / "by-name.pt", tmp_path / "by-dir.pt"
+    assert main(["--model", "sparse_concat", "--scene", "urban", "--boxes", "gt", "--out", str(by_name)]) == 0
+    assert main(["--checkpoint", str(SHIPPED / SHIPPED_MODEL), "--out", str(by_dir)]) == 0
+    assert load_exported(by_name)[1]["weights_sha256"] == load_exported(by_dir)[1]["weights_sha256"]
+    capsys.readouterr()
+    for flags in ([], ["--model", "sparse", "--checkpoint", str(SHIPPED / SHIPPED_MODEL)], ["--model", "nope"]):
+        assert main(flags + ["--out", str(tmp_path / "x.pt")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1, err
+    assert not (tmp_path / "x.pt").exists()
