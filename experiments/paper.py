@@ -34,7 +34,8 @@ starts as that allows; its report says what difference they detect), ``paper`` i
 
 Intermediate data, runs and evaluations go to ``--work`` (default ``runs/paper-<scale>``), one
 log per stage to ``<work>/logs/<stage>.log``; the results to ``--out`` (default
-``experiments/results/<scale>``). ``--ship`` copies the trained weights into the package
+``<work>/results``: the tracked reports in ``experiments/results/<scale>`` change only when
+``--out`` names them). ``--readme`` copies ``results.md`` into ``docs/results.md``. ``--ship`` copies the trained weights into the package
 (``ocdrive_agents/checkpoints``), where ``python -m ocdrive_agents.rollout`` finds them.
 
 A kill at any moment (Ctrl-C, SIGTERM, kill -9) loses at most the task in progress: the same
@@ -84,7 +85,8 @@ def build_parser() -> Parser:
                 + "\n\nExit codes: 0 done, 1 error (one line), 2 bad arguments, 130 interrupted.")
     ap.add_argument("--scale", required=True, choices=tuple(SCALES), help="how big a study (see below)")
     ap.add_argument("--work", type=Path, default=None, help="data, runs and logs (default: runs/paper-<scale>)")
-    ap.add_argument("--out", type=Path, default=None, help="results and figures (default: experiments/results/<scale>)")
+    ap.add_argument("--out", type=Path, default=None, help="results and figures (default: <work>/results; experiments/results/<scale> holds the "
+                         "tracked reports: name it to replace them)")
     ap.add_argument("--workers", type=positive_int, default=cpus,
                     help=f"parallel processes for collection and rollouts (default: {cpus})")
     ap.add_argument("--device", default="cpu", help="torch device for training, e.g. cuda (default: cpu)")
@@ -101,7 +103,7 @@ def build_parser() -> Parser:
                     help="delete --work and start again (only a study's work folder: it holds study.json and "
                          "nothing else the study does not write; anything else is refused)")
     ap.add_argument("--readme", action="store_true",
-                    help="also write the results into README.md's Results section (between its markers)")
+                    help="also write the results into docs/results.md (between its markers)")
     ap.add_argument("--ship", action="store_true",
                     help="copy the trained models into ocdrive_agents/checkpoints (what rollout uses by default)")
     console.add_verbosity(ap, "warnings only, no progress bar")
@@ -114,7 +116,7 @@ def _work(args) -> Path:
 
 
 def _out(args) -> Path:
-    return args.out or ROOT / "experiments" / "results" / args.scale
+    return args.out or _work(args) / "results"
 
 
 def _check_device(device: str) -> None:
@@ -159,10 +161,11 @@ def _open_study(args) -> Study:
 def _update_readme(out: Path) -> None:
     from experiments.paper_report import update_readme
 
-    if update_readme(ROOT / "README.md", out):
-        log.info(f"README.md's Results section now shows {out / 'results.md'}")
+    page = ROOT / "docs" / "results.md"
+    if page.exists() and update_readme(page, out, shift=0):
+        log.info(f"docs/results.md now shows {out / 'results.md'}")
     else:
-        log.warning("README.md has no results markers; left it alone")
+        log.warning("docs/results.md has no results markers; left it alone")
 
 
 def _run(args) -> int:

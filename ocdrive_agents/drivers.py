@@ -27,6 +27,7 @@ from ocdrive_env.control import FAST, LATERAL_MODES, STRAIGHT, SoftAction, actio
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.expert import Expert, ExpertConfig, world_of
 from ocdrive_env.expert.config import command_curvature, discretise
+from ocdrive_env.spec import IMAGE_SIZE
 
 from ocdrive_agents.names import run_name
 
@@ -161,7 +162,7 @@ def execution(driver: Driver) -> dict | None:
     return doc or None
 
 
-DEFAULT_IMAGE_SIZE: tuple[int, int] = (96, 160)
+DEFAULT_IMAGE_SIZE: tuple[int, int] = IMAGE_SIZE
 """The camera ``(height, width)`` of a reference driver (a learned model sees the size it was trained on)."""
 
 
@@ -175,7 +176,8 @@ def camera_size(driver: Driver) -> tuple[int, int]:
 
 
 SHIPPED = Path(__file__).resolve().parent / "checkpoints"
-"""The package's own trained models (the small study's), used when there is no run of your own."""
+"""The package's own trained models (the medium study's, ``checkpoints/README.md``), used when there is no
+run of your own."""
 
 REFERENCE: dict[str, Callable[[], Driver]] = {"expert": Expert, "expert-pid": ExpertPID,
                                               "expert-pid-soft": partial(ExpertPID, lateral="expected"),

@@ -62,9 +62,9 @@ class OCDriveExtractor(BaseFeaturesExtractor):
     Dict observation.
 
     :param observation_space: the (possibly ``VecTransposeImage``-d) Dict space with keys
-        ``image``, ``boxes``, ``box_mask`` (and ``speed`` if the model uses it); other keys
-        (``box_class``, ``box_score``, the route ``command``) are ignored: the policies are not
-        command-conditioned yet, and an observation without ``command`` (an older env) works too.
+        ``image``, ``boxes``, ``box_mask`` (``speed`` and the route ``command`` if the model reads
+        them: a model that reads the command refuses a space without it); other keys
+        (``box_class``, ``box_score``, and ``command`` for a model that does not read it) are ignored.
     :param model: a model name (:data:`~ocdrive_agents.policies.MODEL_NAMES`) or a
         :class:`~ocdrive_agents.policies.ModelConfig`; default ``"sparse"``, or the checkpoint's.
     :param checkpoint: a :func:`~ocdrive_agents.policies.save_checkpoint` directory to start from.

@@ -197,3 +197,26 @@ def test_a_failing_task_is_one_line_and_keeps_what_finished(tmp_path, monkeypatc
     assert "Traceback" in (tmp_path / "w" / "logs" / "train.log").read_text()
     state = json.loads((tmp_path / "w" / "study.json").read_text())
     assert state["tasks"]["collect/a"]["done"] and "train/b" not in state["tasks"]
+
+
+def test_results_go_to_the_work_folder_unless_out_names_the_tracked_ones(tmp_path):
+    """A clone's first study does not overwrite experiments/results/<scale>: --out defaults to
+    <work>/results; --readme copies results.md into docs/results.md between its markers, with
+    links relative to docs/."""
+    from pathlib import Path
+
+    from experiments.paper_report import README_END, README_START, update_readme
+
+    args = paper.build_parser().parse_args(["--scale", "small", "--work", str(tmp_path / "w")])
+    assert paper._out(args) == tmp_path / "w" / "results"
+    assert paper._out(paper.build_parser().parse_args(["--scale", "small"])) == Path("runs/paper-small/results")
+    page = tmp_path / "docs" / "results.md"
+    page.parent.mkdir()
+    page.write_text(f"# Results\n\nintro\n\n{README_START}\nold\n{README_END}\n\nafter\n")
+    res = tmp_path / "experiments" / "results" / "tiny"
+    res.mkdir(parents=True)
+    (res / "results.md").write_text("# Results: tiny\n\n## Closed loop\n\n![fig5](fig5_driving_performance.png)\n")
+    assert update_readme(page, res, shift=0)
+    text = page.read_text()
+    assert "## Closed loop" in text and "](../experiments/results/tiny/fig5_driving_performance.png)" in text
+    assert text.startswith("# Results\n\nintro") and text.rstrip().endswith("after") and "old" not in text
