@@ -54,8 +54,8 @@ def model_view(agent, obs: dict, intervened: bool) -> tuple[np.ndarray | None, .
     weights ``[K]``, the boxes it selected ``bool [K]`` (its kept top-k; for a dense head, the
     k boxes of largest weight) and a pixel attention map ``[h, w]``; ``None`` for what the
     driver has not (a reference driver, or a frame the expert drove)."""
-    last = getattr(agent, "last", None)
-    if last is None or intervened:
+    last = getattr(agent, "last", None) if isinstance(agent, PolicyDriver) else None
+    if last is None or intervened:             # the expert's own `last` is its state, not a policy's output
         return None, None, None
     weights, kept, attention = (None if v is None else v[0].numpy() for v in (last.weights, last.kept, last.attention))
     if weights is not None and kept is None and isinstance(agent, PolicyDriver):

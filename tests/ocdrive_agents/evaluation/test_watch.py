@@ -127,3 +127,18 @@ def test_the_command_watches(x_display, capsys, tmp_path, monkeypatch):
     out = capsys.readouterr().out
     assert "watching sparse" in out and " m in " in out
     assert list(Path(tmp_path).iterdir()) == []                                # writes nothing
+
+
+def test_the_expert_has_no_model_view():
+    """The privileged expert keeps its own state in ``last`` (no selector): nothing to draw,
+    and no error (it once failed every expert evaluation that recorded incident frames)."""
+    from ocdrive_env.expert import Expert
+
+    env = OCDriveEnv(scene="urban", location="test-0", action_mode="continuous")
+    obs, _ = env.reset(seed=0)
+    expert = Expert()
+    expert.reset(env, seed=0)
+    expert.act(obs, env)
+    assert expert.last is not None
+    assert W.model_view(expert, obs, intervened=False) == (None, None, None)
+    env.close()
