@@ -13,7 +13,7 @@ from .spec import BOX_STREAMS, ENV_SCENES, FRAME_HZ, MAX_BOXES, SCENE_ENV_IDS, S
 
 __version__ = "0.1.0"
 
-_ENTRY_POINTS = {"urban": "ocdrive_env.envs:UrbanEnv", "highway": "ocdrive_env.envs:HighwayEnv"}
+_ENTRY_POINTS = {"urban": "ocdrive_env.envs:UrbanEnv", "highway": "ocdrive_env.envs:OCDriveHighwayEnv"}
 ENV_IDS = {env_id: _ENTRY_POINTS[scene] for env_id, scene in ENV_SCENES.items()}
 """Registered id -> entry point."""
 

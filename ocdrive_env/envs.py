@@ -88,7 +88,8 @@ class OCDriveEnv(gym.Env):
     | `image`     | Box(0, 255, (H, W, 3), uint8)  | the camera, RGB, default 96 x 160              |
     | `boxes`     | Box(0, [W, H, W, H], (K, 4), float32) | xyxy pixel boxes, zero rows past the last |
     | `box_mask`  | Box(0, 1, (K,), uint8)         | 1 for a real box                               |
-    | `box_class` | Box(0, 2, (K,), uint8)         | 0 vehicle, 1 pedestrian, 2 traffic light (see ocdrive_env.world.scene.KIND_NAMES; 0 in padding rows) |
+    | `box_class` | Box(0, 2, (K,), uint8)         | 0 vehicle, 1 pedestrian, 2 traffic light (0 in padding rows;   |
+    |             |                                | ocdrive_env.world.scene.KIND_NAMES)            |
     | `box_score` | Box(0, 1, (K,), float32)       | 1 for ground truth; the detector's confidence  |
     | `speed`     | Box(0, 50, (1,), float32)      | ego speed, m/s                                 |
     | `command`   | Box(0, 3, (1,), uint8)         | route command: 0 follow, 1 left, 2 straight, 3 right |
@@ -128,8 +129,9 @@ class OCDriveEnv(gym.Env):
     of boxes in view, which may exceed K; :meth:`ground_truth` gives them all, unpadded),
     ``collided_ids`` (``int64[8]``, padded with -1), ``ego_pose`` (x, y, heading), ``speed`` (m/s), ``distance_m`` (progress
     this frame), ``collision`` (``"none"``, ``"vehicle"``, ``"pedestrian"``, ``"static"``),
-    ``new_collision``, ``offroad``, ``location``, ``time_of_day_h``, ``time_s``, ``command``
-    (the executed throttle, steer, brake), ``route`` (``int64[8]``,
+    ``new_collision``, ``offroad``, ``location``, ``time_of_day_h``, ``time_s``, ``controls``
+    (the executed throttle, steer, brake; also under its old name ``command``, deprecated: the
+    observation's ``command`` is the route command), ``route`` (``int64[8]``,
     :data:`~ocdrive_env.spec.ROUTE_INFO_LANES`: the planned lanes from the current one on, padded
     with -1), ``route_command`` (the ``command`` observation as an int),
     ``intersection_m`` (metres from the ego's front to the next stop line on the route, negative
@@ -139,7 +141,8 @@ class OCDriveEnv(gym.Env):
     (the signal whose red the ego ran this frame, or -1; :mod:`ocdrive_env.world.infractions`).
     With ``expert_labels=True`` also ``expert_action`` (the
     privileged expert's discrete action for the current state, :mod:`ocdrive_env.expert`; what
-    DAgger labels with), ``expert_command`` (its continuous command), ``relevant_id`` (the first agent
+    DAgger labels with), ``expert_controls`` (its throttle, steer, brake; also as ``expert_command``,
+    deprecated), ``relevant_id`` (the first agent
     id of the expert's *relevant object*, what sets its speed, :mod:`ocdrive_env.expert`; -1: none)
     and ``relevant_box`` (the ``gt_boxes`` row of its largest box, -1 when none is in view); about
     1.5 ms a frame. :meth:`relevant_rows` finds the object in both streams.
@@ -439,7 +442,8 @@ class OCDriveEnv(gym.Env):
             "location": w.location.name,
             "time_of_day_h": float(w.time_of_day_h),
             "time_s": float(w.time_s),
-            "command": tuple(float(c) for c in self._command),
+            "controls": tuple(float(c) for c in self._command),
+            "command": tuple(float(c) for c in self._command),      # the old name of controls (deprecated)
             **self._route_info(),
             **light_info(w, -1 if ev is None else ev.red_light),
             **(self._expert_info() if self.expert_labels else {}),
@@ -465,7 +469,8 @@ class OCDriveEnv(gym.Env):
         cmd = self._expert.command(self.world)
         f = self._last_frame
         return {"expert_action": discretise(cmd, self.world.ego.speed, self.world.config.speed_limit, self._expert.cfg),
-                "expert_command": tuple(float(c) for c in cmd),
+                "expert_controls": tuple(float(c) for c in cmd),
+                "expert_command": tuple(float(c) for c in cmd),   # the old name of expert_controls (deprecated)
                 **relevance_info(self._expert.last.relevant, f.box_ids, f.boxes, MAX_BOXES)}
 
     def debug_view(self, scale: int = 3) -> np.ndarray:
@@ -629,10 +634,14 @@ class UrbanEnv(OCDriveEnv):
         super().__init__(scene="urban", **kwargs)
 
 
-class HighwayEnv(OCDriveEnv):
+class OCDriveHighwayEnv(OCDriveEnv):
     __doc__ = OCDriveEnv.__doc__
 
     def __init__(self, **kwargs) -> None:
         if "scene" in kwargs:
             raise OCDriveError("OCDrive-Highway-v0 is the highway scene; use OCDrive-Urban-v0 for the town")
         super().__init__(scene="highway", **kwargs)
+
+
+HighwayEnv = OCDriveHighwayEnv
+"""The old name of :class:`OCDriveHighwayEnv` (deprecated: highway-env has its own ``HighwayEnv``)."""
