@@ -5,8 +5,9 @@ round's ``round-<i>/eval``, a study's evaluation); the first is the reference. F
 evaluations drove, it prints one line per evaluation: kilometres, metres between interventions
 and interventions per 100 m (pooled over the rollouts; with no intervention, the whole distance
 is shown as a lower bound), the interventions by cause, the distance per minute as a share of
-``--expert``'s (when given: progress, which a policy that stands still does not make), and the paired difference of interventions per 100 m to the
-reference over the starts both drove (the same location, rollout and seed; bootstrapped over
+``--expert``'s (when given: progress, which a policy that stands still does not make), and the
+paired difference of interventions per 100 m to the reference over the starts both drove (the
+same location, rollout and seed; bootstrapped over
 those starts: negative is fewer interventions than the reference, and an interval that excludes 0
 is a difference this design detects). ``--json`` writes the same figures to a file.
 """

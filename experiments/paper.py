@@ -85,7 +85,8 @@ def build_parser() -> Parser:
                 + "\n\nExit codes: 0 done, 1 error (one line), 2 bad arguments, 130 interrupted.")
     ap.add_argument("--scale", required=True, choices=tuple(SCALES), help="how big a study (see below)")
     ap.add_argument("--work", type=Path, default=None, help="data, runs and logs (default: runs/paper-<scale>)")
-    ap.add_argument("--out", type=Path, default=None, help="results and figures (default: <work>/results; experiments/results/<scale> holds the "
+    ap.add_argument("--out", type=Path, default=None,
+                    help="results and figures (default: <work>/results; experiments/results/<scale> holds the "
                          "tracked reports: name it to replace them)")
     ap.add_argument("--workers", type=positive_int, default=cpus,
                     help=f"parallel processes for collection and rollouts (default: {cpus})")

@@ -109,7 +109,8 @@ SCALES: dict[str, Scale] = {
 """``tiny``: a smoke run of a few minutes; ``small``: about an hour on a 2-core CPU; ``medium``: about
 2 hours there (7342 s measured), as many paired starts as that allows (54 town starts x 3 seeds;
 measured, it detects a paired difference of 0.65 interventions per 100 m, about 92 % of its mean
-rate, not 25 %: see the report's power table, :func:`experiments.paired.power_table`); ``paper``: the paper's protocol, for a GPU machine."""
+rate, not 25 %: see the report's power table, :func:`experiments.paired.power_table`); ``paper``: the
+paper's protocol, for a GPU machine."""
 
 
 # ------------------------------------------------------------------------------ the work folder

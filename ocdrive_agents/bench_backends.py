@@ -11,7 +11,6 @@ the Ray workers (imports); the median leaves it out once ``--repeats`` >= 3.
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import tempfile

@@ -496,6 +496,7 @@ class Dataset:
 
 
 __all__ = ["SCHEMA_VERSION", "MANIFEST_NAME", "DatasetError", "ShardWriter", "write_manifest", "read_manifest",
-           "open_dataset", "combine_sources", "Source", "SHARED_SETTINGS", "verify_dataset", "Dataset", "check_shard", "verify_shard", "shard_name", "EXTRA_FIELDS",
+           "open_dataset", "combine_sources", "Source", "SHARED_SETTINGS", "verify_dataset", "Dataset", "check_shard",
+           "verify_shard", "shard_name", "EXTRA_FIELDS",
            "EPISODE_COLUMNS", "dataset_files", "add_columns", "copy_shard", "rewrite_shard", "lock_directory",
            "resume_hint", "KIND_COLLECTION", "KIND_DAGGER", "RELEVANCE_FIELDS"]

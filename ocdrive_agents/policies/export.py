@@ -106,7 +106,8 @@ class FixedShapePolicy(nn.Module):
 
     ``forward(image, boxes, box_mask, speed, command) -> logits [B, n_actions]``, inputs as
     :class:`~ocdrive_agents.policies.policy.OCDrivePolicy` takes them (``speed`` is read only
-    by a ``use_speed`` model, ``command`` by a model that reads the route command). The weights are ``policy``'s own (shared, not copied); only the
+    by a ``use_speed`` model, ``command`` by a model that reads the route command). The weights are
+    ``policy``'s own (shared, not copied); only the
     head is a copy, set to :attr:`~ocdrive_agents.policies.heads.Head.fixed_shape`.
     """
 

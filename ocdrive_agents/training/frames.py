@@ -27,7 +27,6 @@ from ocdrive_env.control import STOP
 from ocdrive_env.spec import MAX_BOXES
 
 from ocdrive_agents.training.config import TrainConfig, TrainError
-from ocdrive_agents.training.speedbins import SpeedBins
 
 IMAGE_CHUNK_ROWS = 2048
 """Rows of images read per call when this process reads them itself."""
@@ -258,4 +257,5 @@ def open_stores(ds, train_idx: np.ndarray, val_idx: np.ndarray, cfg: TrainConfig
     return Stores(store, val_store, time.perf_counter() - t0, True)
 
 
-__all__ = ["KEYFRAME_WINDOW", "key_frames", "frame_fields", "select_frames", "shard_rows", "InMemoryFrames", "StreamedFrames", "epoch_order", "Stores", "open_stores"]
+__all__ = ["KEYFRAME_WINDOW", "key_frames", "frame_fields", "select_frames", "shard_rows", "InMemoryFrames",
+           "StreamedFrames", "epoch_order", "Stores", "open_stores"]

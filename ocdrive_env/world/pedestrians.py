@@ -7,7 +7,8 @@ traffic; at a crossing with lights (:mod:`ocdrive_env.world.signals`) they wait 
 phase instead, then go when the cars that their light does not hold leave them a gap (a car
 waiting at its red line does not hold them; one waiting in the box to turn does), so groups
 gather at the kerb; those on the crossing when the phase ends walk on.
-On a long sidewalk they now and then cross the road mid-block instead, after looking both ways. While crossing they are obstacles for the traffic (see
+On a long sidewalk they now and then cross the road mid-block instead, after looking both ways.
+While crossing they are obstacles for the traffic (see
 :mod:`ocdrive_env.world.traffic`); the ego can hit them like any road object.
 """
 

@@ -9,7 +9,8 @@ never on the asphalt, so their footprints stay disjoint from every vehicle's.
 A head is an object (:data:`~ocdrive_env.world.scene.TRAFFIC_LIGHT`) in
 :meth:`~ocdrive_env.world.sim.World.agents` (:func:`head_agents`): its footprint is the housing's
 (``HEAD_SIZE_M[0]`` deep along the direction it faces, ``HEAD_SIZE_M[1]`` wide), its height the
-top of the housing (the far head is :data:`FAR_HEAD_SCALE` times larger, mounting included); the camera draws it as a pole from the ground, the housing and three lamps
+top of the housing (the far head is :data:`FAR_HEAD_SCALE` times larger, mounting included); the
+camera draws it as a pole from the ground, the housing and three lamps
 on its front (red top, yellow, green bottom; :mod:`ocdrive_env.sensors.bodies`), the lit one
 bright. Heads are larger and lower than real ones (a real head is about 0.35 x 1.0 m), so that
 the lit lamp stays legible in the 96 x 160 camera over the whole approach:

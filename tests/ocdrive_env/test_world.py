@@ -164,7 +164,6 @@ def test_ten_minutes_of_traffic_without_collisions_among_traffic(scene, seed):
     w = _world(scene, location=seed, seed=seed)
     if scene == "urban":
         w.ego.x, w.ego.y = 1e4, 1e4      # park the ego far away: traffic only
-    moved = np.zeros(0)
     crossings = 0
     for t in range(12 * 600):
         w.step(0.0, 0.0, 1.0) if scene == "urban" else w.step(0.35, 0.0, 0.0)

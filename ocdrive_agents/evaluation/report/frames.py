@@ -286,7 +286,8 @@ def draw_attention_frame(image: np.ndarray, boxes: np.ndarray, box_mask: np.ndar
     The frame is scaled up ``scale`` times. Each real box is outlined in the colour of its
     selector weight relative to the frame's largest weight (blue low -> red high, see
     :func:`weight_colors`): boxes a top-k head kept are thick and labelled with their weight
-    (placed so that no two labels overlap, see :func:`place_labels`), dropped ones thin and dashed; without weights the boxes are thin and white. A pixel
+    (placed so that no two labels overlap, see :func:`place_labels`), dropped ones thin and dashed;
+    without weights the boxes are thin and white. A pixel
     attention map is laid over the frame as a heat map (same colours, brighter where
     attended). A footer shows the action (its name and a 3 x 3 grid: columns left, straight,
     right; rows fast, slow, stop), the speed and the colour key; ``intervened`` adds an

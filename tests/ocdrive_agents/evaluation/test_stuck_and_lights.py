@@ -205,7 +205,7 @@ def test_the_tables_show_red_lights_beside_collisions_and_old_metrics_still_load
     assert np.isnan(row["red_lights_mean"]) and "n/a" in markdown_table([row])
 
 
-def _bench_stuck(car: BareWorld, seed: int, seconds: float, hooks=()) -> "Quality":
+def _bench_stuck(car: BareWorld, seed: int, seconds: float, hooks=()):
     """The expert benchmark's counts (:mod:`ocdrive_agents.evaluation.quality`) for the
     standing driver in ``car`` from episode ``seed``."""
     from ocdrive_agents.driving import drive as drive_loop

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from ocdrive_env.control import SoftAction, lateral_distribution
+from ocdrive_env.control import SoftAction
 from ocdrive_env.expert.config import command_curvature
 from ocdrive_agents.data.collect import Settings, collect
 from ocdrive_agents.data.dataset import open_dataset
 from ocdrive_agents.drivers import load_agent
 from ocdrive_agents.policies import load_checkpoint
 from ocdrive_agents.training.config import RECIPES, TrainConfig, TrainError, levers_of
-from ocdrive_agents.training.objective import Batch, batch_tensors, row_losses, soft_labels
+from ocdrive_agents.training.objective import Batch, row_losses, soft_labels
 from ocdrive_agents.training.train import build_parser, train
 
 pytestmark = pytest.mark.usefixtures("one_thread")
