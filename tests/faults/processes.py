@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -69,3 +72,16 @@ def wait_for(find, seconds: float, proc=None):
     while not (found := find()) and time.monotonic() - t0 < seconds and (proc is None or proc.poll() is None):
         time.sleep(0.05)
     return found
+
+
+@contextmanager
+def reaped(proc):
+    """Around a test's work on the command ``proc`` (started with ``start_new_session=True``): on
+    leaving while it still runs (a failed assertion, a hang guard's timeout), its whole session
+    is killed and reaped, so that no test leaves a command behind."""
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()

@@ -25,7 +25,7 @@ from ocdrive_agents.data.dataset import (DatasetError, open_dataset, read_manife
                                          write_manifest)
 from ocdrive_agents.data.noise import NoiseConfig
 from ocdrive_env.errors import OCDriveError
-from processes import children, cmdline, descendants, wait_for  # tests/faults/processes.py
+from processes import children, cmdline, descendants, reaped, wait_for  # tests/faults/processes.py
 
 REPO = Path(__file__).resolve().parents[2]
 SIZE = (32, 48)
@@ -243,16 +243,12 @@ def test_a_killed_worker_s_shard_is_collected_again_to_the_uninterrupted_dataset
     out = tmp_path / "killed-worker"
     proc = subprocess.Popen(collect_cmd(out), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
-    try:
+    with reaped(proc):
         assert wait_for(lambda: list(out.glob("shard-*.tmp")), 120, proc), "no shard was being written"
         kids = wait_for(lambda: k if len(k := collect_workers(proc.pid)) == 2 else [], 60, proc)
         assert len(kids) == 2, kids                          # each holds a shard from its start
         os.kill(kids[0], signal.SIGKILL)
         _, stderr = proc.communicate(timeout=300)            # the hang guard
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
     assert proc.returncode == 0, stderr[-3000:]
     assert "Traceback" not in stderr, stderr[-3000:]
     warnings = [line for line in stderr.splitlines() if line.startswith("warning:")]
@@ -266,17 +262,13 @@ def test_a_shard_that_loses_its_worker_twice_stops_in_one_line_and_resume_finish
     proc = subprocess.Popen(collect_cmd(out, "--workers", "1"), cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     killed = []
-    try:
+    with reaped(proc):
         for _ in range(2):                                   # the one worker, then the one that runs its shard again
             kids = wait_for(lambda: [k for k in collect_workers(proc.pid) if k not in killed], 120, proc)
             assert len(kids) == 1, (kids, killed, proc.poll())
             os.kill(kids[0], signal.SIGKILL)
             killed.append(kids[0])
         _, stderr = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
     lines = stderr.strip().splitlines()
     assert proc.returncode == 1 and len(lines) == 2, stderr[-3000:]
     assert lines[0] == f"warning: worker process {killed[0]} died (killed by SIGKILL) {RETRYING}", lines
@@ -301,15 +293,11 @@ def test_a_killed_ray_worker_s_shard_is_collected_again(baseline, tmp_path):
     out = tmp_path / "ray"
     proc = subprocess.Popen(collect_cmd(out, "--backend", "ray"), cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
-    try:
+    with reaped(proc):
         tasks = wait_for(lambda: ray_tasks(proc.pid), 120, proc)
         assert tasks, "no Ray task started"
         os.kill(tasks[0], signal.SIGKILL)
         _, stderr = proc.communicate(timeout=300)           # the hang guard
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
     assert proc.returncode == 0, stderr[-3000:]
     assert "Traceback" not in stderr and "WorkerCrashedError:" not in stderr, stderr[-3000:]
     warnings = [line for line in stderr.splitlines() if line.startswith("warning:")]

@@ -23,7 +23,7 @@ from safetensors.torch import load_file, save_file
 
 from ocdrive_agents.policies import CheckpointError, build_model, load_checkpoint, save_checkpoint
 from ocdrive_agents.training.train import main
-from processes import cmdline, descendants, environ, wait_for  # tests/faults/processes.py
+from processes import cmdline, descendants, environ, reaped, wait_for  # tests/faults/processes.py
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -151,17 +151,13 @@ def test_a_killed_torchrun_rank_leaves_the_other_one_line_and_resume_finishes(da
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(torchrun, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
-    try:
+    with reaped(proc):
         assert wait_for(lambda: stamp(out / STATE), 120, proc), "no resume state was saved"
         rank1 = [k for k in descendants(proc.pid)
                  if b"ocdrive_agents.train" in cmdline(k) and environ(k).get("RANK") == "1"]
         assert len(rank1) == 1, rank1
         os.kill(rank1[0], signal.SIGKILL)
         _, stderr = proc.communicate(timeout=120)           # the hang guard
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
     assert proc.returncode != 0 and not (out / "train.json").exists(), stderr[-3000:]
     assert "ocdrive_agents/" not in stderr, stderr[-3000:]           # no traceback of ours (torchrun adds its report)
     ours = [line for line in stderr.splitlines() if line.startswith(("error:", "interrupted"))]
