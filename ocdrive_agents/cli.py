@@ -177,8 +177,20 @@ def image_size(text: str) -> tuple[int, int]:
 
 
 # ------------------------------------------------------------------------------ running a command
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
+class _Terminate:
+    """The SIGTERM handler of :func:`run_main`: while armed, a SIGTERM is a Ctrl-C (a
+    ``KeyboardInterrupt`` at the point the command had reached). It disarms itself on the first
+    one, and :func:`run_main` disarms it once the command has returned or failed, so a SIGTERM that
+    arrives while the outcome is being reported (torchrun sends one to every rank once one has
+    died) cannot raise a second exception out of the report."""
+
+    def __init__(self) -> None:
+        self.armed = True
+
+    def __call__(self, signum, frame) -> None:
+        if self.armed:
+            self.armed = False
+            raise KeyboardInterrupt
 
 
 def moved(old: str, new: str) -> Callable[[str], Any]:
@@ -210,9 +222,13 @@ def run_main(parser: argparse.ArgumentParser, argv: list[str] | None, run: Calla
     from ocdrive_agents import console
 
     console.configure(args)              # -q / -v (see ocdrive_agents.console)
-    previous = signal.signal(signal.SIGTERM, _interrupt)
+    terminate = _Terminate()
+    previous = signal.signal(signal.SIGTERM, terminate)
     try:
-        return int(run(args) or 0)
+        try:
+            return int(run(args) or 0)
+        finally:
+            terminate.armed = False      # the outcome is decided; a later SIGTERM only lets it be reported
     except KeyboardInterrupt:
         print(interrupted(args) if interrupted else "interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
