@@ -31,7 +31,7 @@ from ocdrive_agents.cli import Parser, UsageError, positive_int, run_main, seed
 from ocdrive_agents.evaluation.paired import paired_difference as paired
 from ocdrive_agents.evaluation.protocol import Protocol, add_protocol_arguments
 from ocdrive_agents.files import atomic_write_text, write_json
-from ocdrive_agents.names import SCENE_ENV_IDS, SCENES
+from ocdrive_env.spec import SCENE_ENV_IDS, SCENES
 from ocdrive_agents.training.config import recipe
 
 LEVER_OFF: dict[str, dict] = {

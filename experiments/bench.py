@@ -24,7 +24,8 @@ import numpy as np
 
 from ocdrive_agents.cli import Parser, number, positive_int, run_main
 from ocdrive_agents.files import atomic_write_text
-from ocdrive_agents.names import BOX_STREAMS, REFERENCE_DRIVERS, SCENE_ENV_IDS, SCENES
+from ocdrive_env.spec import BOX_STREAMS, SCENE_ENV_IDS, SCENES
+from ocdrive_agents.names import REFERENCE_DRIVERS
 from ocdrive_env.spec import MAX_BOXES
 
 

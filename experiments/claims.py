@@ -15,7 +15,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES, OBJECT_AGNOSTIC, OBJECT_MODELS
+from ocdrive_env.spec import BOX_STREAMS
+
+from ocdrive_agents.names import LABELS, MODEL_NAMES, OBJECT_AGNOSTIC, OBJECT_MODELS
 
 from .paired import fmt_diff, paired_rate, verdict
 

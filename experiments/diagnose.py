@@ -38,7 +38,7 @@ from ocdrive_agents.driving import Hooks
 from ocdrive_agents.evaluation.incidents import TURN_WINDOW_S, WRONG_WAY_WINDOW_S, Frame, classify, frames_of  # noqa: F401
 from ocdrive_agents.evaluation.protocol import add_protocol_arguments
 from ocdrive_agents.files import write_json
-from ocdrive_agents.names import SCENE_ENV_IDS, SCENES
+from ocdrive_env.spec import SCENE_ENV_IDS, SCENES
 
 IMAGE_EVERY = 6
 

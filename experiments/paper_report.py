@@ -20,7 +20,8 @@ import numpy as np
 
 from ocdrive_agents.evaluation.protocol import format_stat
 from ocdrive_agents.files import atomic_write, atomic_write_text
-from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES, SCENES
+from ocdrive_env.spec import BOX_STREAMS, SCENES
+from ocdrive_agents.names import LABELS, MODEL_NAMES
 
 from .claims import Evaluations, claims
 from .study_tables import power_section, seeds_section, selection_section

@@ -23,7 +23,8 @@ import json
 from pathlib import Path
 
 from ocdrive_agents.files import write_json
-from ocdrive_agents.names import BOX_STREAMS, LABELS, OBJECT_MODELS
+from ocdrive_env.spec import BOX_STREAMS
+from ocdrive_agents.names import LABELS, OBJECT_MODELS
 
 SELECTION_FILE = "selection.json"
 

@@ -23,7 +23,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ocdrive_agents.files import atomic_write, atomic_write_text, write_json
-from ocdrive_agents.names import BOX_STREAMS, FRAME_HZ, MODEL_NAMES, OBJECT_MODELS, SCENE_ENV_IDS, SCENES, run_name
+from ocdrive_env.spec import BOX_STREAMS, FRAME_HZ, SCENE_ENV_IDS, SCENES
+from ocdrive_agents.names import MODEL_NAMES, OBJECT_MODELS, run_name
 from ocdrive_env.errors import OCDriveError
 
 from .study import (DAGGER_MODELS, DROP_MODEL, REFERENCE, STATE_FILE, Scale, StudyError, dagger_dir, data_dir,

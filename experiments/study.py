@@ -13,7 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ocdrive_agents.files import TMP_SUFFIX
-from ocdrive_agents.names import BOX_STREAMS, MODEL_NAMES, REFERENCE_DRIVERS, SCENES, run_name
+from ocdrive_env.spec import BOX_STREAMS, SCENES
+from ocdrive_agents.names import MODEL_NAMES, REFERENCE_DRIVERS, run_name
 from ocdrive_env.errors import OCDriveError
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -2,13 +2,15 @@
 
 The model family of the paper and how tables label it, the reference drivers, the incident
 causes of closed-loop evaluation, and the checkpoint naming scheme. The world's facts (env ids,
-scenes, box streams, frame rate, collision kinds) are in :mod:`ocdrive_env.spec` and re-exported
-here for convenience.
+scenes, box streams, frame rate, collision kinds) are in :mod:`ocdrive_env.spec`; import them from
+there (their old names here still work, with a :class:`DeprecationWarning`).
 """
 
 from __future__ import annotations
 
-from ocdrive_env.spec import BOX_STREAMS, COLLISION_KINDS, ENV_SCENES, FRAME_HZ, SCENE_ENV_IDS, SCENES
+import warnings
+
+from ocdrive_env import spec as _spec
 
 MODEL_NAMES: tuple[str, ...] = ("baseline", "pixel_attention", "dense", "sparse", "sparse_concat", "heuristic")
 """The paper's six policies, in its order."""
@@ -52,6 +54,17 @@ def run_name(scene: str, model: str, boxes: str) -> str:
     return f"{scene}-{model}-{boxes}"
 
 
-__all__ = ["BOX_STREAMS", "COLLISION_KINDS", "ENV_SCENES", "FRAME_HZ", "SCENE_ENV_IDS", "SCENES", "MODEL_NAMES",
-           "OBJECT_MODELS", "OBJECT_AGNOSTIC", "SELECTOR_MODELS", "TOPK_MODELS", "REFERENCE_DRIVERS", "LABELS",
+_FROM_SPEC = ("BOX_STREAMS", "COLLISION_KINDS", "ENV_SCENES", "FRAME_HZ", "SCENE_ENV_IDS", "SCENES")
+
+
+def __getattr__(name: str):
+    """The world's facts, once re-exported here: deprecated, import them from ocdrive_env.spec."""
+    if name in _FROM_SPEC:
+        warnings.warn(f"ocdrive_agents.names.{name} is deprecated: import it from ocdrive_env.spec",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(_spec, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = ["MODEL_NAMES", "OBJECT_MODELS", "OBJECT_AGNOSTIC", "SELECTOR_MODELS", "TOPK_MODELS", "REFERENCE_DRIVERS", "LABELS",
            "INCIDENT_CAUSES", "CAUSE_LABELS", "run_name"]

@@ -58,7 +58,8 @@ from ocdrive_agents.evaluation.protocol import (MAX_MINUTES, MAX_ROLLOUTS, MIN_M
 from ocdrive_agents.evaluation.records import agent_record, rollout_file, seal, survey
 from ocdrive_agents.evaluation.video import H264Writer
 from ocdrive_agents.files import atomic_write, lock_directory, unlock_directory, write_json
-from ocdrive_agents.names import BOX_STREAMS, ENV_SCENES, MODEL_NAMES, REFERENCE_DRIVERS, SCENE_ENV_IDS, SCENES
+from ocdrive_env.spec import BOX_STREAMS, ENV_SCENES, SCENE_ENV_IDS, SCENES
+from ocdrive_agents.names import MODEL_NAMES, REFERENCE_DRIVERS
 
 MAX_WORKERS = 256
 """The most worker processes an evaluation starts (never more than it has rollouts to drive)."""

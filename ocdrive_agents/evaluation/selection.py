@@ -38,7 +38,8 @@ from ocdrive_env.errors import OCDriveError
 from ocdrive_agents import cli, console
 from ocdrive_agents.drivers import top_boxes, trained_boxes
 from ocdrive_agents.files import write_json
-from ocdrive_agents.names import BOX_STREAMS, OBJECT_MODELS
+from ocdrive_env.spec import BOX_STREAMS
+from ocdrive_agents.names import OBJECT_MODELS
 from ocdrive_agents.training.frames import frame_fields
 from ocdrive_agents.training.objective import batch_tensors, model_inputs
 

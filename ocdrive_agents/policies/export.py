@@ -73,7 +73,8 @@ from ocdrive_env.spec import MAX_BOXES
 from ocdrive_agents import console
 from ocdrive_agents.cli import EXIT_OK, Parser, UsageError, run_main
 from ocdrive_agents.files import atomic_write
-from ocdrive_agents.names import BOX_STREAMS, MODEL_NAMES, SCENES
+from ocdrive_env.spec import BOX_STREAMS, SCENES
+from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.policies.checkpoint import WEIGHTS_FILE, file_sha256, load_checkpoint
 from ocdrive_agents.policies.config import N_COMMANDS, ModelError
 from ocdrive_agents.policies.policy import OCDrivePolicy

@@ -11,7 +11,8 @@ from ocdrive_env.control import LATERAL_MODES
 from ocdrive_env.errors import OCDriveError
 
 from ocdrive_agents.cli import bounded_int, check_number, check_whole, number
-from ocdrive_agents.names import BOX_STREAMS, MODEL_NAMES
+from ocdrive_env.spec import BOX_STREAMS
+from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.policies import ModelConfig, ModelError
 from ocdrive_agents.policies.config import COMMAND_MODES
 from ocdrive_agents.training.speedbins import N_BINS, SpeedBins

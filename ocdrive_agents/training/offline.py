@@ -45,7 +45,8 @@ from ocdrive_agents import cli, console
 from ocdrive_agents.cli import SEED_MAX, UsageError
 from ocdrive_agents.data.dataset import open_dataset
 from ocdrive_agents.files import atomic_write, atomic_write_text, write_json
-from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES
+from ocdrive_env.spec import BOX_STREAMS
+from ocdrive_agents.names import LABELS, MODEL_NAMES
 from ocdrive_agents.policies import load_checkpoint
 from ocdrive_agents.training.frames import InMemoryFrames, select_frames
 from ocdrive_agents.training.speedbins import SpeedBins

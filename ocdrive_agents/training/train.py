@@ -55,7 +55,8 @@ from ocdrive_agents.cli import (EXIT_OK, Parser, UsageError, fraction, nonneg_in
                                 seed)
 from ocdrive_agents.data.dataset import open_dataset
 from ocdrive_agents.files import write_json
-from ocdrive_agents.names import BOX_STREAMS, MODEL_NAMES
+from ocdrive_env.spec import BOX_STREAMS
+from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.policies import (CONFIG_FILE, CheckpointError, OCDrivePolicy, build_model,
                                      load_weights_into, read_checkpoint_config, read_checkpoint_weights,
                                      save_checkpoint)

@@ -11,7 +11,8 @@ from experiments import paper
 from experiments.claims import Evaluations, claims
 from experiments.stages import Study, Task
 from experiments.study import DAGGER_MODELS, REFERENCE, SCALES, StudyError, eval_dir, run_dir
-from ocdrive_agents.names import BOX_STREAMS, LABELS, MODEL_NAMES, OBJECT_AGNOSTIC, SCENES, run_name
+from ocdrive_env.spec import BOX_STREAMS, SCENES
+from ocdrive_agents.names import LABELS, MODEL_NAMES, OBJECT_AGNOSTIC, run_name
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

@@ -53,6 +53,20 @@ def test_command_modules_are_thin_and_keep_the_old_names_with_a_warning(name):
         module.no_such_name
 
 
+def test_the_worlds_facts_have_one_home_and_their_old_names_warn():
+    from ocdrive_agents import names
+    from ocdrive_env import spec
+
+    assert not {"BOX_STREAMS", "SCENES", "FRAME_HZ"} & set(vars(names))      # not copied in any more
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert names.BOX_STREAMS is spec.BOX_STREAMS and names.SCENE_ENV_IDS is spec.SCENE_ENV_IDS
+    assert [w.category for w in caught] == [DeprecationWarning] * 2
+    assert "ocdrive_env.spec" in str(caught[0].message)
+    with pytest.raises(AttributeError):
+        names.NO_SUCH_NAME
+
+
 def test_the_policy_package_does_not_import_its_benchmark():
     code = ("import sys, ocdrive_agents.policies as p; assert 'ocdrive_agents.policies.bench' not in sys.modules; "
             "p.benchmark; assert 'ocdrive_agents.policies.bench' in sys.modules")

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ocdrive_agents.names import SCENES
+from ocdrive_env.spec import SCENES
 from ocdrive_env.control import ACTION_NAMES, N_ACTIONS
 
 from .load import Evaluation, ReportError, load_frame

@@ -15,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ocdrive_agents.names import BOX_STREAMS, COLLISION_KINDS, INCIDENT_CAUSES, SCENES
+from ocdrive_env.spec import BOX_STREAMS, COLLISION_KINDS, SCENES
+
+from ocdrive_agents.names import INCIDENT_CAUSES
 from ocdrive_env.errors import OCDriveError
 
 SCHEMA_VERSION = 1

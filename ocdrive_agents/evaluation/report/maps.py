@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ocdrive_agents.names import SCENES
+from ocdrive_env.spec import SCENES
 from ocdrive_env.errors import OCDriveError
 
 from .load import Evaluation

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from ocdrive_agents.files import atomic_write, atomic_write_text
-from ocdrive_agents.names import COLLISION_KINDS, INCIDENT_CAUSES
+from ocdrive_env.spec import COLLISION_KINDS
+from ocdrive_agents.names import INCIDENT_CAUSES
 
 from .load import Evaluation, protocol_note
 from .style import fmt

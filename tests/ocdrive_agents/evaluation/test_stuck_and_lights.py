@@ -178,7 +178,8 @@ def test_the_tables_show_red_lights_beside_collisions_and_old_metrics_still_load
 
     from ocdrive_agents.evaluation.report import load_evaluation, markdown_table, metrics_rows
     from ocdrive_agents.evaluation.rollout import write_metrics
-    from ocdrive_agents.names import COLLISION_KINDS, INCIDENT_CAUSES
+    from ocdrive_env.spec import COLLISION_KINDS
+    from ocdrive_agents.names import INCIDENT_CAUSES
 
     runs = [{"time_s": 4.0, "x": 1.0, "y": 2.0, "distance_m": 10.0, "signal": 3},
             {"time_s": 40.0, "x": 5.0, "y": 2.0, "distance_m": 150.0, "signal": 7}]
