@@ -81,6 +81,7 @@ from ocdrive_env.world.scene import AgentArrays, StaticScene
 from .bodies import DARK_LAMP, agent_parts
 from .frame import CameraFrame, Paint, finish_frame
 from .ground import GroundView
+from .labels import GroundLabels, frame_labels
 from .polyfill import fill_faces
 from .lighting import GROUND_COLORS, Light, sun_light
 from .raster import (BOX_EDGES, SHIFT, edge_normals, footprint_corners, frustum_cull, in_reach,
@@ -252,6 +253,7 @@ class Camera:
         self._light: Light | None = None
         self._scratch = np.zeros((H, W), np.uint8)
         self._box_lim = np.array([W + 1.0, H + 1.0, W + 1.0, H + 1.0])
+        self._labels: GroundLabels | None = None     # the label clipmap, made by the first render(labels=True)
 
     # ------------------------------------------------------------------ geometry
     @property
@@ -381,15 +383,28 @@ class Camera:
 
     # ------------------------------------------------------------------ one frame
     def render(self, ego_x: float, ego_y: float, ego_heading: float, agents: AgentArrays,
-               time_of_day_h: float) -> CameraFrame:
+               time_of_day_h: float, labels: bool = False) -> CameraFrame:
         """Render one frame from the ego pose.
 
         Args:
             ego_x, ego_y: ego centre (m). ego_heading: radians. agents: every other road user.
             time_of_day_h: hours, 8.0 .. 19.0 intended (values are clamped to 5 .. 21).
+            labels: also fill :attr:`CameraFrame.labels`, the semantic class of every pixel
+                (:mod:`~ocdrive_env.sensors.labels`; the colours are the same either way).
         Returns:
             :class:`CameraFrame` (image ``uint8[H,W,3]``, instance ``int32[H,W]``, boxes ...).
         """
+        frame, paint, cam, c, s = self._render(ego_x, ego_y, ego_heading, agents, time_of_day_h)
+        if labels:
+            if self._labels is None:
+                self._labels = GroundLabels(self._ground)
+            frame.labels = frame_labels(self._labels.labels(cam, c, s), paint, frame.instance, frame.lit_lamp,
+                                        agents)
+        return frame
+
+    def _render(self, ego_x: float, ego_y: float, ego_heading: float, agents: AgentArrays, time_of_day_h: float
+                ) -> tuple[CameraFrame, Paint | None, np.ndarray, float, float]:
+        """The frame, its faces (None: nothing drawn), the camera position and heading's (cos, sin)."""
         cfg = self.config
         light = self._lighting(float(time_of_day_h))
         c, s = math.cos(ego_heading), math.sin(ego_heading)
@@ -401,11 +416,11 @@ class Camera:
         img = self._ground.background(cam, c, s, light)
         view = self._in_view(agents, cam, c, s, R, tvec)
         if len(view.bsel) + len(view.asel) == 0:
-            return finish_frame(img, None, agents, view.asel, cfg, self._scratch)
+            return finish_frame(img, None, agents, view.asel, cfg, self._scratch), None, cam, c, s
         parts = self._parts(agents, view, cam, R, tvec)
         vis, fcol = self._face_colours(parts, cam, light)
         paint = self._rasterise(parts, vis, fcol, cam)
-        return finish_frame(img, paint, agents, view.asel, cfg, self._scratch)
+        return finish_frame(img, paint, agents, view.asel, cfg, self._scratch), paint, cam, c, s
 
     def _in_view(self, agents: AgentArrays, cam: np.ndarray, c: float, s: float, R: np.ndarray,
                  tvec: np.ndarray) -> _InView:

@@ -48,6 +48,8 @@ class CameraFrame:
         lit_lamp: ``int32[H, W]`` the id of the traffic light head whose lit lamp (or, far away,
             whose housing drawn in the lit colour) covers the pixel, 0 elsewhere; a subset of
             the pixels where ``instance`` holds that id.
+        labels: ``uint8[H, W]`` the class of every pixel (:data:`~ocdrive_env.sensors.labels.CLASS_NAMES`)
+            when rendered with ``labels=True``, else None.
     """
 
     image: np.ndarray
@@ -58,6 +60,7 @@ class CameraFrame:
     visible_fraction: np.ndarray
     box_distance: np.ndarray
     lit_lamp: np.ndarray
+    labels: np.ndarray | None = None
 
     @staticmethod
     def empty(image: np.ndarray) -> "CameraFrame":
