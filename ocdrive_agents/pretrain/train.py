@@ -1,0 +1,210 @@
+"""Pretrain the policies' backbone on per-pixel classes, then export it into the package.
+
+``python -m ocdrive_agents.pretrain train --data DIR [DIR ...] --out RUN [--export]`` trains
+:class:`SegmentationNet`: the policies' own backbone (:class:`~ocdrive_agents.policies.backbones.SmallBackbone`
+of the default :class:`~ocdrive_agents.policies.ModelConfig`, so its weights fit every model) with
+a light head (3x3 conv, ReLU, 1x1 conv to the classes at stride 8, upsampled bilinearly to the
+image) trained by a class-weighted softmax cross-entropy against the labels of
+:mod:`ocdrive_agents.pretrain.data`. The head is kept small so that the backbone's feature map
+``F`` has to carry the classes itself: road, lane markings, vehicles, pedestrians and the light's
+state (the rare classes are weighted by ``frequency ** -0.5``, normalised to mean 1).
+
+Whole episodes (``--val-fraction``) are held out; each epoch logs the training loss and the
+held-out pixel accuracy and per-class IoU to ``RUN/log.jsonl``. ``RUN/resume/`` holds the
+model, optimizer and RNG after every epoch (the training's own resume format,
+:mod:`~ocdrive_agents.training.resume`), so ``--resume`` goes on from the last finished epoch to
+the weights an uninterrupted run reaches. ``--export`` writes the backbone's weights and a JSON
+of the command, the data and the figures to :data:`~ocdrive_agents.policies.pretrained.BACKBONE_FILE`
+(or ``--export-to``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ocdrive_env.sensors.labels import CLASS_NAMES, N_CLASSES
+
+from ocdrive_agents.files import write_json
+from ocdrive_agents.policies import ModelConfig
+from ocdrive_agents.policies.backbones import SmallBackbone
+from ocdrive_agents.policies.pretrained import BACKBONE_FILE, save_backbone
+from ocdrive_agents.pretrain.data import MANIFEST, load_labelled
+from ocdrive_agents.training.config import TrainError
+from ocdrive_agents.training.resume import has_resume, load_resume, restore, save_resume, settings_differences
+
+LOG_FILE = "log.jsonl"
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """What decides a pretraining run (checked on ``--resume``)."""
+
+    epochs: int = 12
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    batch_size: int = 64
+    val_fraction: float = 0.1
+    seed: int = 0
+    head_channels: int = 64
+    """width of the head's hidden 3x3 conv"""
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size", "head_channels"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise TrainError(f"{name}={getattr(self, name)!r} must be a whole number >= 1")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise TrainError(f"val_fraction={self.val_fraction!r} must be in [0, 1)")
+
+
+class SegmentationNet(nn.Module):
+    """The policies' backbone and a segmentation head: ``uint8[B, H, W, 3]`` -> logits ``[B, C, H, W]``."""
+
+    name = "segmentation"      # for the messages of load_weights_into
+
+    def __init__(self, head_channels: int = 64, n_classes: int = N_CLASSES) -> None:
+        super().__init__()
+        self.backbone = SmallBackbone(ModelConfig(name="baseline").channels)
+        c = self.backbone.out_channels
+        self.head = nn.Sequential(nn.Conv2d(c, head_channels, 3, padding=1), nn.ReLU(inplace=True),
+                                  nn.Conv2d(head_channels, n_classes, 1))
+        self.register_buffer("mean", torch.tensor(self.backbone.pixel_mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(self.backbone.pixel_std).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        # the normalisation of OCDrivePolicy.normalize_image: (pixel / 255 - mean) / std
+        x = (image.permute(0, 3, 1, 2).float() / 255.0 - self.mean) / self.std
+        logits = self.head(self.backbone(x))
+        return F.interpolate(logits, size=image.shape[1:3], mode="bilinear", align_corners=False)
+
+
+def class_weights(labels: np.ndarray) -> torch.Tensor:
+    """``float32[C]``: ``frequency ** -0.5`` of each class in ``labels`` (absent classes: 0),
+    scaled to a pixel-weighted mean of 1."""
+    counts = np.bincount(labels.reshape(-1), minlength=N_CLASSES).astype(np.float64)
+    freq = counts / counts.sum()
+    w = np.where(counts > 0, np.maximum(freq, 1e-12) ** -0.5, 0.0)
+    w /= (w * freq).sum()
+    return torch.tensor(w, dtype=torch.float32)
+
+
+def split_episodes(episode: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frame indices of the training and the held-out episodes (whole episodes, drawn with ``seed``)."""
+    eps = np.unique(episode)
+    rng = np.random.default_rng(seed)
+    n_val = int(round(len(eps) * val_fraction))
+    val_eps = rng.choice(eps, n_val, replace=False) if n_val else np.zeros(0, eps.dtype)
+    is_val = np.isin(episode, val_eps)
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+@torch.no_grad()
+def score(net: SegmentationNet, images: np.ndarray, labels: np.ndarray, batch: int = 128) -> dict:
+    """Pixel accuracy, per-class IoU (None for a class in neither the labels nor the guesses) and their mean."""
+    net.eval()
+    conf = np.zeros((N_CLASSES, N_CLASSES), np.int64)
+    for i in range(0, len(images), batch):
+        pred = net(torch.from_numpy(images[i:i + batch])).argmax(1).numpy()
+        conf += np.bincount(labels[i:i + batch].reshape(-1).astype(np.int64) * N_CLASSES + pred.reshape(-1),
+                            minlength=N_CLASSES ** 2).reshape(N_CLASSES, N_CLASSES)
+    net.train()
+    tp = np.diag(conf)
+    union = conf.sum(0) + conf.sum(1) - tp
+    iou = {name: (float(tp[k] / union[k]) if union[k] else None) for k, name in enumerate(CLASS_NAMES)}
+    seen = [v for v in iou.values() if v is not None]
+    return {"pixel_accuracy": float(tp.sum() / max(conf.sum(), 1)), "mean_iou": float(np.mean(seen)) if seen else None,
+            "iou": iou}
+
+
+def _settings(cfg: PretrainConfig, data: Sequence[Path]) -> dict:
+    manifests = [json.loads((Path(d) / MANIFEST).read_text()) for d in data]
+    return {"config": asdict(cfg), "data": [str(Path(d).resolve()) for d in data],
+            "collections": [m.get("command") for m in manifests]}
+
+
+def pretrain(cfg: PretrainConfig, data: Sequence[str | Path], out: str | Path, resume: bool = False,
+             echo: Callable[[str], object] = print, stop_after_epochs: int | None = None) -> dict:
+    """Train (or with ``resume`` go on training) and return ``RUN/pretrain.json``'s document.
+
+    ``stop_after_epochs`` stops after that many epochs of this call, as an interruption would
+    (for tests of ``resume``)."""
+    out, data = Path(out), [Path(d) for d in data]
+    images, labels, episode = load_labelled(data)
+    settings = _settings(cfg, data)
+    if out.exists() and any(out.iterdir()) and not resume:
+        raise TrainError(f"{out} is not empty; give --resume to go on with its run or another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    net = SegmentationNet(cfg.head_channels)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    tr, va = split_episodes(episode, cfg.val_fraction, cfg.seed)
+    weights = class_weights(labels[tr])
+    start, history = 0, []
+    if resume and has_resume(out):
+        saved = load_resume(out)
+        diff = settings_differences(saved.doc["settings"], settings)
+        if diff:
+            raise TrainError(f"--resume with other settings than {out} was started with ({'; '.join(diff)})")
+        restore(saved, net, opt, f"the resume state of {out}")
+        start, history = saved.doc["epoch"], saved.doc["history"]
+        echo(f"resuming {out} after epoch {start}")
+    t0 = time.perf_counter()
+    for epoch in range(start, cfg.epochs):
+        if stop_after_epochs is not None and epoch - start >= stop_after_epochs:
+            raise KeyboardInterrupt
+        order = tr[np.random.default_rng([cfg.seed, epoch]).permutation(len(tr))]
+        total, n = 0.0, 0
+        for i in range(0, len(order), cfg.batch_size):
+            idx = np.sort(order[i:i + cfg.batch_size])
+            logits = net(torch.from_numpy(images[idx]))
+            loss = F.cross_entropy(logits, torch.from_numpy(labels[idx]).long(), weight=weights)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+            n += len(idx)
+        row = {"epoch": epoch + 1, "train_loss": total / max(n, 1), "seconds": time.perf_counter() - t0}
+        if len(va):
+            row["val"] = score(net, images[va], labels[va])
+        history.append(row)
+        with (out / LOG_FILE).open("a") as fh:
+            fh.write(json.dumps(row) + "\n")
+        save_resume(out, net, opt, {"epoch": epoch + 1, "step": epoch + 1, "settings": settings, "history": history})
+        val = row.get("val") or {}
+        echo(f"epoch {epoch + 1}/{cfg.epochs}: loss {row['train_loss']:.3f}, held-out pixel accuracy "
+             f"{val.get('pixel_accuracy', float('nan')):.3f}, mean IoU {val.get('mean_iou') or float('nan'):.3f}")
+    doc = {"settings": settings, "frames": {"train": int(len(tr)), "val": int(len(va))},
+           "class_weights": dict(zip(CLASS_NAMES, weights.tolist())), "history": history}
+    write_json(out / "pretrain.json", doc)
+    from safetensors.torch import save_file
+    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(out / "net.safetensors"))
+    return doc
+
+
+def export(out: str | Path, command: str, to: str | Path = BACKBONE_FILE) -> Path:
+    """Write the backbone of the finished run ``out`` to ``to`` (and its JSON beside it)."""
+    from safetensors.torch import load_file
+
+    out = Path(out)
+    if not (out / "pretrain.json").is_file():
+        raise TrainError(f"{out} has no finished pretraining run (pretrain.json); train it first")
+    doc = json.loads((out / "pretrain.json").read_text())
+    state = load_file(str(out / "net.safetensors"))
+    backbone = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
+    last = doc["history"][-1] if doc["history"] else {}
+    info = {"command": command, "collections": doc["settings"]["collections"], "config": doc["settings"]["config"],
+            "frames": doc["frames"], "classes": list(CLASS_NAMES), "held_out": last.get("val"),
+            "train_seconds": last.get("seconds")}
+    return save_backbone(backbone, info, to)
+
+
+__all__ = ["PretrainConfig", "SegmentationNet", "class_weights", "split_episodes", "score", "pretrain", "export",
+           "LOG_FILE"]
