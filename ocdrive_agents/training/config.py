@@ -15,6 +15,7 @@ from ocdrive_env.spec import BOX_STREAMS
 from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.policies import ModelConfig, ModelError
 from ocdrive_agents.policies.config import COMMAND_MODES
+from ocdrive_agents.policies.pretrained import BACKBONE_INITS
 from ocdrive_agents.training.speedbins import N_BINS, SpeedBins
 
 TARGETS = ("action", "future")
@@ -54,6 +55,8 @@ class TrainConfig:
     turn_weight: float = 1.0               # loss weight of frames labelled left or right
     keyframe_repeat: int = 1               # times each key frame (around a change between the expert's stop and
                                            # go labels: setting off, stopping) is seen per epoch (frames.key_frames)
+    backbone_init: str = "scratch"         # how the backbone starts: scratch, or pretrained (the shipped weights
+                                           # of ocdrive_agents.policies.pretrained; the heads start as usual)
 
     def __post_init__(self) -> None:
         if self.target not in TARGETS:
@@ -82,6 +85,8 @@ class TrainConfig:
             raise TrainError(f"soft_lateral={self.soft_lateral!r} must be true or false")
         if self.lateral not in LATERAL_MODES:
             raise TrainError(f"lateral={self.lateral!r} is not valid; choose one of {', '.join(LATERAL_MODES)}")
+        if self.backbone_init not in BACKBONE_INITS:
+            raise TrainError(f"backbone_init={self.backbone_init!r} is not valid; choose {' or '.join(BACKBONE_INITS)}")
         object.__setattr__(self, "layout", tuple(self.layout))
         try:  # the model's own options (k, command, layout), checked here, before a run writes anything
             self.model_config()
@@ -105,16 +110,31 @@ class TrainConfig:
         return SpeedBins(*self.bins) if self.target == "future" else None
 
 
+LEGACY: dict[str, object] = {"backbone_init": "scratch"}
+"""What a run recorded before a :class:`TrainConfig` field existed was trained with: a ``train.json``
+or checkpoint without the field compares (``--resume``) as if it held this value."""
+
+
+def with_legacy(config: dict) -> dict:
+    """A recorded :class:`TrainConfig` dict with the fields it predates filled in (:data:`LEGACY`)."""
+    return {**LEGACY, **config}
+
+
+_DRIVE = {"command": "branch", "use_speed": True, "speed_loss": 0.5, "soft_lateral": True, "lateral": "argmax",
+          "layout": (3, 5)}
 RECIPES: dict[str, dict] = {
     "paper": {},
-    "drive": {"command": "branch", "use_speed": True, "speed_loss": 0.5, "soft_lateral": True, "lateral": "argmax",
-              "layout": (3, 5)},
+    "drive": dict(_DRIVE),
+    "drive-pretrained": {**_DRIVE, "backbone_init": "pretrained"},
 }
 """Named sets of :class:`TrainConfig` levers (``--recipe``): ``paper`` is the paper's recipe (no
 route command, no speed, hard labels, ``G`` alone); ``drive`` turns on the levers of a policy that
 drives: route-command branches, the speed input with its auxiliary speed loss, soft lateral labels
 and the layout grid, executed by the argmax (the expected curvature steered worse in town and on
-the highway: ``experiments/results/ablation`` measures each lever)."""
+the highway: ``experiments/results/ablation`` measures each lever); ``drive-pretrained`` is
+``drive`` with the backbone started from the shipped pretrained weights (``--backbone-init
+pretrained``; ``experiments/results/pretraining`` measures it). Every recipe not naming
+``backbone_init`` starts from scratch."""
 
 
 def recipe(name: str) -> dict:
@@ -128,7 +148,8 @@ def add_lever_arguments(ap: argparse.ArgumentParser) -> None:
     """``--recipe`` and the flags of each lever (a flag given overrides the recipe's value)."""
     g = ap.add_argument_group("recipe", "what the policy reads and how it is trained (default: the paper's)")
     g.add_argument("--recipe", choices=tuple(RECIPES), default="paper",
-                   help="paper: the paper's recipe; drive: every lever below on (default: paper)")
+                   help="paper: the paper's recipe; drive: every lever below on (but the backbone's start); "
+                        "drive-pretrained: drive from the pretrained backbone (default: paper)")
     g.add_argument("--command", choices=COMMAND_MODES, default=None,
                    help="how the route command enters: none, branch (one action head per command) or input "
                         "(a one-hot into the final layer)")
@@ -153,6 +174,10 @@ def add_lever_arguments(ap: argparse.ArgumentParser) -> None:
     g.add_argument("--keyframe-repeat", type=bounded_int(1, 1000), default=None, metavar="N",
                    help="each key frame (within half a second of a change between the expert's stop and go labels: "
                         "setting off from a stop line, stopping) is seen N times per epoch (1: as any frame)")
+    g.add_argument("--backbone-init", choices=BACKBONE_INITS, default=None,
+                   help="how the backbone starts: scratch (a fresh initialisation) or pretrained (the package's "
+                        "backbone pretrained on the world's per-pixel classes, the same weights for every model; "
+                        "docs/pretraining.md) (default: the recipe's, scratch)")
 
 
 def _grid(text: str) -> tuple[int, int]:
@@ -167,10 +192,10 @@ def levers_of(args: argparse.Namespace) -> dict:
     """The :class:`TrainConfig` levers of parsed arguments: the recipe's, with each flag given on top."""
     levers = recipe(args.recipe)
     for name in ("command", "use_speed", "speed_loss", "soft_lateral", "lateral", "corner_accel", "layout",
-                 "wait_weight", "turn_weight", "keyframe_repeat"):
+                 "wait_weight", "turn_weight", "keyframe_repeat", "backbone_init"):
         if getattr(args, name) is not None:
             levers[name] = getattr(args, name)
     return levers
 
 
-__all__ = ["TARGETS", "TrainError", "TrainConfig", "RECIPES", "recipe", "add_lever_arguments", "levers_of"]
+__all__ = ["TARGETS", "TrainError", "TrainConfig", "RECIPES", "LEGACY", "with_legacy", "recipe", "add_lever_arguments", "levers_of"]

@@ -48,7 +48,9 @@ from ocdrive_agents.files import atomic_write, atomic_write_text, write_json
 from ocdrive_env.spec import BOX_STREAMS
 from ocdrive_agents.names import LABELS, MODEL_NAMES
 from ocdrive_agents.policies import load_checkpoint
+from ocdrive_agents.policies.pretrained import BACKBONE_INITS
 from ocdrive_agents.training.frames import InMemoryFrames, select_frames
+from ocdrive_agents.training.config import with_legacy
 from ocdrive_agents.training.speedbins import SpeedBins
 from ocdrive_agents.training.train import SUMMARY_FILE, TrainConfig, data_paths, evaluate, train
 
@@ -105,10 +107,14 @@ def _train_and_score(cfg: TrainConfig, data: Path, run_dir: Path, test_store: In
     """Train ``cfg`` into ``run_dir`` (unless a finished run of the same seed is there) and score it
     on ``test_store``: ``{"test_loss", "test_accuracy", "train_frames"}``."""
     if (run_dir / SUMMARY_FILE).exists():
-        done = json.loads((run_dir / SUMMARY_FILE).read_text()).get("settings", {}).get("config", {}).get("seed")
+        done_cfg = with_legacy(json.loads((run_dir / SUMMARY_FILE).read_text()).get("settings", {}).get("config", {}))
+        done = done_cfg.get("seed")
         if done is not None and done != cfg.seed:
             raise OCDriveError(f"{run_dir} was trained with seed {done}, not {cfg.seed}; give another --out "
                                "or remove that folder")
+        if done_cfg["backbone_init"] != cfg.backbone_init:
+            raise OCDriveError(f"{run_dir} was trained with --backbone-init {done_cfg['backbone_init']}, not "
+                               f"{cfg.backbone_init}; give another --out or remove that folder")
     else:
         train(cfg, data, run_dir, overwrite=True, progress=False, echo=lambda *a: None, device=device)
     model, _ = load_checkpoint(run_dir)
@@ -165,7 +171,8 @@ def _check_seeds(seeds, seed: int, test_data) -> int:
 
 
 def run(models, data, out: Path, fractions=FRACTIONS, test_data=None, boxes: str = "gt",
-        epochs: int = 3, seed: int = 0, progress: bool = True, device: str = "cpu", seeds: int = 1) -> dict:
+        epochs: int = 3, seed: int = 0, progress: bool = True, device: str = "cpu", seeds: int = 1,
+        backbone_init: str = "scratch") -> dict:
     """Train and score every model on every fraction with ``seeds`` training seeds; write the
     results (``offline.json``), tables and plot to ``out`` and return the results document.
 
@@ -193,7 +200,7 @@ def run(models, data, out: Path, fractions=FRACTIONS, test_data=None, boxes: str
             per_seed = []
             for s in range(seed, seed + seeds):
                 cfg = TrainConfig(model=name, boxes=boxes, epochs=epochs, seed=s, data_fraction=frac,
-                                  target="future", bins=(bins.v_max, bins.w_max))
+                                  target="future", bins=(bins.v_max, bins.w_max), backbone_init=backbone_init)
                 per_seed.append(_train_and_score(cfg, data, run_dir_of(out, name, frac, s, seed), test_store, bins,
                                                  device))
                 if progress:
@@ -204,7 +211,8 @@ def run(models, data, out: Path, fractions=FRACTIONS, test_data=None, boxes: str
     prior /= prior.sum()
     test_labels = bins.encode(test_store.arrays["future_speed"])
     doc = {"test_set": test_name, "test_frames": int(test_store.n), "bins": bins.to_dict(), "fractions": list(fractions),
-           "epochs": epochs, "boxes": boxes, "seed": seed, "seeds": seeds, "spread": spread([0.0] * seeds)[3],
+           "epochs": epochs, "boxes": boxes, "backbone_init": backbone_init, "seed": seed, "seeds": seeds,
+           "spread": spread([0.0] * seeds)[3],
            "uniform_loss": math.log(bins.n_classes), "prior_loss": float(-np.log(prior[test_labels]).mean()),
            "results": results}
     write_json(out / RESULTS_FILE, doc, indent=1)
@@ -325,6 +333,8 @@ def build_parser() -> cli.Parser:
     ap.add_argument("--boxes", default="gt", choices=BOX_STREAMS, help="box stream (default: gt)")
     ap.add_argument("--epochs", type=cli.positive_int, default=3, help="epochs per training (default: 3, the paper's)")
     ap.add_argument("--seed", type=cli.seed, default=0, help="seed (default: 0)")
+    ap.add_argument("--backbone-init", choices=BACKBONE_INITS, default="scratch",
+                    help="every model's backbone starts from scratch or from the pretrained weights (default: scratch)")
     ap.add_argument("--seeds", type=cli.bounded_int(1, MAX_SEEDS), default=1, metavar="N",
                     help="train each model and fraction with the seeds SEED .. SEED+N-1; the tables and plot show "
                          "the mean and the spread over them (default: 1; more than 1 needs --test-data)")
@@ -335,7 +345,7 @@ def build_parser() -> cli.Parser:
 
 def _run(args: argparse.Namespace) -> int:
     run(args.model, args.data, args.out, tuple(sorted(set(args.fractions))), args.test_data, args.boxes, args.epochs,
-        args.seed, progress=not args.quiet, seeds=args.seeds)
+        args.seed, progress=not args.quiet, seeds=args.seeds, backbone_init=args.backbone_init)
     print((args.out / TABLE_FILE).read_text())
     return cli.EXIT_OK
 

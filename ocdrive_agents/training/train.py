@@ -60,7 +60,9 @@ from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.policies import (CONFIG_FILE, CheckpointError, OCDrivePolicy, build_model,
                                      load_weights_into, read_checkpoint_config, read_checkpoint_weights,
                                      save_checkpoint)
-from ocdrive_agents.training.config import TrainConfig, TrainError, add_lever_arguments, levers_of
+from ocdrive_agents.policies.config import ModelError
+from ocdrive_agents.policies.pretrained import load_pretrained_backbone
+from ocdrive_agents.training.config import TrainConfig, TrainError, add_lever_arguments, levers_of, with_legacy
 from ocdrive_agents.training.distributed import (DEFAULT_TIMEOUT_S, World, check_batch_size, check_same, env_rank, joined,
                                                  on_main,
                                                  quiet_unless_main, shard_loss, silence_usage_errors, world_from_env,
@@ -97,8 +99,14 @@ def _settings(cfg: TrainConfig, ds, data: list[Path], init_from: str | os.PathLi
 
 def _build_model(cfg: TrainConfig, image_size: tuple[int, int] | None, init_from: str | os.PathLike | None,
                  device: str) -> tuple[OCDrivePolicy, torch.device]:
-    """A fresh model (from ``init_from``'s weights if given) on ``device``."""
+    """A fresh model (its backbone pretrained with ``cfg.backbone_init="pretrained"``; all of it
+    from ``init_from``'s weights if given) on ``device``."""
     model = build_model(cfg.model_config(image_size))
+    if cfg.backbone_init == "pretrained":
+        try:
+            load_pretrained_backbone(model)
+        except ModelError as exc:
+            raise TrainError(str(exc)) from None
     if init_from is not None:
         _init_weights(model, Path(init_from))
     try:
@@ -159,7 +167,10 @@ def _read_resume(out: Path, settings: dict[str, Any], echo: Callable[[str], Any]
         echo(f"{out} has no resume state yet (cut off before its first save); starting from the beginning")
         return None
     saved = load_resume(out)
-    diff = settings_differences(saved.doc.get("settings", {}), settings)
+    there = dict(saved.doc.get("settings", {}))
+    if isinstance(there.get("config"), dict):       # a run started before a TrainConfig field existed
+        there["config"] = with_legacy(there["config"])
+    diff = settings_differences(there, settings)
     if diff:
         raise TrainError(f"--resume with other settings than {out} was started with ({'; '.join(diff)}); "
                          "use the same flags or --overwrite")
@@ -186,7 +197,7 @@ def _never_saved(out: Path, settings: dict[str, Any]) -> None:
     trained = extra.get("train")
     if not isinstance(trained, dict):
         raise TrainError(f"{out} has no {RESUME_DIR}/{STATE_FILE} to resume from; start again with --overwrite")
-    diff = settings_differences(trained, settings["config"])
+    diff = settings_differences(with_legacy(trained), settings["config"])
     if diff:
         raise TrainError(f"--resume with other settings than {out} was started with ({'; '.join(diff[:3])}); "
                          "use the same flags or --overwrite")
