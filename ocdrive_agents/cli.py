@@ -210,6 +210,23 @@ def moved(old: str, new: str) -> Callable[[str], Any]:
     return __getattr__
 
 
+def relocated(old: str, homes: Mapping[str, str]) -> Callable[[str], Any]:
+    """A module ``__getattr__`` for names that module ``old`` once re-exported: ``old.NAME`` gives
+    ``NAME`` from its home module ``homes[NAME]`` with a :class:`DeprecationWarning` (import it
+    from there)."""
+
+    def __getattr__(name: str) -> Any:
+        if name not in homes:
+            raise AttributeError(f"module {old!r} has no attribute {name!r}")
+        import importlib
+        import warnings
+
+        warnings.warn(f"{old}.{name} is deprecated: import it from {homes[name]}", DeprecationWarning, stacklevel=2)
+        return getattr(importlib.import_module(homes[name]), name)
+
+    return __getattr__
+
+
 def run_main(parser: argparse.ArgumentParser, argv: list[str] | None, run: Callable[[argparse.Namespace], int | None],
              interrupted: Callable[[argparse.Namespace], str] | None = None) -> int:
     """Parse ``argv`` and call ``run(args)``, turning every expected failure into one line on

@@ -28,8 +28,10 @@ from ocdrive_env.spec import ENV_SCENES
 from ocdrive_agents.dagger.config import DaggerConfig
 from ocdrive_agents.dagger.mixture import DAGGER_FIELDS, DaggerError
 from ocdrive_agents.data.collect import Settings, collect
-from ocdrive_agents.data.dataset import (KIND_DAGGER, MANIFEST_NAME, TMP_SUFFIX, DatasetError, check_shard, copy_shard,
-                                         read_manifest, rewrite_shard, shard_name)
+from ocdrive_agents.data.dataset import MANIFEST_NAME, DatasetError, check_shard, read_manifest
+from ocdrive_agents.data.manifest import KIND_DAGGER
+from ocdrive_agents.data.shards import copy_shard, rewrite_shard, shard_name
+from ocdrive_agents.files import TMP_SUFFIX
 
 EXPERT_DIR = "expert-data"
 """Round 0's expert collection inside the run directory while it runs (removed once imported)."""
@@ -207,7 +209,7 @@ class Aggregate:
             self.rounds[str(k)] = {**row, "dropped": row.get("dropped", 0) + n}
 
     def manifest(self, cfg: DaggerConfig, command: str) -> dict:
-        """The aggregate's ``manifest.json`` (for :func:`~ocdrive_agents.data.dataset.write_manifest`)."""
+        """The aggregate's ``manifest.json`` (for :func:`~ocdrive_agents.data.manifest.write_manifest`)."""
         return {"package_version": ocdrive_env.__version__, "kind": KIND_DAGGER, "dagger": True, "env_id": cfg.env_id,
                 "scene": ENV_SCENES[cfg.env_id], "image_size": list(cfg.image_size), "seed": cfg.seed,
                 "expert": asdict(ExpertConfig()), "round0_source": self.source,

@@ -17,7 +17,7 @@ import numpy as np
 from ocdrive_agents.dagger.config import DaggerConfig
 from ocdrive_agents.dagger.mixture import MixtureSpec, drive_mixture_episode, make_mixture_env
 from ocdrive_agents.dagger.schedule import beta_schedule
-from ocdrive_agents.data.dataset import ShardWriter, shard_name
+from ocdrive_agents.data.shards import ShardWriter, shard_name
 from ocdrive_agents.data.plan import episode_lengths, group_shards
 from ocdrive_agents.drivers import PolicyDriver
 from ocdrive_agents.policies import load_checkpoint

@@ -66,11 +66,14 @@ import ocdrive_env
 from ocdrive_env.spec import IMAGE_SIZE
 
 from ocdrive_agents.dagger.aggregate import Aggregate, clean, import_round0, remove_staging
-from ocdrive_agents.dagger.collection import collect_round, episode_seed, plan_round  # noqa: F401 (re-exported)
+from ocdrive_agents.cli import relocated
+from ocdrive_agents.dagger.collection import collect_round
 from ocdrive_agents.dagger.config import FLAGS, LEGACY, DaggerConfig
 from ocdrive_agents.dagger.mixture import DAGGER_FIELDS, DaggerError
 from ocdrive_agents.dagger.report import evaluation_columns, summary_line, training_columns, write_table
-from ocdrive_agents.data.dataset import TMP_SUFFIX, open_dataset, write_manifest
+from ocdrive_agents.data.dataset import open_dataset
+from ocdrive_agents.data.manifest import write_manifest
+from ocdrive_agents.files import TMP_SUFFIX
 from ocdrive_agents.data.episodes import FRAME_FIELDS
 from ocdrive_agents.evaluation.paired import paired_difference, start_table
 from ocdrive_agents.evaluation.protocol import Protocol
@@ -80,6 +83,8 @@ from ocdrive_agents.policies import read_checkpoint_config
 from ocdrive_agents.training.config import recipe
 from ocdrive_agents.training.train import (RESUME_DIR, STATE_FILE, SUMMARY_FILE, TrainConfig, data_paths, data_record,
                                           train)
+
+__getattr__ = relocated(__name__, dict.fromkeys(("episode_seed", "plan_round"), "ocdrive_agents.dagger.collection"))
 
 SCHEMA_VERSION = 1
 SUMMARY_NAME = "dagger.json"
@@ -404,5 +409,5 @@ def run_dagger(cfg: DaggerConfig, out: Path, data: Path | Sequence[Path] | None 
         unlock_directory(out / LOCK_NAME, lock)
 
 
-__all__ = ["DaggerConfig", "DaggerError", "run_dagger", "plan_round", "episode_seed", "SUMMARY_NAME", "DATA_DIR",
+__all__ = ["DaggerConfig", "DaggerError", "run_dagger", "SUMMARY_NAME", "DATA_DIR",
            "LOCK_NAME", "SCHEMA_VERSION", "EVAL_IMAGE_SIZE"]

@@ -43,9 +43,11 @@ from ocdrive_env.locations import N_TEST
 from ocdrive_env.spec import ENV_SCENES, FRAME_HZ, IMAGE_SIZE, frames_for
 
 from ocdrive_agents import backends, cli, console, workers
-from ocdrive_agents.data.dataset import (KIND_COLLECTION, MANIFEST_NAME, SETTINGS_DIGEST, TMP_SUFFIX, DatasetError,
-                                         ShardWriter, dataset_files, lock_directory, read_manifest, shard_name,
-                                         unlock_directory, verify_shard, write_manifest)
+from ocdrive_agents.data.dataset import (KIND_COLLECTION, MANIFEST_NAME, SETTINGS_DIGEST, DatasetError, dataset_files,
+                                         read_manifest, verify_shard)
+from ocdrive_agents.data.manifest import lock_directory, write_manifest
+from ocdrive_agents.data.shards import ShardWriter, shard_name
+from ocdrive_agents.files import TMP_SUFFIX, unlock_directory
 from ocdrive_agents.data.episodes import DRIVERS, EpisodeSpec, drive_episode, fits, make_env
 from ocdrive_agents.data.noise import NoiseConfig
 from ocdrive_agents.data.plan import MIN_SHARDS, SHARD_TARGET_FRAMES, episode_lengths, group_shards  # noqa: F401

@@ -12,8 +12,8 @@ The shards' layout, their checksums and every HDF5 write (:class:`ShardWriter`,
 :func:`check_shard`, :func:`verify_shard`, :func:`add_columns`, :func:`copy_shard`,
 :func:`rewrite_shard`) are in :mod:`ocdrive_agents.data.shards`; the manifest and its checks
 against the shards (:func:`write_manifest`, :func:`read_manifest`) in
-:mod:`ocdrive_agents.data.manifest`. Their names are importable from here too. This module
-holds the reader.
+:mod:`ocdrive_agents.data.manifest`; import them from there (their names once re-exported here
+still resolve, with a :class:`DeprecationWarning`). This module holds the reader.
 
 The reader (:func:`open_dataset`) checks the whole manifest against every shard's header and
 episodes table (each shard listed once, in plan order, inside the directory, of the same env,
@@ -35,14 +35,18 @@ from typing import Iterable, NamedTuple, Sequence
 import h5py
 import numpy as np
 
-from ocdrive_agents.files import TMP_SUFFIX, unlock_directory  # noqa: F401 (re-exported for the writers)
-from ocdrive_agents.data.manifest import (KIND_COLLECTION, KIND_DAGGER, MANIFEST_NAME,  # noqa: F401 (re-exported)
-                                          SETTINGS_DIGEST, check_belongs, check_manifest, dataset_files,
-                                          lock_directory, manifest_kind, read_manifest, resume_hint, write_manifest)
-from ocdrive_agents.data.shards import (EPISODE_COLUMNS, EXTRA_FIELDS, IMAGE_COMPRESSION,  # noqa: F401 (re-exported)
-                                        LARGE_FIELD_BYTES, SCHEMA_VERSION, SHARD_PATTERN, SMALL_CHUNK_FRAMES,
-                                        SMALL_CHUNK_MAX_BYTES, SMALL_COMPRESSION, DatasetError, ShardWriter,
-                                        add_columns, check_shard, copy_shard, rewrite_shard, shard_name, verify_shard)
+from ocdrive_agents.cli import relocated
+from ocdrive_agents.data.manifest import (KIND_COLLECTION, MANIFEST_NAME, SETTINGS_DIGEST, check_belongs, check_manifest,
+                                          dataset_files, read_manifest, resume_hint)
+from ocdrive_agents.data.shards import (LARGE_FIELD_BYTES, SHARD_PATTERN, DatasetError, check_shard, verify_shard)
+
+__getattr__ = relocated(__name__, {           # the writers' names once re-exported here
+    **dict.fromkeys(("TMP_SUFFIX", "unlock_directory"), "ocdrive_agents.files"),
+    **dict.fromkeys(("KIND_DAGGER", "lock_directory", "manifest_kind", "write_manifest"), "ocdrive_agents.data.manifest"),
+    **dict.fromkeys(("EPISODE_COLUMNS", "EXTRA_FIELDS", "IMAGE_COMPRESSION", "SCHEMA_VERSION", "SMALL_CHUNK_FRAMES",
+                     "SMALL_CHUNK_MAX_BYTES", "SMALL_COMPRESSION", "ShardWriter", "add_columns", "copy_shard",
+                     "rewrite_shard", "shard_name"), "ocdrive_agents.data.shards")})
+
 
 
 # ---------------------------------------------------------------------------------------- reading
@@ -495,8 +499,6 @@ class Dataset:
                 f"{len(self._files)} shards, env={self.manifest.get('env_id')!r})")
 
 
-__all__ = ["SCHEMA_VERSION", "MANIFEST_NAME", "DatasetError", "ShardWriter", "write_manifest", "read_manifest",
-           "open_dataset", "combine_sources", "Source", "SHARED_SETTINGS", "verify_dataset", "Dataset", "check_shard",
-           "verify_shard", "shard_name", "EXTRA_FIELDS",
-           "EPISODE_COLUMNS", "dataset_files", "add_columns", "copy_shard", "rewrite_shard", "lock_directory",
-           "resume_hint", "KIND_COLLECTION", "KIND_DAGGER", "RELEVANCE_FIELDS"]
+__all__ = ["MANIFEST_NAME", "DatasetError", "read_manifest", "open_dataset", "combine_sources", "Source",
+           "SHARED_SETTINGS", "verify_dataset", "Dataset", "check_shard", "verify_shard", "dataset_files", "resume_hint",
+           "KIND_COLLECTION", "RELEVANCE_FIELDS"]

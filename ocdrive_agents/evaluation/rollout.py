@@ -49,10 +49,8 @@ from ocdrive_env.locations import held_out_locations, parse_location
 from ocdrive_env.spec import FRAME_HZ, frames_for
 
 from ocdrive_agents import backends, console, workers as worker_pool
-from ocdrive_agents.cli import Parser, UsageError, bounded_int, number, run_main, seed as seed_arg
-from ocdrive_agents.drivers import (DEFAULT_IMAGE_SIZE, PolicyDriver, SHIPPED, camera_size,  # noqa: F401
-                                    checkpoint_path, default_checkpoint, execution, load_agent, shipped_checkpoint,
-                                    weights_sha256)
+from ocdrive_agents.cli import Parser, UsageError, bounded_int, number, relocated, run_main, seed as seed_arg
+from ocdrive_agents.drivers import PolicyDriver, camera_size, checkpoint_path, execution, load_agent, weights_sha256
 from ocdrive_agents.evaluation.protocol import (MAX_MINUTES, MAX_ROLLOUTS, MIN_MINUTES, PAPER, Protocol, aggregate,
                                                 format_stat, protocol_dict, rollout_protocol, run_rollout)
 from ocdrive_agents.evaluation.records import agent_record, rollout_file, seal, survey
@@ -60,6 +58,9 @@ from ocdrive_agents.evaluation.video import H264Writer
 from ocdrive_agents.files import atomic_write, lock_directory, unlock_directory, write_json
 from ocdrive_env.spec import BOX_STREAMS, ENV_SCENES, SCENE_ENV_IDS, SCENES
 from ocdrive_agents.names import MODEL_NAMES, REFERENCE_DRIVERS
+
+__getattr__ = relocated(__name__, dict.fromkeys(("DEFAULT_IMAGE_SIZE", "SHIPPED", "default_checkpoint", "shipped_checkpoint"),
+                                               "ocdrive_agents.drivers"))      # once re-exported here
 
 MAX_WORKERS = 256
 """The most worker processes an evaluation starts (never more than it has rollouts to drive)."""

@@ -21,8 +21,9 @@ import numpy as np
 import pytest
 
 from ocdrive_agents.data.collect import Settings, collect, main
-from ocdrive_agents.data.dataset import (DatasetError, open_dataset, read_manifest, shard_name, verify_dataset,
-                                         write_manifest)
+from ocdrive_agents.data.dataset import DatasetError, open_dataset, read_manifest, verify_dataset
+from ocdrive_agents.data.manifest import write_manifest
+from ocdrive_agents.data.shards import shard_name
 from ocdrive_agents.data.noise import NoiseConfig
 from ocdrive_env.errors import OCDriveError
 from processes import children, cmdline, descendants, reaped, wait_for  # tests/faults/processes.py

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ocdrive_agents.data.dataset import open_dataset, shard_name
+from ocdrive_agents.data.dataset import open_dataset
+from ocdrive_agents.data.shards import shard_name
 from ocdrive_agents.data.export import main as export_main
 
 minari = pytest.importorskip("minari")

@@ -67,6 +67,22 @@ def test_the_worlds_facts_have_one_home_and_their_old_names_warn():
         names.NO_SUCH_NAME
 
 
+@pytest.mark.parametrize("module, name, home", [
+    ("ocdrive_agents.data.dataset", "ShardWriter", "ocdrive_agents.data.shards"),
+    ("ocdrive_agents.data.dataset", "write_manifest", "ocdrive_agents.data.manifest"),
+    ("ocdrive_agents.evaluation.rollout", "SHIPPED", "ocdrive_agents.drivers"),
+    ("ocdrive_agents.dagger.rounds", "plan_round", "ocdrive_agents.dagger.collection")])
+def test_names_once_re_exported_resolve_from_their_home_with_a_warning(module, name, home):
+    old = importlib.import_module(module)
+    assert name not in vars(old)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert getattr(old, name) is getattr(importlib.import_module(home), name)
+    assert [w.category for w in caught] == [DeprecationWarning] and home in str(caught[0].message)
+    with pytest.raises(AttributeError, match="no attribute 'no_such_name'"):
+        old.no_such_name
+
+
 def test_the_policy_package_does_not_import_its_benchmark():
     code = ("import sys, ocdrive_agents.policies as p; assert 'ocdrive_agents.policies.bench' not in sys.modules; "
             "p.benchmark; assert 'ocdrive_agents.policies.bench' in sys.modules")

@@ -239,7 +239,9 @@ def test_same_seed_same_commands():
 
 
 def test_a_dataset_without_commands_still_loads(tmp_path):
-    from ocdrive_agents.data.dataset import ShardWriter, open_dataset, shard_name, write_manifest
+    from ocdrive_agents.data.dataset import open_dataset
+    from ocdrive_agents.data.manifest import write_manifest
+    from ocdrive_agents.data.shards import ShardWriter, shard_name
     from ocdrive_agents.data.episodes import EpisodeSpec, drive_episode
     from ocdrive_agents.training.frames import frame_fields
 

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from ocdrive_agents.data.collect import episode_seed, main
-from ocdrive_agents.data.dataset import open_dataset, shard_name
+from ocdrive_agents.data.dataset import open_dataset
+from ocdrive_agents.data.shards import shard_name
 
 TINY = ["--frames", "290", "--episode-s", "5", "--image-size", "48x80", "--seed", "3"]   # 5 episodes, last 50 frames
 REPO = Path(__file__).resolve().parents[3]

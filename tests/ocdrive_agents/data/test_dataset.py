@@ -9,8 +9,9 @@ import h5py
 import numpy as np
 import pytest
 
-from ocdrive_agents.data.dataset import (EXTRA_FIELDS, SCHEMA_VERSION, DatasetError, ShardWriter, open_dataset,
-                                    read_manifest, shard_name, write_manifest)
+from ocdrive_agents.data.dataset import DatasetError, open_dataset, read_manifest
+from ocdrive_agents.data.manifest import write_manifest
+from ocdrive_agents.data.shards import EXTRA_FIELDS, SCHEMA_VERSION, ShardWriter, shard_name
 from ocdrive_agents.data.shards import add_columns, check_shard, copy_shard, rewrite_shard
 from ocdrive_agents.data.episodes import FRAME_FIELDS, EpisodeSpec, drive_episode, make_env
 from ocdrive_agents.data.noise import NoiseConfig

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from ocdrive_agents.dagger.mixture import MixtureSpec, after_collision, drive_mixture_episode, make_mixture_env
-from ocdrive_agents.data.dataset import (RELEVANCE_FIELDS, DatasetError, ShardWriter, open_dataset, shard_name,
-                                         write_manifest)
+from ocdrive_agents.data.dataset import RELEVANCE_FIELDS, DatasetError, open_dataset
+from ocdrive_agents.data.manifest import write_manifest
+from ocdrive_agents.data.shards import ShardWriter, shard_name
 from ocdrive_agents.data.episodes import FRAME_FIELDS, EpisodeSpec, drive_episode, episode_seconds
 from ocdrive_agents.drivers import ConstantDriver
 from ocdrive_env.world.signal_heads import HEAD_ID_BASE
