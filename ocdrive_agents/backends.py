@@ -26,8 +26,8 @@ and seeded: the same result); losing a worker a second time stops the run with o
 instance started here is shut down when the process ends. :func:`from_args` connects at once, so
 a cluster that does not answer is refused in one line before a command writes anything.
 
-``python -m ocdrive_agents.backends --bench`` measures collection and evaluation throughput with
-both backends at 1 and 2 workers, and the cost of one task (:mod:`ocdrive_agents.bench_backends`).
+``python -m experiments.bench_backends`` (outside the library) measures collection and
+evaluation throughput with both backends at 1 and 2 workers, and the cost of one task.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ import logging
 import os
 import re
 import socket
+import sys
 import tempfile
 import traceback
 from collections import deque
@@ -321,10 +322,10 @@ def map_unordered(fn: Callable[[Any], Any], jobs: Iterable[Any], backend: Backen
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m ocdrive_agents.backends --bench``: the scaling figures (:mod:`ocdrive_agents.bench_backends`)."""
-    from ocdrive_agents import bench_backends
-
-    return bench_backends.main(argv)
+    """``python -m ocdrive_agents.backends``, once the benchmark's command: says where it went."""
+    print("error: the backends' benchmark moved out of the library: python -m experiments.bench_backends "
+          "(from a clone of the repository)", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

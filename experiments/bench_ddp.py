@@ -1,5 +1,5 @@
 """Single-process against ``torchrun`` DistributedDataParallel training throughput:
-``python -m ocdrive_agents.training.ddp_bench``.
+``python -m experiments.bench_ddp``.
 
 Collects a small dataset (or reads ``--data``), then trains the same run ``--repeats`` times as
 one process with ``--threads`` torch threads and as ``--processes`` torchrun processes
@@ -123,9 +123,9 @@ def report(args: argparse.Namespace, trials: dict[int, list[Trial]]) -> str:
 
 
 def build_parser() -> Parser:
-    """The flags of ``python -m ocdrive_agents.training.ddp_bench``."""
+    """The flags of ``python -m experiments.bench_ddp``."""
     cores = os.cpu_count() or 1
-    ap = Parser(prog="python -m ocdrive_agents.training.ddp_bench", description=__doc__.split("\n\n")[0])
+    ap = Parser(prog="python -m experiments.bench_ddp", description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, default=None, metavar="DIR",
                     help="a dataset of ocdrive_agents.collect (default: collect --frames frames into a temporary folder)")
     ap.add_argument("--frames", type=bounded_int(64, 1_000_000), default=2400,
@@ -158,7 +158,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m ocdrive_agents.training.ddp_bench``: exit code 0, 1 or 2."""
+    """``python -m experiments.bench_ddp``: exit code 0, 1 or 2."""
     return run_main(build_parser(), argv, _run)
 
 

@@ -1,4 +1,4 @@
-"""Scaling figures of the two backends: ``python -m ocdrive_agents.backends --bench``.
+"""Scaling figures of the two backends: ``python -m experiments.bench_backends``.
 
 Collection (expert demonstrations at the default camera) and closed-loop evaluation (the shipped
 ``sparse`` model) on the local process pool and on a local Ray instance, at 1 and 2 workers,
@@ -127,8 +127,7 @@ def bench(frames: int, minutes: float, repeats: int, say=print) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = Parser(prog="python -m ocdrive_agents.backends", description=__doc__.split("\n\n")[0].replace("``", ""))
-    ap.add_argument("--bench", action="store_true", required=True, help="run the scaling figures")
+    ap = Parser(prog="python -m experiments.bench_backends", description=__doc__.split("\n\n")[0].replace("``", ""))
     ap.add_argument("--frames", type=positive_int, default=1200, help="frames collected per run (default: 1200)")
     ap.add_argument("--minutes", type=float, default=0.25,
                     help="minutes per rollout; 2 locations x 2 rollouts per run (default: 0.25)")
@@ -138,6 +137,10 @@ def main(argv: list[str] | None = None) -> int:
     bench(args.frames, args.minutes, args.repeats)
     print(f"load average {os.getloadavg()[0]:.1f} at the end")
     return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
 
 
 __all__ = ["bench", "main"]
