@@ -24,7 +24,7 @@ import numpy as np
 
 from ocdrive_agents.cli import Parser, number, positive_int, run_main
 from ocdrive_agents.files import atomic_write_text
-from ocdrive_env.spec import BOX_STREAMS, SCENE_ENV_IDS, SCENES
+from ocdrive_env.spec import RECORDED_BOX_STREAMS, SCENE_ENV_IDS, SCENES
 from ocdrive_agents.names import REFERENCE_DRIVERS
 from ocdrive_env.spec import MAX_BOXES
 
@@ -167,7 +167,7 @@ def bench_env(frames: int, repeats: int) -> dict:
 
     out = {}
     for env_id in (SCENE_ENV_IDS[s] for s in SCENES):
-        for boxes in BOX_STREAMS:
+        for boxes in RECORDED_BOX_STREAMS:
             env = gym.make(env_id, boxes=boxes, location="test-0", episode_s=3600)
             env.reset(seed=0)
             rng = np.random.default_rng(0)
@@ -190,7 +190,7 @@ def bench_env_town(frames: int, repeats: int) -> dict:
     from ocdrive_env.expert import Expert
 
     out = {}
-    for boxes in BOX_STREAMS:
+    for boxes in RECORDED_BOX_STREAMS:
         env = gym.make(SCENE_ENV_IDS["urban"], boxes=boxes, location="test-0", episode_s=3600)
         env.reset(seed=0)
         expert = Expert()

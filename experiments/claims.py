@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from ocdrive_env.spec import BOX_STREAMS
+from ocdrive_env.spec import RECORDED_BOX_STREAMS
 
 from ocdrive_agents.names import LABELS, MODEL_NAMES, OBJECT_AGNOSTIC, OBJECT_MODELS
 
@@ -53,7 +53,7 @@ def _join(verdicts: list[str]) -> str:
 
 def _claim_object_centric(ev: Evaluations) -> dict:
     parts, verdicts = [], []
-    for boxes in BOX_STREAMS:
+    for boxes in RECORDED_BOX_STREAMS:
         d = paired_rate(ev.group(OBJECT_MODELS, boxes), ev.group(OBJECT_AGNOSTIC, boxes))
         verdicts.append(verdict(d))
         parts.append(f"{boxes}: " + _evidence("object-centric", "object-agnostic", d))
@@ -63,7 +63,7 @@ def _claim_object_centric(ev: Evaluations) -> dict:
 
 def _claim_sparse_best(ev: Evaluations) -> dict:
     parts, verdicts = [], []
-    for boxes in BOX_STREAMS:
+    for boxes in RECORDED_BOX_STREAMS:
         sparse = ev.group(["sparse"], boxes)
         diffs = {m: paired_rate(sparse, ev.group([m], boxes)) for m in MODEL_NAMES if m != "sparse"}
         vs = [verdict(d) for d in diffs.values()]
@@ -80,7 +80,7 @@ def _claim_learned_selector(ev: Evaluations) -> dict:
     """Holds when sparse's paired mean is no worse than the heuristic's; does not hold when it is
     worse beyond the interval; inconclusive when worse within it."""
     parts, verdicts = [], []
-    for boxes in BOX_STREAMS:
+    for boxes in RECORDED_BOX_STREAMS:
         d = paired_rate(ev.group(["sparse"], boxes), ev.group(["heuristic"], boxes))
         v = verdict(d)
         verdicts.append("does not hold" if v == "does not hold" else
@@ -107,9 +107,9 @@ def _claim_highway(ev: Evaluations) -> dict:
         return ev.first[(agent, boxes)].metrics["per_scene"][scene]["interventions_per_100m"]
 
     # a scene a model drove no distance in has no rate (None): that pair is left out
-    pairs = [(town(x, b, "highway")["mean"], town(x, b, "urban")["mean"]) for x in MODEL_NAMES for b in BOX_STREAMS]
+    pairs = [(town(x, b, "highway")["mean"], town(x, b, "urban")["mean"]) for x in MODEL_NAMES for b in RECORDED_BOX_STREAMS]
     easier = [h <= u for h, u in pairs if h is not None and u is not None and math.isfinite(h) and math.isfinite(u)]
-    rs = {sc: [r for x in MODEL_NAMES for b in BOX_STREAMS for r in ev.first[(x, b)].rollouts if r["scene"] == sc]
+    rs = {sc: [r for x in MODEL_NAMES for b in RECORDED_BOX_STREAMS for r in ev.first[(x, b)].rollouts if r["scene"] == sc]
           for sc in ("highway", "urban")}
     hw, ur = (summarize(rs[sc], 2000)["interventions_per_100m"] for sc in ("highway", "urban"))
     return {"claim": "The highway is easier than the town, for every model",

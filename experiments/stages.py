@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ocdrive_agents.files import atomic_write, atomic_write_text, write_json
-from ocdrive_env.spec import BOX_STREAMS, FRAME_HZ, SCENE_ENV_IDS, SCENES
+from ocdrive_env.spec import RECORDED_BOX_STREAMS, FRAME_HZ, SCENE_ENV_IDS, SCENES
 from ocdrive_agents.names import MODEL_NAMES, OBJECT_MODELS, run_name
 from ocdrive_env.errors import OCDriveError
 
@@ -92,7 +92,7 @@ class Study:
         t.append(Task("collect/urban-test", "collect", s.test_frames / 230,
                       lambda: self._collect("urban", s.test_frames, "test")))
         for scene in SCENES:
-            for boxes in BOX_STREAMS:
+            for boxes in RECORDED_BOX_STREAMS:
                 for model in MODEL_NAMES:
                     cost = 4 + 0.9 * s.frames[scene] * s.epochs / 1400
                     t.append(Task(f"train/{run_name(scene, model, boxes)}", "train", cost,
@@ -106,7 +106,7 @@ class Study:
         per_eval, town_eval = 8 * per_loc + 6, 6.6 * per_loc + 6      # every held-out location; the towns
         for agent in REFERENCE:
             t.append(Task(f"evaluate/{agent}-gt", "evaluate", per_eval, lambda a=agent: self._evaluate(a, "gt")))
-        for boxes in BOX_STREAMS:
+        for boxes in RECORDED_BOX_STREAMS:
             for model in MODEL_NAMES:
                 t.append(Task(f"evaluate/{model}-{boxes}", "evaluate", per_eval * 1.1,
                               lambda m=model, b=boxes: self._evaluate(m, b)))
@@ -248,7 +248,7 @@ class Study:
     def _selection(self) -> None:
         from experiments.relevance import run_selection
 
-        runs = {(m, b, k): run_dir(self.work, "urban", m, b, k) for m in OBJECT_MODELS for b in BOX_STREAMS
+        runs = {(m, b, k): run_dir(self.work, "urban", m, b, k) for m in OBJECT_MODELS for b in RECORDED_BOX_STREAMS
                 for k in (range(self.s.seeds) if b == "gt" else (0,))}
         run_selection(runs, data_dir(self.work, "urban-test"), selection_dir(self.work),
                       frames=self.s.selection_frames or None, seed=self.seed)
@@ -356,7 +356,7 @@ def ship_checkpoints(scale: Scale, work: Path) -> Path:
     SHIPPED.mkdir(parents=True, exist_ok=True)
     for scene in SCENES:
         for model in MODEL_NAMES:
-            for boxes in BOX_STREAMS:
+            for boxes in RECORDED_BOX_STREAMS:
                 src = run_dir(work, scene, model, boxes)
                 dst = shipped_checkpoint(scene, model, boxes)
                 dst.mkdir(parents=True, exist_ok=True)

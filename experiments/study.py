@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ocdrive_agents.files import TMP_SUFFIX
-from ocdrive_env.spec import BOX_STREAMS, SCENES
+from ocdrive_env.spec import RECORDED_BOX_STREAMS, SCENES
 from ocdrive_agents.names import MODEL_NAMES, REFERENCE_DRIVERS, run_name
 from ocdrive_env.errors import OCDriveError
 
@@ -174,10 +174,10 @@ def _own_folders(work: Path) -> dict[str, set[str] | None]:
     (``None``: the folder belongs to one tool whole)."""
     data = {data_dir(work, n).name for scene in SCENES for n in (scene, f"{scene}-test")}
     seeds = range(MAX_SEEDS)
-    runs = {run_dir(work, sc, m, b, k).name for sc in SCENES for m in MODEL_NAMES for b in BOX_STREAMS for k in seeds}
+    runs = {run_dir(work, sc, m, b, k).name for sc in SCENES for m in MODEL_NAMES for b in RECORDED_BOX_STREAMS for k in seeds}
     runs |= {drop_run_dir(work, k).name for k in range(1, MAX_DROP + 1)}
     evals = {eval_dir(work, a, "gt").name for a in REFERENCE}
-    evals |= {eval_dir(work, m, b, k).name for m in MODEL_NAMES for b in BOX_STREAMS for k in seeds}
+    evals |= {eval_dir(work, m, b, k).name for m in MODEL_NAMES for b in RECORDED_BOX_STREAMS for k in seeds}
     evals |= {eval_dir(work, drop_agent(DROP_MODEL, k), "gt").name for k in range(1, MAX_DROP + 1)}
     return {"logs": {f"{s}.log" for s in STAGES}, "data": data, "runs": runs, "eval": evals,
             offline_dir(work).name: None, selection_dir(work).name: None,

@@ -17,6 +17,7 @@ from .expert import Expert, discretise
 from .expert.relevance import relevance_info, rows_showing
 from .locations import Location, parse_location
 from .sensors import Camera, CameraConfig, DetectorConfig, NoisyDetector, TopDownMap
+from .sensors.learned_detector import LearnedDetector, LearnedDetectorConfig
 from .sensors.overlay import draw_boxes
 from .spec import BOX_STREAMS, COMMANDS, FRAME_HZ, IMAGE_SIDE_PX, IMAGE_SIZE, MAX_BOXES, NO_COLLISION
 from .world.infractions import light_info
@@ -102,7 +103,10 @@ class OCDriveEnv(gym.Env):
     float ``[B, 1]``.
 
     ``boxes="gt"`` gives the tight boxes of the visible pixels of each object (nearest first);
-    ``boxes="noisy"`` the output of :class:`~ocdrive_env.sensors.detector.NoisyDetector` (by score).
+    ``boxes="noisy"`` the output of :class:`~ocdrive_env.sensors.detector.NoisyDetector` (by score);
+    ``boxes="detector"`` the learned detector's
+    (:class:`~ocdrive_env.sensors.learned_detector.LearnedDetector`, a small CenterNet trained on
+    the world's frames that sees only the image; by score, deterministic).
 
     ## Rewards
 
@@ -167,7 +171,9 @@ class OCDriveEnv(gym.Env):
       which returns ``None``; ``close()`` closes the window, and so does its close button (the env
       drives on without one). A machine without a display is refused when the env is made, in
       one :class:`~ocdrive_env.errors.OCDriveError` line.
-    * ``detector``: a :class:`~ocdrive_env.sensors.detector.DetectorConfig` for ``boxes="noisy"``.
+    * ``detector``: a :class:`~ocdrive_env.sensors.detector.DetectorConfig` for ``boxes="noisy"``,
+      or a :class:`~ocdrive_env.sensors.learned_detector.LearnedDetectorConfig` for
+      ``boxes="detector"`` (other weights, another score threshold; default: the shipped ones).
 
     highway-env's configuration habit works too, with the same keys (:data:`ENV_OPTIONS`):
 
@@ -196,7 +202,7 @@ class OCDriveEnv(gym.Env):
                  n_pedestrians: int | None = _UNSET, speed_limit_kmh: float = _UNSET,
                  time_of_day_h: float | None = _UNSET, episode_s: float = _UNSET,
                  terminate_on_collision: bool = _UNSET, render_mode: str | None = _UNSET,
-                 detector: DetectorConfig | None = _UNSET, expert_labels: bool = _UNSET,
+                 detector: DetectorConfig | LearnedDetectorConfig | None = _UNSET, expert_labels: bool = _UNSET,
                  config: dict[str, Any] | None = None) -> None:
         """``scene`` is ``"urban"`` or ``"highway"``; every other argument is a key of
         :data:`ENV_OPTIONS` (defaults there; the class docstring's Arguments), given either as a
@@ -212,6 +218,7 @@ class OCDriveEnv(gym.Env):
         settings = {**ENV_OPTIONS, **_merged(config, options, "in config=", "as keyword arguments")}
         self.render_mode = settings["render_mode"]
         self.world_config = self.world = self.camera_config = self.detector = None
+        self.learned_detector = None
         self.boxes_mode = self.action_mode = None
         self._expert = self._camera = self._map = None
         self._pending: _Settings | None = None
@@ -219,6 +226,7 @@ class OCDriveEnv(gym.Env):
         self._last_frame = None
         self._last_boxes = None
         self._noisy = None
+        self._learned_boxes = None
         self._needs_reset = True
         self._viewer = None
         if self.render_mode == "human":           # a headless machine is refused now, in one line
@@ -255,6 +263,10 @@ class OCDriveEnv(gym.Env):
             self.observation_space = _observation_space(new.camera_config.height_px, new.camera_config.width_px)
         if self.detector is None or new.detector_config != self.detector.config:
             self.detector = NoisyDetector(new.detector_config)
+        if self.learned_detector is not None and new.learned_config != self.learned_detector.config:
+            self.learned_detector = None
+        if v["boxes"] == "detector" and self.learned_detector is None:    # bad weights are refused now
+            self.learned_detector = LearnedDetector(new.learned_config)
         if v["action_mode"] != self.action_mode:
             self.action_space = _action_space(v["action_mode"])
         self.boxes_mode = v["boxes"]
@@ -388,17 +400,36 @@ class OCDriveEnv(gym.Env):
                            p["box_score"].astype(np.float32))
         return self._noisy
 
-    def box_streams(self) -> dict[str, dict[str, np.ndarray]]:
-        """Both box streams of the current frame, ``{"gt": {...}, "noisy": {...}}``, each with the
+    def _detector_boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        if self._learned_boxes is None:
+            if self.learned_detector is None:
+                self.learned_detector = LearnedDetector(self._settings.learned_config)
+            p = self.learned_detector.detect(self._last_frame.image).padded(MAX_BOXES)
+            self._learned_boxes = (p["boxes"], p["box_mask"].astype(np.uint8), p["box_class"].astype(np.uint8),
+                                   p["box_score"].astype(np.float32))
+        return self._learned_boxes
+
+    def _stream(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        return {"gt": self._gt_boxes, "noisy": self._noisy_boxes, "detector": self._detector_boxes}[name]()
+
+    def box_streams(self, streams: tuple[str, ...] | None = None) -> dict[str, dict[str, np.ndarray]]:
+        """Box streams of the current frame, ``{"gt": {...}, "noisy": {...}}``, each with the
         observation's ``boxes``, ``box_mask``, ``box_class`` and ``box_score``.
 
-        The noisy detector runs once per frame whichever stream the observation uses, so asking
-        for both (as dataset collection does) gives the same detections the ``boxes="noisy"``
-        environment would have seen.
+        ``streams`` names the ones wanted (of :data:`~ocdrive_env.spec.BOX_STREAMS`); by default
+        ``gt`` and ``noisy``, and ``detector`` too when it is the observation's stream: the
+        learned detector (about 1-2 ms a frame) runs only when someone asks for it. Each
+        detector runs once per frame whichever stream the observation uses, so asking for
+        several (as dataset collection does) gives the same boxes the env of that stream would
+        have seen.
         """
         self._require_reset("box_streams()")
+        if streams is None:
+            streams = ("gt", "noisy") + (("detector",) if self.boxes_mode == "detector" else ())
+        for name in streams:
+            check_choice("box stream", name, BOX_STREAMS)
         keys = ("boxes", "box_mask", "box_class", "box_score")
-        return {"gt": dict(zip(keys, self._gt_boxes())), "noisy": dict(zip(keys, self._noisy_boxes()))}
+        return {name: dict(zip(keys, self._stream(name))) for name in streams}
 
     def relevant_rows(self, ids) -> dict[str, np.ndarray]:
         """``{"gt": bool[K], "noisy": bool[K]}``: the rows of :meth:`box_streams` that show any of the agent
@@ -417,8 +448,8 @@ class OCDriveEnv(gym.Env):
         w = self.world
         e = w.ego
         self._last_frame = self._camera.render(e.x, e.y, e.heading, w.agents(), w.time_of_day_h)
-        self._noisy = None
-        boxes, mask, cls, score = self._gt_boxes() if self.boxes_mode == "gt" else self._noisy_boxes()
+        self._noisy = self._learned_boxes = None
+        boxes, mask, cls, score = self._stream(self.boxes_mode)
         self._last_boxes = (boxes, mask, cls, score)
         front = w.ego_params.length_m / 2
         self._to_line = w.route_plan.to_stop_line_m(e.xy, front)
@@ -480,7 +511,7 @@ class OCDriveEnv(gym.Env):
         boxes, mask, cls, score = self._last_boxes
         real = mask.astype(bool)
         img = draw_boxes(self._last_frame.image, boxes[real], cls[real],
-                         score[real] if self.boxes_mode == "noisy" else None, scale=scale)
+                         score[real] if self.boxes_mode != "gt" else None, scale=scale)
         H = img.shape[0]
         top = self.top_down(H)
         e = self.world.ego
@@ -560,6 +591,7 @@ class _Settings:
     location_spec: Location
     camera_config: CameraConfig
     detector_config: DetectorConfig
+    learned_config: LearnedDetectorConfig
 
     @classmethod
     def check(cls, scene: str, values: dict[str, Any]) -> "_Settings":
@@ -573,12 +605,15 @@ class _Settings:
         _check_episode_s(v["episode_s"])
         _check_flag("terminate_on_collision", v["terminate_on_collision"])
         _check_flag("expert_labels", v["expert_labels"])
-        if v["detector"] is not None and not isinstance(v["detector"], DetectorConfig):
-            raise OCDriveError(f"detector={v['detector']!r} must be a DetectorConfig or None")
+        det = v["detector"]
+        if det is not None and not isinstance(det, (DetectorConfig, LearnedDetectorConfig)):
+            raise OCDriveError(f"detector={det!r} must be a DetectorConfig (boxes='noisy'), a LearnedDetectorConfig "
+                               "(boxes='detector') or None")
         world = WorldConfig(scene=scene, n_vehicles=v["n_vehicles"], n_pedestrians=v["n_pedestrians"],
                             speed_limit_kmh=v["speed_limit_kmh"], time_of_day_h=v["time_of_day_h"])
         return cls(dict(v), world, parse_location(scene, v["location"]), CameraConfig(height_px=h, width_px=w),
-                   v["detector"] or DetectorConfig())
+                   det if isinstance(det, DetectorConfig) else DetectorConfig(),
+                   det if isinstance(det, LearnedDetectorConfig) else LearnedDetectorConfig())
 
 
 def _checked_keys(what: str, given: Any, allowed) -> dict[str, Any]:

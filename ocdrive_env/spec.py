@@ -16,8 +16,13 @@ ENV_SCENES: dict[str, str] = {"OCDrive-Urban-v0": "urban", "OCDrive-Highway-v0":
 SCENE_ENV_IDS: dict[str, str] = {scene: env_id for env_id, scene in ENV_SCENES.items()}
 """Scene -> its registered Gymnasium id."""
 
-BOX_STREAMS: tuple[str, ...] = ("gt", "noisy")
-"""Box streams: ground truth from the instance buffer, or the noisy detector's output."""
+BOX_STREAMS: tuple[str, ...] = ("gt", "noisy", "detector")
+"""Box streams: ground truth from the instance buffer, the noisy detector's output (drawn from
+the ground truth), or the learned detector's (a network that sees only the image)."""
+
+RECORDED_BOX_STREAMS: tuple[str, ...] = ("gt", "noisy")
+"""The box streams a collected dataset records for every frame and the study trains its models on
+(the learned detector's boxes are computed from a dataset's images when asked for)."""
 
 FRAME_HZ: float = 12.0
 """Frames per simulated second, of the camera and of the policy."""

@@ -23,7 +23,8 @@ from ocdrive_env.world.scene import KIND_NAMES, PEDESTRIAN, VEHICLE
 
 from .detector import DetectorConfig, NoisyDetector
 
-__all__ = ["SIZE_EDGES_PX", "box_iou", "evaluate", "format_table", "benchmark_detector"]
+__all__ = ["SIZE_EDGES_PX", "box_iou", "evaluate", "format_table", "format_class_table", "average_precision",
+           "benchmark_detector"]
 
 #: small / medium / large boundaries on sqrt(box area) in pixels: COCO's 32 and 96 px scaled by
 #: 160 / 640 (our image width over COCO's typical width).
@@ -115,6 +116,17 @@ def evaluate(
     ``{"full" (>= 0.95) | "partial" ([0.5, 0.95)) | "heavy" (< 0.5): {"n_gt", "tp", "recall",
     "recall_small", "recall_medium", "recall_large"}}``; ``"mean_iou_tp"``, ``"fp_per_frame"``,
     ``"n_frames"``, ``"iou"``, ``"size_edges_px"``.
+
+    Per class also ``"n_det"``, ``"fp"``, ``"precision"`` and ``"ap"`` in ``"by_class"``, and
+    ``"by_class_size"``: per class and size bucket (``"small"``, ``"medium"``, ``"large"``,
+    and ``"medium+large"``, objects of at least ``size_edges[0]`` px) ``{"n_gt", "n_det", "tp",
+    "fp", "recall", "precision", "ap"}``; ``"ap"``: per size bucket and ``"all"``, the mean
+    over the classes that have ground truth there (mAP). AP is the area under the
+    precision-recall curve of the detections as given, ranked by score (COCO's 101-point
+    interpolation) at the one IoU ``iou`` (AP50 by default); detections below a detector's own
+    score threshold cannot count, so give a real detector's output at a low threshold to
+    measure its AP. With ``class_aware=False`` class figures are of the GT's class for true
+    positives and the detection's for false positives.
     """
     if len(gt_frames) != len(det_frames):
         raise ValueError(f"{len(gt_frames)} GT frames but {len(det_frames)} detection frames")
@@ -141,6 +153,10 @@ class _Counts:
     cls_tp: np.ndarray = _zeros(len(KIND_NAMES))
     have_vis: bool = False
     iou_sum: float = 0.0
+    cs_gt: np.ndarray = _zeros(len(KIND_NAMES), len(_BUCKETS))
+    cs_tp: np.ndarray = _zeros(len(KIND_NAMES), len(_BUCKETS))
+    cs_fp: np.ndarray = _zeros(len(KIND_NAMES), len(_BUCKETS))
+    ranked: list = field(default_factory=list)     # per frame (score, is_tp, class, bucket) of each detection
 
     def add_frame(self, gframe: Any, dframe: Any, iou: float, size_edges: tuple[float, float],
                   class_aware: bool) -> None:
@@ -156,6 +172,9 @@ class _Counts:
             gvb = np.full(len(g), 2, np.int64)
         gcc = np.clip(gc, 0, len(KIND_NAMES) - 1)
         np.add.at(self.n_gt, (gvb, gb), 1)
+        np.add.at(self.cs_gt, (gcc, gb), 1)
+        dcc = np.clip(dc, 0, len(KIND_NAMES) - 1)
+        d_cls, d_bucket = dcc.copy(), db.copy()         # a true positive counts in its GT's class and bucket
         self.cls_gt += np.bincount(gcc, minlength=len(KIND_NAMES))
         is_tp = np.zeros(len(d), bool)
         if len(g) and len(d):
@@ -173,7 +192,12 @@ class _Counts:
                     self.iou_sum += float(row[j])
                     self.tp[gvb[j], gb[j]] += 1
                     self.cls_tp[gcc[j]] += 1
+                    d_cls[i], d_bucket[i] = gcc[j], gb[j]
         self.fp += np.bincount(db[~is_tp], minlength=len(_BUCKETS))
+        np.add.at(self.cs_tp, (d_cls[is_tp], d_bucket[is_tp]), 1)
+        np.add.at(self.cs_fp, (d_cls[~is_tp], d_bucket[~is_tp]), 1)
+        score = np.ones(len(d)) if ds is None else ds
+        self.ranked.append(np.stack([score, is_tp, d_cls, d_bucket], 1).reshape(-1, 4))
 
     def summary(self, n_frames: int, iou: float, size_edges: tuple[float, float]) -> dict:
         """The result dict of :func:`evaluate`."""
@@ -192,11 +216,33 @@ class _Counts:
         T, F, N = int(tps.sum()), int(fp.sum()), int(gts.sum())
         out["all"] = {"n_gt": N, "n_det": T + F, "tp": T, "fp": F,
                       "recall": _ratio(T, N), "precision": _ratio(T, T + F)}
-        out["by_class"] = {
-            name: {"n_gt": int(self.cls_gt[k]), "tp": int(self.cls_tp[k]),
-                   "recall": _ratio(self.cls_tp[k], self.cls_gt[k])}
-            for k, name in enumerate(KIND_NAMES)
-        }
+        ranked = np.concatenate(self.ranked) if self.ranked else np.zeros((0, 4))
+        order = np.argsort(-ranked[:, 0], kind="stable")
+        ranked = ranked[order]
+
+        def cell(c: int, buckets: tuple[int, ...]) -> dict:
+            gt_n = int(self.cs_gt[c, list(buckets)].sum())
+            t, f = int(self.cs_tp[c, list(buckets)].sum()), int(self.cs_fp[c, list(buckets)].sum())
+            sel = (ranked[:, 2] == c) & np.isin(ranked[:, 3], buckets)
+            return {"n_gt": gt_n, "n_det": t + f, "tp": t, "fp": f, "recall": _ratio(t, gt_n),
+                    "precision": _ratio(t, t + f), "ap": average_precision(ranked[sel, 1] > 0, gt_n)}
+
+        every = tuple(range(len(_BUCKETS)))
+        out["by_class"] = {}
+        out["by_class_size"] = {}
+        for k, name in enumerate(KIND_NAMES):
+            c = cell(k, every)
+            out["by_class"][name] = {"n_gt": int(self.cls_gt[k]), "tp": int(self.cls_tp[k]),
+                                     "recall": _ratio(self.cls_tp[k], self.cls_gt[k]), "n_det": c["n_det"],
+                                     "fp": c["fp"], "precision": c["precision"], "ap": c["ap"]}
+            per = {b: cell(k, (j,)) for j, b in enumerate(_BUCKETS)}
+            per["medium+large"] = cell(k, (1, 2))
+            out["by_class_size"][name] = per
+        out["ap"] = {}
+        for b in (*_BUCKETS, "medium+large", "all"):
+            aps = [out["by_class_size"][n][b]["ap"] if b != "all" else out["by_class"][n]["ap"] for n in KIND_NAMES]
+            aps = [a for a in aps if a == a]
+            out["ap"][b] = float(np.mean(aps)) if aps else float("nan")
         if self.have_vis:
             out["by_visibility"] = {}
             for v, name in _VIS_BUCKETS:
@@ -211,6 +257,37 @@ class _Counts:
         out["iou"] = float(iou)
         out["size_edges_px"] = tuple(float(e) for e in size_edges)
         return out
+
+
+def average_precision(is_tp: np.ndarray, n_gt: int) -> float:
+    """AP of detections ranked by descending score (``is_tp`` in that order) against ``n_gt``
+    ground-truth objects: COCO's 101-point interpolated area under the precision-recall curve
+    (NaN without ground truth)."""
+    if n_gt <= 0:
+        return float("nan")
+    is_tp = np.asarray(is_tp, bool)
+    if not is_tp.size:
+        return 0.0
+    tp = np.cumsum(is_tp)
+    fp = np.cumsum(~is_tp)
+    recall = tp / n_gt
+    precision = tp / np.maximum(tp + fp, 1)
+    envelope = np.maximum.accumulate(precision[::-1])[::-1]
+    points = np.linspace(0.0, 1.0, 101)
+    at = np.searchsorted(recall, points, side="left")
+    return float(np.mean(np.where(at < len(envelope), envelope[np.minimum(at, len(envelope) - 1)], 0.0)))
+
+
+def format_class_table(result: dict) -> str:
+    """A plain-text table of an :func:`evaluate` result per class and size bucket: recall,
+    precision and AP."""
+    lines = [f"{'class':<14} {'bucket':<13} {'n_gt':>6} {'n_det':>7} {'recall':>7} {'precision':>10} {'AP':>6}"]
+    for name, per in result["by_class_size"].items():
+        for b, r in per.items():
+            lines.append(f"{name:<14} {b:<13} {r['n_gt']:>6} {r['n_det']:>7} {r['recall']:>7.3f} "
+                         f"{r['precision']:>10.3f} {r['ap']:>6.3f}")
+    lines.append("mAP (mean over classes): " + ", ".join(f"{b} {v:.3f}" for b, v in result["ap"].items()))
+    return "\n".join(lines)
 
 
 def format_table(result: dict) -> str:

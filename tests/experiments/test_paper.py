@@ -11,7 +11,7 @@ from experiments import paper
 from experiments.claims import Evaluations, claims
 from experiments.stages import Study, Task
 from experiments.study import DAGGER_MODELS, REFERENCE, SCALES, StudyError, eval_dir, run_dir
-from ocdrive_env.spec import BOX_STREAMS, SCENES
+from ocdrive_env.spec import RECORDED_BOX_STREAMS, SCENES
 from ocdrive_agents.names import LABELS, MODEL_NAMES, OBJECT_AGNOSTIC, run_name
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -54,7 +54,7 @@ def test_tables_hold_every_model_scene_and_box_stream(study):
         rows = list(csv.DictReader(fh))
     keys = {(r["scene"], r["boxes"], r["model"]) for r in rows}
     for scene in SCENES:
-        for boxes in BOX_STREAMS:
+        for boxes in RECORDED_BOX_STREAMS:
             for model in MODEL_NAMES:
                 assert (scene, boxes, model) in keys
         for ref in REFERENCE:
@@ -131,7 +131,7 @@ def test_bad_input_is_one_line(args, needle, tmp_path, capsys):
 def test_runs_are_named_scene_model_boxes(tmp_path):
     study = Study(SCALES["tiny"], tmp_path / "w", tmp_path / "o", workers=1, device="cpu")
     train = [t.key for t in study.tasks() if t.stage == "train"]
-    want = [f"train/{run_name(s, m, b)}" for s in SCENES for b in BOX_STREAMS for m in MODEL_NAMES]
+    want = [f"train/{run_name(s, m, b)}" for s in SCENES for b in RECORDED_BOX_STREAMS for m in MODEL_NAMES]
     # the further training seeds: the town models on GT boxes
     want += [f"train/{run_name('urban', m, 'gt')}-seed{k}" for k in range(1, SCALES["tiny"].seeds) for m in MODEL_NAMES]
     assert train == want and len(set(train)) == 2 * 2 * 6 + 6 * (SCALES["tiny"].seeds - 1)
@@ -165,7 +165,7 @@ def _fake_eval(ipm: dict):
 def test_claims_read_the_numbers():
     # object-centric models clearly better in the town, sparse best, highway easy for all
     rates = {}
-    for boxes in BOX_STREAMS:
+    for boxes in RECORDED_BOX_STREAMS:
         for m in MODEL_NAMES:
             town = {"baseline": 6, "pixel_attention": 5, "dense": 2, "sparse": 1, "sparse_concat": 2, "heuristic": 3}[m]
             rates[(m, boxes)] = {"urban": float(town), "highway": 0.0}

@@ -1,0 +1,166 @@
+"""``python -m ocdrive_agents.perception.evaluate``: the learned detector's quality beside the
+``noisy`` stream's, measured like a detector's, and its per-frame cost.
+
+For each ``--data`` dataset (collected with ``--locations test`` for held-out towns or the
+highway: frames the detector never saw), every ``--every``-th frame is scored against its
+ground-truth boxes with :func:`~ocdrive_env.sensors.detector_eval.evaluate` (IoU 0.5, the size
+buckets of 8 and 24 px): the learned detector (``boxes="detector"``, run here on the stored
+image, as the env runs it) and the ``noisy`` stream the dataset recorded for the same frames.
+Recall and precision are at each stream's operating point (the learned detector's score
+threshold, the noisy detector's own); AP is of the learned detector's output at a score
+threshold of :data:`AP_THRESHOLD` (the noisy stream's AP is of what it outputs, already cut at
+its threshold). Frames are also split by time of day (day before 17:00, evening after: the
+sun is low and the image dark and warm from then on).
+
+Writes ``--out/results.json`` (every figure) and prints the tables. ``--time N`` also measures
+the detector's cost on N frames, one frame at a time on one thread, and in batches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ocdrive_agents import cli
+from ocdrive_agents.console import add_verbosity, get_logger
+from ocdrive_agents.files import write_json
+from ocdrive_env.sensors.detector_eval import evaluate, format_class_table, format_table
+from ocdrive_env.sensors.learned_detector import LearnedDetector, LearnedDetectorConfig
+
+from .frames import GT_FIELDS, NOISY_FIELDS, open_checked
+
+log = get_logger("perception")
+
+AP_THRESHOLD = 0.05
+EVENING_H = 17.0
+BATCH = 8
+
+
+def _kept(det, threshold: float) -> dict:
+    s = det.box_score >= threshold
+    return {"boxes": det.boxes[s], "box_class": det.box_class[s], "box_score": det.box_score[s]}
+
+
+def score_dataset(directory: str, detector: LearnedDetector, every: int) -> dict:
+    """The figures of one dataset (see the module docstring)."""
+    ds = open_checked(directory, GT_FIELDS + NOISY_FIELDS + ("time_of_day_h",))
+    idx = np.arange(0, len(ds), every)
+    g = ds.get(idx, GT_FIELDS + NOISY_FIELDS + ("time_of_day_h",))
+    gts = [{"boxes": g["gt_boxes"][i], "box_mask": g["gt_box_mask"][i], "box_class": g["gt_box_class"][i]}
+           for i in range(len(idx))]
+    noisy = [{"boxes": g["noisy_boxes"][i], "box_mask": g["noisy_box_mask"][i], "box_class": g["noisy_box_class"][i],
+              "box_score": g["noisy_box_score"][i]} for i in range(len(idx))]
+    op = detector.score_threshold
+    low = LearnedDetector(LearnedDetectorConfig(weights=detector.meta["path"], score_threshold=AP_THRESHOLD,
+                                                nms_iou=detector.config.nms_iou))
+    raw = []
+    for s in range(0, len(idx), 64):
+        raw.extend(low.detect_batch(g["image"][s:s + 64]))
+    learned = [_kept(d, op) for d in raw]
+    learned_ap = [_kept(d, AP_THRESHOLD) for d in raw]
+    res_det, res_ap, res_noisy = evaluate(gts, learned), evaluate(gts, learned_ap), evaluate(gts, noisy)
+    for name, per in res_det["by_class_size"].items():       # AP from the low-threshold run
+        for b, r in per.items():
+            r["ap"] = res_ap["by_class_size"][name][b]["ap"]
+        res_det["by_class"][name]["ap"] = res_ap["by_class"][name]["ap"]
+    res_det["ap"] = res_ap["ap"]
+    tod = g["time_of_day_h"]
+    by_time = {}
+    for part, sel in (("day", tod < EVENING_H), ("evening", tod >= EVENING_H)):
+        sel = np.flatnonzero(sel)
+        if len(sel):
+            by_time[part] = {"frames": int(len(sel)),
+                             "detector": _at_least_8px(evaluate([gts[i] for i in sel], [learned[i] for i in sel])),
+                             "noisy": _at_least_8px(evaluate([gts[i] for i in sel], [noisy[i] for i in sel]))}
+    out = {"directory": str(directory), "env_id": ds.manifest.get("env_id"), "locations": ds.manifest.get("locations"),
+           "seed": ds.manifest.get("seed"), "frames": int(len(idx)), "episodes": int(len(ds.episodes)),
+           "detector": res_det, "noisy": res_noisy, "by_time_of_day": by_time,
+           "score_threshold": op, "ap_threshold": AP_THRESHOLD}
+    ds.close()
+    return out
+
+
+def _at_least_8px(res: dict) -> dict:
+    tp = res["medium"]["tp"] + res["large"]["tp"]
+    n_gt = res["medium"]["n_gt"] + res["large"]["n_gt"]
+    n_det = res["medium"]["n_det"] + res["large"]["n_det"]
+    return {"n_gt": n_gt, "tp": tp, "n_det": n_det, "recall": tp / n_gt if n_gt else float("nan"),
+            "precision": tp / n_det if n_det else float("nan")}
+
+
+def time_detector(detector: LearnedDetector, images: np.ndarray, n: int) -> dict:
+    """Milliseconds a frame: one frame at a time (median, 90th percentile) and in batches of :data:`BATCH`."""
+    images = images[:n]
+    for im in images[:10]:
+        detector.detect(im)
+    single = []
+    for im in images:
+        t = time.perf_counter()
+        detector.detect(im)
+        single.append(time.perf_counter() - t)
+    t = time.perf_counter()
+    for s in range(0, len(images), BATCH):
+        detector.detect_batch(images[s:s + BATCH])
+    batched = (time.perf_counter() - t) / len(images)
+    return {"frames": int(len(images)), "threads": 1, "single_ms_median": 1e3 * float(np.median(single)),
+            "single_ms_p90": 1e3 * float(np.percentile(single, 90)), "batch": BATCH,
+            "batched_ms_per_frame": 1e3 * batched}
+
+
+def run(args: argparse.Namespace, argv: list[str]) -> int:
+    detector = LearnedDetector(LearnedDetectorConfig(weights=args.weights, score_threshold=args.threshold))
+    results = {"command": "python -m ocdrive_agents.perception.evaluate " + " ".join(argv),
+               "weights": detector.meta["path"], "score_threshold": detector.score_threshold, "datasets": []}
+    for d in args.data:
+        t = time.perf_counter()
+        r = score_dataset(d, detector, args.every)
+        results["datasets"].append(r)
+        print(f"== {d} ({r['env_id']}, {r['frames']} frames) in {time.perf_counter() - t:.0f} s")
+        for stream in ("detector", "noisy"):
+            print(f"-- {stream}")
+            print(format_table(r[stream]))
+            print(format_class_table(r[stream]))
+        for part, v in r["by_time_of_day"].items():
+            print(f"{part} ({v['frames']} frames), >= 8 px: " + "; ".join(
+                f"{s} recall {v[s]['recall']:.3f} precision {v[s]['precision']:.3f}" for s in ("detector", "noisy")))
+    if args.time:
+        ds = open_checked(args.data[0])
+        images = ds.get(np.arange(min(args.time, len(ds))), ["image"])["image"]
+        results["timing"] = time_detector(detector, images, args.time)
+        print("detector cost: " + json.dumps({k: round(v, 3) if isinstance(v, float) else v
+                                             for k, v in results["timing"].items()}))
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        write_json(Path(args.out) / "results.json", results)
+        print(f"wrote {Path(args.out) / 'results.json'}")
+    return cli.EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = cli.Parser(prog="python -m ocdrive_agents.perception.evaluate", description=__doc__.split("\n\n")[0],
+                   formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", nargs="+", required=True, metavar="DIR",
+                   help="held-out datasets (python -m ocdrive_agents.collect --locations test)")
+    p.add_argument("--weights", default=None, metavar="FILE", help="detector weights (default: the shipped ones)")
+    p.add_argument("--threshold", type=cli.number(0.0, 1.0, "a score", low_open=True), default=None,
+                   help="score threshold (default: the one stored with the weights)")
+    p.add_argument("--every", type=cli.positive_int, default=1, help="score every N-th frame (default 1)")
+    p.add_argument("--time", type=cli.nonneg_int, default=0, metavar="N",
+                   help="also time the detector on N frames (default 0: no timing)")
+    p.add_argument("--out", default=None, metavar="DIR", help="write results.json here")
+    add_verbosity(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    return cli.run_main(build_parser(), argv, lambda args: run(args, argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
