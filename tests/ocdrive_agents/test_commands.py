@@ -20,7 +20,8 @@ MODULES = {"ocdrive-collect": "ocdrive_agents.collect", "ocdrive-train": "ocdriv
            "ocdrive-rollout": "ocdrive_agents.rollout", "ocdrive-report": "ocdrive_agents.report",
            "ocdrive-offline": "ocdrive_agents.offline", "ocdrive-selection": "ocdrive_agents.selection",
            "ocdrive-dagger": "ocdrive_agents.dagger.cli", "ocdrive-export": "ocdrive_agents.export",
-           "ocdrive-export-policy": "ocdrive_agents.export_policy", "ocdrive-paper": "experiments.paper"}
+           "ocdrive-export-policy": "ocdrive_agents.export_policy", "ocdrive-paper": "experiments.paper",
+           "ocdrive-train-detector": "ocdrive_agents.train_detector"}
 
 
 def _target(spec: str):
