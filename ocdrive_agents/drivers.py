@@ -29,7 +29,7 @@ from ocdrive_env.expert import Expert, ExpertConfig, world_of
 from ocdrive_env.expert.config import command_curvature, discretise
 from ocdrive_env.spec import IMAGE_SIZE
 
-from ocdrive_agents.names import run_name
+from ocdrive_agents.names import SHIPPED, run_name, shipped_checkpoint  # noqa: F401 (SHIPPED: drivers' public name)
 
 
 @runtime_checkable
@@ -175,20 +175,10 @@ def camera_size(driver: Driver) -> tuple[int, int]:
     return DEFAULT_IMAGE_SIZE
 
 
-SHIPPED = Path(__file__).resolve().parent / "checkpoints"
-"""The package's own trained models (the medium study's, ``checkpoints/README.md``), used when there is no
-run of your own."""
-
 REFERENCE: dict[str, Callable[[], Driver]] = {"expert": Expert, "expert-pid": ExpertPID,
                                               "expert-pid-soft": partial(ExpertPID, lateral="expected"),
                                               "straight-fast": ConstantDriver}
 """The drivers of :data:`~ocdrive_agents.names.REFERENCE_DRIVERS` (no checkpoint), by name."""
-
-
-def shipped_checkpoint(scene: str, model: str, boxes: str = "gt") -> Path:
-    """Where the package's own trained model of ``scene``/``model``/``boxes`` is (it may not exist):
-    ``ocdrive_agents/checkpoints/<scene>-<model>-<boxes>``."""
-    return SHIPPED / run_name(scene, model, boxes)
 
 
 def default_checkpoint(scene: str, model: str, boxes: str = "gt") -> Path:

@@ -9,6 +9,7 @@ there (their old names here still work, with a :class:`DeprecationWarning`).
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 from ocdrive_env import spec as _spec
 
@@ -54,6 +55,17 @@ def run_name(scene: str, model: str, boxes: str) -> str:
     return f"{scene}-{model}-{boxes}"
 
 
+SHIPPED = Path(__file__).resolve().parent / "checkpoints"
+"""The package's own trained models (the medium study's, ``checkpoints/README.md``), used when there is no
+run of your own."""
+
+
+def shipped_checkpoint(scene: str, model: str, boxes: str = "gt") -> Path:
+    """Where the package's own trained model of ``scene``/``model``/``boxes`` is (it may not exist):
+    ``ocdrive_agents/checkpoints/<scene>-<model>-<boxes>``."""
+    return SHIPPED / run_name(scene, model, boxes)
+
+
 _FROM_SPEC = ("BOX_STREAMS", "COLLISION_KINDS", "ENV_SCENES", "FRAME_HZ", "SCENE_ENV_IDS", "SCENES")
 
 
@@ -67,4 +79,4 @@ def __getattr__(name: str):
 
 
 __all__ = ["MODEL_NAMES", "OBJECT_MODELS", "OBJECT_AGNOSTIC", "SELECTOR_MODELS", "TOPK_MODELS", "REFERENCE_DRIVERS", "LABELS",
-           "INCIDENT_CAUSES", "CAUSE_LABELS", "run_name"]
+           "INCIDENT_CAUSES", "CAUSE_LABELS", "run_name", "SHIPPED", "shipped_checkpoint"]

@@ -30,6 +30,11 @@ class ModelError(OCDriveError):
     """A bad model configuration or input: the message names the value and what is accepted."""
 
 
+class ExportError(ModelError):
+    """An export that cannot be written: a format this install cannot make, or a file that does
+    not reproduce the policy."""
+
+
 class CheckpointError(ModelError):
     """A checkpoint directory that cannot be loaded: missing, corrupt, or holding another model."""
 
@@ -199,5 +204,5 @@ def check_fields(data: Mapping[str, Any], what: str) -> None:
         raise ModelError(f"unknown {what} field(s) {', '.join(map(repr, unknown))}; known: {', '.join(sorted(known))}")
 
 
-__all__ = ["ModelConfig", "ModelError", "CheckpointError", "SPEED_SCALE_MPS", "COMMAND_MODES", "LATERAL_MODES",
+__all__ = ["ModelConfig", "ModelError", "ExportError", "CheckpointError", "SPEED_SCALE_MPS", "COMMAND_MODES", "LATERAL_MODES",
            "N_COMMANDS", "check_fields"]

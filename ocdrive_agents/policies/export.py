@@ -75,8 +75,9 @@ from ocdrive_agents.cli import EXIT_OK, Parser, UsageError, run_main
 from ocdrive_agents.files import atomic_write
 from ocdrive_env.spec import BOX_STREAMS, SCENES
 from ocdrive_agents.names import MODEL_NAMES
+from ocdrive_agents.names import shipped_checkpoint
 from ocdrive_agents.policies.checkpoint import WEIGHTS_FILE, file_sha256, load_checkpoint
-from ocdrive_agents.policies.config import N_COMMANDS, ModelError
+from ocdrive_agents.policies.config import N_COMMANDS, ExportError, ModelError
 from ocdrive_agents.policies.policy import OCDrivePolicy
 from ocdrive_agents.policies.synthetic import synthetic_batch
 
@@ -95,11 +96,6 @@ TOLERANCE = 1e-5
 """An export's logits may differ from the Python policy's by this much times ``1 + |logit|`` (:func:`compare`)."""
 INPUT_KEYS = ("image", "boxes", "box_mask", "speed", "command")
 """The observation keys a policy reads, in the order of its inputs (any other key is ignored)."""
-
-
-class ExportError(ModelError):
-    """An export that cannot be written: a format this install cannot make, or a file that does
-    not reproduce the policy."""
 
 
 class FixedShapePolicy(nn.Module):
@@ -472,8 +468,6 @@ def _run(args: argparse.Namespace) -> int:
     if args.out.is_dir():
         raise UsageError(f"--out {str(args.out)!r} is a directory; give the file to write")
     if args.checkpoint is None:                 # --model: the shipped model of that name
-        from ocdrive_agents.drivers import shipped_checkpoint
-
         args.checkpoint = shipped_checkpoint(args.scene, args.model, args.boxes)
         if not args.checkpoint.is_dir():
             raise UsageError(f"no shipped model {args.checkpoint.name} (in {args.checkpoint.parent}); "

@@ -54,6 +54,8 @@ from typing import Any
 
 import numpy as np
 
+from ocdrive_agents.policies.config import ExportError
+
 OPSET = 18
 """The ONNX opset of the files (onnxruntime 1.14 and later run it; torch's exporter starts at 18)."""
 PACKAGES = ("onnx", "onnxruntime", "onnxscript")
@@ -76,7 +78,6 @@ def onnx_bytes(module, example: tuple, meta: str) -> bytes:
     import onnx
     import torch
 
-    from ocdrive_agents.policies.export import ExportError
 
     batch = torch.export.Dim("batch", min=1, max=1 << 16)
     log = io.StringIO()
