@@ -10,6 +10,7 @@ nav:
   - ONNX: onnx.md
   - Evaluation: evaluation.md
   - DAgger: dagger.md
+  - Pretrained backbone: pretraining.md
   - On-policy data: on-policy.md
   - The study: study.md
   - Results: results.md
