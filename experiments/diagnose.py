@@ -68,7 +68,7 @@ def diagnose_one(job: tuple) -> dict:
     incidents with their context classes."""
     from ocdrive_agents.drivers import load_agent
     from ocdrive_agents.evaluation.protocol import Protocol, drive_rollout
-    from ocdrive_agents.evaluation.rollout import _loc_arg
+    from ocdrive_env.locations import location_arg
     from ocdrive_env.envs import OCDriveEnv
 
     import torch
@@ -77,7 +77,7 @@ def diagnose_one(job: tuple) -> dict:
     checkpoint, scene, location, seed, minutes, frames_dir = job
     agent = load_agent(load_name(checkpoint), checkpoint, scene)
     p = Protocol(rollouts=1, minutes=minutes)
-    env = OCDriveEnv(scene=scene, location=_loc_arg(location), boxes="gt", action_mode="continuous",
+    env = OCDriveEnv(scene=scene, location=location_arg(location), boxes="gt", action_mode="continuous",
                      image_size=tuple(agent.model.config.image_size), episode_s=minutes * 60.0 + 1.0)
     obs, info = env.reset(seed=int(seed))
     agent.reset(env, seed=int(seed))

@@ -72,3 +72,14 @@ def parse_location(scene: str, location: str | int | None) -> Location:
         if re.fullmatch(r"\d+", location):
             return parse_location(scene, int(location))
     raise OCDriveError(f"location={location!r} is not valid; accepted: {accepted}")
+
+
+def location_arg(name: str) -> str | int:
+    """The env's ``location=`` for a location's :attr:`Location.name` (what evaluation records
+    and tables hold): ``"urban/test-0"`` -> ``"test-0"``, ``"urban/seed-10011"`` -> ``10011``,
+    ``"urban/train-3"`` -> ``"train-3"``; so ``parse_location(scene, location_arg(loc.name))``
+    is ``loc`` again."""
+    tail = name.split("/", 1)[1]
+    if tail.startswith("seed-"):
+        return int(tail[5:])
+    return tail

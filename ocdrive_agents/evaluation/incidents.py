@@ -14,7 +14,7 @@ to it (:class:`Frame`):
 **Frame strips** (:class:`IncidentRecorder`, a hook of the rollout's driving loop): while the
 agent drives, the recorder keeps the last :data:`STRIP_SECONDS` of observations with what the
 driver made of them (its action; for a policy with a selector its weights and the boxes it
-selected, :func:`~ocdrive_agents.evaluation.watch.model_view`; a pixel-attention map) and the
+selected, :func:`~ocdrive_agents.evaluation.report.frames.model_view`; a pixel-attention map) and the
 privileged expert's label of each frame, and at every incident draws
 :data:`STRIP_TILES` frames over those seconds plus the frame of the incident itself, each as the
 evaluation's videos draw it
@@ -246,7 +246,7 @@ class IncidentRecorder(Hooks):
     def __init__(self, env, agent, log, seed: int, out: str | Path, location: str, k: int) -> None:
         from ocdrive_env.expert import Expert, world_of
 
-        from ocdrive_agents.evaluation.watch import model_view
+        from ocdrive_agents.evaluation.report.frames import model_view
 
         self.model_view = model_view
         self.env, self.agent, self.log, self.seed = env, agent, log, int(seed)

@@ -45,7 +45,7 @@ from typing import Callable
 import numpy as np
 
 from ocdrive_env.errors import OCDriveError
-from ocdrive_env.locations import held_out_locations, parse_location
+from ocdrive_env.locations import held_out_locations, location_arg, parse_location
 from ocdrive_env.spec import FRAME_HZ, frames_for
 
 from ocdrive_agents import backends, console, workers as worker_pool
@@ -117,14 +117,6 @@ def resolve_locations(spec: str, env: str) -> list[tuple[str, str]]:
     return list(dict.fromkeys(out))
 
 
-def _loc_arg(name: str):
-    """The env's ``location=`` for a location name."""
-    tail = name.split("/", 1)[1]
-    if tail.startswith("seed-"):
-        return int(tail[5:])
-    return tail
-
-
 # ------------------------------------------------------------------------------ one rollout (a worker)
 class _Video:
     """``on_frame`` of a rollout that writes ``videos/<location>.mp4`` and a few ``frames/*.npz``
@@ -134,22 +126,16 @@ class _Video:
     MAX_FRAMES = 6
 
     def __init__(self, agent, out: Path, loc: str) -> None:
-        from ocdrive_agents.evaluation.report import draw_attention_frame
+        from ocdrive_agents.evaluation.report.frames import draw_attention_frame, model_view
 
-        self.draw = draw_attention_frame
+        self.draw, self.model_view = draw_attention_frame, model_view
         self.agent, self.out, self.stem = agent, out, loc.replace("/", "_")
         (out / "videos").mkdir(parents=True, exist_ok=True)
         (out / "frames").mkdir(parents=True, exist_ok=True)
         self.writer, self.n, self.saved = None, 0, []
 
-    def _model_view(self, intervened: bool):
-        last = getattr(self.agent, "last", None)
-        if last is None or intervened:
-            return None, None, None
-        return tuple(None if v is None else v[0].numpy() for v in (last.weights, last.kept, last.attention))
-
     def __call__(self, env, obs, action, intervened) -> None:
-        w, kept, a = self._model_view(intervened)
+        w, kept, a = self.model_view(self.agent, obs, intervened)
         act = int(action) if isinstance(action, (int, np.integer)) else None
         img = self.draw(obs["image"], obs["boxes"], obs["box_mask"], weights=w, kept=kept, attention=a,
                         action=act, intervened=intervened, speed=float(obs["speed"][0]))
@@ -221,7 +207,7 @@ def _job(job: RolloutJob) -> tuple[str, dict]:
 
     t0 = time.perf_counter()
     try:
-        rec = run_rollout(agent, job.scene, _loc_arg(job.location), job.boxes, job.seed, job.protocol,
+        rec = run_rollout(agent, job.scene, location_arg(job.location), job.boxes, job.seed, job.protocol,
                           on_frame=recorder, image_size=camera_size(agent),
                           hooks=incident_strips if job.incidents else None)
     finally:

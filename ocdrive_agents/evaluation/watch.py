@@ -28,12 +28,13 @@ import time
 import cv2
 import numpy as np
 
+from ocdrive_env.locations import location_arg
 from ocdrive_env.spec import FRAME_HZ
 from ocdrive_env.viewer import Viewer
 
-from ocdrive_agents.drivers import PolicyDriver, camera_size, load_agent, top_boxes
+from ocdrive_agents.drivers import camera_size, load_agent
 from ocdrive_agents.evaluation.protocol import Protocol, run_rollout
-from ocdrive_agents.evaluation.rollout import _loc_arg
+from ocdrive_agents.evaluation.report.frames import draw_attention_frame, model_view
 
 SCALE = 3
 """How many times the camera image is magnified in the window."""
@@ -49,27 +50,11 @@ def rollout_seed(seed: int, location_index: int = 0, k: int = 0) -> int:
     return int(np.random.SeedSequence([seed, location_index, k]).generate_state(1)[0])
 
 
-def model_view(agent, obs: dict, intervened: bool) -> tuple[np.ndarray | None, ...]:
-    """``(weights, selected, attention)`` of the policy's last frame for drawing: the selector
-    weights ``[K]``, the boxes it selected ``bool [K]`` (its kept top-k; for a dense head, the
-    k boxes of largest weight) and a pixel attention map ``[h, w]``; ``None`` for what the
-    driver has not (a reference driver, or a frame the expert drove)."""
-    last = getattr(agent, "last", None) if isinstance(agent, PolicyDriver) else None
-    if last is None or intervened:             # the expert's own `last` is its state, not a policy's output
-        return None, None, None
-    weights, kept, attention = (None if v is None else v[0].numpy() for v in (last.weights, last.kept, last.attention))
-    if weights is not None and kept is None and isinstance(agent, PolicyDriver):
-        kept = top_boxes(weights[None], obs["box_mask"][None], obs["boxes"][None], agent.model.config.k)[0]
-    return weights, kept, attention
-
-
 def watch_frame(env, obs: dict, agent, action, intervened: bool, caption: str = "") -> np.ndarray:
     """One frame of the window, ``uint8 [H, W, 3]`` RGB: the policy's view of ``obs`` (boxes by
     selector weight, the selected ones labelled, ``action`` and the speed below; "EXPERT" when
     ``intervened``) beside the top-down map of ``env`` (an :class:`~ocdrive_env.envs.OCDriveEnv`),
     with ``caption`` written on the map."""
-    from ocdrive_agents.evaluation.report import draw_attention_frame
-
     weights, kept, attention = model_view(agent, obs, intervened)
     act = int(action) if isinstance(action, (int, np.integer)) else None
     view = draw_attention_frame(obs["image"], obs["boxes"], obs["box_mask"], weights=weights, kept=kept,
@@ -112,7 +97,7 @@ def watch(model: str, scene: str, location: str, boxes: str = "gt", minutes: flo
              f"--seed {seed}); close the window (or Ctrl-C) to stop")
         t0 = time.perf_counter()
         try:
-            rec = run_rollout(agent, scene, _loc_arg(location), boxes, rollout, Protocol(rollouts=1, minutes=minutes),
+            rec = run_rollout(agent, scene, location_arg(location), boxes, rollout, Protocol(rollouts=1, minutes=minutes),
                               on_frame=Watcher(viewer, agent, location), image_size=camera_size(agent))
         except (WindowClosed, KeyboardInterrupt) as stop:
             why = "window closed" if isinstance(stop, WindowClosed) else "stopped"
@@ -127,4 +112,4 @@ def watch(model: str, scene: str, location: str, boxes: str = "gt", minutes: flo
     return rec
 
 
-__all__ = ["SCALE", "WindowClosed", "rollout_seed", "model_view", "watch_frame", "Watcher", "watch"]
+__all__ = ["SCALE", "WindowClosed", "rollout_seed", "watch_frame", "Watcher", "watch"]

@@ -18,6 +18,8 @@ import numpy as np
 from ocdrive_env.spec import SCENES
 from ocdrive_env.control import ACTION_NAMES, N_ACTIONS
 
+from ocdrive_agents.drivers import PolicyDriver, top_boxes
+
 from .load import Evaluation, ReportError, load_frame
 from .style import new_figure, save
 
@@ -26,6 +28,20 @@ _CMAP_STOPS = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
 _CMAP_RGB = np.array([(40, 70, 255), (0, 200, 255), (60, 210, 60), (255, 210, 0), (255, 30, 30)], np.float64)
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _EXPERT_AMBER = np.array([255, 176, 0], np.float32)
+
+
+def model_view(agent, obs: dict, intervened: bool) -> tuple[np.ndarray | None, ...]:
+    """``(weights, selected, attention)`` of the policy's last frame for drawing: the selector
+    weights ``[K]``, the boxes it selected ``bool [K]`` (its kept top-k; for a dense head, the
+    k boxes of largest weight) and a pixel attention map ``[h, w]``; ``None`` for what the
+    driver has not (a reference driver, or a frame the expert drove)."""
+    last = getattr(agent, "last", None) if isinstance(agent, PolicyDriver) else None
+    if last is None or intervened:             # the expert's own `last` is its state, not a policy's output
+        return None, None, None
+    weights, kept, attention = (None if v is None else v[0].numpy() for v in (last.weights, last.kept, last.attention))
+    if weights is not None and kept is None and isinstance(agent, PolicyDriver):
+        kept = top_boxes(weights[None], obs["box_mask"][None], obs["boxes"][None], agent.model.config.k)[0]
+    return weights, kept, attention
 
 
 def weight_colors(values: np.ndarray) -> np.ndarray:

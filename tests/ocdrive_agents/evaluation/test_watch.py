@@ -20,6 +20,7 @@ from ocdrive_agents.driving import command_of
 from ocdrive_agents.evaluation import watch as W
 from ocdrive_agents.evaluation.protocol import Protocol
 from ocdrive_agents.evaluation.report import draw_attention_frame
+from ocdrive_agents.evaluation.report.frames import model_view
 from ocdrive_agents.evaluation.rollout import _Agents, _plan, main
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -64,7 +65,7 @@ def _frame(model: str):
 def test_the_frame_is_the_policys_view_with_its_selected_boxes_beside_the_map():
     for model in ("sparse", "dense"):
         env, obs, agent, action = _frame(model)
-        weights, selected, attention = W.model_view(agent, obs, intervened=False)
+        weights, selected, attention = model_view(agent, obs, intervened=False)
         real = obs["box_mask"].astype(bool)
         k = agent.model.config.k
         assert weights is not None and attention is None and selected.sum() == min(k, real.sum())
@@ -81,8 +82,8 @@ def test_the_frame_is_the_policys_view_with_its_selected_boxes_beside_the_map():
         assert frame.shape == (h, w + h, 3)
         assert np.array_equal(frame[:, :w], view) and not np.array_equal(view, plain)   # boxes by weight
         assert np.array_equal(frame[:, w:], env.top_down(h))
-    assert W.model_view(agent, obs, intervened=True) == (None, None, None)   # the expert's frames: no weights
-    assert W.model_view(ExpertPID(), obs, intervened=False) == (None, None, None)
+    assert model_view(agent, obs, intervened=True) == (None, None, None)   # the expert's frames: no weights
+    assert model_view(ExpertPID(), obs, intervened=False) == (None, None, None)
 
 
 class _Grabbing(Viewer):
@@ -140,5 +141,5 @@ def test_the_expert_has_no_model_view():
     expert.reset(env, seed=0)
     expert.act(obs, env)
     assert expert.last is not None
-    assert W.model_view(expert, obs, intervened=False) == (None, None, None)
+    assert model_view(expert, obs, intervened=False) == (None, None, None)
     env.close()
