@@ -13,7 +13,8 @@ Whole episodes (``--val-fraction``) are held out; each epoch logs the training l
 held-out pixel accuracy and per-class IoU to ``RUN/log.jsonl``. ``RUN/resume/`` holds the
 model, optimizer and RNG after every epoch (the training's own resume format,
 :mod:`~ocdrive_agents.training.resume`), so ``--resume`` goes on from the last finished epoch to
-the weights an uninterrupted run reaches. ``--export`` writes the backbone's weights and a JSON
+the weights an uninterrupted run reaches (with ``--epochs`` changed, to those of a straight run of
+that many: the learning rate is constant and the batches are seeded per epoch). ``--export`` writes the backbone's weights and a JSON
 of the command, the data and the figures to :data:`~ocdrive_agents.policies.pretrained.BACKBONE_FILE`
 (or ``--export-to``).
 """
@@ -130,6 +131,10 @@ def _settings(cfg: PretrainConfig, data: Sequence[Path]) -> dict:
             "collections": [m.get("command") for m in manifests]}
 
 
+def _without_epochs(settings: dict) -> dict:
+    return dict(settings, config={k: v for k, v in settings["config"].items() if k != "epochs"})
+
+
 def pretrain(cfg: PretrainConfig, data: Sequence[str | Path], out: str | Path, resume: bool = False,
              echo: Callable[[str], object] = print, stop_after_epochs: int | None = None) -> dict:
     """Train (or with ``resume`` go on training) and return ``RUN/pretrain.json``'s document.
@@ -150,11 +155,15 @@ def pretrain(cfg: PretrainConfig, data: Sequence[str | Path], out: str | Path, r
     start, history = 0, []
     if resume and has_resume(out):
         saved = load_resume(out)
-        diff = settings_differences(saved.doc["settings"], settings)
+        # the epochs only say where to stop (a constant learning rate, batches seeded per epoch): a
+        # resumed run may be given more or fewer, and reaches what a straight run of as many does
+        diff = settings_differences(_without_epochs(saved.doc["settings"]), _without_epochs(settings))
         if diff:
             raise TrainError(f"--resume with other settings than {out} was started with ({'; '.join(diff)})")
         restore(saved, net, opt, f"the resume state of {out}")
         start, history = saved.doc["epoch"], saved.doc["history"]
+        if start > cfg.epochs:
+            raise TrainError(f"{out} has trained {start} epochs already, more than --epochs {cfg.epochs}")
         echo(f"resuming {out} after epoch {start}")
     t0 = time.perf_counter()
     for epoch in range(start, cfg.epochs):
