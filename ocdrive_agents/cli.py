@@ -28,7 +28,7 @@ import sys
 from typing import Any, Callable, Mapping
 
 from ocdrive_env.errors import OCDriveError
-from ocdrive_env.spec import IMAGE_SIDE_PX
+from ocdrive_env.spec import IMAGE_SIDE_PX, IMAGE_SIZE
 
 EXIT_OK = 0
 EXIT_ERROR = 1
@@ -165,15 +165,15 @@ def fractions(text: str) -> tuple[float, ...]:
 
 
 def image_size(text: str) -> tuple[int, int]:
-    """``HxW`` in pixels, e.g. ``96x160``; each side within the env's accepted range."""
+    """``HxW`` in pixels, e.g. ``96x160``; each side within the env's accepted range (:func:`check_image_size`)."""
     m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
     if not m:
-        raise argparse.ArgumentTypeError(f"{text!r} is not HxW, e.g. 96x160")
-    h, w = int(m.group(1)), int(m.group(2))
+        raise argparse.ArgumentTypeError(f"{text!r} is not HxW, e.g. {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}")
     lo, hi = IMAGE_SIDE_PX
-    if not (lo <= h <= hi and lo <= w <= hi):
-        raise argparse.ArgumentTypeError(f"{text!r} is out of range; each side must be {lo}..{hi} pixels")
-    return h, w
+    try:
+        return check_image_size("--image-size", (int(m.group(1)), int(m.group(2))), argparse.ArgumentTypeError)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"{text!r} is out of range; each side must be {lo}..{hi} pixels") from None
 
 
 # ------------------------------------------------------------------------------ running a command

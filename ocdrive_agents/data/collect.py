@@ -40,7 +40,7 @@ import ocdrive_env
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.expert import ExpertConfig
 from ocdrive_env.locations import N_TEST
-from ocdrive_env.spec import ENV_SCENES, FRAME_HZ, IMAGE_SIZE, frames_for
+from ocdrive_env.spec import ENV_SCENES, FRAME_HZ, IMAGE_SIDE_PX, IMAGE_SIZE, frames_for
 
 from ocdrive_agents import backends, cli, console, workers
 from ocdrive_agents.data.dataset import (KIND_COLLECTION, MANIFEST_NAME, SETTINGS_DIGEST, DatasetError, dataset_files,
@@ -484,7 +484,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds per episode, 1..3600; each episode has a new training location, traffic and "
                         "route, and the last one is shorter when --frames does not divide evenly (default: 60 s)")
     p.add_argument("--image-size", type=cli.image_size, default=IMAGE_SIZE, metavar="HxW",
-                   help="camera image height x width in pixels, each 8..2048 (default: 96x160)")
+                   help=f"camera image height x width in pixels, each {IMAGE_SIDE_PX[0]}..{IMAGE_SIDE_PX[1]} "
+                        f"(default: {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]})")
     p.add_argument("--driver", choices=DRIVERS, default="expert",
                    help="expert: its continuous command is executed; expert-pid: its discretised label is "
                         "executed by the shared PID controller (default: expert)")

@@ -62,7 +62,7 @@ from ocdrive_env.envs import OCDriveEnv
 from ocdrive_env.errors import OCDriveError, check_range
 from ocdrive_env.expert import Expert, world_of
 from ocdrive_env.world.infractions import StuckClock
-from ocdrive_env.spec import COLLISION_KINDS, frames_for, seconds_for
+from ocdrive_env.spec import COLLISION_KINDS, IMAGE_SIZE, frames_for, seconds_for
 
 from ocdrive_agents.cli import check_whole
 from ocdrive_agents.driving import Hooks, drive
@@ -279,7 +279,7 @@ class FrameCallback(Hooks):
 
 
 def run_rollout(agent, scene: str, location: str, boxes: str, seed: int, protocol: Protocol,
-                on_frame=None, image_size: tuple[int, int] = (96, 160), hooks=None) -> dict:
+                on_frame=None, image_size: tuple[int, int] = IMAGE_SIZE, hooks=None) -> dict:
     """Drive ``agent`` (any :class:`~ocdrive_agents.drivers.Driver`) for one rollout; returns its record.
 
     ``on_frame(env, obs, action, intervened)`` is called every frame (for videos). ``hooks(env,

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ocdrive_env.spec import IMAGE_SIZE
+
 from ocdrive_agents.cli import Parser, UsageError, bounded_int, run_main
 
 INPUT_KEYS = ("image", "boxes", "box_mask", "speed", "command")
@@ -38,7 +40,7 @@ def pin_one_core() -> int | None:
         return None
 
 
-def real_frames(n: int, seed: int = 3, env_id: str = "OCDrive-Urban-v0", image_size=(96, 160)) -> list[dict]:
+def real_frames(n: int, seed: int = 3, env_id: str = "OCDrive-Urban-v0", image_size=IMAGE_SIZE) -> list[dict]:
     """``n`` observations of ``env_id`` with the expert driving (new episodes as needed)."""
     import gymnasium as gym
 
