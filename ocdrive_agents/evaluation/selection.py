@@ -151,8 +151,14 @@ def _run(model, b, mask: torch.Tensor | None = None):
 def _stream_relevance(dataset, indices: np.ndarray, boxes: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(relevant_id [m], relevant rows bool [m, K], real-box mask bool [m, K])`` of ``indices``."""
     rel = dataset.relevance(indices)
+    name = f"{boxes}_relevant"
+    if name not in rel:                    # a stream added after collection (perception.label adds the detector's)
+        if name not in dataset.field_info:
+            raise SelectionError(f"{dataset.directory} has no {boxes} boxes; add the learned detector's with "
+                                 f"python -m ocdrive_agents.perception.label --data {dataset.directory}")
+        rel[name] = dataset.get(indices, [name])[name]
     mask = dataset.get(indices, [f"{boxes}_box_mask"])[f"{boxes}_box_mask"].astype(bool)
-    return np.asarray(rel["relevant_id"]), np.asarray(rel[f"{boxes}_relevant"]).astype(bool) & mask, mask
+    return np.asarray(rel["relevant_id"]), np.asarray(rel[name]).astype(bool) & mask, mask
 
 
 @torch.no_grad()

@@ -25,7 +25,7 @@ FLAGS = ["--steps", "6", "--batch", "4", "--every", "2", "--save-every", "3", "-
 
 @pytest.fixture(scope="module")
 def frames(collect_urban):
-    return collect_urban("detector", frames=96, seed=4, episode_s=4.0, workers=1, image_size=(96, 160))
+    return collect_urban("detector", frames=48, seed=4, episode_s=2.0, workers=1, image_size=(96, 160))
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def test_training_writes_weights_report_and_log(trained, frames):
     report = json.loads((trained / "detector.json").read_text())
     assert report["command"].startswith("python -m ocdrive_agents.train_detector --data")
     assert report["data"][0]["directory"] == str(frames) and report["data"][0]["env_id"] == "OCDrive-Urban-v0"
-    assert report["train_frames"] + report["val_frames"] <= 96 and report["train_frames"] >= 4
+    assert report["train_frames"] + report["val_frames"] <= 48 and report["train_frames"] >= 4
     assert 0.0 < report["score_threshold"] < 1.0
     rows = (trained / "log.csv").read_text().splitlines()
     assert rows[0].startswith("step,loss") and [r.split(",")[0] for r in rows[1:]] == ["2", "4", "6"]
@@ -113,3 +113,23 @@ def test_bad_weights_are_one_line_errors(trained, tmp_path):
 
 def test_a_dataset_without_frames_is_refused(tmp_path):
     assert main(["--data", str(tmp_path), "--out", str(tmp_path / "run"), *FLAGS]) == 1
+
+
+def test_labelling_a_dataset_adds_the_detector_stream_once(trained, frames, tmp_path):
+    import shutil
+
+    from ocdrive_agents.data.dataset import open_dataset
+    from ocdrive_agents.perception.label import label
+
+    data = tmp_path / "urban"
+    shutil.copytree(frames, data)
+    weights = str(trained / "model.safetensors")
+    assert label(str(data), weights) == (2, 0) and label(str(data), weights) == (0, 2)   # two shards; a rerun: none
+    ds = open_dataset(data)
+    got = ds.get([0, 5], ["image", "detector_boxes", "detector_box_mask", "detector_box_class", "detector_relevant"])
+    det = LearnedDetector(LearnedDetectorConfig(weights=weights))
+    for i in range(2):
+        d = det.detect(got["image"][i]).padded(MAX_BOXES)
+        assert np.array_equal(got["detector_boxes"][i], d["boxes"])
+        assert np.array_equal(got["detector_box_mask"][i], d["box_mask"].astype(np.uint8))
+    assert got["detector_relevant"].dtype == np.uint8
