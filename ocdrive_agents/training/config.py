@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from ocdrive_env.control import LATERAL_MODES
 from ocdrive_env.errors import OCDriveError
 
-from ocdrive_agents.cli import bounded_int, check_number, check_whole, number
+from ocdrive_agents.cli import SEED_MAX, bounded_int, check_number, check_whole, number
 from ocdrive_env.spec import BOX_STREAMS
 from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.policies import ModelConfig, ModelError
@@ -38,7 +38,10 @@ class TrainConfig:
     batch_size: int = 128
     data_fraction: float = 1.0
     val_fraction: float = 0.1
-    seed: int = 0
+    seed: int = 0                          # the weights' initialisation and the batch order
+    split_seed: int | None = 0             # which episodes are held out for validation and which a data_fraction
+                                           # keeps: fixed across training seeds, so seeds differ only in `seed`'s
+                                           # part; None: the run's seed (every run before this field)
     keep_flagged: bool = False
     k: int = 5
     use_speed: bool = False
@@ -79,6 +82,8 @@ class TrainConfig:
         check_number("wait_weight", self.wait_weight, 0.0, 1e6, error=TrainError)
         check_number("turn_weight", self.turn_weight, 0.0, 1e6, error=TrainError)
         check_whole("keyframe_repeat", self.keyframe_repeat, 1, 1000, error=TrainError)
+        if self.split_seed is not None:
+            check_whole("split_seed", self.split_seed, 0, SEED_MAX, error=TrainError)
         if self.speed_loss > 0 and self.target != "action":
             raise TrainError("speed_loss is for the action target; the future target has no speed head")
         if not isinstance(self.soft_lateral, bool):
@@ -101,6 +106,12 @@ class TrainConfig:
                            speed_head=self.speed_loss > 0, layout=self.layout,
                            lateral=self.lateral, corner_accel=self.corner_accel, **size)
 
+    @property
+    def data_seed(self) -> int:
+        """The seed of the validation split and the data_fraction subset: ``split_seed``, or the
+        run's ``seed`` where that is None."""
+        return self.seed if self.split_seed is None else self.split_seed
+
     def extra_fields(self) -> tuple[str, ...]:
         """The dataset fields this run reads besides images, boxes, speed and the target."""
         return (("command",) if self.command != "none" else ()) + (("expert_command",) if self.soft_lateral else ())
@@ -110,7 +121,7 @@ class TrainConfig:
         return SpeedBins(*self.bins) if self.target == "future" else None
 
 
-LEGACY: dict[str, object] = {"backbone_init": "scratch"}
+LEGACY: dict[str, object] = {"backbone_init": "scratch", "split_seed": None}
 """What a run recorded before a :class:`TrainConfig` field existed was trained with: a ``train.json``
 or checkpoint without the field compares (``--resume``) as if it held this value."""
 

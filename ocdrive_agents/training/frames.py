@@ -67,15 +67,16 @@ def key_frames(label: np.ndarray, row_episode: np.ndarray, window: int = KEYFRAM
 
 def select_frames(ds, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, dict]:
     """Training and validation row indices: validation by whole episodes, then ``data_fraction`` of
-    the training episodes; flagged frames dropped unless ``keep_flagged``; with
-    ``keyframe_repeat`` N > 1 every training key frame (:func:`key_frames`) N times."""
-    train, val = ds.split(val_fraction=cfg.val_fraction, seed=cfg.seed, drop_flagged=not cfg.keep_flagged)
+    the training episodes, both drawn with ``cfg.data_seed`` (the same for every training seed);
+    flagged frames dropped unless ``keep_flagged``; with ``keyframe_repeat`` N > 1 every training
+    key frame (:func:`key_frames`) N times."""
+    train, val = ds.split(val_fraction=cfg.val_fraction, seed=cfg.data_seed, drop_flagged=not cfg.keep_flagged)
     row_ep = np.repeat(np.arange(len(ds.episodes)), ds.episodes["length"])
     train_eps = np.unique(row_ep[train])
     info = {"train_episodes_total": int(len(train_eps))}
     if cfg.data_fraction < 1.0 and len(train_eps):
         n = max(1, int(math.ceil(cfg.data_fraction * len(train_eps))))
-        keep = np.random.default_rng([cfg.seed, 0xF4AC]).permutation(train_eps)[:n]
+        keep = np.random.default_rng([cfg.data_seed, 0xF4AC]).permutation(train_eps)[:n]
         train = train[np.isin(row_ep[train], keep)]
         train_eps = np.sort(keep)
     if cfg.keyframe_repeat > 1 and len(train):

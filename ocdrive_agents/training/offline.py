@@ -112,6 +112,10 @@ def _train_and_score(cfg: TrainConfig, data: Path, run_dir: Path, test_store: In
         if done is not None and done != cfg.seed:
             raise OCDriveError(f"{run_dir} was trained with seed {done}, not {cfg.seed}; give another --out "
                                "or remove that folder")
+        done_split = done if done_cfg["split_seed"] is None else done_cfg["split_seed"]
+        if done is not None and done_split != cfg.data_seed:
+            raise OCDriveError(f"{run_dir} held out the validation episodes of split seed {done_split}, not "
+                               f"{cfg.data_seed}; give another --out or remove that folder")
         if done_cfg["backbone_init"] != cfg.backbone_init:
             raise OCDriveError(f"{run_dir} was trained with --backbone-init {done_cfg['backbone_init']}, not "
                                f"{cfg.backbone_init}; give another --out or remove that folder")

@@ -538,7 +538,11 @@ def build_parser() -> Parser:
     add_lever_arguments(ap)
     ap.add_argument("--keep-flagged", action="store_true",
                     help="train on the frames under injected noise and the 7 after it too (default: dropped)")
-    ap.add_argument("--seed", type=seed, default=d.seed, help="seed of the split, the batches and the weights (default: 0)")
+    ap.add_argument("--seed", type=seed, default=d.seed, help="seed of the weights and the batch order (default: 0)")
+    ap.add_argument("--split-seed", type=_split_seed, default=d.split_seed, metavar="N|seed",
+                    help="seed of the validation split and the --data-fraction subset, the same for every --seed so "
+                         "that training seeds differ only in the weights and the batches; 'seed': the --seed "
+                         f"(how runs before this flag split) (default: {d.split_seed})")
     ap.add_argument("--log-every", type=positive_int, default=50, help="steps between training log rows (default: 50)")
     ap.add_argument("--save-every", type=positive_int, default=200,
                     help="steps between resume checkpoints (default: 200)")
@@ -564,11 +568,22 @@ def build_parser() -> Parser:
     return ap
 
 
+def _split_seed(text: str) -> int | None:
+    """``--split-seed``: a seed, or ``seed`` (None: the run's --seed)."""
+    if text.strip() == "seed":
+        return None
+    try:
+        return seed(text)
+    except argparse.ArgumentTypeError as exc:
+        raise argparse.ArgumentTypeError(f"{exc}, or 'seed' (split with --seed)") from None
+
+
 def _config(args: argparse.Namespace) -> TrainConfig:
     try:
         return TrainConfig(model=args.model, boxes=args.boxes, epochs=args.epochs, lr=args.lr,
                            weight_decay=args.weight_decay, batch_size=args.batch_size, data_fraction=args.data_fraction,
-                           val_fraction=args.val_fraction, seed=args.seed, keep_flagged=args.keep_flagged, k=args.k,
+                           val_fraction=args.val_fraction, seed=args.seed, split_seed=args.split_seed,
+                           keep_flagged=args.keep_flagged, k=args.k,
                            **levers_of(args))
     except TrainError as exc:
         raise UsageError(str(exc)) from None

@@ -2,6 +2,7 @@
 lateral labels, the speed loss, route commands; a dataset without commands is refused."""
 
 import json
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -155,3 +156,29 @@ def test_keyframe_repeat_shows_each_training_key_frame_that_many_times(data):
         TrainConfig(keyframe_repeat=0)
     assert levers_of(build_parser().parse_args(["--model", "sparse", "--data", "d", "--out", "o",
                                                 "--keyframe-repeat", "4"]))["keyframe_repeat"] == 4
+
+
+def test_training_seeds_share_one_split_unless_told_otherwise(data):
+    """The validation episodes and the data_fraction subset follow split_seed (0), not seed, so
+    training seeds differ only in the weights and the batch order; split_seed=None is how runs
+    before the field split (by their seed), which a recorded config without it still means."""
+    from ocdrive_agents.training.config import with_legacy
+    from ocdrive_agents.training.frames import select_frames
+    from ocdrive_agents.training.train import _config
+
+    ds = open_dataset(data)
+    fixed = [select_frames(ds, TrainConfig(seed=s, data_fraction=0.5))[:2] for s in range(6)]
+    assert all(np.array_equal(t, fixed[0][0]) and np.array_equal(v, fixed[0][1]) for t, v in fixed)
+    assert len(fixed[0][1]) > 0 and len(fixed[0][0]) > 0
+    old = [select_frames(ds, TrainConfig(seed=s, split_seed=None, data_fraction=0.5))[:2] for s in range(6)]
+    assert np.array_equal(old[0][0], fixed[0][0])                      # seed 0 split as split seed 0 does
+    assert any(not np.array_equal(t, old[0][0]) for t, _ in old[1:])   # other seeds moved the split
+    moved = select_frames(ds, TrainConfig(seed=0, split_seed=3, data_fraction=0.5))[0]
+    assert np.array_equal(moved, old[3][0])
+    recorded = {k: v for k, v in asdict(TrainConfig(seed=2)).items() if k != "split_seed"}
+    assert TrainConfig(**with_legacy(recorded)).data_seed == 2
+    args = ["--model", "sparse", "--data", "d", "--out", "o"]
+    assert _config(build_parser().parse_args(args)).split_seed == 0
+    assert _config(build_parser().parse_args(args + ["--split-seed", "seed", "--seed", "4"])).data_seed == 4
+    with pytest.raises(TrainError):
+        TrainConfig(split_seed=-1)
