@@ -7,10 +7,13 @@ they finish:
 * ``local`` (the default): the process pool of :func:`ocdrive_agents.workers.start_pool`
   (collection keeps its own queue-fed workers, :mod:`ocdrive_agents.data.collect`);
 * ``ray``: one Ray task per job (``num_cpus=1``), at most ``workers`` in flight, in a Ray
-  instance started here (``address=None``, ``workers`` CPUs) or the running cluster at
-  ``address`` (``auto``, ``host:port`` or ``ray://host:port``). The tasks are the same
-  functions on the same jobs, so the files are those of the local backend, byte for byte
-  (timing fields aside).
+  instance started here (``address=None``, ``workers`` CPUs, even where a cluster runs on this
+  machine or ``RAY_ADDRESS`` is set) or the running cluster at ``address`` (``auto``,
+  ``host:port`` or ``ray://host:port``). The tasks are the same functions on the same jobs, so
+  the files are those of the local backend, byte for byte (timing fields aside). Jobs name
+  their files by absolute paths: a Ray worker does not work in the driver's folder (on a
+  cluster, each node's workers work where its ``ray start`` ran). :func:`placements` says on
+  which node and in which process each task ran.
 
 Workers write their files (shards, rollout records, videos) to the output directory, which on a
 cluster must be shared storage mounted at the same path on every node. Without one,
@@ -168,7 +171,9 @@ def connect(backend: Backend, workers: int) -> Any:
         return ray
     kwargs: dict = {"include_dashboard": False, "logging_level": logging.WARNING}
     if backend.address is None:
-        kwargs["num_cpus"] = max(1, int(workers))
+        # "local": a new instance even where a `ray start` cluster runs on this machine or RAY_ADDRESS
+        # is set (ray.init() alone joins those, and then refuses num_cpus)
+        kwargs.update(address="local", num_cpus=max(1, int(workers)))
     else:
         _check_reachable(backend.address)
         kwargs["address"] = backend.address
@@ -200,19 +205,49 @@ def _read_files(root: Path) -> dict[str, bytes]:
             if p.is_file() and not p.name.endswith(TMP_SUFFIX)}
 
 
-def _remote_call(spec: tuple, job: Any) -> tuple[str, Any, dict | None]:
-    """The body of every Ray task: ``("ok", fn(job), files)`` or ``("error", exception, traceback)``.
-    With a ``relocate`` in ``spec`` the job writes into a scratch folder whose files come back."""
+@dataclass(frozen=True)
+class Placement:
+    """Where one Ray task ran: the function (``module.name``), its node (Ray's node id and the
+    node's IP address) and worker process."""
+
+    task: str
+    node_id: str
+    ip: str
+    pid: int
+
+
+_PLACEMENTS: list[Placement] = []
+
+
+def placements() -> list[Placement]:
+    """Where the Ray tasks of this process ran, in the order they finished (every finished task of
+    every :func:`map_unordered` call on the ``ray`` backend; empty on the local one)."""
+    return list(_PLACEMENTS)
+
+
+def _here(fn: Callable) -> Placement:
+    import ray
+
+    return Placement(f"{getattr(fn, '__module__', '')}.{getattr(fn, '__qualname__', repr(fn))}",
+                     ray.get_runtime_context().get_node_id(), ray.util.get_node_ip_address(), os.getpid())
+
+
+def _remote_call(spec: tuple, job: Any) -> tuple[str, Any, dict | None, Placement | None]:
+    """The body of every Ray task: ``("ok", fn(job), files, where)`` or ``("error", exception,
+    traceback, where)``. With a ``relocate`` in ``spec`` the job writes into a scratch folder
+    whose files come back."""
     fn, initializer, initargs, relocate = spec
+    where = None
     try:
+        where = _here(fn)
         _initialise_once(initializer, initargs)
         if relocate is None:
-            return "ok", fn(job), None
+            return "ok", fn(job), None, where
         with tempfile.TemporaryDirectory(prefix="ocdrive-task-") as tmp:
             value = fn(relocate(job, Path(tmp)))
-            return "ok", value, _read_files(Path(tmp))
+            return "ok", value, _read_files(Path(tmp)), where
     except BaseException as exc:  # noqa: BLE001 - everything goes back to the driver
-        return "error", portable(exc), traceback.format_exc()
+        return "error", portable(exc), traceback.format_exc(), where
 
 
 def _write_files(out: Path, files: dict[str, bytes]) -> None:
@@ -224,7 +259,9 @@ def _write_files(out: Path, files: dict[str, bytes]) -> None:
 
 
 def _result(reply: tuple, out: Path | None) -> Any:
-    status, value, extra = reply
+    status, value, extra, where = reply
+    if where is not None:
+        _PLACEMENTS.append(where)
     if status == "error":
         if hasattr(value, "add_note"):
             value.add_note(f"in a Ray task:\n{extra}")
@@ -333,4 +370,4 @@ if __name__ == "__main__":
 
 
 __all__ = ["KINDS", "Backend", "BackendError", "LOCAL", "current", "using", "add_arguments", "from_args",
-           "ray_address", "connect", "map_unordered"]
+           "ray_address", "connect", "map_unordered", "Placement", "placements"]

@@ -302,7 +302,10 @@ def _run_jobs(jobs: list[RolloutJob], done: dict, model: str, workers: int, prog
     backend = backends.current()
     try:
         if backend.is_ray and jobs:
-            jobs = [replace(j, out=j.out.absolute()) for j in jobs]       # Ray workers have their own cwd
+            # Ray's workers have their own folder (on a cluster, where each node's `ray start` ran)
+            jobs = [replace(j, out=j.out.absolute(),
+                            checkpoint=None if j.checkpoint is None else str(Path(j.checkpoint).absolute()))
+                    for j in jobs]
             _collect(backends.map_unordered(_job, jobs, backend, workers, relocate=_relocate, out=jobs[0].out),
                      done, bar)
         elif pool is not None and jobs:

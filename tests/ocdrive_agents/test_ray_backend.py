@@ -119,6 +119,21 @@ def test_ray_finishes_a_partial_evaluation_to_the_same_metrics(local_eval, tmp_p
     assert untimed(out) == untimed(local_eval)
 
 
+def test_ray_rollouts_read_a_relative_checkpoint_from_the_command_folder(tmp_path, monkeypatch):
+    """Ray's workers do not work in the driver's folder (on a cluster each node's in the folder its
+    `ray start` ran in; here the module's instance was started before the chdir): a relative
+    --checkpoint (or runs/<name>) is read from the command's folder, as on the local backend."""
+    from ocdrive_agents.drivers import default_checkpoint
+
+    shutil.copytree(default_checkpoint("urban", "sparse", "gt"), tmp_path / "ck")
+    monkeypatch.chdir(tmp_path)
+    args = ["--model", "sparse", "--checkpoint", "ck", "--locations", "urban/test-2", "--rollouts", "2",
+            "--minutes", "0.05", "--no-report", "-q"]
+    assert rollout_main([*args, "--workers", "1", "--out", "local"]) == 0
+    assert rollout_main([*args, "--workers", "2", *RAY, "--out", "ray"]) == 0
+    assert untimed(tmp_path / "ray") == untimed(tmp_path / "local")
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -133,6 +148,32 @@ def test_a_ray_address_that_does_not_answer_is_one_line(tmp_path, capsys):
         assert rc == 1 and len(err) == 1 and "cannot reach the Ray cluster at 127.0.0.1:" in err[0], err
     finally:
         backends.connect(backends.Backend("ray"), 2)
+
+
+def test_without_an_address_a_local_instance_is_started_even_where_ray_address_names_a_cluster(monkeypatch):
+    """--backend ray without --ray-address starts its own instance of --workers CPUs, also where
+    RAY_ADDRESS is set or a `ray start` cluster runs on this machine: ray.init() alone joins those
+    (and then refuses num_cpus, so the command failed)."""
+    ray.shutdown()
+    monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{_free_port()}")
+    try:
+        backends.connect(backends.Backend("ray"), 2)
+        assert ray.cluster_resources()["CPU"] == 2
+    finally:
+        monkeypatch.delenv("RAY_ADDRESS")
+        if not ray.is_initialized():
+            backends.connect(backends.Backend("ray"), 2)
+
+
+def test_where_each_ray_task_ran_is_recorded():
+    before = len(backends.placements())
+    assert sorted(backends.map_unordered(math.sqrt, [1, 4, 16], backends.Backend("ray"), 2)) == [1.0, 2.0, 4.0]
+    placed = backends.placements()[before:]
+    node = ray.get_runtime_context().get_node_id()
+    assert len(placed) == 3 and {p.node_id for p in placed} == {node} and {p.task for p in placed} == {"math.sqrt"}
+    assert all(p.ip and p.pid > 0 for p in placed)
+    list(backends.map_unordered(math.sqrt, [1, 4], backends.LOCAL, 1))
+    assert len(backends.placements()) == before + 3          # the local backend records nothing
 
 
 @pytest.mark.parametrize("args, needle", [
