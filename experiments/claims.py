@@ -1,10 +1,18 @@
 """The paper's claims, checked on the study's own rollouts by paired differences.
 
-Each claim compares two groups of models over the same starts (:mod:`experiments.paired`): a
-verdict is ``holds`` when the 95 % interval of the paired difference lies on the claimed side of
-0, ``does not hold`` when it lies on the other side, ``inconclusive`` otherwise; the evidence
-gives the difference, its interval, and the smallest difference that comparison could detect.
-Town comparisons on GT boxes pool every training seed of each model.
+Each claim compares two groups of models over the same starts (:mod:`experiments.paired`) and
+names its test (``"test"``):
+
+* a **superiority** claim ("beats", "is the best") holds when the 95 % interval of the paired
+  difference lies on the claimed side of 0, does not hold when it lies on the other side, and is
+  inconclusive otherwise;
+* a **non-inferiority** claim ("at least as good", "cost little") holds when the interval lies
+  below the margin :data:`~experiments.paired.NONINFERIORITY_MARGIN` (a quarter of the reference's
+  rate, fixed in advance), does not hold when it lies above it, and is inconclusive otherwise
+  (:func:`~experiments.paired.noninferior`): lack of evidence is never a claim held.
+
+The evidence gives the difference, its interval, and the smallest difference that comparison
+could detect. Town comparisons on GT boxes pool every training seed of each model.
 
 ``evals`` below is the study's :class:`Evaluations`: the first seed's evaluation of every agent
 and box stream, plus each town model's further seeds on GT boxes.
@@ -19,7 +27,11 @@ from ocdrive_env.spec import RECORDED_BOX_STREAMS
 
 from ocdrive_agents.names import LABELS, MODEL_NAMES, OBJECT_AGNOSTIC, OBJECT_MODELS
 
-from .paired import fmt_diff, paired_rate, verdict
+from .paired import NONINFERIORITY_MARGIN, fmt_diff, noninferior, paired_rate, verdict
+
+SUPERIORITY = "paired superiority: the 95 % interval of the difference excludes 0"
+NONINFERIORITY = (f"paired non-inferiority: the 95 % interval lies below a margin of {NONINFERIORITY_MARGIN:.0%} of "
+                  "the reference's rate, fixed in advance")
 
 
 @dataclass
@@ -58,7 +70,7 @@ def _claim_object_centric(ev: Evaluations) -> dict:
         verdicts.append(verdict(d))
         parts.append(f"{boxes}: " + _evidence("object-centric", "object-agnostic", d))
     return {"claim": "Object-centric models beat object-agnostic ones in the town", "verdict": _join(verdicts),
-            "evidence": "; ".join(parts), "paired": True}
+            "evidence": "; ".join(parts), "paired": True, "test": SUPERIORITY}
 
 
 def _claim_sparse_best(ev: Evaluations) -> dict:
@@ -73,30 +85,32 @@ def _claim_sparse_best(ev: Evaluations) -> dict:
         parts.append(f"{boxes}: sparse minus each other model " + ", ".join(
             f"{LABELS[m]} {fmt_diff(d)}" for m, d in diffs.items()) + f" (closest: {LABELS[best]})")
     return {"claim": "The sparse object model is the best (town, interventions/100 m)", "verdict": _join(verdicts),
-            "evidence": "; ".join(parts), "paired": True}
+            "evidence": "; ".join(parts), "paired": True, "test": SUPERIORITY + ", against each other model"}
 
 
 def _claim_learned_selector(ev: Evaluations) -> dict:
-    """Holds when sparse's paired mean is no worse than the heuristic's; does not hold when it is
-    worse beyond the interval; inconclusive when worse within it."""
+    """Non-inferiority of the sparse model to the heuristic selector (see the module)."""
     parts, verdicts = [], []
     for boxes in RECORDED_BOX_STREAMS:
         d = paired_rate(ev.group(["sparse"], boxes), ev.group(["heuristic"], boxes))
-        v = verdict(d)
-        verdicts.append("does not hold" if v == "does not hold" else
-                        "holds" if d is not None and d["mean"] <= 0 else "inconclusive")
-        parts.append(f"{boxes}: " + _evidence("sparse", "heuristic", d))
+        verdicts.append(noninferior(d))
+        parts.append(f"{boxes}: " + _evidence("sparse", "heuristic", d) + _margin(d))
     return {"claim": "A learned selector is at least as good as the size heuristic (town, interventions/100 m)",
-            "verdict": _join(verdicts), "evidence": "; ".join(parts), "paired": True}
+            "verdict": _join(verdicts), "evidence": "; ".join(parts), "paired": True, "test": NONINFERIORITY}
+
+
+def _margin(d: dict | None) -> str:
+    return "" if d is None else f"; margin +{NONINFERIORITY_MARGIN * d['b']:.2f}"
 
 
 def _claim_noisy_boxes(ev: Evaluations) -> dict:
-    """Noisy boxes cost little: holds unless the object models drive clearly worse on them."""
+    """Noisy boxes cost little: non-inferiority of the object models on noisy boxes to the same
+    models on ground truth (see the module)."""
     first = {m: [ev.first[(m, "gt")]] for m in OBJECT_MODELS}     # one seed each side: the same training budget
     d = paired_rate(ev.group(OBJECT_MODELS, "noisy"), first)
-    return {"claim": "Noisy detector boxes cost little (object-centric models, town)",
-            "verdict": "does not hold" if verdict(d) == "does not hold" else "holds",
-            "evidence": _evidence("noisy", "ground truth", d) + " (first training seed on both)", "paired": True}
+    return {"claim": "Noisy detector boxes cost little (object-centric models, town)", "verdict": noninferior(d),
+            "evidence": _evidence("noisy", "ground truth", d) + _margin(d) + " (first training seed on both)",
+            "paired": True, "test": NONINFERIORITY}
 
 
 def _claim_highway(ev: Evaluations) -> dict:
@@ -116,7 +130,8 @@ def _claim_highway(ev: Evaluations) -> dict:
             "verdict": ("holds" if all(easier) else "does not hold") if easier else "inconclusive",
             "evidence": f"{sum(easier)} of {len(easier)} model/box pairs have no more interventions per 100 m on the "
                         f"highway; all models pooled: highway {format_stat(hw)} vs town {format_stat(ur)} "
-                        "(other locations: not a paired comparison)", "paired": False}
+                        "(other locations: not a paired comparison)", "paired": False,
+            "test": "a count: every model's highway rate at most its town rate (point estimates; not paired)"}
 
 
 def _claim_offline(offline_doc: dict) -> dict:
@@ -137,11 +152,12 @@ def _claim_offline(offline_doc: dict) -> dict:
             "evidence": "; ".join(f"{float(f):.0%}: sparse {res['sparse'][f]['test_loss']:.2f}{spread('sparse', f)} "
                                   f"ranks {ranks[f]} of {len(res)}, best {LABELS.get(best[f], best[f])} "
                                   f"{res[best[f]][f]['test_loss']:.2f}{spread(best[f], f)}" for f in small)
-            + " (mean test loss over training seeds [range])", "paired": False}
+            + " (mean test loss over training seeds [range])", "paired": False,
+            "test": "a rank: sparse has the lowest mean test loss over training seeds at each small fraction"}
 
 
 def claims(ev: Evaluations, offline_doc: dict | None) -> list[dict]:
-    """Each of the paper's claims: ``{"claim", "verdict", "evidence", "paired"}`` (see the module)."""
+    """Each of the paper's claims: ``{"claim", "verdict", "evidence", "paired", "test"}`` (see the module)."""
     out = [_claim_object_centric(ev), _claim_sparse_best(ev), _claim_learned_selector(ev), _claim_noisy_boxes(ev),
            _claim_highway(ev)]
     if offline_doc:

@@ -131,6 +131,23 @@ def verdict(d: dict | None, better: str = "lower") -> str:
     return "holds" if above else "does not hold" if below else "inconclusive"
 
 
+NONINFERIORITY_MARGIN = 0.25
+"""The margin of the study's non-inferiority claims, fixed before any result is seen: ``a`` is no
+worse than ``b`` when the 95 % interval of ``a - b`` lies below a quarter of ``b``'s rate."""
+
+
+def noninferior(d: dict | None, margin: float = NONINFERIORITY_MARGIN) -> str:
+    """A non-inferiority test of ``a`` against ``b`` (fewer events are better) with the margin
+    ``margin x b``'s rate: ``holds`` when the upper end of the interval of ``a - b`` is below the
+    margin, ``does not hold`` when the lower end is above it (``a`` worse by more than the margin),
+    else ``inconclusive``. Unlike "no worse on the paired mean", this does not call a claim held
+    for lack of evidence: an interval too wide to rule the margin out is inconclusive."""
+    if d is None:
+        return "inconclusive"
+    delta = margin * d["b"]
+    return "holds" if d["ci_high"] < delta else "does not hold" if d["ci_low"] > delta else "inconclusive"
+
+
 def fmt_diff(d: dict | None) -> str:
     """``-0.31 [-0.52, -0.10]`` (per 100 m), or ``n/a``."""
     if d is None:

@@ -247,10 +247,12 @@ def _results_md(doc: dict, scale: Scale, ev: dict, state: dict, extra: list[str]
     md += ["## The paper's claims in our world", "",
            "Decided on paired differences over the same starts (model A minus model B, interventions per 100 m; 95 % "
            "interval from a bootstrap over starts and, in the town on GT boxes, over each model's training seeds): "
-           "**holds** when the interval lies on the claimed side of 0, **does not hold** when on the other, "
-           "**inconclusive** otherwise. \"detectable\" is the smallest true difference that comparison finds at "
-           "80 % power.", "", "| claim | verdict | evidence |", "|---|---|---|"]
-    md += [f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} |" for c in doc["claims"]]
+           "a superiority claim **holds** when the interval lies on the claimed side of 0, **does not hold** when on "
+           "the other; a non-inferiority claim (\"at least as good\", \"cost little\") holds when the interval lies "
+           "below a margin fixed in advance (a quarter of the reference's rate), does not hold when above it; "
+           "**inconclusive** otherwise. Each row names its test. \"detectable\" is the smallest true difference "
+           "that comparison finds at 80 % power.", "", "| claim | verdict | test | evidence |", "|---|---|---|---|"]
+    md += [f"| {c['claim']} | **{c['verdict']}** | {c.get('test', '')} | {c['evidence']} |" for c in doc["claims"]]
     md += [""] + extra
     md += _offline_md(doc["offline"]) + _dagger_md(doc["dagger"]) + _figures_md(doc["figures"])
     md += _times_md(doc["stage_wall_s"], state)

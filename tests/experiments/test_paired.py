@@ -4,7 +4,8 @@ verdicts, what a scale can detect, and the spread between training seeds."""
 import numpy as np
 import pytest
 
-from experiments.paired import detectable, paired_rate, power_table, seed_spread, start_values, verdict
+from experiments.paired import (NONINFERIORITY_MARGIN, detectable, noninferior, paired_rate, power_table, seed_spread,
+                                start_values, verdict)
 from experiments.study import SCALES
 
 
@@ -103,3 +104,23 @@ def test_seeds_shared_by_both_sides_are_paired():
     assert d["mean"] == pytest.approx(-0.5)
     assert d["ci_low"] == pytest.approx(-0.5) and d["ci_high"] == pytest.approx(-0.5)
     assert d["seeds"] == (2, 2)
+
+
+def test_non_inferiority_needs_the_interval_below_the_margin_not_a_mean_below_zero():
+    """A against B, B at 1 intervention per 100 m, margin a quarter of that: a model a little worse
+    but surely within the margin is non-inferior; one whose interval reaches past the margin is
+    inconclusive even with a mean below 0 (the old "no worse on the paired mean" said holds); one
+    surely worse by more than the margin is not."""
+    assert NONINFERIORITY_MARGIN == 0.25
+    d = {"b": 1.0, "mean": 0.1, "ci_low": 0.05, "ci_high": 0.2}
+    assert noninferior(d) == "holds" and verdict(d) == "does not hold"        # worse, but within the margin
+    assert noninferior({**d, "mean": -0.1, "ci_low": -0.6, "ci_high": 0.4}) == "inconclusive"
+    assert noninferior({**d, "mean": 0.5, "ci_low": 0.3, "ci_high": 0.7}) == "does not hold"
+    assert noninferior(None) == "inconclusive"
+    # on real pairs of starts: the same model against itself (difference exactly 0) is non-inferior
+    rng = np.random.default_rng(0)
+    starts = _random_starts(rng, 60, 1.0)
+    same = paired_rate({"a": [Ev(starts)]}, {"b": [Ev(starts)]})
+    assert same["ci_low"] == same["ci_high"] == 0.0 and noninferior(same) == "holds"
+    worse = paired_rate({"a": [Ev({i: (n + 2, m) for i, (n, m) in starts.items()})]}, {"b": [Ev(starts)]})
+    assert noninferior(worse) == "does not hold"

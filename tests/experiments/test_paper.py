@@ -171,6 +171,7 @@ def test_claims_read_the_numbers():
             rates[(m, boxes)] = {"urban": float(town), "highway": 0.0}
     out = claims(_fake_eval(rates), None)
     verdicts = {c["claim"]: c["verdict"] for c in out}
+    assert all(c["test"].startswith(("paired superiority", "paired non-inferiority", "a count", "a rank")) for c in out)
     assert verdicts["Object-centric models beat object-agnostic ones in the town"] == "holds"
     assert verdicts["The sparse object model is the best (town, interventions/100 m)"] == "holds"
     assert verdicts["A learned selector is at least as good as the size heuristic (town, interventions/100 m)"] == "holds"
