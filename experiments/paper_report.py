@@ -20,7 +20,7 @@ import numpy as np
 
 from ocdrive_agents.evaluation.protocol import format_stat
 from ocdrive_agents.files import atomic_write, atomic_write_text
-from ocdrive_env.spec import BOX_STREAMS, SCENES
+from ocdrive_env.spec import RECORDED_BOX_STREAMS, SCENES
 from ocdrive_agents.names import LABELS, MODEL_NAMES
 
 from .claims import Evaluations, claims
@@ -43,11 +43,11 @@ def fmt(stat: dict, p: int = 2) -> str:
 # ------------------------------------------------------------------------------ tables
 def scene_table(ev: dict, scene: str) -> str:
     """The closed-loop table of ``scene``: one row per reference and model, both box streams side by side."""
-    head = ["model"] + [f"{b.upper() if b == 'gt' else 'noisy'}: {name}" for b in BOX_STREAMS for _, name, _ in METRICS]
+    head = ["model"] + [f"{b.upper() if b == 'gt' else 'noisy'}: {name}" for b in RECORDED_BOX_STREAMS for _, name, _ in METRICS]
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for agent in REFERENCE + MODEL_NAMES:
         cells = [LABELS[agent]]
-        for boxes in BOX_STREAMS:
+        for boxes in RECORDED_BOX_STREAMS:
             e = ev.get((agent, boxes)) or ev.get((agent, "gt"))
             ms = e.metrics["per_scene"][scene]
             cells += [fmt(ms[k], p) for k, _, p in METRICS]
@@ -161,7 +161,7 @@ def load_evaluations(work: Path, scale: Scale) -> Evaluations:
         e = load_evaluation(eval_dir(work, agent, "gt"))
         e.name = LABELS[agent]
         ev[(agent, "gt")] = e
-    for boxes in BOX_STREAMS:
+    for boxes in RECORDED_BOX_STREAMS:
         for model in MODEL_NAMES:
             e = load_evaluation(eval_dir(work, model, boxes))
             e.name = f"{LABELS[model]} ({boxes})"
@@ -177,12 +177,12 @@ def _closed_loop_outputs(ev: dict, scale: Scale, out: Path) -> list[Path]:
     from ocdrive_agents.evaluation.report import (plot_frames, plot_interventions, plot_maps, plot_performance,
                                                   write_tables)
 
-    order = [ev[(a, "gt")] for a in REFERENCE] + [ev[(m, b)] for m in MODEL_NAMES for b in BOX_STREAMS]
+    order = [ev[(a, "gt")] for a in REFERENCE] + [ev[(m, b)] for m in MODEL_NAMES for b in RECORDED_BOX_STREAMS]
     figures = [plot_performance(order, out / "fig5_driving_performance.png"),
                plot_interventions(order, out / "fig6_interventions.png")]
     figures += plot_maps([ev[(a, "gt")] for a in scale.maps], out)
     for model in scale.video:
-        for boxes in BOX_STREAMS:
+        for boxes in RECORDED_BOX_STREAMS:
             p = plot_frames(ev[(model, boxes)], out / f"fig4_frames_{model}_{boxes}.png", max_frames=9)
             if p is not None:
                 figures.append(p)
