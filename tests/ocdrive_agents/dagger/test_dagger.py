@@ -332,15 +332,35 @@ def test_existing_run_is_not_lost_to_a_bad_command(clean_run, capsys):
     assert (clean_run / "dagger.json").read_bytes() == before
 
 
-def test_end_to_end_command(tmp_path, capsys):
-    out = tmp_path / "hw"
-    rc = main(["--model", "sparse", "--env", "OCDrive-Highway-v0", "--out", str(out), "--rounds", "2",
-               "--frames-per-round", "120", "--round0-frames", "240", "--episode-s", "10", "--image-size", "48x80",
-               "--epochs", "1", "--eval-rollouts", "1", "--eval-minutes", "0.1", "--workers", "1", "--quiet",
-               "--beta", "exponential"])
-    captured = capsys.readouterr()
-    assert rc == 0, captured.err
-    summary = [line.split(":")[0] for line in captured.out.splitlines() if line.startswith("round ")]
+END_TO_END = ["--model", "sparse", "--env", "OCDrive-Highway-v0", "--rounds", "2", "--frames-per-round", "120",
+              "--round0-frames", "240", "--episode-s", "10", "--image-size", "48x80", "--epochs", "1",
+              "--eval-rollouts", "1", "--eval-minutes", "0.1", "--quiet", "--beta", "exponential"]
+"""A whole run of the command: round 0 collected, 2 rounds, each evaluated on the 2 highway circuits."""
+
+
+@pytest.fixture(scope="module")
+def end_to_end(tmp_path_factory):
+    """The command's run of :data:`END_TO_END` on this process (``--workers 1``, torch on one
+    thread as in the tests: a module fixture starts before ``one_thread``): its folder and output."""
+    import contextlib
+    import io
+
+    out = tmp_path_factory.mktemp("dagger") / "hw"
+    stdout, stderr = io.StringIO(), io.StringIO()
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+            rc = main([*END_TO_END, "--out", str(out), "--workers", "1"])
+    finally:
+        torch.set_num_threads(n)
+    assert rc == 0, stderr.getvalue()
+    return out, stdout.getvalue()
+
+
+def test_end_to_end_command(end_to_end):
+    out, printed = end_to_end
+    summary = [line.split(":")[0] for line in printed.splitlines() if line.startswith("round ")]
     assert summary == ["round 0", "round 1", "round 2"]
     doc = json.loads((out / "dagger.json").read_text())
     assert doc["complete"] and [r["round"] for r in doc["rounds"]] == [0, 1, 2]
@@ -368,11 +388,24 @@ def test_end_to_end_command(tmp_path, capsys):
     ds = open_dataset(out / "data")
     assert np.bincount(ds.column("round")).tolist() == [240, 120, 120]
     # a finished run resumes to nothing
-    assert main(["--model", "sparse", "--env", "OCDrive-Highway-v0", "--out", str(out), "--rounds", "2",
-                 "--frames-per-round", "120", "--round0-frames", "240", "--episode-s", "10", "--image-size", "48x80",
-                 "--epochs", "1", "--eval-rollouts", "1", "--eval-minutes", "0.1", "--workers", "1", "--quiet",
-                 "--beta", "exponential", "--resume"]) == 0
+    assert main([*END_TO_END, "--out", str(out), "--workers", "1", "--resume"]) == 0
     assert json.loads((out / "dagger.json").read_text())["rounds"] == doc["rounds"]
+
+
+def test_on_ray_the_command_gives_the_local_run(end_to_end, tmp_path):
+    """``--backend ray`` (a local Ray instance, 2 tasks in flight) against the run on this process:
+    the same files; the same aggregate (every array), weights of every round and resume states,
+    byte for byte; the same dagger.json, manifests, evaluations and training logs but for timings,
+    paths and the command line (:func:`experiments.same_results.differences`)."""
+    ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'ocdrive[ray]')")
+    from experiments.same_results import differences
+
+    local, _ = end_to_end
+    try:
+        assert main([*END_TO_END, "--out", str(tmp_path / "ray"), "--workers", "2", "--backend", "ray"]) == 0
+    finally:
+        ray.shutdown()
+    assert differences(local, tmp_path / "ray") == []
 
 
 def test_a_dataset_of_an_older_version_is_refused_in_one_line(round0, tmp_path):
