@@ -26,7 +26,7 @@ from ocdrive_agents.names import LABELS, MODEL_NAMES
 from .claims import Evaluations, claims
 from .study_tables import power_section, seeds_section, selection_section
 from .study import (DAGGER_MODELS, DROP_MODEL, PAPER_FRACTIONS, PAPER_TABLE_I, REFERENCE, STAGES, Scale, dagger_dir,
-                    drop_agent, eval_dir, git_commit, offline_dir)
+                    drop_agent, eval_dir, git_commit, offline_dir, own_stream)
 
 METRICS = (("distance_between_interventions_m", "m between interventions", 0),
            ("interventions_per_100m", "interventions / 100 m", 2),
@@ -182,7 +182,7 @@ def _closed_loop_outputs(ev: dict, scale: Scale, out: Path) -> list[Path]:
                plot_interventions(order, out / "fig6_interventions.png")]
     figures += plot_maps([ev[(a, "gt")] for a in scale.maps], out)
     for model in scale.video:
-        for boxes in RECORDED_BOX_STREAMS:
+        for boxes in dict.fromkeys(own_stream(model, b) for b in RECORDED_BOX_STREAMS):   # box-agnostic: GT only
             p = plot_frames(ev[(model, boxes)], out / f"fig4_frames_{model}_{boxes}.png", max_frames=9)
             if p is not None:
                 figures.append(p)
@@ -243,7 +243,9 @@ def _results_md(doc: dict, scale: Scale, ev: dict, state: dict, extra: list[str]
           "ours.", ""]
     for scene in SCENES:
         md += [f"## Closed loop, {'town' if scene == 'urban' else 'highway'} ({scene}, held-out locations)", "",
-               scene_table(ev, scene), ""]
+               scene_table(ev, scene), "",
+               "The models that see only pixels (baseline, pixel attention) were trained and driven once: their "
+               "noisy-box rows are their ground-truth runs (what they do does not depend on the boxes).", ""]
     md += ["## The paper's claims in our world", "",
            "Decided on paired differences over the same starts (model A minus model B, interventions per 100 m; 95 % "
            "interval from a bootstrap over starts and, in the town on GT boxes, over each model's training seeds): "

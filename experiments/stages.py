@@ -28,7 +28,8 @@ from ocdrive_agents.names import MODEL_NAMES, OBJECT_MODELS, run_name
 from ocdrive_env.errors import OCDriveError
 
 from .study import (DAGGER_MODELS, DROP_MODEL, REFERENCE, STATE_FILE, Scale, StudyError, dagger_dir, data_dir,
-                    drop_agent, drop_run_dir, eval_dir, foreign_entries, offline_dir, run_dir, selection_dir)
+                    drop_agent, drop_run_dir, eval_dir, foreign_entries, offline_dir, own_stream, run_dir,
+                    selection_dir)
 
 @dataclass
 class Task:
@@ -94,6 +95,8 @@ class Study:
         for scene in SCENES:
             for boxes in RECORDED_BOX_STREAMS:
                 for model in MODEL_NAMES:
+                    if own_stream(model, boxes) != boxes:       # a box-agnostic model: its GT run stands for it
+                        continue
                     cost = 4 + 0.9 * s.frames[scene] * s.epochs / 1400
                     t.append(Task(f"train/{run_name(scene, model, boxes)}", "train", cost,
                                   lambda sc=scene, m=model, b=boxes: self._train(sc, m, b)))
@@ -108,6 +111,8 @@ class Study:
             t.append(Task(f"evaluate/{agent}-gt", "evaluate", per_eval, lambda a=agent: self._evaluate(a, "gt")))
         for boxes in RECORDED_BOX_STREAMS:
             for model in MODEL_NAMES:
+                if own_stream(model, boxes) != boxes:
+                    continue
                 t.append(Task(f"evaluate/{model}-{boxes}", "evaluate", per_eval * 1.1,
                               lambda m=model, b=boxes: self._evaluate(m, b)))
         for k in range(1, s.seeds):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from ocdrive_agents.files import TMP_SUFFIX
 from ocdrive_env.spec import RECORDED_BOX_STREAMS, SCENES
-from ocdrive_agents.names import MODEL_NAMES, REFERENCE_DRIVERS, run_name
+from ocdrive_agents.names import MODEL_NAMES, OBJECT_AGNOSTIC, REFERENCE_DRIVERS, run_name
 from ocdrive_env.errors import OCDriveError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -130,15 +130,25 @@ def seed_suffix(index: int) -> str:
     return f"-seed{index}" if index else ""
 
 
+def own_stream(model: str, boxes: str) -> str:
+    """The box stream whose run and evaluation stand for ``model`` on ``boxes``: ``gt`` for the
+    models that see only pixels (:data:`~ocdrive_agents.names.OBJECT_AGNOSTIC`: their training and
+    their driving do not depend on the boxes, so the study trains and drives them once), else
+    ``boxes``."""
+    return "gt" if model in OBJECT_AGNOSTIC else boxes
+
+
 def run_dir(work: Path, scene: str, model: str, boxes: str, seed_index: int = 0) -> Path:
-    """One trained model, ``runs/<scene>-<model>-<boxes>[-seed<k>]`` (:func:`~ocdrive_agents.names.run_name`)."""
-    return Path(work) / "runs" / (run_name(scene, model, boxes) + seed_suffix(seed_index))
+    """One trained model, ``runs/<scene>-<model>-<boxes>[-seed<k>]`` (:func:`~ocdrive_agents.names.run_name`;
+    a box-agnostic model's GT run for either stream, :func:`own_stream`)."""
+    return Path(work) / "runs" / (run_name(scene, model, own_stream(model, boxes)) + seed_suffix(seed_index))
 
 
 def eval_dir(work: Path, agent: str, boxes: str, seed_index: int = 0) -> Path:
     """One closed-loop evaluation of a model or reference on the held-out locations,
-    ``eval/<agent>-<boxes>[-seed<k>]`` (the extra seeds drive the towns only)."""
-    return Path(work) / "eval" / (f"{agent}-{boxes}" + seed_suffix(seed_index))
+    ``eval/<agent>-<boxes>[-seed<k>]`` (the extra seeds drive the towns only; a box-agnostic
+    model's GT evaluation for either stream, :func:`own_stream`)."""
+    return Path(work) / "eval" / (f"{agent}-{own_stream(agent, boxes)}" + seed_suffix(seed_index))
 
 
 def drop_agent(model: str, k: int) -> str:

@@ -16,7 +16,9 @@ what camera it sees: what a rollout record names its agent by.
 
 from __future__ import annotations
 
+import copy
 import os
+import warnings
 from functools import partial
 from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
@@ -92,6 +94,17 @@ class ConstantDriver:
         return self.action
 
 
+FORWARD_ROWS = 8
+"""The rows of every forward pass a :class:`PolicyDriver` runs: one frame or up to this many
+frames of episodes driven together (:func:`~ocdrive_agents.driving.drive_together`), padded to
+exactly this many rows, so that a frame's logits do not depend on how many episodes are driven
+together. A batched pass on a CPU is not batch-invariant (oneDNN and BLAS choose their kernels by
+shape: a frame's logits at batch 1 and in a batch of 8 differ by about 1e-6, every frame), but at
+one fixed shape a frame's row gives the same bits whatever its place in the batch and whatever the
+other rows hold (measured for the six models at 4, 8 and 16 rows on the development CPU; at 2 rows
+it does not hold). See ``docs/evaluation.md``, "Batched rollouts"."""
+
+
 class PolicyDriver:
     """A trained policy as a :class:`Driver`: greedy action on the env's observation (with the
     route command and the speed where the model reads them). A model executed otherwise than by
@@ -100,38 +113,116 @@ class PolicyDriver:
     (:func:`~ocdrive_env.control.soft_action` at the corner of the current speed). A model whose
     config's ``drop_top`` is k > 0 is run twice a frame: once to rank the boxes, then without its
     k boxes of highest weight (:func:`top_boxes`), and acts on the second run. ``last`` holds
-    the output acted on in the last frame (weights, attention)."""
+    the output acted on in the last frame (weights, attention; batch dimension 1).
+
+    Every forward pass has :data:`FORWARD_ROWS` rows (the frame, then padding) and the head's
+    fixed-shape path (:attr:`~ocdrive_agents.policies.heads.Head.fixed_shape`: every box row
+    is aligned, so no shape depends on the box count): :meth:`act_together` drives the frames of
+    several episodes in one pass with the same bits as :meth:`act` one at a time. ``rows``:
+    another fixed shape (a rollout's numbers are those of its shape)."""
 
     action_mode = "discrete"
 
-    def __init__(self, model) -> None:
+    def __init__(self, model, rows: int = FORWARD_ROWS) -> None:
         import torch
 
+        if int(rows) < 1:
+            raise OCDriveError(f"rows={rows!r}: a forward pass needs at least one row")
         self.model = model.eval()
         self.torch = torch
+        self.rows = int(rows)
+        self.head = copy.copy(model.head)        # a plain object: its layers stay the model's
+        self.head.fixed_shape = True
         self.last = None
+        self._together = {"checked": False, "exact": True}     # shared by twin(): the batch check
 
     def reset(self, env, seed: int | None = None) -> None:
         self.last = None
 
-    def act(self, obs, env) -> int:
+    def twin(self) -> "PolicyDriver":
+        """Another driver of the same model (weights, rows, head shared; its own ``last``), for
+        one more episode driven together with this one's (:meth:`act_together`)."""
+        other = copy.copy(self)
+        other.last = None
+        return other
+
+    def act(self, obs, env):
+        return self._act([self], [obs], [env])[0]
+
+    def act_together(self, drivers: list, observations: list, envs: list) -> list:
+        """The actions of ``drivers`` (this one's twins, :meth:`twin`), each on its observation
+        and env, from forward passes of :attr:`rows` frames each: the same actions, bit for bit,
+        as each driver's :meth:`act` (and each driver's ``last``).
+
+        The first call with more than one frame also drives each frame alone and compares the
+        logits (``torch.equal``); where a CPU's kernels give a frame's row other bits in a batch
+        than alone, a warning says so and every later frame is driven alone (as exact, slower).
+        A driver that is not a twin of this one acts by its own :meth:`act`."""
+        mine = [isinstance(d, PolicyDriver) and d.model is self.model and d.head is self.head for d in drivers]
+        if not all(mine):
+            return [d.act(o, e) for d, o, e in zip(drivers, observations, envs)]
+        state = self._together
+        if len(drivers) > 1 and not state["checked"]:
+            state["checked"] = True
+            together = self._act(drivers, observations, envs, keep=False)
+            alone = [self._act([d], [o], [e], keep=False)[0] for d, o, e in zip(drivers, observations, envs)]
+            if not all(self.torch.equal(a, b) for a, b in zip(together, alone)):
+                state["exact"] = False
+                warnings.warn("this CPU's kernels give a frame other logits in a batch than alone: the "
+                              "episodes are driven one forward pass each (same results, slower)", stacklevel=2)
+        if not state["exact"]:
+            return [d._act([d], [o], [e])[0] for d, o, e in zip(drivers, observations, envs)]
+        return self._act(drivers, observations, envs)
+
+    def _inputs(self, observations: list, n: int) -> tuple:
+        """The model's inputs of ``observations`` padded to ``n`` rows (zeros, no box)."""
         t = self.torch
-        command = obs.get("command")
-        image, boxes = t.from_numpy(obs["image"][None]), t.from_numpy(obs["boxes"][None])
-        mask = obs["box_mask"][None].astype(np.bool_)
-        inputs = {"speed": t.from_numpy(obs["speed"][None]),
-                  "command": None if command is None else t.from_numpy(np.asarray(command)[None])}
+        first = observations[0]
+
+        def stack(key, dtype=None):
+            rows = [np.asarray(o[key]) for o in observations]
+            out = np.zeros((n,) + rows[0].shape, dtype=dtype or rows[0].dtype)
+            out[:len(rows)] = rows
+            return out
+
+        boxes = stack("boxes")
+        mask = stack("box_mask", np.bool_)
+        command = None if first.get("command") is None else t.from_numpy(stack("command"))
+        return t.from_numpy(stack("image")), boxes, mask, t.from_numpy(stack("speed")), command
+
+    def _forward(self, image, boxes: np.ndarray, mask: np.ndarray, speed, command):
+        from ocdrive_agents.policies.policy import PolicyOutput
+
+        t, m = self.torch, self.model
+        x, h = m.encode(image, t.from_numpy(boxes), t.from_numpy(mask), speed, head=self.head, command=command)
+        return PolicyOutput(logits=m.action_logits(m.dropout(x), command), offline_logits=None, weights=h.weights,
+                            kept=h.kept, attention=h.attention, features=x)
+
+    def _act(self, drivers: list, observations: list, envs: list, keep: bool = True) -> list:
+        """Actions (``keep``; else the logits acted on) of the frames, :attr:`rows` at a time."""
+        t, cfg, out = self.torch, self.model.config, []
+        for lo in range(0, len(observations), self.rows):
+            obs = observations[lo:lo + self.rows]
+            image, boxes, mask, speed, command = self._inputs(obs, self.rows)
+            with t.no_grad():
+                res = self._forward(image, boxes, mask, speed, command)
+                if cfg.drop_top > 0 and res.weights is not None:
+                    mask = mask & ~top_boxes(res.weights.numpy(), mask, boxes, cfg.drop_top)
+                    res = self._forward(image, boxes, mask, speed, command)
+            for i, (d, o, e) in enumerate(zip(drivers[lo:lo + self.rows], obs, envs[lo:lo + self.rows])):
+                if not keep:
+                    out.append(res.logits[i])
+                    continue
+                d.last = res._make(None if v is None else v[i:i + 1] for v in res)
+                out.append(self._action(res.logits[i], o, e))
+        return out
+
+    def _action(self, logits, obs, env):
         cfg = self.model.config
-        with t.no_grad():
-            out = self.model(image, boxes, t.from_numpy(mask), **inputs)
-            if cfg.drop_top > 0 and out.weights is not None:
-                mask = mask & ~top_boxes(out.weights.numpy(), mask, obs["boxes"][None], cfg.drop_top)
-                out = self.model(image, boxes, t.from_numpy(mask), **inputs)
-        self.last = out
         if cfg.lateral == "argmax" and cfg.corner_accel == 0:
-            return int(out.logits[0].argmax())
+            return int(logits.argmax())
         kappa = corner_curvature(float(obs["speed"][0]), env.pid.cfg.turn_radius_m, cfg.corner_accel)
-        return soft_action(t.softmax(out.logits[0].double(), 0).numpy(), 1.0 / float(kappa), cfg.lateral)
+        return soft_action(self.torch.softmax(logits.double(), 0).numpy(), 1.0 / float(kappa), cfg.lateral)
 
 
 def top_boxes(weights: np.ndarray, mask: np.ndarray, boxes: np.ndarray, k: int) -> np.ndarray:
@@ -238,7 +329,7 @@ def load_agent(model: str, checkpoint: str | os.PathLike | None, scene: str, box
         raise OCDriveError(f"checkpoint {path} holds a {net.config.name!r} model, not {model!r}; pass "
                            f"--model {net.config.name} or another --checkpoint")
     trained = trained_boxes(extra)
-    if trained is not None and trained != boxes and not allow_other_boxes:
+    if trained is not None and trained != boxes and net.config.reads_boxes and not allow_other_boxes:
         raise OCDriveError(f"checkpoint {path} was trained on {trained} boxes, not {boxes}; evaluate it with "
                            f"--boxes {trained}, or pass --any-boxes (allow_other_boxes=True) to drive it on {boxes} boxes")
     return PolicyDriver(net)

@@ -142,6 +142,12 @@ class ModelConfig:
         self._set("corner_accel", float(self.corner_accel))
 
     @property
+    def reads_boxes(self) -> bool:
+        """Whether the model reads the boxes (the object models); the others see only pixels, so
+        what they do does not depend on the box stream."""
+        return self.name in OBJECT_MODELS
+
+    @property
     def uses_command(self) -> bool:
         """Whether the model reads the route command."""
         return self.command != "none"
