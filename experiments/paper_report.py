@@ -41,16 +41,34 @@ def fmt(stat: dict, p: int = 2) -> str:
 
 
 # ------------------------------------------------------------------------------ tables
+def progress_share(e, expert, scene: str) -> float | None:
+    """How far ``e`` drove itself as a share of how far ``expert`` drove on the same starts of
+    ``scene`` (every start both drove; distance under an intervention does not count): a policy
+    that stands still or is taken over makes little of it, whatever its intervention rate (the role
+    of CARLA's route completion). None without shared starts or expert distance."""
+    def by_start(ev):
+        return {(r["location"], r.get("rollout", 0)): r["distance_m"] for r in ev.rollouts if r["scene"] == scene}
+
+    mine, ref = by_start(e), by_start(expert)
+    common = mine.keys() & ref.keys()
+    total = sum(ref[k] for k in common)
+    return sum(mine[k] for k in common) / total if common and total > 0 else None
+
+
 def scene_table(ev: dict, scene: str) -> str:
-    """The closed-loop table of ``scene``: one row per reference and model, both box streams side by side."""
-    head = ["model"] + [f"{b.upper() if b == 'gt' else 'noisy'}: {name}" for b in RECORDED_BOX_STREAMS for _, name, _ in METRICS]
+    """The closed-loop table of ``scene``: one row per reference and model, both box streams side by
+    side, each with its progress as a share of the expert's on the same starts."""
+    head = ["model"] + [f"{b.upper() if b == 'gt' else 'noisy'}: {name}" for b in RECORDED_BOX_STREAMS
+                        for name in [n for _, n, _ in METRICS] + ["progress (of the expert's)"]]
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    expert = ev[("expert", "gt")]
     for agent in REFERENCE + MODEL_NAMES:
         cells = [LABELS[agent]]
         for boxes in RECORDED_BOX_STREAMS:
             e = ev.get((agent, boxes)) or ev.get((agent, "gt"))
             ms = e.metrics["per_scene"][scene]
-            cells += [fmt(ms[k], p) for k, _, p in METRICS]
+            share = progress_share(e, expert, scene)
+            cells += [fmt(ms[k], p) for k, _, p in METRICS] + ["n/a" if share is None else f"{share:.0%}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -209,8 +227,10 @@ def main_rows(ev: dict) -> list[dict]:
     for (agent, boxes), e in ev.items():
         for scene in SCENES:
             ms = e.metrics["per_scene"][scene]
+            share = progress_share(e, ev[("expert", "gt")], scene)
             row = {"scene": scene, "boxes": boxes, "model": agent, "rollouts": ms["n_rollouts"],
-                   "km": round(ms["distance_m"]["mean"] * ms["n_rollouts"] / 1000, 3)}
+                   "km": round(ms["distance_m"]["mean"] * ms["n_rollouts"] / 1000, 3),
+                   "progress_of_expert": None if share is None else round(share, 4)}
             for k, _, _ in METRICS:
                 # a rate of no distance driven is undefined: an empty cell, not a number
                 row.update({f"{k}_{s}": None if ms[k][s] is None or not np.isfinite(ms[k][s]) else round(ms[k][s], 5)
