@@ -10,7 +10,10 @@ Recall and precision are at each stream's operating point (the learned detector'
 threshold, the noisy detector's own); AP is of the learned detector's output at a score
 threshold of :data:`AP_THRESHOLD` (the noisy stream's AP is of what it outputs, already cut at
 its threshold). Frames are also split by time of day (day before 17:00, evening after: the
-sun is low and the image dark and warm from then on).
+sun is low and the image dark and warm from then on). A collected dataset draws its hours in
+8:00-19:00, so few of its frames are evening ones: ``--evening-hours 18,19`` also drives the
+expert live through every held-out town at each of those hours (``--evening-s`` seconds each)
+and scores the learned and the noisy detector on those frames (the ``evening`` entry).
 
 Writes ``--out/results.json`` (every figure) and prints the tables. ``--time N`` also measures
 the detector's cost on N frames, one frame at a time on one thread, and in batches.
@@ -20,17 +23,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 
 from ocdrive_agents import cli
 from ocdrive_agents.console import add_verbosity, get_logger
 from ocdrive_agents.files import write_json
 from ocdrive_env.sensors.detector_eval import evaluate, format_class_table, format_table
+from ocdrive_env.expert import Expert
+from ocdrive_env.locations import held_out_locations
 from ocdrive_env.sensors.learned_detector import LearnedDetector, LearnedDetectorConfig
+from ocdrive_env.spec import ENV_SCENES
 
 from .frames import GT_FIELDS, NOISY_FIELDS, open_checked
 
@@ -46,6 +54,24 @@ def _kept(det, threshold: float) -> dict:
     return {"boxes": det.boxes[s], "box_class": det.box_class[s], "box_score": det.box_score[s]}
 
 
+def score_learned(detector: LearnedDetector, images: np.ndarray, gts: list) -> tuple[list[dict], dict]:
+    """``(detections at the operating threshold, their evaluate() result)``, the AP entries of
+    the result from the same run at :data:`AP_THRESHOLD`."""
+    low = LearnedDetector(LearnedDetectorConfig(weights=detector.meta["path"], score_threshold=AP_THRESHOLD,
+                                                nms_iou=detector.config.nms_iou))
+    raw = []
+    for s in range(0, len(images), 64):
+        raw.extend(low.detect_batch(images[s:s + 64]))
+    learned = [_kept(d, detector.score_threshold) for d in raw]
+    res, res_ap = evaluate(gts, learned), evaluate(gts, [_kept(d, AP_THRESHOLD) for d in raw])
+    for name, per in res["by_class_size"].items():
+        for b, r in per.items():
+            r["ap"] = res_ap["by_class_size"][name][b]["ap"]
+        res["by_class"][name]["ap"] = res_ap["by_class"][name]["ap"]
+    res["ap"] = res_ap["ap"]
+    return learned, res
+
+
 def score_dataset(directory: str, detector: LearnedDetector, every: int) -> dict:
     """The figures of one dataset (see the module docstring)."""
     ds = open_checked(directory, GT_FIELDS + NOISY_FIELDS + ("time_of_day_h",))
@@ -56,19 +82,8 @@ def score_dataset(directory: str, detector: LearnedDetector, every: int) -> dict
     noisy = [{"boxes": g["noisy_boxes"][i], "box_mask": g["noisy_box_mask"][i], "box_class": g["noisy_box_class"][i],
               "box_score": g["noisy_box_score"][i]} for i in range(len(idx))]
     op = detector.score_threshold
-    low = LearnedDetector(LearnedDetectorConfig(weights=detector.meta["path"], score_threshold=AP_THRESHOLD,
-                                                nms_iou=detector.config.nms_iou))
-    raw = []
-    for s in range(0, len(idx), 64):
-        raw.extend(low.detect_batch(g["image"][s:s + 64]))
-    learned = [_kept(d, op) for d in raw]
-    learned_ap = [_kept(d, AP_THRESHOLD) for d in raw]
-    res_det, res_ap, res_noisy = evaluate(gts, learned), evaluate(gts, learned_ap), evaluate(gts, noisy)
-    for name, per in res_det["by_class_size"].items():       # AP from the low-threshold run
-        for b, r in per.items():
-            r["ap"] = res_ap["by_class_size"][name][b]["ap"]
-        res_det["by_class"][name]["ap"] = res_ap["by_class"][name]["ap"]
-    res_det["ap"] = res_ap["ap"]
+    learned, res_det = score_learned(detector, g["image"], gts)
+    res_noisy = evaluate(gts, noisy)
     tod = g["time_of_day_h"]
     by_time = {}
     for part, sel in (("day", tod < EVENING_H), ("evening", tod >= EVENING_H)):
@@ -93,8 +108,46 @@ def _at_least_8px(res: dict) -> dict:
             "precision": tp / n_det if n_det else float("nan")}
 
 
+def evening_frames(hours: tuple[float, ...], seconds: float, seed: int, every: int = 2) -> dict:
+    """Frames of the expert driving every held-out town at each of ``hours``: images and both
+    recorded box streams (as a dataset would store them), every ``every``-th frame."""
+    import ocdrive_env  # noqa: F401
+
+    out = {"image": [], "gt": [], "noisy": []}
+    env = gym.make("OCDrive-Urban-v0", action_mode="continuous", episode_s=seconds)
+    expert = Expert()
+    for h in hours:
+        for k, loc in enumerate(held_out_locations(ENV_SCENES["OCDrive-Urban-v0"])):
+            obs, _ = env.reset(seed=seed + k, options={"location": loc.split("/")[-1],
+                                                       "config": {"time_of_day_h": float(h)}})
+            expert.reset(env.unwrapped, seed=seed + k)
+            t, done = 0, False
+            while not done:
+                if t % every == 0:
+                    st = env.unwrapped.box_streams(("gt", "noisy"))
+                    out["image"].append(obs["image"])
+                    out["gt"].append(st["gt"])
+                    out["noisy"].append(st["noisy"])
+                cmd = np.clip(expert.command(env.unwrapped.world), [0, -1, 0], [1, 1, 1]).astype(np.float32)
+                obs, _, term, trunc, _ = env.step(cmd)
+                done, t = term or trunc, t + 1
+    return out
+
+
+def score_evening(detector: LearnedDetector, hours: tuple[float, ...], seconds: float, seed: int) -> dict:
+    """The ``evening`` entry: the streams' figures on :func:`evening_frames`."""
+    fr = evening_frames(hours, seconds, seed)
+    images = np.stack(fr["image"])
+    _, res_det = score_learned(detector, images, fr["gt"])
+    res_noisy = evaluate(fr["gt"], fr["noisy"])
+    return {"hours": list(hours), "seconds": seconds, "seed": seed, "frames": int(len(images)),
+            "locations": held_out_locations("urban"), "detector": res_det, "noisy": res_noisy,
+            ">=8px": {"detector": _at_least_8px(res_det), "noisy": _at_least_8px(res_noisy)}}
+
+
 def time_detector(detector: LearnedDetector, images: np.ndarray, n: int) -> dict:
-    """Milliseconds a frame: one frame at a time (median, 90th percentile) and in batches of :data:`BATCH`."""
+    """Milliseconds a frame: one frame at a time (median, 10th and 90th percentiles) and in
+    batches of :data:`BATCH`, with the machine's load average (other processes share its cores)."""
     images = images[:n]
     for im in images[:10]:
         detector.detect(im)
@@ -108,8 +161,10 @@ def time_detector(detector: LearnedDetector, images: np.ndarray, n: int) -> dict
         detector.detect_batch(images[s:s + BATCH])
     batched = (time.perf_counter() - t) / len(images)
     return {"frames": int(len(images)), "threads": 1, "single_ms_median": 1e3 * float(np.median(single)),
+            "single_ms_p10": 1e3 * float(np.percentile(single, 10)),
             "single_ms_p90": 1e3 * float(np.percentile(single, 90)), "batch": BATCH,
-            "batched_ms_per_frame": 1e3 * batched}
+            "batched_ms_per_frame": 1e3 * batched, "load_average_1min": os.getloadavg()[0],
+            "cpus": os.cpu_count()}
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
@@ -128,6 +183,15 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         for part, v in r["by_time_of_day"].items():
             print(f"{part} ({v['frames']} frames), >= 8 px: " + "; ".join(
                 f"{s} recall {v[s]['recall']:.3f} precision {v[s]['precision']:.3f}" for s in ("detector", "noisy")))
+    if args.evening_hours:
+        t = time.perf_counter()
+        ev = results["evening"] = score_evening(detector, args.evening_hours, args.evening_s, args.seed)
+        print(f"== evening: the expert through {len(ev['locations'])} held-out towns at {args.evening_hours} h, "
+              f"{ev['frames']} frames, in {time.perf_counter() - t:.0f} s")
+        for stream in ("detector", "noisy"):
+            print(f"-- {stream}")
+            print(format_table(ev[stream]))
+            print(format_class_table(ev[stream]))
     if args.time:
         ds = open_checked(args.data[0])
         images = ds.get(np.arange(min(args.time, len(ds))), ["image"])["image"]
@@ -152,9 +216,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--every", type=cli.positive_int, default=1, help="score every N-th frame (default 1)")
     p.add_argument("--time", type=cli.nonneg_int, default=0, metavar="N",
                    help="also time the detector on N frames (default 0: no timing)")
+    p.add_argument("--evening-hours", type=_hours, default=(), metavar="H,H",
+                   help="also score frames driven live in the held-out towns at these hours, e.g. 18,19")
+    p.add_argument("--evening-s", type=cli.number(1.0, 600.0, "seconds"), default=20.0,
+                   help="seconds of driving per town and hour (default 20)")
+    p.add_argument("--seed", type=cli.seed, default=0, help="seed of the evening episodes (default 0)")
     p.add_argument("--out", default=None, metavar="DIR", help="write results.json here")
     add_verbosity(p)
     return p
+
+
+def _hours(text: str) -> tuple[float, ...]:
+    try:
+        hours = tuple(float(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a list of hours like 18,19") from None
+    if not hours or not all(0.0 <= h <= 24.0 for h in hours):
+        raise argparse.ArgumentTypeError(f"{text!r}: give hours of the day in [0, 24], e.g. 18,19")
+    return hours
 
 
 def main(argv: list[str] | None = None) -> int:
