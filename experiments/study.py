@@ -47,6 +47,10 @@ MAX_DROP = 32
 """The largest k of :attr:`Scale.drop_top` (every box slot; ``ModelConfig.drop_top``'s own limit)."""
 
 
+MIN_CLAIM_MINUTES = 5.0
+"""The shortest rollout of a scale that reports the paper's claims (minutes)."""
+
+
 class StudyError(OCDriveError):
     """The study cannot start or go on; the message says what to do."""
 
@@ -95,23 +99,26 @@ SCALES: dict[str, Scale] = {
                   dagger_frames=240, dagger_round_epochs=1, dagger_eval_minutes=0.1, seeds=2, offline_seeds=2,
                   drop_top=(1,)),
     "small": Scale("small", frames={"urban": 20000, "highway": 10000}, episode_s=60.0, test_frames=4000, epochs=3,
-                   rollouts=2, minutes=1.25, fractions=PAPER_FRACTIONS, offline_epochs=2, dagger_rounds=2,
-                   dagger_frames=3000, dagger_round_epochs=1, dagger_eval_minutes=1.5, seeds=3, offline_seeds=2,
-                   drop_top=(1,), selection_frames=2000),
+                   rollouts=1, minutes=MIN_CLAIM_MINUTES, fractions=PAPER_FRACTIONS, offline_epochs=2, dagger_rounds=2,
+                   dagger_frames=3000, dagger_round_epochs=1, dagger_eval_minutes=MIN_CLAIM_MINUTES, seeds=3,
+                   offline_seeds=2, drop_top=(1,), selection_frames=2000),
     "medium": Scale("medium", frames={"urban": 40000, "highway": 20000}, episode_s=60.0, test_frames=8000, epochs=3,
-                    rollouts=9, minutes=1.0, fractions=PAPER_FRACTIONS, offline_epochs=1, dagger_rounds=2,
-                    dagger_frames=6000, dagger_round_epochs=1, dagger_eval_minutes=1.0, seeds=3, offline_seeds=3,
-                    drop_top=(1, 3), selection_frames=4000),
+                    rollouts=2, minutes=MIN_CLAIM_MINUTES, fractions=PAPER_FRACTIONS, offline_epochs=1, dagger_rounds=2,
+                    dagger_frames=6000, dagger_round_epochs=1, dagger_eval_minutes=MIN_CLAIM_MINUTES, seeds=3,
+                    offline_seeds=3, drop_top=(1, 3), selection_frames=4000),
     "paper": Scale("paper", frames={"urban": 800_000, "highway": 800_000}, episode_s=120.0, test_frames=50_000,
                    epochs=3, rollouts=10, minutes=10.0, fractions=PAPER_FRACTIONS, offline_epochs=3,
                    dagger_rounds=5, dagger_frames=50_000, dagger_round_epochs=1, dagger_eval_minutes=10.0,
                    dagger_eval_rollouts=3, seeds=3, offline_seeds=3, drop_top=(1, 3)),
 }
-"""``tiny``: a smoke run of a few minutes; ``small``: about an hour on a 2-core CPU; ``medium``: about
-2 hours there (7342 s measured), as many paired starts as that allows (54 town starts x 3 seeds;
-measured, it detects a paired difference of 0.65 interventions per 100 m, about 92 % of its mean
-rate, not 25 %: see the report's power table, :func:`experiments.paired.power_table`); ``paper``: the
-paper's protocol, for a GPU machine."""
+"""``tiny``: a smoke run of a few minutes (its claims mean nothing); ``small``: about an hour on a
+2-core CPU; ``medium``: about 2 hours there; ``paper``: the paper's protocol, for a GPU machine.
+Every scale that reports claims drives rollouts of at least :data:`MIN_CLAIM_MINUTES`, longer than
+both stuck clocks of the protocol (15 s, and 60 s while something holds the car), so a car that
+stands for ever is counted. ``medium`` was measured at 7342 s with 9 rollouts of 1 minute per
+location (54 town starts x 3 seeds; it detected a paired difference of 0.65 interventions per
+100 m, about 92 % of its mean rate: the report's power table, :func:`experiments.paired.power_table`);
+its 2 x 5-minute protocol drives 11 % more and has not been rerun yet."""
 
 
 # ------------------------------------------------------------------------------ the work folder
