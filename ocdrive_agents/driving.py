@@ -21,6 +21,7 @@ See ``docs/architecture.md`` for where the loop sits.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -68,6 +69,32 @@ def env_step(env) -> Callable[[np.ndarray], tuple[dict, dict]]:
     return step
 
 
+@dataclass
+class Seat:
+    """One episode of :func:`drive_together`: what :func:`drive` takes for one (``env``, its
+    ``driver``, ``frames``, the ``(obs, info)`` it starts from, its ``hooks`` and ``step``), and
+    where its ``(obs, info)`` stand as it is driven."""
+
+    env: Any
+    driver: Any
+    frames: int
+    obs: Any
+    info: Any
+    hooks: Sequence[Hooks] = ()
+    step: Callable[[np.ndarray], tuple[Any, Any]] | None = None
+
+
+def act_together(drivers: Sequence, observations: Sequence, envs: Sequence) -> list:
+    """Each driver's action on its observation and env: one call of the first driver's
+    ``act_together(drivers, observations, envs)`` where it has one (a
+    :class:`~ocdrive_agents.drivers.PolicyDriver`: one batched forward pass, the same actions as
+    its ``act`` frame by frame), else each driver's ``act``."""
+    together = getattr(drivers[0], "act_together", None) if len(drivers) > 1 else None
+    if together is not None:
+        return list(together(list(drivers), list(observations), list(envs)))
+    return [d.act(o, e) for d, o, e in zip(drivers, observations, envs)]
+
+
 def drive(env, driver, frames: int, obs: Any, info: Any, hooks: Sequence[Hooks] = (),
           step: Callable[[np.ndarray], tuple[Any, Any]] | None = None) -> tuple[Any, Any]:
     """Drive ``frames`` frames from ``(obs, info)`` (what ``env.reset`` gave; ``driver.reset``
@@ -83,23 +110,46 @@ def drive(env, driver, frames: int, obs: Any, info: Any, hooks: Sequence[Hooks] 
             ``choose`` is called every frame; the first action offered takes the wheel.
         step: ``step(command) -> (obs, info)``; default :func:`env_step` of ``env``.
     """
-    step = step or env_step(env)
-    for t in range(frames):
-        action = None
-        for hook in hooks:
-            offered = hook.choose(t, obs, info)
-            if action is None:
-                action = offered
-        driver_acted = action is None
-        if driver_acted:
-            action = driver.act(obs, env)
-        command = command_of(env, action)
-        for hook in hooks:
-            hook.record(t, obs, info, action, command, driver_acted)
-        obs, info = step(command)
-        for hook in hooks:
-            obs, info = hook.stepped(t, obs, info)
-    return obs, info
+    seat = Seat(env, driver, int(frames), obs, info, hooks, step)
+    drive_together([seat])
+    return seat.obs, seat.info
+
+
+def drive_together(seats: Sequence[Seat]) -> None:
+    """:func:`drive` for several episodes at once, frame by frame: each frame, every seat's hooks
+    choose, then the drivers of the seats no hook took over act together (:func:`act_together`:
+    one batched forward pass of a policy), then each seat records, steps and sees its result, as
+    :func:`drive` does. A seat stops after its own ``frames``; its ``obs`` and ``info`` are then
+    its last. The seats share nothing but the drivers' forward pass (each its own env, hooks and
+    random streams), so each episode is the one :func:`drive` drives alone, frame for frame,
+    where the driver's ``act_together`` gives its ``act``'s actions (a policy's does, bit for
+    bit: :class:`~ocdrive_agents.drivers.PolicyDriver`)."""
+    steps = [s.step or env_step(s.env) for s in seats]
+    for t in range(max((s.frames for s in seats), default=0)):
+        now = [i for i, s in enumerate(seats) if t < s.frames]
+        actions: dict[int, Any] = {}
+        for i in now:
+            s, action = seats[i], None
+            for hook in s.hooks:
+                offered = hook.choose(t, s.obs, s.info)
+                if action is None:
+                    action = offered
+            actions[i] = action
+        acting = [i for i in now if actions[i] is None]
+        if acting:
+            acted = act_together([seats[i].driver for i in acting], [seats[i].obs for i in acting],
+                                 [seats[i].env for i in acting])
+            actions.update(zip(acting, acted))
+        for i in now:
+            s, action = seats[i], actions[i]
+            driver_acted = i in acting
+            command = command_of(s.env, action)
+            for hook in s.hooks:
+                hook.record(t, s.obs, s.info, action, command, driver_acted)
+            obs, info = steps[i](command)
+            for hook in s.hooks:
+                obs, info = hook.stepped(t, obs, info)
+            s.obs, s.info = obs, info
 
 
 class SeparateCollisions(Hooks):
@@ -118,4 +168,4 @@ class SeparateCollisions(Hooks):
         return obs, info
 
 
-__all__ = ["Hooks", "command_of", "env_step", "drive", "SeparateCollisions"]
+__all__ = ["Hooks", "Seat", "command_of", "env_step", "act_together", "drive", "drive_together", "SeparateCollisions"]

@@ -65,7 +65,7 @@ from ocdrive_env.world.infractions import StuckClock
 from ocdrive_env.spec import COLLISION_KINDS, IMAGE_SIZE, frames_for, seconds_for
 
 from ocdrive_agents.cli import check_whole
-from ocdrive_agents.driving import Hooks, drive
+from ocdrive_agents.driving import Hooks, Seat, drive, drive_together
 from ocdrive_agents.evaluation.score import summarize_scores
 from ocdrive_agents.names import INCIDENT_CAUSES
 
@@ -287,19 +287,57 @@ def run_rollout(agent, scene: str, location: str, boxes: str, seed: int, protoco
     rollout's :class:`RolloutLog` exist (the incident strips,
     :class:`~ocdrive_agents.evaluation.incidents.IncidentRecorder`).
     """
-    p = protocol
-    env = OCDriveEnv(scene=scene, location=location, boxes=boxes, action_mode="continuous",
-                     image_size=image_size, episode_s=p.minutes * 60.0 + 1.0)
-    obs, info = env.reset(seed=int(seed))
-    agent.reset(env, seed=int(seed))
-    log = RolloutLog(env, p)
-    log = drive_rollout(env, agent, seed, p, obs, info, on_frame, hooks=hooks(env, log) if hooks else (), log=log)
-    return log.to_record(scene, boxes, seed, p.minutes, rollout_frames(env, p))
+    return run_rollouts([agent], scene, [(location, seed)], boxes, protocol, [on_frame], image_size, [hooks])[0]
+
+
+def run_rollouts(agents: Sequence, scene: str, starts: Sequence[tuple[str, int]], boxes: str, protocol: Protocol,
+                 on_frames: Sequence | None = None, image_size: tuple[int, int] = IMAGE_SIZE,
+                 hooks: Sequence | None = None) -> list[dict]:
+    """:func:`run_rollout` for several ``starts`` (``(location, seed)``) of ``scene`` driven
+    together (:func:`~ocdrive_agents.driving.drive_together`): each frame the agents not taken
+    over act in one batched forward pass. ``agents``: one driver per start (a policy's
+    twins, :meth:`~ocdrive_agents.drivers.PolicyDriver.twin`, so that each has its own ``last``);
+    ``on_frames`` and ``hooks``: one per start (or None), as :func:`run_rollout`'s. Returns the
+    records in the order of ``starts``: each the record :func:`run_rollout` gives for its start,
+    bit for bit (every rollout has its own env, intervener, expert and random streams; a policy's
+    batched actions are its one-frame actions, :data:`~ocdrive_agents.drivers.FORWARD_ROWS`)."""
+    p, n = protocol, len(starts)
+    on_frames = list(on_frames) if on_frames is not None else [None] * n
+    hooks = list(hooks) if hooks is not None else [None] * n
+    if not len(agents) == len(on_frames) == len(hooks) == n:
+        raise OCDriveError(f"run_rollouts takes one agent, on_frame and hooks per start ({n}), got "
+                           f"{len(agents)}, {len(on_frames)} and {len(hooks)}")
+    seats, logs = [], []
+    for agent, (location, seed), on_frame, more in zip(agents, starts, on_frames, hooks):
+        env = OCDriveEnv(scene=scene, location=location, boxes=boxes, action_mode="continuous",
+                         image_size=image_size, episode_s=p.minutes * 60.0 + 1.0)
+        obs, info = env.reset(seed=int(seed))
+        agent.reset(env, seed=int(seed))
+        log = RolloutLog(env, p)
+        extra = list(more(env, log)) if more else []
+        seats.append(Seat(env, agent, rollout_frames(env, p), obs, info,
+                          rollout_hooks(env, agent, seed, p, info, on_frame, log) + extra))
+        logs.append(log)
+    drive_together(seats)
+    return [log.to_record(scene, boxes, seed, p.minutes, seat.frames)
+            for log, seat, (_, seed) in zip(logs, seats, starts)]
 
 
 def rollout_frames(env, protocol: Protocol) -> int:
     """How many frames a rollout of ``protocol`` drives in ``env``."""
     return frames_for(protocol.minutes * 60.0, world_of(env).config.frame_hz)
+
+
+def rollout_hooks(env, agent, seed: int, protocol: Protocol, info: dict, on_frame=None,
+                  log: RolloutLog | None = None) -> list[Hooks]:
+    """The protocol's own hooks of one rollout, in their order: ``log`` (the :class:`RolloutLog`,
+    first), the :class:`Intervener` and, with ``on_frame``, its :class:`FrameCallback`."""
+    log = log if log is not None else RolloutLog(env, protocol)
+    own: list[Hooks] = [log, Intervener(env, protocol, seed=int(seed) ^ 0x1E5, agent=agent, log=log,
+                                        offroad=info["offroad"])]
+    if on_frame is not None:
+        own.append(FrameCallback(env, on_frame))
+    return own
 
 
 def drive_rollout(env, agent, seed: int, protocol: Protocol, obs, info: dict, on_frame=None,
@@ -309,13 +347,9 @@ def drive_rollout(env, agent, seed: int, protocol: Protocol, obs, info: dict, on
     returns the :class:`RolloutLog`. ``step``: as :func:`~ocdrive_agents.driving.drive`'s (a
     camera-less car's own, :class:`~ocdrive_agents.evaluation.quality.BareWorld`); ``hooks``
     run after the protocol's own; ``log``: the (fresh) :class:`RolloutLog` to record into."""
-    p = protocol
-    log = log if log is not None else RolloutLog(env, p)
-    own: list[Hooks] = [log, Intervener(env, p, seed=int(seed) ^ 0x1E5, agent=agent, log=log, offroad=info["offroad"])]
-    if on_frame is not None:
-        own.append(FrameCallback(env, on_frame))
-    drive(env, agent, rollout_frames(env, p), obs, info, own + list(hooks), step=step)
-    return log
+    own = rollout_hooks(env, agent, seed, protocol, info, on_frame, log)
+    drive(env, agent, rollout_frames(env, protocol), obs, info, own + list(hooks), step=step)
+    return own[0]
 
 
 # --------------------------------------------------------------------------- metrics

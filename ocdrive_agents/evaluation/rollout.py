@@ -52,7 +52,7 @@ from ocdrive_agents import backends, console, workers as worker_pool
 from ocdrive_agents.cli import Parser, UsageError, bounded_int, number, relocated, run_main, seed as seed_arg
 from ocdrive_agents.drivers import PolicyDriver, camera_size, checkpoint_path, execution, load_agent, weights_sha256
 from ocdrive_agents.evaluation.protocol import (MAX_MINUTES, MAX_ROLLOUTS, MIN_MINUTES, PAPER, Protocol, aggregate,
-                                                format_stat, protocol_dict, rollout_protocol, run_rollout)
+                                                format_stat, protocol_dict, rollout_protocol, run_rollouts)
 from ocdrive_agents.evaluation.records import agent_record, rollout_file, seal, survey
 from ocdrive_agents.evaluation.video import H264Writer
 from ocdrive_agents.files import atomic_write, lock_directory, unlock_directory, write_json
@@ -64,6 +64,11 @@ __getattr__ = relocated(__name__, dict.fromkeys(("DEFAULT_IMAGE_SIZE", "SHIPPED"
 
 MAX_WORKERS = 256
 """The most worker processes an evaluation starts (never more than it has rollouts to drive)."""
+DEFAULT_BATCH = 8
+"""Rollouts a worker drives together by default (``--batch``): one policy forward pass per frame
+of :data:`~ocdrive_agents.drivers.FORWARD_ROWS` rows, which this fills (docs/speed.md)."""
+MAX_BATCH = 256
+"""The most rollouts a worker drives together."""
 LOCK_FILE = ".rollout.lock"
 """Held while an evaluation writes its folder: two evaluations never write one folder at once."""
 STAT_KEYS = ("distance_m", "collisions", "interventions", "collisions_per_100m", "interventions_per_100m",
@@ -192,36 +197,70 @@ def _same_agent(job: RolloutJob, driver) -> None:
 
 def _job(job: RolloutJob) -> tuple[str, dict]:
     """Drive one rollout and write its record; returns ``(file name, record)``."""
-    agent = load_agent(job.model, job.checkpoint, job.scene, job.boxes, allow_other_boxes=job.any_boxes)
+    return _batch((job,))[0]
+
+
+def _batch(jobs: tuple[RolloutJob, ...]) -> list[tuple[str, dict]]:
+    """Drive rollouts of one scene and agent together (:func:`~ocdrive_agents.evaluation.protocol.run_rollouts`,
+    one batched forward pass of a policy per frame) and write their records; returns ``[(file
+    name, record)]``. Each record is the one :func:`_job` writes for its job alone, but for its
+    timings: ``wall_s`` is the whole batch's and ``frames_per_s`` the batch's frames per second
+    (of this worker)."""
+    first = jobs[0]
+    agent = load_agent(first.model, first.checkpoint, first.scene, first.boxes, allow_other_boxes=first.any_boxes)
     if isinstance(agent, PolicyDriver):
         agent.torch.set_num_threads(1)
-    _same_agent(job, agent)
-    recorder = _Video(agent, job.out, job.location) if job.video and job.k == 0 else None
-    strips: list = []
+    _same_agent(first, agent)
+    agents = [agent] + [agent.twin() if isinstance(agent, PolicyDriver)
+                        else load_agent(j.model, j.checkpoint, j.scene, j.boxes, allow_other_boxes=j.any_boxes)
+                        for j in jobs[1:]]
+    recorders = [_Video(a, j.out, j.location) if j.video and j.k == 0 else None for a, j in zip(agents, jobs)]
+    strips: list[list] = [[] for _ in jobs]
 
-    def incident_strips(env, log):
-        from ocdrive_agents.evaluation.incidents import IncidentRecorder
+    def incident_strips(job, a, mine):
+        def make(env, log):
+            from ocdrive_agents.evaluation.incidents import IncidentRecorder
 
-        strips.append(IncidentRecorder(env, agent, log, job.seed, job.out, job.location, job.k))
-        return strips
+            mine.append(IncidentRecorder(env, a, log, job.seed, job.out, job.location, job.k))
+            return mine
+        return make if job.incidents else None
 
     t0 = time.perf_counter()
     try:
-        rec = run_rollout(agent, job.scene, location_arg(job.location), job.boxes, job.seed, job.protocol,
-                          on_frame=recorder, image_size=camera_size(agent),
-                          hooks=incident_strips if job.incidents else None)
+        recs = run_rollouts(agents, first.scene, [(location_arg(j.location), j.seed) for j in jobs], first.boxes,
+                            first.protocol, on_frames=recorders, image_size=camera_size(agent),
+                            hooks=[incident_strips(j, a, m) for j, a, m in zip(jobs, agents, strips)])
     finally:
-        if recorder is not None:
-            recorder.close()
-    for s in strips:
-        s.finish(rec)                # before the record: a record of this version has its incidents' files
-    rec["rollout"] = job.k
-    rec["agent"] = job.agent
-    rec["wall_s"] = round(time.perf_counter() - t0, 2)
-    rec["frames_per_s"] = round(rec["frames"] / max(rec["wall_s"], 1e-9), 1)
-    rec = seal(rec)
-    write_json(job.file, rec, indent=None)
-    return job.file.name, rec
+        for r in recorders:
+            if r is not None:
+                r.close()
+    wall = round(time.perf_counter() - t0, 2)
+    out = []
+    for job, rec, mine in zip(jobs, recs, strips):
+        for s in mine:
+            s.finish(rec)                # before the record: a record of this version has its incidents' files
+        rec["rollout"] = job.k
+        rec["agent"] = job.agent
+        rec["wall_s"] = wall
+        rec["frames_per_s"] = round(sum(r["frames"] for r in recs) / max(wall, 1e-9), 1)
+        rec = seal(rec)
+        write_json(job.file, rec, indent=None)
+        out.append((job.file.name, rec))
+    return out
+
+
+def batches(jobs: list[RolloutJob], batch: int, workers: int) -> list[tuple[RolloutJob, ...]]:
+    """``jobs`` in batches of at most ``batch`` rollouts of one scene (in plan order), as even as
+    the workers allow: the number of batches of a scene is rounded up to a multiple of
+    ``workers``, so that no worker drives a whole batch after the others have finished."""
+    out: list[tuple[RolloutJob, ...]] = []
+    for scene in dict.fromkeys(j.scene for j in jobs):
+        mine = [j for j in jobs if j.scene == scene]
+        n = -(-len(mine) // max(int(batch), 1))
+        n = min(len(mine), -(-n // max(int(workers), 1)) * max(int(workers), 1))
+        size = -(-len(mine) // n)
+        out += [tuple(mine[i:i + size]) for i in range(0, len(mine), size)]
+    return out
 
 
 # ------------------------------------------------------------------------------ an evaluation
@@ -272,16 +311,17 @@ def _plan(model: str, locations: list[tuple[str, str]], boxes: str, protocol: Pr
 
 def _collect(results, done: dict, bar) -> None:
     log = console.get_logger("rollout")
-    for name, rec in results:
-        done[name] = rec
-        bar.update(1)
-        log.debug(f"{name}: {rec.get('distance_m', 0.0):.0f} m, {len(rec.get('incidents', []))} incident(s)")
+    for batch in results:
+        for name, rec in batch:
+            done[name] = rec
+            bar.update(1)
+            log.debug(f"{name}: {rec.get('distance_m', 0.0):.0f} m, {len(rec.get('incidents', []))} incident(s)")
 
 
-def _relocate(job: RolloutJob, folder: Path) -> RolloutJob:
-    """``job`` writing into ``folder`` instead (a Ray task whose files the driver writes)."""
+def _relocate(jobs: tuple[RolloutJob, ...], folder: Path) -> tuple[RolloutJob, ...]:
+    """``jobs`` writing into ``folder`` instead (a Ray task whose files the driver writes)."""
     (folder / "rollouts").mkdir(parents=True, exist_ok=True)
-    return replace(job, out=folder)
+    return tuple(replace(job, out=folder) for job in jobs)
 
 
 def _n_workers(workers: int, n_jobs: int, pool) -> int:
@@ -291,9 +331,11 @@ def _n_workers(workers: int, n_jobs: int, pool) -> int:
     return min(workers, n_jobs) if workers > 1 and n_jobs > 1 else 1
 
 
-def _run_jobs(jobs: list[RolloutJob], done: dict, model: str, workers: int, progress: bool, pool) -> None:
+def _run_jobs(jobs: list[RolloutJob], done: dict, model: str, workers: int, progress: bool, pool,
+              batch: int = 1) -> None:
     """Run the rollouts of ``jobs`` (in ``pool``, in a pool of ``workers`` of our own, or here),
-    putting each record in ``done`` (by file name) as it finishes."""
+    up to ``batch`` of them driven together by a worker (:func:`batches`), putting each record in
+    ``done`` (by file name) as it finishes."""
     from tqdm import tqdm
 
     bar = tqdm(total=len(jobs) + len(done), initial=len(done), desc=f"rollouts {model}", unit="rollout",
@@ -306,15 +348,15 @@ def _run_jobs(jobs: list[RolloutJob], done: dict, model: str, workers: int, prog
             jobs = [replace(j, out=j.out.absolute(),
                             checkpoint=None if j.checkpoint is None else str(Path(j.checkpoint).absolute()))
                     for j in jobs]
-            _collect(backends.map_unordered(_job, jobs, backend, workers, relocate=_relocate, out=jobs[0].out),
-                     done, bar)
+            _collect(backends.map_unordered(_batch, batches(jobs, batch, workers), backend, workers,
+                                            relocate=_relocate, out=jobs[0].out), done, bar)
         elif pool is not None and jobs:
-            _collect(pool.imap_unordered(_job, jobs), done, bar)
+            _collect(pool.imap_unordered(_batch, batches(jobs, batch, _n_workers(workers, len(jobs), pool))), done, bar)
         elif own_workers > 1:
             with worker_pool.start_pool(own_workers) as own:
-                _collect(own.imap_unordered(_job, jobs), done, bar)
+                _collect(own.imap_unordered(_batch, batches(jobs, batch, own_workers)), done, bar)
         else:
-            _collect(map(_job, jobs), done, bar)
+            _collect(map(_batch, batches(jobs, batch, 1)), done, bar)
     finally:
         bar.close()
 
@@ -333,7 +375,8 @@ def _plan_line(model: str, boxes: str, locations: list, protocol: Protocol, out:
 def run_evaluation(model: str, locations: list[tuple[str, str]], boxes: str, protocol: Protocol, out: Path,
                    checkpoint: str | os.PathLike | dict | None = None, seed: int = 0, workers: int = 1, video: bool = False,
                    progress: bool = True, pool=None, allow_other_boxes: bool = False, overwrite: bool = False,
-                   echo: Callable[[str], None] | None = None, incident_frames: bool = True) -> dict:
+                   echo: Callable[[str], None] | None = None, incident_frames: bool = True,
+                   batch: int = DEFAULT_BATCH) -> dict:
     """Evaluate one agent on ``locations`` (from :func:`resolve_locations`) and write ``out``.
 
     ``checkpoint`` is one run directory, or ``{scene: run directory}`` for locations of both
@@ -349,8 +392,10 @@ def run_evaluation(model: str, locations: list[tuple[str, str]], boxes: str, pro
     first rollout. ``incident_frames``: each rollout driven also writes the frames before each of
     its incidents, with their context, into ``out/incidents``
     (:mod:`~ocdrive_agents.evaluation.incidents`; they change no metric and cost about 6% of a
-    learned model's rollout, nearly all for the expert's label). Returns the ``metrics.json`` document (also written,
-    with ``metrics.csv``).
+    learned model's rollout, nearly all for the expert's label). ``batch``: rollouts a worker
+    drives together, one batched forward pass of the policy per frame (:func:`batches`; the
+    same records, bit for bit, for any ``batch``). Returns the ``metrics.json`` document (also
+    written, with ``metrics.csv``).
     """
     out = Path(out)
     scenes = sorted({s for s, _ in locations})
@@ -369,7 +414,7 @@ def run_evaluation(model: str, locations: list[tuple[str, str]], boxes: str, pro
             n_workers = _n_workers(workers, len(jobs), pool)
             echo(_plan_line(model, boxes, locations, protocol, out, found, len(jobs), n_workers))
         done = dict(found.finished)
-        _run_jobs(jobs, done, model, workers, progress, pool)
+        _run_jobs(jobs, done, model, workers, progress, pool, batch)
         return write_metrics(out, [done[j.file.name] for j in plan], header)
     finally:
         unlock_directory(out / LOCK_FILE, lock)
@@ -447,6 +492,9 @@ def _parser() -> Parser:
     ap.add_argument("--seed", type=seed_arg, default=0, help="seed of the rollouts (default: 0)")
     ap.add_argument("--workers", type=bounded_int(1, MAX_WORKERS), default=min(os.cpu_count() or 1, MAX_WORKERS),
                     help=f"parallel worker processes, at most {MAX_WORKERS} (default: {os.cpu_count() or 1})")
+    ap.add_argument("--batch", type=bounded_int(1, MAX_BATCH), default=DEFAULT_BATCH,
+                    help=f"rollouts each worker drives together, one batched policy forward pass per frame; "
+                         f"the same records for any value (default {DEFAULT_BATCH})")
     ap.add_argument("--out", type=Path, default=None, help="output directory (default: runs/eval/<model>-<boxes>)")
     ap.add_argument("--overwrite", action="store_true",
                     help="delete the rollouts of another evaluation found in --out (another model, checkpoint, box "
@@ -510,7 +558,8 @@ def _run(args) -> int:
         doc = run_evaluation(model, locations, args.boxes, protocol, out, checkpoint=args.checkpoint, seed=args.seed,
                              workers=args.workers, video=args.video, allow_other_boxes=args.any_boxes,
                              overwrite=args.overwrite, echo=console.get_logger("rollout").info,
-                             progress=console.progress_enabled(args), incident_frames=args.report)
+                             progress=console.progress_enabled(args), incident_frames=args.report,
+                             batch=args.batch)
     print(format_table(doc))
     fps = [r.get("frames_per_s") for r in doc["rollouts"] if r.get("frames_per_s")]
     print(f"metrics in {out / 'metrics.json'}" + (f"; {np.median(fps):.0f} frames/s per worker" if fps else ""))
