@@ -103,7 +103,7 @@ def bench_render(frames: int, repeats: int) -> dict:
     """Camera render time on a real urban frame with many agents in view, and the camera's own
     synthetic 40-agent scene."""
     from ocdrive_env.sensors.camera import Camera
-    from ocdrive_env.sensors.demo import benchmark_render
+    from experiments.bench_render import benchmark_render
     from ocdrive_env.config import WorldConfig
     from ocdrive_env.locations import parse_location
     from ocdrive_env.world.sim import World

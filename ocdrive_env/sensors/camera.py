@@ -64,7 +64,7 @@ Pipeline of :meth:`Camera.render`
 The instance buffer is ``int32``: 0 is background or static (ground, sky, buildings), other
 values are agent ids, which therefore must be in ``1 .. 2**31 - 1``.
 
-Run ``python -m ocdrive_env.sensors.demo`` for the render benchmark.
+Run ``python -m experiments.bench_render`` (in a clone) for the render benchmark.
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ocdrive_env.sensors.camera import Camera, CameraConfig, CameraFrame
-from ocdrive_env.sensors.demo import make_demo_agents, make_demo_scene
+from experiments.bench_render import make_demo_agents, make_demo_scene
 from ocdrive_env.world.scene import PEDESTRIAN, VEHICLE, AgentArrays, StaticScene
 
 H, W = 96, 160

@@ -1,6 +1,7 @@
-"""A demo scene and demo traffic for the camera, and its render benchmark.
+"""A demo scene and demo traffic for the camera, and its render benchmark (outside the library).
 
-``python -m ocdrive_env.sensors.demo`` prints :func:`benchmark_render`'s result.
+``python -m experiments.bench_render`` prints :func:`benchmark_render`'s result; the camera's
+tests draw the demo scene.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from ocdrive_env.spec import FRAME_HZ
 from ocdrive_env.world.geometry import aabb
 from ocdrive_env.world.scene import PEDESTRIAN, VEHICLE, AgentArrays, StaticScene
 
-from .camera import Camera, CameraConfig
+from ocdrive_env.sensors.camera import Camera, CameraConfig
 
 __all__ = ["make_demo_scene", "make_demo_agents", "benchmark_render"]
 
