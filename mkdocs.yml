@@ -10,6 +10,7 @@ nav:
   - ONNX: onnx.md
   - Evaluation: evaluation.md
   - DAgger: dagger.md
+  - Learned detector: perception.md
   - Pretrained backbone: pretraining.md
   - On-policy data: on-policy.md
   - The study: study.md
