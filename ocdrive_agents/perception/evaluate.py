@@ -15,7 +15,7 @@ sun is low and the image dark and warm from then on). A collected dataset draws 
 expert live through every held-out town at each of those hours (``--evening-s`` seconds each)
 and scores the learned and the noisy detector on those frames (the ``evening`` entry).
 
-Writes ``--out/results.json`` (every figure) and prints the tables. ``--time N`` also measures
+Writes ``--out/results.json`` (every figure) and ``results.md`` (its tables), and prints the tables. ``--time N`` also measures
 the detector's cost on N frames, one frame at a time on one thread, and in batches.
 """
 
@@ -33,7 +33,7 @@ import numpy as np
 
 from ocdrive_agents import cli
 from ocdrive_agents.console import add_verbosity, get_logger
-from ocdrive_agents.files import write_json
+from ocdrive_agents.files import atomic_write_text, write_json
 from ocdrive_env.sensors.detector_eval import evaluate, format_class_table, format_table
 from ocdrive_env.expert import Expert
 from ocdrive_env.locations import held_out_locations
@@ -86,7 +86,7 @@ def score_dataset(directory: str, detector: LearnedDetector, every: int) -> dict
     res_noisy = evaluate(gts, noisy)
     tod = g["time_of_day_h"]
     by_time = {}
-    for part, sel in (("day", tod < EVENING_H), ("evening", tod >= EVENING_H)):
+    for part, sel in (("before 17 h", tod < EVENING_H), ("17 h or later", tod >= EVENING_H)):
         sel = np.flatnonzero(sel)
         if len(sel):
             by_time[part] = {"frames": int(len(sel)),
@@ -167,6 +167,57 @@ def time_detector(detector: LearnedDetector, images: np.ndarray, n: int) -> dict
             "cpus": os.cpu_count()}
 
 
+def _f(x: float) -> str:
+    return "-" if x != x else f"{x:.3f}"
+
+
+def markdown_tables(name: str, res_det: dict, res_noisy: dict) -> str:
+    """Per class and size, then per size over the classes: recall, precision and AP50 of both streams."""
+    head = ("| class | size | n_gt | detector recall | precision | AP50 | noisy recall | precision | AP50 |\n"
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    rows = [f"**{name}**", "", head]
+    for c, per in res_det["by_class_size"].items():
+        for b, r in per.items():
+            n = res_noisy["by_class_size"][c][b]
+            if r["n_gt"]:
+                rows.append(f"| {c} | {b} | {r['n_gt']} | {_f(r['recall'])} | {_f(r['precision'])} | {_f(r['ap'])} | "
+                            f"{_f(n['recall'])} | {_f(n['precision'])} | {_f(n['ap'])} |")
+    for b in ("small", "medium", "large", "all"):
+        r, n = res_det[b], res_noisy[b]
+        rows.append(f"| all classes | {b} | {r['n_gt']} | {_f(r['recall'])} | {_f(r['precision'])} | "
+                    f"{_f(res_det['ap'][b])} (mAP) | {_f(n['recall'])} | {_f(n['precision'])} | "
+                    f"{_f(res_noisy['ap'][b])} (mAP) |")
+    rows.append(f"\nFalse positives per frame: detector {res_det['fp_per_frame']:.2f}, noisy "
+                f"{res_noisy['fp_per_frame']:.2f}; mean IoU of true positives: detector {res_det['mean_iou_tp']:.3f}, "
+                f"noisy {res_noisy['mean_iou_tp']:.3f}.")
+    return "\n".join(rows)
+
+
+def markdown(results: dict) -> str:
+    """``results.md``: every table of a run."""
+    out = [f"`{results['command']}`", "", f"Score threshold {results['score_threshold']:g}; IoU 0.5; sizes on "
+           "sqrt(box area): small < 8 px <= medium < 24 px <= large.", ""]
+    for d in results["datasets"]:
+        out += [markdown_tables(f"{d['env_id']}, {d['locations']} locations of {d['directory']} ({d['frames']} frames, "
+                                f"{d['episodes']} episodes)", d["detector"], d["noisy"]), ""]
+        for part, v in d["by_time_of_day"].items():
+            out.append(f"- {part} ({v['frames']} frames), objects >= 8 px: detector recall {_f(v['detector']['recall'])} "
+                       f"precision {_f(v['detector']['precision'])}; noisy recall {_f(v['noisy']['recall'])} precision "
+                       f"{_f(v['noisy']['precision'])}")
+        out.append("")
+    if "evening" in results:
+        ev = results["evening"]
+        out += [markdown_tables(f"Evening: the expert through {', '.join(ev['locations'])} at {ev['hours']} h "
+                                f"({ev['frames']} frames)", ev["detector"], ev["noisy"]), ""]
+    if "timing" in results:
+        t = results["timing"]
+        out.append(f"Cost of one frame on one thread ({t['frames']} frames): median {t['single_ms_median']:.2f} ms, "
+                   f"10th percentile {t['single_ms_p10']:.2f} ms, 90th {t['single_ms_p90']:.2f} ms; in batches of "
+                   f"{t['batch']}: {t['batched_ms_per_frame']:.2f} ms a frame; load average "
+                   f"{t['load_average_1min']:.1f} on {t['cpus']} CPUs.")
+    return "\n".join(out) + "\n"
+
+
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     detector = LearnedDetector(LearnedDetectorConfig(weights=args.weights, score_threshold=args.threshold))
     results = {"command": "python -m ocdrive_agents.perception.evaluate " + " ".join(argv),
@@ -201,7 +252,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     if args.out:
         Path(args.out).mkdir(parents=True, exist_ok=True)
         write_json(Path(args.out) / "results.json", results)
-        print(f"wrote {Path(args.out) / 'results.json'}")
+        atomic_write_text(Path(args.out) / "results.md", markdown(results))
+        print(f"wrote {Path(args.out) / 'results.json'} and results.md")
     return cli.EXIT_OK
 
 

@@ -133,3 +133,26 @@ def test_labelling_a_dataset_adds_the_detector_stream_once(trained, frames, tmp_
         assert np.array_equal(got["detector_boxes"][i], d["boxes"])
         assert np.array_equal(got["detector_box_mask"][i], d["box_mask"].astype(np.uint8))
     assert got["detector_relevant"].dtype == np.uint8
+
+
+def test_the_detector_env_passes_gymnasiums_checker(trained):
+    from gymnasium.utils.env_checker import check_env
+
+    cfg = LearnedDetectorConfig(weights=str(trained / "model.safetensors"), score_threshold=1e-3)
+    check_env(gym.make("OCDrive-Urban-v0", boxes="detector", detector=cfg, location="test-1").unwrapped,
+              skip_render_check=True)
+
+
+def test_evaluate_scores_both_streams_on_the_same_frames(trained, frames, tmp_path):
+    from ocdrive_agents.perception.evaluate import main as evaluate
+
+    out = tmp_path / "results"
+    assert evaluate(["--data", str(frames), "--weights", str(trained / "model.safetensors"), "--time", "4",
+                     "--out", str(out), "-q"]) == 0
+    r = json.loads((out / "results.json").read_text())
+    d = r["datasets"][0]
+    assert d["frames"] == 48 and d["detector"]["all"]["n_gt"] == d["noisy"]["all"]["n_gt"] > 0
+    assert set(d["detector"]["by_class_size"]) == {"vehicle", "pedestrian", "traffic_light"}
+    assert r["timing"]["frames"] == 4 and r["timing"]["single_ms_median"] > 0
+    assert "| vehicle | small |" in (out / "results.md").read_text()
+    assert evaluate(["--data", str(tmp_path), "-q"]) == 1                 # not a dataset: one line, exit 1
