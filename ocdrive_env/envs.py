@@ -19,7 +19,8 @@ from .locations import Location, parse_location
 from .sensors import Camera, CameraConfig, DetectorConfig, NoisyDetector, TopDownMap
 from .sensors.learned_detector import LearnedDetector, LearnedDetectorConfig
 from .sensors.overlay import draw_boxes
-from .spec import BOX_STREAMS, COMMANDS, FRAME_HZ, IMAGE_SIDE_PX, IMAGE_SIZE, MAX_BOXES, NO_COLLISION
+from .spec import (BOX_STREAMS, COMMANDS, FRAME_HZ, IMAGE_SIDE_PX, IMAGE_SIZE, MAX_BOXES, NO_COLLISION,
+                   RECORDED_BOX_STREAMS)
 from .world.infractions import light_info
 from .world.scene import KIND_NAMES
 from .world.signal_heads import signal_bars
@@ -417,15 +418,15 @@ class OCDriveEnv(gym.Env):
         observation's ``boxes``, ``box_mask``, ``box_class`` and ``box_score``.
 
         ``streams`` names the ones wanted (of :data:`~ocdrive_env.spec.BOX_STREAMS`); by default
-        ``gt`` and ``noisy``, and ``detector`` too when it is the observation's stream: the
-        learned detector (about 1-2 ms a frame) runs only when someone asks for it. Each
-        detector runs once per frame whichever stream the observation uses, so asking for
-        several (as dataset collection does) gives the same boxes the env of that stream would
-        have seen.
+        the two a dataset records (:data:`~ocdrive_env.spec.RECORDED_BOX_STREAMS`, ``gt`` and
+        ``noisy``), so the learned detector (about 1.5 ms a frame) runs only when it is the
+        observation's stream or named here. Each detector runs once per frame whichever stream
+        the observation uses, so asking for several (as dataset collection does) gives the same
+        boxes the env of that stream would have seen.
         """
         self._require_reset("box_streams()")
         if streams is None:
-            streams = ("gt", "noisy") + (("detector",) if self.boxes_mode == "detector" else ())
+            streams = RECORDED_BOX_STREAMS
         for name in streams:
             check_choice("box stream", name, BOX_STREAMS)
         keys = ("boxes", "box_mask", "box_class", "box_score")

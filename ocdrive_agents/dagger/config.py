@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ocdrive_env.errors import OCDriveError
-from ocdrive_env.spec import BOX_STREAMS, ENV_SCENES, IMAGE_SIZE, frames_for
+from ocdrive_env.spec import RECORDED_BOX_STREAMS, ENV_SCENES, IMAGE_SIZE, frames_for
 
 from ocdrive_agents.cli import SEED_MAX, check_image_size, check_number, check_whole, command_line
 from ocdrive_agents.dagger.mixture import DaggerError
@@ -106,7 +106,7 @@ class DaggerConfig:
 
     def _check_names(self) -> None:
         for name, value, choices in (("model", self.model, MODEL_NAMES), ("env_id", self.env_id, sorted(ENV_SCENES)),
-                                     ("boxes", self.boxes, BOX_STREAMS), ("retrain", self.retrain, RETRAIN),
+                                     ("boxes", self.boxes, RECORDED_BOX_STREAMS), ("retrain", self.retrain, RETRAIN),
                                      ("recipe", self.recipe, tuple(RECIPES))):
             if value not in choices:
                 raise DaggerError(f"{name}={value!r} is not valid; choose one of {', '.join(choices)}")

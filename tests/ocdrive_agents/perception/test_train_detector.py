@@ -89,8 +89,8 @@ def test_its_boxes_come_through_the_env_in_the_observation_form(trained):
         direct = det.detect(obs["image"])                             # the env adds nothing, drops nothing
         assert np.array_equal(obs["boxes"][:n], direct.boxes[:n]) and np.array_equal(obs["box_class"][:n],
                                                                                         direct.box_class[:n])
-        streams = env.unwrapped.box_streams()
-        assert set(streams) == {"gt", "noisy", "detector"}
+        assert set(env.unwrapped.box_streams()) == {"gt", "noisy"}          # what a dataset records
+        streams = env.unwrapped.box_streams(("gt", "noisy", "detector"))
         assert np.array_equal(streams["detector"]["boxes"], obs["boxes"])
         obs, *_ = env.step(4)
         gt_obs, *_ = ref.step(4)
