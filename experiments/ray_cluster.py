@@ -15,8 +15,9 @@ and compares each pair with :func:`experiments.same_results.differences` (the sa
 datasets and weights byte for byte, the same JSON but for timings, paths and command lines).
 It writes ``<out>/ray_cluster.json`` (the cluster's nodes, each run's command, wall time and
 differences, and where each Ray task ran: :func:`ocdrive_agents.backends.placements`) and
-``<out>/ray_cluster.md`` (the same as tables); the exit code is 1 when a pair differs or the Ray
-tasks did not use every node. ``experiments/ray_cluster.sh`` starts the cluster of the recorded
+``<out>/ray_cluster.md`` (the same as tables) after each pair; ``--only`` makes some pairs again
+and keeps the others' records. The exit code is 1 when a pair differs or the Ray tasks did not
+use every node, 130 after Ctrl-C. ``experiments/ray_cluster.sh`` starts the cluster of the recorded
 run (a head and a second node on this machine, on 127.0.0.1), runs this and stops the cluster.
 """
 
@@ -110,17 +111,21 @@ def main(argv: list[str] | None = None) -> int:
     from experiments.same_results import differences
     from ocdrive_agents import backends
 
-    work = args.work.absolute()
-    if work.exists():
-        shutil.rmtree(work)
-    work.mkdir(parents=True)
+    work, only = args.work.absolute(), args.only.split(",")
     ray = backends.connect(backends.Backend("ray", args.address), args.workers)
     report = {"address": args.address, "commit": _git_commit(), "host": platform.node(), "cpus": os.cpu_count(),
               "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "nodes": _nodes(ray), "runs": {}}
+    args.out.mkdir(parents=True, exist_ok=True)
+    kept = args.out / "ray_cluster.json"
+    if kept.exists():                  # the runs not made again now are kept, with when they were made
+        report["runs"] = {k: v for k, v in json.loads(kept.read_text())["runs"].items() if k not in only}
     ok = True
     for name, (module, local, on_ray) in _commands(work, args.address, args.workers).items():
-        if name not in args.only.split(","):
+        if name not in only:
             continue
+        for folder in (work / f"{name}-local", work / f"{name}-ray"):
+            if folder.exists():
+                shutil.rmtree(folder)
         main_ = _main_of(module)
         t0 = time.perf_counter()
         rc_local = main_(local)
@@ -135,16 +140,19 @@ def main(argv: list[str] | None = None) -> int:
         per_node = Counter(p["node_id"] for p in placed)
         report["runs"][name] = {"module": module, "local": local, "ray": on_ray, "local_wall_s": round(t1 - t0, 1),
                                 "ray_wall_s": round(t2 - t1, 1), "ray_tasks": len(placed),
-                                "tasks_per_node": dict(per_node), "differences": diffs, "placements": placed}
+                                "tasks_per_node": dict(per_node), "differences": diffs,
+                                "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "nodes": report["nodes"],
+                                "placements": placed}
         ok = ok and not diffs and len(per_node) == len([n for n in report["nodes"] if n["alive"]])
         print(f"{name}: local {t1 - t0:.0f} s, Ray {t2 - t1:.0f} s, {len(placed)} Ray tasks on "
               f"{len(per_node)} node(s) {dict(per_node)}, {len(diffs)} difference(s)", flush=True)
         for d in diffs:
             print(f"  {d}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "ray_cluster.json").write_text(json.dumps(report, indent=1) + "\n")
-    (args.out / "ray_cluster.md").write_text(_table(report))
-    print(f"wrote {args.out / 'ray_cluster.json'} and {args.out / 'ray_cluster.md'}")
+        kept.write_text(json.dumps(report, indent=1) + "\n")          # after every run
+        (args.out / "ray_cluster.md").write_text(_table(report))
+        print(f"wrote {kept} and {args.out / 'ray_cluster.md'}", flush=True)
+        if 130 in (rc_local, rc_ray):
+            return 130
     return 0 if ok else 1
 
 

@@ -4,7 +4,8 @@
 # this machine's process pool and on that cluster and compares them (see that module); the
 # cluster is stopped again at the end, also after an error or Ctrl-C.
 #
-#   experiments/ray_cluster.sh [WORK [OUT]]     # defaults: /tmp/ocdrive-ray-demo, experiments/results/scale-out
+#   experiments/ray_cluster.sh [WORK [OUT [ARGS...]]]   # defaults: /tmp/ocdrive-ray-demo, experiments/results/scale-out;
+#                                                       # ARGS go to experiments.ray_cluster (e.g. --only dagger)
 #
 # Run it from the checkout with its virtual environment active (pip install -e ".[ray]").
 # Ray gives a node the machine's own address even when told 127.0.0.1 (ray start rewrites the
@@ -41,4 +42,4 @@ ray start --address=127.0.0.1:6390 --node-manager-port=6393 --object-manager-por
     --dashboard-agent-listen-port=52394 --dashboard-agent-grpc-port=52395 --metrics-export-port=52396 \
     --runtime-env-agent-port=52397 --num-cpus=1 --object-store-memory=200000000 --disable-usage-stats
 ray status --address=127.0.0.1:6390
-python -m experiments.ray_cluster --address 127.0.0.1:6390 --work "$WORK" --out "$OUT"
+python -m experiments.ray_cluster --address 127.0.0.1:6390 --work "$WORK" --out "$OUT" "${@:3}"
