@@ -15,17 +15,20 @@ from pathlib import Path
 import numpy as np
 
 from ocdrive_agents.dagger.config import DaggerConfig
-from ocdrive_agents.dagger.mixture import MixtureSpec, drive_mixture_episode, make_mixture_env
+from ocdrive_agents.dagger.mixture import MixtureSpec, drive_mixture_episode, drive_mixture_episodes, make_mixture_env
 from ocdrive_agents.dagger.schedule import beta_schedule
 from ocdrive_agents.data.shards import ShardWriter, shard_name
 from ocdrive_agents.data.plan import episode_lengths, group_shards
-from ocdrive_agents.drivers import PolicyDriver
+from ocdrive_agents.drivers import FORWARD_ROWS, PolicyDriver
 from ocdrive_agents.policies import load_checkpoint
 from ocdrive_agents import backends
 from ocdrive_agents.workers import start_pool
 
 ENTRY_KEYS = ("file", "frames", "episodes", "first_episode", "round")
 """What the aggregate's manifest lists of each shard."""
+EPISODES_TOGETHER = FORWARD_ROWS
+"""Learner episodes a worker drives together (one batched forward pass a frame, filling
+:data:`~ocdrive_agents.drivers.FORWARD_ROWS`); the shards are the same for any number."""
 
 
 # ------------------------------------------------------------------------------ the plan
@@ -66,28 +69,55 @@ def _init_worker(checkpoint: str) -> None:
 
 def _collect_shard(task: tuple[str, list[MixtureSpec]]) -> dict:
     """Drive a group of episodes and write them as one shard; returns its manifest entry + stats."""
-    path, specs = task
+    return _collect_shards([task])[0]
+
+
+def _collect_shards(tasks: list[tuple[str, list[MixtureSpec]]]) -> list[dict]:
+    """Drive the episodes of several shards together (:func:`~ocdrive_agents.dagger.mixture.drive_mixture_episodes`:
+    one batched forward pass of the learner per frame, each episode in an env of its own, kept by
+    the worker) and write each shard; returns their manifest entries + stats, each shard's the
+    one :func:`_collect_shard` gives it alone but for ``seconds`` (from the group's start to this shard written)."""
     learner = _WORKER["learner"]
-    env = _WORKER.get("env")
-    if env is None:
-        env = _WORKER["env"] = make_mixture_env(specs[0])
-    learner_frames = collisions = 0
-    takeovers: dict[str, int] = {}
-    driven_m = 0.0
+    specs = [spec for _, mine in tasks for spec in mine]
+    envs = _WORKER.setdefault("envs", [])
+    while len(envs) < len(specs):
+        envs.append(make_mixture_env(specs[0]))
+    learners = [learner] + [learner.twin() if isinstance(learner, PolicyDriver) else learner for _ in specs[1:]]
     t0 = time.perf_counter()
-    with ShardWriter(path, attrs={"env_id": specs[0].env_id, "round": int(specs[0].round)}) as writer:
-        for spec in specs:
-            ep = drive_mixture_episode(spec, learner, env=env)
-            writer.write(ep)
-            learner_frames += int((~ep.frames["expert_acted"]).sum())
-            collisions += int(np.sum(np.diff(ep.frames["collision"].astype(np.int8), prepend=0) > 0))
-            for cause, n in ep.attrs.get("takeovers", {}).items():
-                takeovers[cause] = takeovers.get(cause, 0) + int(n)
-            driven_m += float(ep.attrs.get("driven_m", 0.0))
-    return {"file": Path(path).name, "frames": sum(s.frames for s in specs), "episodes": len(specs),
-            "first_episode": specs[0].index, "round": int(specs[0].round), "learner_frames": learner_frames,
-            "collisions": collisions, "takeovers": takeovers, "driven_m": driven_m,
-            "seconds": time.perf_counter() - t0}
+    episodes = iter([drive_mixture_episode(specs[0], learner, env=envs[0])] if len(specs) == 1
+                    else drive_mixture_episodes(specs, learners, envs[:len(specs)]))
+    out = []
+    for path, mine in tasks:
+        learner_frames = collisions = 0
+        takeovers: dict[str, int] = {}
+        driven_m = 0.0
+        with ShardWriter(path, attrs={"env_id": mine[0].env_id, "round": int(mine[0].round)}) as writer:
+            for _ in mine:
+                ep = next(episodes)
+                writer.write(ep)
+                learner_frames += int((~ep.frames["expert_acted"]).sum())
+                collisions += int(np.sum(np.diff(ep.frames["collision"].astype(np.int8), prepend=0) > 0))
+                for cause, n in ep.attrs.get("takeovers", {}).items():
+                    takeovers[cause] = takeovers.get(cause, 0) + int(n)
+                driven_m += float(ep.attrs.get("driven_m", 0.0))
+        out.append({"file": Path(path).name, "frames": sum(s.frames for s in mine), "episodes": len(mine),
+                    "first_episode": mine[0].index, "round": int(mine[0].round), "learner_frames": learner_frames,
+                    "collisions": collisions, "takeovers": takeovers, "driven_m": driven_m,
+                    "seconds": time.perf_counter() - t0})
+    return out
+
+
+def shard_groups(tasks: list, together: int, workers: int) -> list[list]:
+    """Consecutive shards ``tasks`` (``(path, specs)``) in groups a worker drives together: about
+    ``together`` episodes each, at least one shard, as many groups as ``workers`` keep busy (the
+    count rounded up to a multiple of ``workers``, at most one group per shard)."""
+    if not tasks:
+        return []
+    episodes = sum(len(specs) for _, specs in tasks)
+    n = -(-episodes // max(int(together), 1))
+    n = min(len(tasks), -(-n // max(int(workers), 1)) * max(int(workers), 1))
+    size = -(-len(tasks) // n)
+    return [list(tasks[i:i + size]) for i in range(0, len(tasks), size)]
 
 
 def _relocate_shard(task: tuple[str, list[MixtureSpec]], folder: Path) -> tuple[str, list[MixtureSpec]]:
@@ -95,9 +125,17 @@ def _relocate_shard(task: tuple[str, list[MixtureSpec]], folder: Path) -> tuple[
     return str(folder / Path(path).name), specs
 
 
-def _run_tasks(tasks: list, checkpoint: Path, workers: int, progress: bool, desc: str) -> list[dict]:
-    """Run :func:`_collect_shard` over ``tasks`` (in a pool of ``workers`` spawned processes when
-    more than one); returns the results in the order of ``tasks``."""
+def _relocate_shards(tasks: list, folder: Path) -> list:
+    return [_relocate_shard(task, folder) for task in tasks]
+
+
+def _run_tasks(tasks: list, checkpoint: Path, workers: int, progress: bool, desc: str,
+               together: int | None = None) -> list[dict]:
+    """Run :func:`_collect_shards` over ``tasks`` in groups of about ``together`` episodes
+    (default :data:`EPISODES_TOGETHER`; :func:`shard_groups`; in a pool of ``workers`` spawned
+    processes when more than one); returns the results in the order of ``tasks``, the same for
+    any ``together``."""
+    together = EPISODES_TOGETHER if together is None else together
     total = sum(sum(s.frames for s in specs) for _, specs in tasks)
     from tqdm import tqdm
 
@@ -107,24 +145,26 @@ def _run_tasks(tasks: list, checkpoint: Path, workers: int, progress: bool, desc
     try:
         if backend.is_ray:
             tasks = [(str(Path(p).absolute()), specs) for p, specs in tasks]       # Ray workers have their own cwd
-            for res in backends.map_unordered(_collect_shard, tasks, backend, workers, initializer=_init_worker,
-                                              initargs=(str(Path(checkpoint).absolute()),),
-                                              relocate=_relocate_shard, out=Path(tasks[0][0]).parent):
-                results.append(res)
-                bar.update(res["frames"])
+            for group in backends.map_unordered(_collect_shards, shard_groups(tasks, together, workers), backend,
+                                                workers, initializer=_init_worker,
+                                                initargs=(str(Path(checkpoint).absolute()),),
+                                                relocate=_relocate_shards, out=Path(tasks[0][0]).parent):
+                results += group
+                bar.update(sum(res["frames"] for res in group))
         elif workers > 1 and len(tasks) > 1:
-            with start_pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(str(checkpoint),)) as pool:
-                for res in pool.imap_unordered(_collect_shard, tasks):
-                    results.append(res)
-                    bar.update(res["frames"])
+            n = min(workers, len(tasks))
+            with start_pool(n, initializer=_init_worker, initargs=(str(checkpoint),)) as pool:
+                for group in pool.imap_unordered(_collect_shards, shard_groups(tasks, together, n)):
+                    results += group
+                    bar.update(sum(res["frames"] for res in group))
         else:
             _WORKER.clear()
             _WORKER["learner"] = _load_learner(str(checkpoint))
             try:
-                for task in tasks:
-                    res = _collect_shard(task)
-                    results.append(res)
-                    bar.update(res["frames"])
+                for group in shard_groups(tasks, together, 1):
+                    res = _collect_shards(group)
+                    results += res
+                    bar.update(sum(r["frames"] for r in res))
             finally:
                 _WORKER.clear()
     finally:

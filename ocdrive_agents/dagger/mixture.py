@@ -31,7 +31,7 @@ from ocdrive_env.spec import IMAGE_SIZE
 
 from ocdrive_agents.data.episodes import (ENV_SCENES, FRAME_FIELDS, FUTURE_FRAMES, Episode, EpisodeRecorder,
                                           episode_attrs, episode_seconds, fits, relevance_columns)
-from ocdrive_agents.driving import Hooks, SeparateCollisions, drive
+from ocdrive_agents.driving import Hooks, Seat, SeparateCollisions, drive_together
 from ocdrive_agents.evaluation.protocol import Intervener, Protocol
 
 #: per-frame columns of the aggregate besides FRAME_FIELDS (and the writer's EXTRA_FIELDS)
@@ -179,6 +179,33 @@ def drive_mixture_episode(spec: MixtureSpec, learner, env: OCDriveEnv | None = N
             reused across episodes (optional).
         progress: optional callable, called with the number of frames recorded since the last call.
     """
+    return drive_mixture_episodes([spec], [learner], [env], progress)[0]
+
+
+def drive_mixture_episodes(specs: list[MixtureSpec], learners: list, envs: list | None = None,
+                           progress=None) -> list[Episode]:
+    """:func:`drive_mixture_episode` for several episodes driven together
+    (:func:`~ocdrive_agents.driving.drive_together`): each frame the learners that act (no coin
+    nor take-over took the wheel) act in one batched forward pass. ``learners``: one per spec
+    (twins of a policy, :meth:`~ocdrive_agents.drivers.PolicyDriver.twin`); ``envs``: one per spec
+    (each made by :func:`make_mixture_env`, or None for a fresh one). Each episode is the one
+    :func:`drive_mixture_episode` drives for its spec alone, bit for bit."""
+    envs = list(envs) if envs is not None else [None] * len(specs)
+    if not len(learners) == len(envs) == len(specs):
+        raise DaggerError(f"drive_mixture_episodes takes one learner and env per spec ({len(specs)}), got "
+                          f"{len(learners)} and {len(envs)}")
+    seats, ends = [], []
+    for spec, learner, env in zip(specs, learners, envs):
+        seat, end = _mixture_seat(spec, learner, env, progress)
+        seats.append(seat)
+        ends.append(end)
+    drive_together(seats)
+    return [end() for end in ends]
+
+
+def _mixture_seat(spec: MixtureSpec, learner, env: OCDriveEnv | None, progress) -> tuple[Seat, object]:
+    """One episode of :func:`drive_mixture_episodes`, reset and ready: its seat of the driving
+    loop and ``end() -> Episode`` once it is driven."""
     if not 0.0 <= float(spec.beta) <= 1.0:
         raise DaggerError(f"beta={spec.beta!r} is out of range; give a probability in [0, 1]")
     env = env or make_mixture_env(spec)
@@ -192,9 +219,12 @@ def drive_mixture_episode(spec: MixtureSpec, learner, env: OCDriveEnv | None = N
                 if spec.takeover_s > 0 else None)
     hooks = ([takeover, share, recorder] if takeover is not None
              else [share, recorder, SeparateCollisions(env, observe=True)])
-    drive(env, learner, int(spec.frames) + FUTURE_FRAMES, obs, info, hooks)
-    attrs = episode_attrs(env, spec.env_id, spec.index, spec.seed, spec.frames, f"dagger-round-{spec.round}")
-    attrs.update({"round": int(spec.round), "beta": float(spec.beta)})
-    if takeover is not None:
-        attrs.update(takeover.summary())
-    return Episode(frames=recorder.finish(), attrs=attrs)
+
+    def end() -> Episode:
+        attrs = episode_attrs(env, spec.env_id, spec.index, spec.seed, spec.frames, f"dagger-round-{spec.round}")
+        attrs.update({"round": int(spec.round), "beta": float(spec.beta)})
+        if takeover is not None:
+            attrs.update(takeover.summary())
+        return Episode(frames=recorder.finish(), attrs=attrs)
+
+    return Seat(env, learner, int(spec.frames) + FUTURE_FRAMES, obs, info, hooks), end

@@ -235,6 +235,7 @@ def test_resume_after_killed_rounds_continues_at_that_round(round0, clean_run, t
         return real_drive(spec, *a, **k)
 
     monkeypatch.setattr(collection, "drive_mixture_episode", dies_in_round_1)
+    monkeypatch.setattr(collection, "EPISODES_TOGETHER", 1)      # one episode at a time: killed between shards
     with pytest.raises(KeyboardInterrupt):
         run_dagger(cfg, out, data=round0, **QUIET)
     doc = json.loads((out / "dagger.json").read_text())
