@@ -9,7 +9,8 @@ and lists every way they differ that is not a timing, a path or the command line
 * every dataset (a folder with a ``manifest.json`` and shards) the same arrays, byte for byte;
 * every model's weights (``model.safetensors``) the same bytes; a resume state the same tensors;
 * every CSV file the same but for its timing columns; any other file the same text (paths
-  written ``<root>``), a Markdown report but for its timing sections (:data:`TIMED_SECTIONS`).
+  written ``<root>``), a Markdown report but for its timing sections (:data:`TIMED_SECTIONS`)
+  and the commit it names.
 
 Figures, videos and HTML pages are only required to exist in both. ``python -m experiments.ray_cluster``
 and the Ray tests use it to hold the Ray backend to the local one.
@@ -20,6 +21,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import re
 from pathlib import Path
 
 UNEQUAL_KEYS = frozenset({
@@ -28,6 +30,7 @@ UNEQUAL_KEYS = frozenset({
     "stage_wall_s", "estimate_s", "time_s", "elapsed_s", "started", "finished", "last_run",
     "command",                             # names the backend flags and the output folder
     "workers",                             # how many processes or tasks in flight (the results do not depend on it)
+    "commit",                              # the checkout's commit a report names (others may commit meanwhile)
 })
 """JSON fields that say when, how long, or by which command line: left out of the comparison, as
 every field whose name ends in ``seconds`` or ``frames_per_s``."""
@@ -91,10 +94,13 @@ def _csv_rows(path: Path, roots: tuple[str, ...]) -> list[dict]:
     return [{k: _normalised(v, roots) for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
 
 
+_COMMIT = re.compile(r"\bCommit [0-9a-f]{7,40}(\+changes)?")
+
+
 def _untimed_markdown(text: str) -> str:
-    """``text`` without its :data:`TIMED_SECTIONS`."""
+    """``text`` without its :data:`TIMED_SECTIONS` and the commit it names."""
     out, skipping = [], None
-    for line in text.splitlines():
+    for line in _COMMIT.sub("Commit <commit>", text).splitlines():
         if skipping is not None and line.startswith("#") and len(line) - len(line.lstrip("#")) <= skipping:
             skipping = None
         if skipping is None and line.strip() in TIMED_SECTIONS:

@@ -107,6 +107,52 @@ def test_rerun_skips_finished_tasks(study, capsys):
     assert {k: v for k, v in after.items() if k != "report"} == {k: v for k, v in before.items() if k != "report"}
 
 
+RAY_TASKS = ("collect/urban-test", "evaluate/expert-gt", "evaluate/sparse-gt", "evaluate/sparse-drop1-gt",
+             "dagger/sparse")
+"""The tasks the Ray test does again: one of each kind whose work runs as Ray tasks (a collection,
+a reference driver's and a model's evaluation, the sparse model without its top box, a DAgger run)."""
+
+
+def test_on_ray_the_study_gives_the_local_results(study, tmp_path):
+    """``--backend ray`` (a local Ray instance of 2 CPUs) in a copy of the tiny study's work folder
+    whose :data:`RAY_TASKS` are deleted: the study does them again as Ray tasks and writes its
+    report, and both folders equal the local study's, byte for byte where the run is seeded (every
+    dataset's arrays, every model's weights), the rest but for timings, paths and command lines
+    (:func:`experiments.same_results.differences`). Training, selection and offline run on this
+    process on both backends; the full tiny study on Ray gave the same (docs/scale-out.md)."""
+    import shutil
+
+    ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'ocdrive[ray]')")
+    from experiments.same_results import differences
+    from experiments.study import DROP_MODEL, dagger_dir, data_dir, drop_agent
+    from ocdrive_agents import backends
+
+    work, out = study
+    rwork, rout = tmp_path / "work", tmp_path / "out"
+    shutil.copytree(work, rwork)
+    state = json.loads((rwork / "study.json").read_text())
+    redo = [data_dir(rwork, "urban-test"), eval_dir(rwork, "expert", "gt"), eval_dir(rwork, "sparse", "gt"),
+            eval_dir(rwork, drop_agent(DROP_MODEL, 1), "gt"), dagger_dir(rwork, "sparse")]
+    for key, folder in zip(RAY_TASKS, redo):
+        del state["tasks"][key]
+        shutil.rmtree(folder)
+    (rwork / "study.json").write_text(json.dumps(state))
+    before = len(backends.placements())
+    try:
+        rc = paper.main(["--scale", "tiny", "--work", str(rwork), "--out", str(rout), "--workers", "2",
+                         "--backend", "ray", "-q"])
+    finally:
+        ray.shutdown()
+    assert rc == 0
+    assert all(json.loads((rwork / "study.json").read_text())["tasks"][k]["done"] for k in RAY_TASKS)
+    ran = {p.task.rsplit(".", 1)[0] for p in backends.placements()[before:]}
+    assert ran == {"ocdrive_agents.data.collect", "ocdrive_agents.evaluation.rollout",
+                   "ocdrive_agents.dagger.collection"}              # collection, rollouts, DAgger shards
+    # the copied files name the local work folder, the redone ones the copy
+    assert differences(work, rwork, also=((work, work),)) == []
+    assert differences(out, rout, also=((work, rwork), (work, work))) == []
+
+
 def test_study_with_other_settings_is_refused(study, capsys):
     work, out = study
     rc = paper.main(["--scale", "tiny", "--work", str(work), "--out", str(out), "--seed", "3"])
@@ -131,10 +177,11 @@ def test_bad_input_is_one_line(args, needle, tmp_path, capsys):
 def test_runs_are_named_scene_model_boxes(tmp_path):
     study = Study(SCALES["tiny"], tmp_path / "w", tmp_path / "o", workers=1, device="cpu")
     train = [t.key for t in study.tasks() if t.stage == "train"]
-    want = [f"train/{run_name(s, m, b)}" for s in SCENES for b in RECORDED_BOX_STREAMS for m in MODEL_NAMES]
+    want = [f"train/{run_name(s, m, b)}" for s in SCENES for b in RECORDED_BOX_STREAMS for m in MODEL_NAMES
+            if b == "gt" or m not in OBJECT_AGNOSTIC]          # the pixels-only models: once, on GT
     # the further training seeds: the town models on GT boxes
     want += [f"train/{run_name('urban', m, 'gt')}-seed{k}" for k in range(1, SCALES["tiny"].seeds) for m in MODEL_NAMES]
-    assert train == want and len(set(train)) == 2 * 2 * 6 + 6 * (SCALES["tiny"].seeds - 1)
+    assert train == want and len(set(train)) == 2 * (6 + 4) + 6 * (SCALES["tiny"].seeds - 1)
     assert run_dir(tmp_path, "urban", "sparse", "noisy") == tmp_path / "runs" / "urban-sparse-noisy"
     assert run_dir(tmp_path, "urban", "sparse", "gt", 2) == tmp_path / "runs" / "urban-sparse-gt-seed2"
     assert eval_dir(tmp_path, "expert", "gt") == tmp_path / "eval" / "expert-gt"
