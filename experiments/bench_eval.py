@@ -16,8 +16,9 @@ reset included: what a worker spends on a rollout), its ratio to ``before``'s me
 of the ratios within each round (the two ways timed side by side), and whether its records are
 those of ``batch 1`` (they must be: the same bits for any batch). ``--profile`` first prints
 where a frame's time goes (env step: world and camera; the policy's forward pass; the expert's
-take-overs; the protocol's hooks), before, one rollout at a time and batched. ``--json PATH`` writes the
-figures.
+take-overs; the protocol's hooks), before, one rollout at a time and batched. ``--invariance``
+instead measures whether the models' forward pass is batch-invariant on this CPU (what the
+batching's exactness rests on). ``--json PATH`` writes the figures.
 """
 
 from __future__ import annotations
@@ -131,6 +132,75 @@ def profile(model, starts, protocol) -> dict:
     return out
 
 
+def _frames(n_per_start: int = 36) -> list[dict]:
+    """Observations of the town as the shipped models see them (96 x 160, GT boxes): the expert
+    driving four held-out starts."""
+    from ocdrive_env.envs import OCDriveEnv
+    from ocdrive_env.expert import Expert
+
+    out = []
+    for i in range(4):
+        env = OCDriveEnv(scene="urban", location=f"test-{i}", boxes="gt", action_mode="continuous")
+        obs, _ = env.reset(seed=7 + i)
+        expert = Expert()
+        expert.reset(env, seed=7 + i)
+        for _ in range(n_per_start):
+            obs, *_ = env.step(np.asarray(expert.act(obs, env), np.float32))
+            out.append({k: np.array(v) for k, v in obs.items()})
+        env.close()
+    return out
+
+
+def invariance(rows: tuple[int, ...] = (2, 4, 8, 16), trials: int = 3, seed: int = 0) -> dict:
+    """Is a forward pass batch-invariant, per shipped town model? ``batch 1 vs 8``: frames whose
+    logits alone (the pass of before) are not ``torch.equal`` to theirs in a batch of 8 (the
+    gathering head). ``rows R``: at the fixed shape of R rows (the fixed-shape head, what
+    ``PolicyDriver`` runs), frames whose row differs between slot 0 beside zero padding and a
+    random slot beside random other frames (``trials`` each)."""
+    import copy
+
+    import torch
+
+    from ocdrive_agents.drivers import load_agent
+    from ocdrive_agents.names import MODEL_NAMES
+
+    frames, rng = _frames(), np.random.default_rng(seed)
+    zero = {k: np.zeros_like(v) for k, v in frames[0].items()}
+    out: dict = {"frames": len(frames)}
+    for name in MODEL_NAMES:
+        driver = load_agent(name, None, "urban", "gt")
+        m, row = driver.model, {}
+        gather = copy.copy(m.head)
+        gather.fixed_shape = False
+
+        def logits(obs, head, n):
+            image, boxes, mask, speed, command = driver._inputs(obs, n)
+            x, _ = m.encode(image, torch.from_numpy(boxes), torch.from_numpy(mask), speed, head=head, command=command)
+            return m.action_logits(x, command)
+
+        with torch.no_grad():
+            differ, worst = 0, 0.0
+            for lo in range(0, len(frames) - 7, 8):
+                big = logits(frames[lo:lo + 8], gather, 8)
+                for j in range(8):
+                    one = logits(frames[lo + j:lo + j + 1], gather, 1)[0]
+                    if not torch.equal(one, big[j]):
+                        differ, worst = differ + 1, max(worst, float((one - big[j]).abs().max()))
+            row["batch 1 vs 8"] = {"differ": differ, "of": len(frames) // 8 * 8, "max_abs": worst}
+            for r in rows:
+                bad = n = 0
+                for f in frames[::5]:
+                    ref = logits([f] + [zero] * (r - 1), driver.head, r)[0]
+                    for _ in range(trials):
+                        j = int(rng.integers(r))
+                        batch = [frames[int(i)] for i in rng.integers(len(frames), size=r)]
+                        batch[j] = f
+                        n, bad = n + 1, bad + (not torch.equal(logits(batch, driver.head, r)[j], ref))
+                row[f"rows {r}"] = {"differ": bad, "of": n}
+        out[name] = row
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = Parser(prog="python -m experiments.bench_eval", description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", default="sparse", help="shipped town model (default sparse)")
@@ -139,6 +209,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=positive_int, default=5, help="rounds; medians over them (default 5)")
     ap.add_argument("--batches", default="4,8", help="batch sizes to time besides 1 (default 4,8)")
     ap.add_argument("--profile", action="store_true", help="first print where a frame's time goes")
+    ap.add_argument("--invariance", action="store_true",
+                    help="only measure whether the shipped models' forward pass is batch-invariant (batch 1 vs 8; "
+                         "at fixed shapes of 2, 4, 8, 16 rows, across slots and neighbours) and stop")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = ap.parse_args(argv)
 
@@ -148,6 +221,17 @@ def main(argv: list[str] | None = None) -> int:
     from ocdrive_agents.evaluation.protocol import Protocol
 
     torch.set_num_threads(1)
+    if args.invariance:
+        doc = invariance()
+        print(f"frames whose logits differ (torch.equal), of {doc['frames']} town frames, one thread:")
+        for name, row in doc.items():
+            if name != "frames":
+                print(f"  {name:16s} " + "  ".join(f"{k}: {v['differ']}/{v['of']}" for k, v in row.items())
+                      + f"  (batch 1 vs 8 by up to {row['batch 1 vs 8']['max_abs']:.1e})")
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(doc, indent=1))
+        return 0
     model = load_agent(args.model, None, "urban", "gt").model
     protocol, starts = Protocol(rollouts=1, minutes=args.minutes), _starts(args.starts)
     doc: dict = {"model": f"urban-{args.model}-gt (shipped)", "starts": args.starts, "minutes": args.minutes,
