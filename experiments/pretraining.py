@@ -1,5 +1,12 @@
-"""The offline study with and without the pretrained backbone, paired frame by frame:
-``python -m experiments.pretraining --data DIR --scratch OFFLINE_A --pretrained OFFLINE_B --md table.md``.
+"""What the pretrained backbone changes, paired: ``python -m experiments.pretraining {offline,closed-loop}``.
+
+``closed-loop --scratch EVAL [EVAL ...] --pretrained EVAL [EVAL ...]``: rollout folders
+(``python -m ocdrive_agents.rollout --out``) of one model trained from scratch and from the
+pretrained backbone, one per training seed in the same order, all driven on the same starts: the
+difference of interventions per 100 m pretrained - scratch pooled over the seeds, with the study's
+two-level bootstrap over starts and training seeds (:func:`experiments.paired.paired_rate`).
+
+``offline --data DIR --scratch OFFLINE_A --pretrained OFFLINE_B --md table.md``:
 
 ``OFFLINE_A`` and ``OFFLINE_B`` are two ``python -m ocdrive_agents.offline`` folders of the same
 data, fractions and seed, one with ``--backbone-init scratch`` and one with ``pretrained``. The
@@ -108,19 +115,58 @@ def table(doc: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+class _Evaluation:
+    """What :func:`experiments.paired.paired_rate` reads of an evaluation: its rollout records."""
+
+    def __init__(self, folder: Path) -> None:
+        try:
+            self.rollouts = json.loads((Path(folder) / "metrics.json").read_text())["rollouts"]
+        except (OSError, ValueError, KeyError):
+            raise UsageError(f"{folder} holds no readable metrics.json; give folders of python -m "
+                             "ocdrive_agents.rollout") from None
+
+
+def closed_loop(scratch: list[Path], pretrained: list[Path], scene: str) -> dict:
+    """Pretrained minus scratch, interventions per 100 m, pooled over the training seeds given."""
+    from experiments.paired import paired_rate
+
+    if len(scratch) != len(pretrained):
+        raise UsageError(f"give one scratch and one pretrained evaluation per training seed "
+                         f"({len(scratch)} and {len(pretrained)} given)")
+    d = paired_rate({"m": [_Evaluation(f) for f in pretrained]}, {"m": [_Evaluation(f) for f in scratch]}, scene)
+    if d is None:
+        raise UsageError("the evaluations share no start; evaluate them on the same locations, rollouts and seed")
+    return d
+
+
 def build_parser() -> Parser:
-    ap = Parser(prog="python -m experiments.pretraining", description=__doc__.split("\n\n")[0])
+    root = Parser(prog="python -m experiments.pretraining", description=__doc__.split("\n\n")[0])
+    console.add_verbosity(root)
+    sub = root.add_subparsers(dest="what", required=True)
+    cl = sub.add_parser("closed-loop", help="rollouts of scratch and pretrained models, pooled over training seeds")
+    cl.add_argument("--scratch", type=Path, nargs="+", required=True, metavar="EVAL")
+    cl.add_argument("--pretrained", type=Path, nargs="+", required=True, metavar="EVAL")
+    cl.add_argument("--scene", default="urban", choices=("urban", "highway"))
+    cl.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    ap = sub.add_parser("offline", help="the offline study's two arms on the same test frames")
     ap.add_argument("--data", type=Path, required=True, help="the offline studies' --data")
     ap.add_argument("--test-data", type=Path, default=None, help="the offline studies' --test-data, if any")
     ap.add_argument("--scratch", type=Path, required=True, help="the --backbone-init scratch study's --out")
     ap.add_argument("--pretrained", type=Path, required=True, help="the --backbone-init pretrained study's --out")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     ap.add_argument("--md", type=Path, default=None, help="also write the table here")
-    console.add_verbosity(ap)
-    return ap
+    return root
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.what == "closed-loop":
+        d = closed_loop(args.scratch, args.pretrained, args.scene)
+        print(f"{args.scene}: pretrained - scratch {d['mean']:+.2f} [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}] "
+              f"interventions per 100 m ({d['b']:.2f} -> {d['a']:.2f}; {d['starts']} starts, "
+              f"{d['seeds'][0]} training seed(s) a side)")
+        if args.json:
+            write_json(args.json, d, indent=1)
+        return 0
     doc = compare(args.data, args.scratch, args.pretrained, args.test_data)
     text = table(doc)
     print(text)
