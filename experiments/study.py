@@ -48,7 +48,9 @@ MAX_DROP = 32
 
 
 MIN_CLAIM_MINUTES = 5.0
-"""The shortest rollout of a scale that reports the paper's claims (minutes)."""
+"""The rollout of a scale that reports the paper's claims (minutes): the main job's
+(:data:`ocdrive_agents.evaluation.protocol.STANDARD`, a test checks they agree), longer than both
+stuck clocks."""
 
 
 class StudyError(OCDriveError):

@@ -121,6 +121,11 @@ class Protocol:
 
 
 PAPER = Protocol(rollouts=10, minutes=10.0)
+STANDARD = Protocol(rollouts=2, minutes=5.0)
+"""The main job's protocol (``python -m ocdrive_agents.rollout`` without ``--protocol paper``) and
+that of the study's scales that report claims: rollouts of 5 minutes, longer than both stuck
+clocks (``stuck_s``, and ``hard_stuck_s`` while something holds the car), so a car that stands for
+ever is counted."""
 
 
 class RolloutLog(Hooks):

@@ -51,8 +51,8 @@ from ocdrive_env.spec import FRAME_HZ, frames_for
 from ocdrive_agents import backends, console, workers as worker_pool
 from ocdrive_agents.cli import Parser, UsageError, bounded_int, number, relocated, run_main, seed as seed_arg
 from ocdrive_agents.drivers import PolicyDriver, camera_size, checkpoint_path, execution, load_agent, weights_sha256
-from ocdrive_agents.evaluation.protocol import (MAX_MINUTES, MAX_ROLLOUTS, MIN_MINUTES, PAPER, Protocol, aggregate,
-                                                format_stat, protocol_dict, rollout_protocol, run_rollouts)
+from ocdrive_agents.evaluation.protocol import (MAX_MINUTES, MAX_ROLLOUTS, MIN_MINUTES, PAPER, STANDARD, Protocol,
+                                                aggregate, format_stat, protocol_dict, rollout_protocol, run_rollouts)
 from ocdrive_agents.evaluation.records import agent_record, rollout_file, seal, survey
 from ocdrive_agents.evaluation.video import H264Writer
 from ocdrive_agents.files import atomic_write, lock_directory, unlock_directory, write_json
@@ -483,12 +483,12 @@ def _parser() -> Parser:
                          "comma-separated (default: test)")
     ap.add_argument("--boxes", default="gt", choices=BOX_STREAMS, help="box stream the agent sees (default: gt)")
     ap.add_argument("--rollouts", type=bounded_int(1, MAX_ROLLOUTS), default=None,
-                    help=f"rollouts per location, at most {MAX_ROLLOUTS} (default: 3; paper protocol 10)")
+                    help=f"rollouts per location, at most {MAX_ROLLOUTS} (default: {STANDARD.rollouts}; paper protocol 10)")
     ap.add_argument("--minutes", type=number(MIN_MINUTES, MAX_MINUTES, "minutes"), default=None,
                     help=f"simulated minutes per rollout, from one frame ({MIN_MINUTES:.6f}) to {MAX_MINUTES:g} "
-                         "(default: 2; paper 10)")
+                         f"(default: {STANDARD.minutes:g}; paper 10)")
     ap.add_argument("--protocol", choices=("default", "paper"), default="default",
-                    help="paper: 10 rollouts x 10 minutes per location (default: 3 x 2)")
+                    help=f"paper: 10 rollouts x 10 minutes per location (default: {STANDARD.rollouts} x {STANDARD.minutes:g})")
     ap.add_argument("--seed", type=seed_arg, default=0, help="seed of the rollouts (default: 0)")
     ap.add_argument("--workers", type=bounded_int(1, MAX_WORKERS), default=min(os.cpu_count() or 1, MAX_WORKERS),
                     help=f"parallel worker processes, at most {MAX_WORKERS} (default: {os.cpu_count() or 1})")
@@ -529,7 +529,7 @@ def _interrupted(args) -> str:
 def _settings(args) -> tuple[str, Protocol, list[tuple[str, str]]]:
     """The agent, protocol and locations the flags ask for; a bad one is a :class:`UsageError`."""
     model = _agent(args)
-    base = PAPER if args.protocol == "paper" else Protocol()
+    base = PAPER if args.protocol == "paper" else STANDARD
     try:
         protocol = Protocol(rollouts=args.rollouts if args.rollouts is not None else base.rollouts,
                             minutes=args.minutes if args.minutes is not None else base.minutes)

@@ -17,3 +17,13 @@ def test_progress_is_the_share_of_the_experts_distance_on_the_shared_starts():
     assert progress_share(expert, expert, "urban") == 1.0
     assert progress_share(stands, expert, "highway") is None        # no shared start there
     assert progress_share(stands, Ev({(0, 0): 0.0}), "urban") is None
+
+
+def test_the_main_job_and_the_claim_scales_drive_one_protocol():
+    from experiments.study import MIN_CLAIM_MINUTES, SCALES
+    from ocdrive_agents.evaluation.protocol import STANDARD
+
+    assert STANDARD.minutes == MIN_CLAIM_MINUTES and STANDARD.minutes * 60 > STANDARD.hard_stuck_s
+    assert (SCALES["medium"].rollouts, SCALES["medium"].minutes) == (STANDARD.rollouts, STANDARD.minutes)
+    assert all(s.minutes >= MIN_CLAIM_MINUTES and s.dagger_eval_minutes >= MIN_CLAIM_MINUTES
+               for name, s in SCALES.items() if name != "tiny")
