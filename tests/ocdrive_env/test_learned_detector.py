@@ -38,3 +38,4 @@ def test_the_other_streams_do_not_load_torch():
     code = ("import sys, gymnasium as gym, ocdrive_env; e = gym.make('OCDrive-Urban-v0', boxes='noisy'); "
             "e.reset(seed=0); e.step(4); e.unwrapped.box_streams(); assert 'torch' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
