@@ -16,10 +16,18 @@ import numpy as np
 N_BOOT = 2000
 
 
+def start_key(r: dict) -> str:
+    """A rollout record's start, ``"<location>#<rollout>"``, and its length where the record says
+    it (``"urban/test-0#1@5min"``): rollouts of another length from the same start (another
+    protocol) are other starts, so they are never paired."""
+    key = f"{r['location']}#{r.get('rollout', 0)}"
+    return key if r.get("minutes") is None else f"{key}@{r['minutes']:g}min"
+
+
 def start_table(rollouts: list[dict], scene: str | None = None) -> dict[str, list[float]]:
-    """``{"<location>#<rollout>": [interventions, metres]}`` of rollout records (of ``scene`` only
-    when given)."""
-    return {f"{r['location']}#{r.get('rollout', 0)}": [float(sum(r["interventions"].values())), float(r["distance_m"])]
+    """``{start: [interventions, metres]}`` of rollout records (of ``scene`` only when given),
+    keyed by :func:`start_key`."""
+    return {start_key(r): [float(sum(r["interventions"].values())), float(r["distance_m"])]
             for r in rollouts if scene is None or r["scene"] == scene}
 
 
@@ -49,4 +57,4 @@ def paired_difference(a: dict[str, list[float]], b: dict[str, list[float]], n_bo
             "starts": len(common)}
 
 
-__all__ = ["start_table", "paired_difference"]
+__all__ = ["start_key", "start_table", "paired_difference"]

@@ -60,6 +60,9 @@ def test_paired_difference_needs_shared_starts_and_metres():
     rolls = [{"location": "urban/test-0", "rollout": 1, "scene": "urban", "interventions": {"stuck": 2, "offroad": 1},
               "distance_m": 12.5}]
     assert start_table(rolls) == {"urban/test-0#1": [3.0, 12.5]} and start_table(rolls, "highway") == {}
+    two, five = ([{**rolls[0], "minutes": m}] for m in (2.0, 5.0))      # one start, two protocols: never paired
+    assert list(start_table(five)) == ["urban/test-0#1@5min"]
+    assert paired_difference(start_table(two), start_table(five)) is None
     assert np.isfinite(d["ci_low"]) and np.isfinite(d["ci_high"])
 
 
