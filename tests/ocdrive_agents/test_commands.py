@@ -21,7 +21,7 @@ MODULES = {"ocdrive-collect": "ocdrive_agents.collect", "ocdrive-train": "ocdriv
            "ocdrive-offline": "ocdrive_agents.offline", "ocdrive-selection": "ocdrive_agents.selection",
            "ocdrive-dagger": "ocdrive_agents.dagger.cli", "ocdrive-export": "ocdrive_agents.export",
            "ocdrive-export-policy": "ocdrive_agents.export_policy", "ocdrive-paper": "experiments.paper",
-           "ocdrive-train-detector": "ocdrive_agents.train_detector"}
+           "ocdrive-train-detector": "ocdrive_agents.train_detector", "ocdrive-pretrain": "ocdrive_agents.pretrain.cli"}
 
 
 def _target(spec: str):
