@@ -107,10 +107,10 @@ def test_rerun_skips_finished_tasks(study, capsys):
     assert {k: v for k, v in after.items() if k != "report"} == {k: v for k, v in before.items() if k != "report"}
 
 
-RAY_TASKS = ("collect/urban-test", "evaluate/expert-gt", "evaluate/sparse-gt", "evaluate/sparse-drop1-gt",
-             "dagger/sparse")
+RAY_TASKS = ("collect/urban-test", "evaluate/sparse-gt", "dagger/sparse")
 """The tasks the Ray test does again: one of each kind whose work runs as Ray tasks (a collection,
-a reference driver's and a model's evaluation, the sparse model without its top box, a DAgger run)."""
+a model's evaluation, a DAgger run; the reference drivers' and the counterfactual's evaluations are
+the same Ray task function as the model's)."""
 
 
 def test_on_ray_the_study_gives_the_local_results(study, tmp_path):
@@ -124,15 +124,14 @@ def test_on_ray_the_study_gives_the_local_results(study, tmp_path):
 
     ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'ocdrive[ray]')")
     from experiments.same_results import differences
-    from experiments.study import DROP_MODEL, dagger_dir, data_dir, drop_agent
+    from experiments.study import dagger_dir, data_dir
     from ocdrive_agents import backends
 
     work, out = study
     rwork, rout = tmp_path / "work", tmp_path / "out"
     shutil.copytree(work, rwork)
     state = json.loads((rwork / "study.json").read_text())
-    redo = [data_dir(rwork, "urban-test"), eval_dir(rwork, "expert", "gt"), eval_dir(rwork, "sparse", "gt"),
-            eval_dir(rwork, drop_agent(DROP_MODEL, 1), "gt"), dagger_dir(rwork, "sparse")]
+    redo = [data_dir(rwork, "urban-test"), eval_dir(rwork, "sparse", "gt"), dagger_dir(rwork, "sparse")]
     for key, folder in zip(RAY_TASKS, redo):
         del state["tasks"][key]
         shutil.rmtree(folder)
