@@ -500,8 +500,11 @@ def test_the_same_weights_give_the_same_checkpoint_bytes_in_any_process(tmp_path
 
     script = ("import sys, torch\nfrom ocdrive_agents.policies import build_model, save_checkpoint\n"
               "torch.manual_seed(0)\nsave_checkpoint(sys.argv[1], build_model('sparse'), extra={'a': 1})\n")
-    digests = set()
-    for k in range(4):
-        subprocess.run([sys.executable, "-c", script, str(tmp_path / f"c{k}")], check=True, timeout=120)
-        digests.add(hashlib.sha256((tmp_path / f"c{k}" / "model.safetensors").read_bytes()).hexdigest())
+    import os
+
+    seeds = ("0", "1", "2", "3")             # four hash randomisations for certain, run side by side
+    procs = [subprocess.Popen([sys.executable, "-c", script, str(tmp_path / f"c{k}")],
+                              env={**os.environ, "PYTHONHASHSEED": k, "OMP_NUM_THREADS": "1"}) for k in seeds]
+    assert [p.wait(timeout=120) for p in procs] == [0] * len(seeds)
+    digests = {hashlib.sha256((tmp_path / f"c{k}" / "model.safetensors").read_bytes()).hexdigest() for k in seeds}
     assert len(digests) == 1
