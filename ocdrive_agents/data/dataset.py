@@ -321,7 +321,11 @@ class Dataset:
         fields = tuple(fields)
         unknown = [f for f in fields if f not in self.field_info]
         if unknown:
-            raise DatasetError(f"fields {unknown} are not in the dataset; choose from {sorted(self.field_info)}")
+            hint = ""
+            if any(f.startswith("detector_") for f in unknown):
+                hint = (f"; the learned detector's boxes are added by python -m ocdrive_agents.perception.label "
+                        f"--data {self.directory}")
+            raise DatasetError(f"fields {unknown} are not in the dataset; choose from {sorted(self.field_info)}{hint}")
         if not fields:
             raise DatasetError("fields is empty; name at least one field")
         return fields

@@ -203,6 +203,12 @@ def test_field_subset(dataset_dir):
     assert set(small[5]) == {"label"} and small[5]["label"] == ds[5]["label"]
     with pytest.raises(DatasetError, match="not in the dataset"):
         open_dataset(dataset_dir, fields=["lidar"])
+    with pytest.raises(DatasetError, match="not in the dataset") as err:
+        open_dataset(dataset_dir, fields=["lidar"])
+    assert "perception.label" not in str(err.value)
+    with pytest.raises(DatasetError, match=r"added by python -m ocdrive_agents\.perception\.label --data ") as err:
+        open_dataset(dataset_dir, fields=["label", "detector_boxes"])   # a dataset the detector never labelled
+    assert "\n" not in str(err.value)
 
 
 def test_dataset_survives_pickle_and_dataloader_workers(episodes, dataset_dir):
