@@ -110,7 +110,8 @@ def _untimed_markdown(text: str) -> str:
     return "\n".join(out)
 
 
-def _arrays(folder: Path) -> dict[str, bytes]:
+def dataset_arrays(folder: Path) -> dict[str, bytes]:
+    """Every field of the dataset in ``folder``, all frames, as bytes (compare two byte for byte)."""
     import numpy as np
 
     from ocdrive_agents.data.dataset import open_dataset
@@ -149,7 +150,7 @@ def differences(first: Path, second: Path, limit: int = 20, also: tuple[tuple[Pa
             _json_diff(_normalised(json.loads(pa.read_text()), ra), _normalised(json.loads(pb.read_text()), rb),
                        name, out)
             if pa.name == "manifest.json" and any(pa.parent.glob("*.h5")):
-                got, want = _arrays(pa.parent), _arrays(pb.parent)
+                got, want = dataset_arrays(pa.parent), dataset_arrays(pb.parent)
                 out += [f"{pa.parent.relative_to(first)}: column {k} differs" for k in sorted(want)
                         if got.get(k) != want[k]]
         elif name.endswith(".safetensors"):
@@ -172,4 +173,4 @@ def differences(first: Path, second: Path, limit: int = 20, also: tuple[tuple[Pa
     return out[:limit]
 
 
-__all__ = ["UNEQUAL_KEYS", "differences"]
+__all__ = ["UNEQUAL_KEYS", "differences", "dataset_arrays"]

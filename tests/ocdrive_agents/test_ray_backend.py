@@ -9,14 +9,14 @@ import shutil
 import socket
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'ocdrive[ray]')")
 
+from experiments.same_results import dataset_arrays  # noqa: E402
 from ocdrive_agents import backends  # noqa: E402
 from ocdrive_agents.data.collect import main as collect_main  # noqa: E402
-from ocdrive_agents.data.dataset import MANIFEST_NAME, open_dataset  # noqa: E402
+from ocdrive_agents.data.dataset import MANIFEST_NAME  # noqa: E402
 from ocdrive_agents.evaluation.records import TIMING_KEYS  # noqa: E402
 from ocdrive_agents.evaluation.rollout import main as rollout_main  # noqa: E402
 
@@ -36,12 +36,6 @@ def local_ray():
     ray.shutdown()
 
 
-def arrays(directory: Path) -> dict[str, bytes]:
-    ds = open_dataset(directory)
-    try:
-        return {k: np.ascontiguousarray(v).tobytes() for k, v in ds.get(np.arange(len(ds))).items()}
-    finally:
-        ds.close()
 
 
 def manifest(directory: Path) -> dict:
@@ -72,7 +66,7 @@ def test_ray_collection_equals_the_local_one(local_collection, tmp_path, extra):
     assert collect_main([*TINY, *RAY, *extra, "--out", str(out)]) == 0
     assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in local_collection.iterdir())
     assert manifest(out) == manifest(local_collection)
-    got, want = arrays(out), arrays(local_collection)
+    got, want = dataset_arrays(out), dataset_arrays(local_collection)
     assert got.keys() == want.keys() and all(got[k] == want[k] for k in want)
 
 
@@ -84,7 +78,7 @@ def test_ray_resumes_a_partial_collection_to_the_same_data(local_collection, tmp
     (out / "shard-00002.h5.tmp").write_bytes(b"half a write")
     assert collect_main([*TINY, *RAY, "--resume", "--out", str(out)]) == 0
     assert manifest(out) == manifest(local_collection)
-    got, want = arrays(out), arrays(local_collection)
+    got, want = dataset_arrays(out), dataset_arrays(local_collection)
     assert all(got[k] == want[k] for k in want)
     assert not list(out.glob("*.tmp"))
 
