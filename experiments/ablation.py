@@ -35,7 +35,7 @@ from ocdrive_env.spec import SCENE_ENV_IDS, SCENES
 from ocdrive_agents.training.config import recipe
 
 LEVER_OFF: dict[str, dict] = {
-    "command": {"command": "none"},
+    "command": {"command_mode": "none"},
     "speed": {"use_speed": False, "speed_loss": 0.0},
     "speed loss": {"speed_loss": 0.0},
     "soft lateral": {"soft_lateral": False},
@@ -44,7 +44,7 @@ LEVER_OFF: dict[str, dict] = {
 """What turns each lever of the ``drive`` recipe off."""
 
 LEVER_ON: dict[str, dict] = {
-    "command": {"command": "branch"},
+    "command": {"command_mode": "branch"},
     "speed": {"use_speed": True, "speed_loss": 0.5},
     "soft lateral": {"soft_lateral": True},
     "layout": {"layout": (3, 5)},
@@ -93,9 +93,16 @@ def with_execution(run: Path, lateral: str, out: Path) -> Path:
     return executed_copy(run, out, extra={"executed_as": lateral}, lateral=lateral)
 
 
+FOLDER_NAMES: dict[str, str] = {"command_mode": "command"}
+"""Levers renamed since the run folders were first named: their digest keeps the old name, so a
+``--work`` folder made before the rename still holds (and resumes) its runs."""
+
+
 def trained_folder(work: Path, scene: str, model: str, levers: dict) -> Path:
-    """Where the model of ``levers`` is trained: named by a digest of its training levers."""
-    key = json.dumps({k: list(v) if isinstance(v, tuple) else v for k, v in sorted(training_levers(levers).items())})
+    """Where the model of ``levers`` is trained: named by a digest of its training levers (under
+    the names of :data:`FOLDER_NAMES`)."""
+    named = {FOLDER_NAMES.get(k, k): v for k, v in training_levers(levers).items()}
+    key = json.dumps({k: list(v) if isinstance(v, tuple) else v for k, v in sorted(named.items())})
     return work / "runs" / f"{scene}-{model}-{hashlib.sha256(key.encode()).hexdigest()[:10]}"
 
 

@@ -315,7 +315,7 @@ def bench_train(data: Path | None, epochs: int = 2, recipe: str = "paper") -> di
     out["recipe"] = recipe
     tr, _, _ = select_frames(ds, cfg0)
     store = InMemoryFrames(ds, tr[:128 * 16], "gt", extra=cfg0.extra_fields())
-    tensors = [batch_tensors(b, "gt", command=cfg0.command != "none", soft=cfg0.soft_lateral)
+    tensors = [batch_tensors(b, "gt", command=cfg0.command_mode != "none", soft=cfg0.soft_lateral)
                for b in store.batches(np.arange(store.n), 128)]
     for name in MODEL_NAMES:
         cfg = TrainConfig(model=name, epochs=epochs, **levers)

@@ -8,7 +8,9 @@ directory is incomplete, corrupt, or holds another model, when ``model.safetenso
 match the checksum its ``config.json`` records (a damaged file, or weights and config of two
 different saves), or when a weight is NaN or infinite (a model that cannot drive). A checkpoint
 saved before checksums were recorded has none in its ``config.json``: it gets every check but
-the checksum.
+the checksum. A ``config.json`` written before a config field was renamed (``command``, now
+``command_mode``: :data:`~ocdrive_agents.policies.config.RENAMED`) reads under the new name, in the
+model's config and in the run's ``extra["train"]``; the shipped checkpoints are such files.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from typing import Any, Mapping
 import torch
 
 from ocdrive_agents.files import atomic_write, atomic_write_text
-from ocdrive_agents.policies.config import CheckpointError, ModelConfig, ModelError
+from ocdrive_agents.policies.config import CheckpointError, ModelConfig, ModelError, renamed_keys
 from ocdrive_agents.policies.policy import OCDrivePolicy
 
 WEIGHTS_FILE = "model.safetensors"
@@ -109,7 +111,10 @@ def _read_config(directory: Path) -> tuple[ModelConfig, dict[str, Any], str | No
         raise CheckpointError(f"{str(path)!r} has a {CHECKSUM_KEY} that is not a SHA-256 ({checksum!r}); "
                               "the file is damaged")
     extra = doc.get("extra") or {}
-    return config, dict(extra) if isinstance(extra, dict) else {"extra": extra}, checksum
+    extra = dict(extra) if isinstance(extra, dict) else {"extra": extra}
+    if isinstance(extra.get("train"), dict):        # the run's TrainConfig, under today's names
+        extra["train"] = renamed_keys(extra["train"])
+    return config, extra, checksum
 
 
 def read_checkpoint_weights(directory: str | os.PathLike,

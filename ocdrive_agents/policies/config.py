@@ -4,8 +4,10 @@ errors of the policy family."""
 from __future__ import annotations
 
 import dataclasses
+import functools
+import warnings
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from ocdrive_env.control import LATERAL_MODES
 from ocdrive_env.errors import OCDriveError
@@ -19,7 +21,7 @@ SPEED_SCALE_MPS = 10.0
 
 
 COMMAND_MODES: tuple[str, ...] = ("none", "branch", "input")
-"""How a model takes the route command (``ModelConfig.command``): ``none`` (the paper: it does not),
+"""How a model takes the route command (``ModelConfig.command_mode``): ``none`` (the paper: it does not),
 ``branch`` (one action head per command, the command picks one: conditional imitation learning's
 branched network, Codevilla et al. 2018) or ``input`` (a one-hot of the command appended to the
 final layer's input)."""
@@ -39,6 +41,60 @@ class CheckpointError(ModelError):
     """A checkpoint directory that cannot be loaded: missing, corrupt, or holding another model."""
 
 
+RENAMED: dict[str, str] = {"command": "command_mode"}
+"""Config fields renamed since: old name -> new name. A recorded dict (a checkpoint's ``config.json``,
+a ``train.json``, an exported file's metadata) with the old key reads as the new one
+(:func:`renamed_keys`); the old Python keyword still works, with a :class:`DeprecationWarning`
+(:func:`accepts_renamed`). ``command`` meant the command *mode*, which the route command (the
+observation's ``command``) and the shell command line recorded in manifests did not."""
+
+
+def renamed_keys(data: Mapping[str, Any], warn: bool = False, stacklevel: int = 3) -> dict[str, Any]:
+    """``data`` with each old key of :data:`RENAMED` under its new name (a dict given both is an
+    error: :class:`ModelError`); ``warn``: a :class:`DeprecationWarning` per old key (a caller's
+    keyword, not a file read)."""
+    out = dict(data)
+    for old, new in RENAMED.items():
+        if old not in out:
+            continue
+        if new in out:
+            raise ModelError(f"{old!r} is the old name of {new!r}; give {new!r} alone")
+        if warn:
+            warnings.warn(f"{old}= is deprecated: it is {new}= now", DeprecationWarning, stacklevel=stacklevel)
+        out[new] = out.pop(old)
+    return out
+
+
+def accepts_renamed(cls: type) -> type:
+    """A dataclass whose ``__init__`` also takes the old keywords of :data:`RENAMED`, and whose
+    old attribute names still read (both deprecated, with a :class:`DeprecationWarning`); the
+    fields and the generated ``__init__`` are untouched."""
+    init: Callable[..., None] = cls.__init__
+
+    @functools.wraps(init)
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        if not RENAMED.keys().isdisjoint(kwargs):
+            try:
+                kwargs = renamed_keys(kwargs, warn=True)
+            except ModelError as exc:
+                raise TypeError(f"{cls.__name__}(): {exc}") from None
+        init(self, *args, **kwargs)
+
+    cls.__init__ = __init__
+    for old, new in RENAMED.items():
+        setattr(cls, old, property(_old_attribute(old, new), doc=f"deprecated: the old name of ``{new}``"))
+    return cls
+
+
+def _old_attribute(old: str, new: str) -> Callable[[Any], Any]:
+    def get(self: Any) -> Any:
+        warnings.warn(f".{old} is deprecated: it is .{new} now", DeprecationWarning, stacklevel=2)
+        return getattr(self, new)
+
+    return get
+
+
+@accepts_renamed
 @dataclass(frozen=True)
 class ModelConfig:
     """Everything that builds one policy; saved as JSON next to its weights.
@@ -79,8 +135,9 @@ class ModelConfig:
     :mod:`ocdrive_agents.policies.heads`)"""
     selector_hidden: int = 0
     """0: the selector (and the pixel attention scorer) is linear, as in the paper; > 0: an MLP with this many hidden units"""
-    command: str = "none"
-    """how the route command enters (:data:`COMMAND_MODES`): ``none``, ``branch`` or ``input``"""
+    command_mode: str = "none"
+    """how the route command enters (:data:`COMMAND_MODES`): ``none``, ``branch`` or ``input``
+    (was ``command``: a recorded config with that key reads as this, :data:`RENAMED`)"""
     speed_head: bool = False
     """a second output predicting the ego speed from the image features alone (the speed input is
     not part of them): an auxiliary task against the inertia trap (Codevilla et al. 2019)"""
@@ -121,8 +178,8 @@ class ModelConfig:
                 raise ModelError(f"{flag}={getattr(self, flag)!r} must be true or false")
 
     def _check_levers(self) -> None:
-        if self.command not in COMMAND_MODES:
-            raise ModelError(f"command={self.command!r} is not valid; choose one of {', '.join(COMMAND_MODES)}")
+        if self.command_mode not in COMMAND_MODES:
+            raise ModelError(f"command_mode={self.command_mode!r} is not valid; choose one of {', '.join(COMMAND_MODES)}")
         if self.lateral not in LATERAL_MODES:
             raise ModelError(f"lateral={self.lateral!r} is not valid; choose one of {', '.join(LATERAL_MODES)}")
         try:
@@ -150,7 +207,7 @@ class ModelConfig:
     @property
     def uses_command(self) -> bool:
         """Whether the model reads the route command."""
-        return self.command != "none"
+        return self.command_mode != "none"
 
     def _set(self, name: str, value: Any) -> None:
         object.__setattr__(self, name, value)  # a frozen dataclass: the validated form of a field
@@ -168,7 +225,9 @@ class ModelConfig:
             self._set("backbone_weights", str(self.backbone_weights))
 
     def replace(self, **changes: Any) -> "ModelConfig":
-        """A copy with ``changes`` applied (validated like a new config)."""
+        """A copy with ``changes`` applied (validated like a new config; an old field name of
+        :data:`RENAMED` works, with a :class:`DeprecationWarning`)."""
+        changes = renamed_keys(changes, warn=True)
         check_fields(changes, "ModelConfig")
         return dataclasses.replace(self, **changes)
 
@@ -179,13 +238,16 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "ModelConfig":
-        """The inverse of :meth:`to_dict`; unknown keys are an error, not silently ignored."""
+        """The inverse of :meth:`to_dict`; unknown keys are an error, not silently ignored. A dict
+        recorded before a field was renamed (``command`` for ``command_mode``, :data:`RENAMED`)
+        reads as the new name."""
         if not isinstance(data, Mapping):
             raise ModelError(f"a model config must be a JSON object, got {type(data).__name__}")
         if "name" not in data:
             raise ModelError("a model config must name its model ('name')")
+        data = renamed_keys(data)
         check_fields(data, "ModelConfig")
-        return cls(**dict(data))
+        return cls(**data)
 
 
 def _image_size(value: Any) -> tuple[int, int]:
@@ -203,12 +265,13 @@ def _channels(value: Any) -> tuple[int, ...]:
 
 
 def check_fields(data: Mapping[str, Any], what: str) -> None:
-    """Raise :class:`ModelError` if ``data`` has keys that are not :class:`ModelConfig` fields."""
-    known = {f.name for f in dataclasses.fields(ModelConfig)}
+    """Raise :class:`ModelError` if ``data`` has keys that are not :class:`ModelConfig` fields
+    (or their old names, :data:`RENAMED`, which its ``__init__`` still takes)."""
+    known = {f.name for f in dataclasses.fields(ModelConfig)} | set(RENAMED)
     unknown = sorted(set(data) - known)
     if unknown:
         raise ModelError(f"unknown {what} field(s) {', '.join(map(repr, unknown))}; known: {', '.join(sorted(known))}")
 
 
 __all__ = ["ModelConfig", "ModelError", "ExportError", "CheckpointError", "SPEED_SCALE_MPS", "COMMAND_MODES", "LATERAL_MODES",
-           "N_COMMANDS", "check_fields"]
+           "N_COMMANDS", "RENAMED", "renamed_keys", "accepts_renamed", "check_fields"]

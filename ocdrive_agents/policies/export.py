@@ -77,7 +77,7 @@ from ocdrive_env.spec import BOX_STREAMS, SCENES
 from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.names import shipped_checkpoint
 from ocdrive_agents.policies.checkpoint import WEIGHTS_FILE, file_sha256, load_checkpoint
-from ocdrive_agents.policies.config import N_COMMANDS, ExportError, ModelError
+from ocdrive_agents.policies.config import N_COMMANDS, ExportError, ModelError, renamed_keys
 from ocdrive_agents.policies.policy import OCDrivePolicy
 from ocdrive_agents.policies.synthetic import synthetic_batch
 
@@ -91,7 +91,9 @@ METADATA_FILE = "ocdrive.json"
 EXPORT_FORMAT = "ocdrive-exported-policy"
 EXPORT_VERSION = 3
 """3: the files refuse bad inputs in their graph (:class:`TorchScriptInputCheck`); 2: the route command as
-the fifth input. :func:`load_exported` reads every version."""
+the fifth input. :func:`load_exported` reads every version. The metadata names the model's command mode
+``command_mode`` (files written before the rename: ``command``, read as ``command_mode`` by
+:func:`load_exported`, :func:`read_names`)."""
 TOLERANCE = 1e-5
 """An export's logits may differ from the Python policy's by this much times ``1 + |logit|`` (:func:`compare`)."""
 INPUT_KEYS = ("image", "boxes", "box_mask", "speed", "command")
@@ -210,7 +212,7 @@ def metadata(policy: OCDrivePolicy, export_format: str, layout: str,
         "format": EXPORT_FORMAT, "format_version": EXPORT_VERSION, "export_format": export_format,
         "model": policy.config.name, "image_size": [H, W], "max_boxes": MAX_BOXES,
         "n_actions": policy.config.n_actions, "action_names": list(ACTION_NAMES), "use_speed": policy.config.use_speed,
-        "command": policy.config.command, "lateral": policy.config.lateral,
+        "command_mode": policy.config.command_mode, "lateral": policy.config.lateral,
         "image_layout": layout,
         "inputs": {"image": IMAGE_LAYOUTS[layout].replace("H, W", f"H={H}, W={W}"),
                    "boxes": f"float32 [B, {MAX_BOXES}, 4], xyxy pixels",
@@ -379,6 +381,19 @@ def check_refusals(policy: OCDrivePolicy, exported: Callable[..., torch.Tensor],
 
 
 # ------------------------------------------------------------------------------ reading
+def read_names(meta: dict[str, Any]) -> dict[str, Any]:
+    """An exported file's metadata under today's names: a file written before the command mode
+    was renamed has ``command`` (top level and in ``config``) where newer ones have
+    ``command_mode`` (:data:`~ocdrive_agents.policies.config.RENAMED`); ``inputs["command"]`` is
+    the route command input and keeps its name."""
+    if not isinstance(meta, dict):
+        return meta
+    out = renamed_keys(meta) if isinstance(meta.get("command"), str) else dict(meta)
+    if isinstance(out.get("config"), dict):
+        out["config"] = renamed_keys(out["config"])
+    return out
+
+
 def load_exported(path: str | os.PathLike) -> tuple[Callable[..., torch.Tensor], dict[str, Any]]:
     """An exported file as ``(module, metadata)``: ``module(image, boxes, box_mask, speed, command) ->
     logits`` (an ``.onnx`` file: an :class:`~ocdrive_agents.policies.onnx_file.OnnxPolicy` in
@@ -399,7 +414,7 @@ def load_exported(path: str | os.PathLike) -> tuple[Callable[..., torch.Tensor],
             module = _trace_quietly(lambda: torch.jit.load(str(path), _extra_files=extra))
         else:
             module = torch.export.load(io.BytesIO(path.read_bytes()), extra_files=extra).module()
-        return module, json.loads(extra[METADATA_FILE])
+        return module, read_names(json.loads(extra[METADATA_FILE]))
     except Exception as exc:  # torch raises RuntimeError, KeyError, ValueError... on damaged archives
         first = str(exc).splitlines()[0] if str(exc) else ""
         raise ExportError(f"{str(path)!r} is a damaged {kind} file ({type(exc).__name__}: {first[:200]})") from None
@@ -412,7 +427,7 @@ def _load_onnx(path: Path) -> tuple[Callable[..., torch.Tensor], dict[str, Any]]
     if missing_packages(("onnxruntime",)):
         raise ExportError(f"{str(path)!r} is an ONNX file; running it needs onnxruntime (pip install -e \".[onnx]\")")
     try:
-        return OnnxPolicy(path), read_metadata(path)
+        return OnnxPolicy(path), read_names(read_metadata(path))
     except Exception as exc:  # onnxruntime's own errors on a file it cannot load
         first = str(exc).splitlines()[0] if str(exc) else ""
         raise ExportError(f"{str(path)!r} is a damaged onnx file ({type(exc).__name__}: {first[:200]})") from None
@@ -490,4 +505,4 @@ def main(argv: list[str] | None = None) -> int:
 __all__ = ["EXPORT_FORMATS", "IMAGE_LAYOUTS", "METADATA_FILE", "EXPORT_FORMAT", "EXPORT_VERSION", "TOLERANCE",
            "INPUT_KEYS", "ExportError", "FixedShapePolicy", "TorchScriptInputCheck", "observation_inputs",
            "check_inputs", "check_layout", "layout_image", "metadata", "export_policy", "compare", "bad_inputs",
-           "check_refusals", "load_exported", "exported_kind", "build_parser", "main"]
+           "check_refusals", "read_names", "load_exported", "exported_kind", "build_parser", "main"]

@@ -7,9 +7,9 @@ logits, where ``x`` is the head's part and ``G`` and, as the model's config asks
 * ``layout``: a coarse grid of F's cells (average-pooled, flattened, projected: where the lane and
   the objects are, which ``G`` averages away);
 * the ego speed (``use_speed``);
-* a one-hot of the route command (``command="input"``).
+* a one-hot of the route command (``command_mode="input"``).
 
-With ``command="branch"`` the final layer has one set of action logits per route command and the
+With ``command_mode="branch"`` the final layer has one set of action logits per route command and the
 command picks the set (conditional imitation learning's branches). ``speed_head`` adds an output
 that predicts the ego speed from the image features alone (head, ``G``, layout; never the speed
 input), an auxiliary task. An optional second linear layer maps ``x`` to ``offline_bins ** 2``
@@ -78,7 +78,7 @@ class OCDrivePolicy(nn.Module):
     * ``box_mask``: ``Tensor[B, K]`` of any int, float or bool dtype; nonzero marks a real box.
     * ``speed``: ``Tensor[B]`` or ``Tensor[B, 1]`` ego speed in m/s (required iff ``use_speed``).
     * ``command``: ``Tensor[B]`` or ``Tensor[B, 1]`` route command 0..3 (the env's ``command``
-      observation, any number dtype; required iff the config's ``command`` is not ``none``); any
+      observation, any number dtype; required iff the config's ``command_mode`` is not ``none``); any
       other value is refused, never clipped onto a command.
 
     A bad input raises :class:`~ocdrive_agents.policies.config.ModelError`; traced by
@@ -105,8 +105,8 @@ class OCDrivePolicy(nn.Module):
                             if rows else None)
         self.perception_size = self.head.out_dim + C + (config.layout_dim if rows else 0)
         self.feature_size = (self.perception_size + int(config.use_speed)
-                             + (N_COMMANDS if config.command == "input" else 0))
-        self.branches = N_COMMANDS if config.command == "branch" else 1
+                             + (N_COMMANDS if config.command_mode == "input" else 0))
+        self.branches = N_COMMANDS if config.command_mode == "branch" else 1
         self.dropout = nn.Dropout(config.dropout) if config.dropout > 0 else nn.Identity()
         self.action_head = nn.Linear(self.feature_size, config.n_actions * self.branches)
         self.offline_head = (nn.Linear(self.feature_size, config.offline_bins ** 2)
@@ -189,7 +189,7 @@ class OCDrivePolicy(nn.Module):
             if speed is None:
                 raise ModelError(f"model {self.name!r} was built with use_speed=True: pass speed (Tensor[B] in m/s)")
             parts.append(speed.reshape(B, 1).to(G) / SPEED_SCALE_MPS)
-        if self.config.command == "input":
+        if self.config.command_mode == "input":
             parts.append(F.one_hot(self._command_index(command, B), N_COMMANDS).to(G))
         return torch.cat(parts, dim=1), head
 
@@ -197,7 +197,7 @@ class OCDrivePolicy(nn.Module):
         """``command`` as ``int64 [B]`` in 0..N_COMMANDS-1; :class:`ModelError` for any other
         value (a whole number outside, a fraction, NaN), which used to be clipped onto command 3."""
         if command is None:
-            raise ModelError(f"model {self.name!r} reads the route command (command={self.config.command!r}): "
+            raise ModelError(f"model {self.name!r} reads the route command (command_mode={self.config.command_mode!r}): "
                              "pass command (Tensor[B], the env's 'command' observation)")
         if command.numel() != batch:
             raise ModelError(f"command must be a Tensor[B={batch}] or [B, 1], got {tuple(command.shape)}")

@@ -34,7 +34,7 @@ speed and command where the model reads them), ``features_dim = model.feature_si
 ``mlp_extractor`` and ``action_net`` come after. With ``net_arch=[]`` the ``action_net`` is one
 linear layer on these features, exactly like the BC model's action layer, and
 :func:`load_bc_weights` copies that too, so PPO starts from the BC policy itself. A model with
-command *branches* (``command="branch"``) has one action layer per command, which SB3's single
+command *branches* (``command_mode="branch"``) has one action layer per command, which SB3's single
 ``action_net`` cannot hold: its features get the command's one-hot appended
 (``features_dim = feature_size + 4``) so that SB3's heads can condition on it, and its action
 layer is not copied.
@@ -112,7 +112,7 @@ class OCDriveExtractor(BaseFeaturesExtractor):
 
         policy = OCDrivePolicy(config)
         # a branched model's features do not hold the command (its branches do): SB3's heads get it as a one-hot
-        self.command_one_hot = config.command == "branch"
+        self.command_one_hot = config.command_mode == "branch"
         super().__init__(observation_space, features_dim=policy.feature_size + (N_COMMANDS if self.command_one_hot else 0))
         self.model = policy
         self.normalized_images = bool(normalized_images)

@@ -14,7 +14,7 @@ from ocdrive_agents.cli import SEED_MAX, bounded_int, check_number, check_whole,
 from ocdrive_env.spec import BOX_STREAMS
 from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.policies import ModelConfig, ModelError
-from ocdrive_agents.policies.config import COMMAND_MODES
+from ocdrive_agents.policies.config import COMMAND_MODES, RENAMED, accepts_renamed, renamed_keys
 from ocdrive_agents.policies.pretrained import BACKBONE_INITS
 from ocdrive_agents.training.speedbins import N_BINS, SpeedBins
 
@@ -26,9 +26,11 @@ class TrainError(OCDriveError):
     """A training run that cannot start or go on; the message says what to do."""
 
 
+@accepts_renamed
 @dataclass(frozen=True)
 class TrainConfig:
-    """Everything that decides a training run (stored in ``train.json`` and checked on ``--resume``)."""
+    """Everything that decides a training run (stored in ``train.json`` and checked on ``--resume``).
+    ``TrainConfig(command=...)``, the old name of ``command_mode``, still works (deprecated)."""
 
     model: str = "sparse"
     boxes: str = "gt"
@@ -48,7 +50,7 @@ class TrainConfig:
     target: str = "action"                 # "action" (9 classes) or "future" (900 joint speed bins)
     bins: tuple[float, float] | None = None   # future target: (v_max, w_max) of the speed bins
     # the levers of a policy that drives (all off: the paper's recipe; see RECIPES)
-    command: str = "none"                  # how the route command enters: none, branch or input
+    command_mode: str = "none"             # how the route command enters: none, branch or input (was `command`)
     speed_loss: float = 0.0                # > 0: a speed-prediction head, its squared error weighted so
     soft_lateral: bool = False             # soft lateral labels from the expert's steering (objective.soft_labels)
     lateral: str = "argmax"                # how the trained model is executed: argmax, expected or hybrid
@@ -93,7 +95,7 @@ class TrainConfig:
         if self.backbone_init not in BACKBONE_INITS:
             raise TrainError(f"backbone_init={self.backbone_init!r} is not valid; choose {' or '.join(BACKBONE_INITS)}")
         object.__setattr__(self, "layout", tuple(self.layout))
-        try:  # the model's own options (k, command, layout), checked here, before a run writes anything
+        try:  # the model's own options (k, command_mode, layout), checked here, before a run writes anything
             self.model_config()
         except ModelError as exc:
             raise TrainError(str(exc)) from None
@@ -102,7 +104,7 @@ class TrainConfig:
         """The policy this run trains, for images of ``image_size`` (default: the model's default)."""
         size = {} if image_size is None else {"image_size": tuple(image_size)}
         return ModelConfig(name=self.model, k=self.k, use_speed=self.use_speed,
-                           offline_bins=N_BINS if self.target == "future" else 0, command=self.command,
+                           offline_bins=N_BINS if self.target == "future" else 0, command_mode=self.command_mode,
                            speed_head=self.speed_loss > 0, layout=self.layout,
                            lateral=self.lateral, corner_accel=self.corner_accel, **size)
 
@@ -114,7 +116,7 @@ class TrainConfig:
 
     def extra_fields(self) -> tuple[str, ...]:
         """The dataset fields this run reads besides images, boxes, speed and the target."""
-        return (("command",) if self.command != "none" else ()) + (("expert_command",) if self.soft_lateral else ())
+        return (("command",) if self.command_mode != "none" else ()) + (("expert_command",) if self.soft_lateral else ())
 
     def speed_bins(self) -> SpeedBins | None:
         """The future target's bins, or None for the action target."""
@@ -127,11 +129,18 @@ or checkpoint without the field compares (``--resume``) as if it held this value
 
 
 def with_legacy(config: dict) -> dict:
-    """A recorded :class:`TrainConfig` dict with the fields it predates filled in (:data:`LEGACY`)."""
+    """A recorded :class:`TrainConfig` dict under today's field names (``command`` reads as
+    ``command_mode``: :data:`~ocdrive_agents.policies.config.RENAMED`) with the fields it predates
+    filled in (:data:`LEGACY`)."""
+    if not RENAMED.keys().isdisjoint(config):
+        try:
+            config = renamed_keys(config)
+        except ModelError as exc:
+            raise TrainError(f"a recorded training config: {exc}") from None
     return {**LEGACY, **config}
 
 
-_DRIVE = {"command": "branch", "use_speed": True, "speed_loss": 0.5, "soft_lateral": True, "lateral": "argmax",
+_DRIVE = {"command_mode": "branch", "use_speed": True, "speed_loss": 0.5, "soft_lateral": True, "lateral": "argmax",
           "layout": (3, 5)}
 RECIPES: dict[str, dict] = {
     "paper": {},
@@ -161,9 +170,10 @@ def add_lever_arguments(ap: argparse.ArgumentParser) -> None:
     g.add_argument("--recipe", choices=tuple(RECIPES), default="paper",
                    help="paper: the paper's recipe; drive: every lever below on (but the backbone's start); "
                         "drive-pretrained: drive from the pretrained backbone (default: paper)")
-    g.add_argument("--command", choices=COMMAND_MODES, default=None,
+    g.add_argument("--command-mode", "--command", dest="command_mode", choices=COMMAND_MODES, default=None,
+                   action=_RenamedFlag,
                    help="how the route command enters: none, branch (one action head per command) or input "
-                        "(a one-hot into the final layer)")
+                        "(a one-hot into the final layer); --command is its old name (deprecated)")
     g.add_argument("--use-speed", action=argparse.BooleanOptionalAction, default=None,
                    help="feed the ego speed to the final layer")
     g.add_argument("--speed-loss", type=number(0.0, 1e6, "a loss weight"), default=None,
@@ -191,6 +201,22 @@ def add_lever_arguments(ap: argparse.ArgumentParser) -> None:
                         "docs/pretraining.md) (default: the recipe's, scratch)")
 
 
+class _RenamedFlag(argparse.Action):
+    """A flag that also answers to its old name (the option strings after the first), which
+    still works but warns: a :class:`DeprecationWarning` and a ``warning:`` line on stderr (the
+    flags are parsed before the console's logging is set up)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if option_string is not None and option_string != self.option_strings[0]:
+            import sys
+            import warnings
+
+            message = f"{option_string} is deprecated: it is {self.option_strings[0]} now"
+            warnings.warn(message, DeprecationWarning, stacklevel=2)
+            print(f"warning: {message}", file=sys.stderr)
+        setattr(namespace, self.dest, values)
+
+
 def _grid(text: str) -> tuple[int, int]:
     try:
         rows, cols = (int(v) for v in text.lower().split("x"))
@@ -202,7 +228,7 @@ def _grid(text: str) -> tuple[int, int]:
 def levers_of(args: argparse.Namespace) -> dict:
     """The :class:`TrainConfig` levers of parsed arguments: the recipe's, with each flag given on top."""
     levers = recipe(args.recipe)
-    for name in ("command", "use_speed", "speed_loss", "soft_lateral", "lateral", "corner_accel", "layout",
+    for name in ("command_mode", "use_speed", "speed_loss", "soft_lateral", "lateral", "corner_accel", "layout",
                  "wait_weight", "turn_weight", "keyframe_repeat", "backbone_init"):
         if getattr(args, name) is not None:
             levers[name] = getattr(args, name)

@@ -270,7 +270,7 @@ def _step(run: _Run, batch: dict, epoch: int, b: int, rows: int) -> tuple[float,
     the global batch's ``(loss sum, correct, frames)``. Raises ``KeyboardInterrupt`` after
     ``stop_after_steps`` steps of this call, as Ctrl-C would."""
     cfg = run.cfg
-    t = batch_tensors(batch, cfg.boxes, run.bins, command=cfg.command != "none", soft=cfg.soft_lateral,
+    t = batch_tensors(batch, cfg.boxes, run.bins, command=cfg.command_mode != "none", soft=cfg.soft_lateral,
                       corner_accel=cfg.corner_accel).to(run.device)
     out = run.net(t.image, t.boxes, t.mask, **model_inputs(t))
     losses = row_losses(out, t, run.bins, cfg.speed_loss, cfg.wait_weight, cfg.turn_weight)

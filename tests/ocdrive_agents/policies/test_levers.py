@@ -1,6 +1,8 @@
 """The levers of a policy that drives: route-command branches and input, the speed head, the
 layout grid, soft lateral control; and that every lever off is the paper's policy, unchanged."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -24,7 +26,7 @@ def _batch(n=4, seed=0):
 @pytest.mark.parametrize("name", MODEL_NAMES)
 def test_branches_pick_the_commanded_head(name):
     torch.manual_seed(0)
-    model = build_model(name, image_size=SIZE, command="branch").eval()
+    model = build_model(name, image_size=SIZE, command_mode="branch").eval()
     image, boxes, mask, speed = _batch()
     with torch.no_grad():
         x = model.features(image, boxes, mask, speed)           # a branched model's features do not hold the command
@@ -39,7 +41,7 @@ def test_branches_pick_the_commanded_head(name):
 
 def test_command_input_is_a_one_hot_of_the_final_layer():
     torch.manual_seed(0)
-    model = build_model("sparse", image_size=SIZE, command="input").eval()
+    model = build_model("sparse", image_size=SIZE, command_mode="input").eval()
     image, boxes, mask, speed = _batch()
     with torch.no_grad():
         x = model.features(image, boxes, mask, speed, command=torch.tensor([0, 1, 2, 3]))
@@ -47,11 +49,11 @@ def test_command_input_is_a_one_hot_of_the_final_layer():
 
 
 def test_a_command_model_without_a_command_is_one_clear_error():
-    model = build_model("baseline", image_size=SIZE, command="branch")
+    model = build_model("baseline", image_size=SIZE, command_mode="branch")
     with pytest.raises(ModelError, match="pass command"):
         model(*_batch())
-    with pytest.raises(ModelError, match="command="):
-        ModelConfig("sparse", command="sideways")
+    with pytest.raises(ModelError, match="command_mode="):
+        ModelConfig("sparse", command_mode="sideways")
     with pytest.raises(ModelError, match="layout="):
         ModelConfig("sparse", layout=(3, 99))
 
@@ -88,18 +90,75 @@ def test_every_lever_off_is_the_paper_policy():
     net), and the shipped checkpoints (the small study's, trained with the drive recipe) load and
     act on an observation with its route command."""
     config = ModelConfig("sparse")
-    assert (config.command, config.speed_head, config.layout, config.lateral) == ("none", False, (0, 0), "argmax")
+    assert (config.command_mode, config.speed_head, config.layout, config.lateral) == ("none", False, (0, 0), "argmax")
     torch.manual_seed(0)
     model = build_model("sparse")
     assert model.layout_proj is None and model.speed_out is None and model.action_head.out_features == 9
     shipped = sorted(p for p in SHIPPED.iterdir() if (p / "config.json").exists())
     assert shipped
-    net, _ = load_checkpoint(shipped[0])
-    assert net.config.command == "branch" and net.config.lateral == "argmax" and net.config.use_speed
+    assert '"command": "branch"' in (shipped[0] / "config.json").read_text()    # written before command_mode
+    net, meta = load_checkpoint(shipped[0])
+    assert meta["train"]["command_mode"] == "branch" and "command" not in meta["train"]
+    assert net.config.command_mode == "branch" and net.config.lateral == "argmax" and net.config.use_speed
     h, w = net.config.image_size
     out = net(torch.zeros(1, h, w, 3, dtype=torch.uint8), torch.zeros(1, 32, 4), torch.zeros(1, 32, dtype=torch.bool),
               speed=torch.zeros(1), command=torch.tensor([2]))
     assert out.logits.shape == (1, 9) and torch.isfinite(out.logits).all()
+
+
+# ------------------------------------------------------------------------------ the old name of command_mode
+def test_configs_recorded_with_the_old_command_key_read_as_command_mode(tmp_path):
+    """``command`` was the command mode's name (it is not the route command): a recorded config
+    (a checkpoint's config.json, its run's TrainConfig, an exported file's metadata) with it reads
+    as ``command_mode``, silently; a dict with both is refused."""
+    from ocdrive_agents.policies import save_checkpoint
+    from ocdrive_agents.policies.export import read_names
+
+    assert ModelConfig.from_dict({"name": "sparse", "command": "input"}) == ModelConfig("sparse", command_mode="input")
+    with pytest.raises(ModelError, match="old name"):
+        ModelConfig.from_dict({"name": "sparse", "command": "input", "command_mode": "none"})
+    model = build_model("sparse", image_size=SIZE, command_mode="branch")
+    save_checkpoint(tmp_path / "ck", model, extra={"train": {"model": "sparse", "command_mode": "branch"}})
+    path = tmp_path / "ck" / "config.json"
+    path.write_text(path.read_text().replace('"command_mode"', '"command"'))   # as written before the rename
+    assert '"command_mode"' not in path.read_text()
+    again, extra = load_checkpoint(tmp_path / "ck")
+    assert again.config == model.config and extra["train"] == {"model": "sparse", "command_mode": "branch"}
+    old = {"model": "sparse", "command": "branch", "inputs": {"command": "uint8 [B, 1], route command 0..3"},
+           "config": {"name": "sparse", "command": "branch"}}
+    meta = read_names(json.loads(json.dumps(old)))
+    assert meta["command_mode"] == "branch" and meta["config"] == {"name": "sparse", "command_mode": "branch"}
+    assert "command" not in meta and meta["inputs"] == old["inputs"]          # the route command input keeps its name
+
+
+@pytest.mark.filterwarnings("ignore::FutureWarning")        # torch.jit's own deprecation
+def test_an_exported_file_of_the_old_metadata_loads_with_command_mode(tmp_path):
+    """A TorchScript file whose metadata says ``command`` (written before the rename; a stand-in
+    module: only the metadata is read here) gives ``command_mode`` from load_exported."""
+    from ocdrive_agents.policies.export import METADATA_FILE, load_exported
+
+    old = {"format": "ocdrive-exported-policy", "format_version": 3, "command": "input",
+           "config": ModelConfig("sparse", command_mode="input").to_dict()}
+    old["config"]["command"] = old["config"].pop("command_mode")
+    scripted = torch.jit.script(torch.nn.Identity())
+    torch.jit.save(scripted, str(tmp_path / "old.pt"), _extra_files={METADATA_FILE: json.dumps(old)})
+    _, meta = load_exported(tmp_path / "old.pt")
+    assert meta["command_mode"] == "input" and ModelConfig.from_dict(meta["config"]).command_mode == "input"
+
+
+def test_the_old_command_keyword_still_works_and_warns():
+    with pytest.warns(DeprecationWarning, match="command= is deprecated"):
+        config = ModelConfig("sparse", command="branch")
+    assert config == ModelConfig("sparse", command_mode="branch") and config.uses_command
+    with pytest.warns(DeprecationWarning, match="command= is deprecated"):
+        assert ModelConfig("sparse").replace(command="input").command_mode == "input"
+    with pytest.warns(DeprecationWarning, match="command= is deprecated"):
+        assert build_model("sparse", image_size=SIZE, command="input").config.command_mode == "input"
+    with pytest.warns(DeprecationWarning, match=r"\.command is deprecated"):
+        assert config.command == "branch"
+    assert "command" not in config.to_dict() and config.to_dict()["command_mode"] == "branch"
+    with pytest.raises(TypeError, match="old name"):
+        ModelConfig("sparse", command="branch", command_mode="none")
 
 
 # ------------------------------------------------------------------------------ soft lateral control
@@ -141,8 +200,8 @@ def test_policy_driver_returns_soft_actions_for_an_expected_lateral_model():
     env = gym.make("OCDrive-Urban-v0", image_size=SIZE)
     obs, _ = env.reset(seed=2)
     torch.manual_seed(0)
-    soft = PolicyDriver(build_model("sparse", image_size=SIZE, command="branch", lateral="expected"))
-    hard = PolicyDriver(build_model("sparse", image_size=SIZE, command="branch"))
+    soft = PolicyDriver(build_model("sparse", image_size=SIZE, command_mode="branch", lateral="expected"))
+    hard = PolicyDriver(build_model("sparse", image_size=SIZE, command_mode="branch"))
     a, b = soft.act(obs, env.unwrapped), hard.act(obs, env.unwrapped)
     assert isinstance(a, SoftAction) and abs(a.curvature) <= 1 / 5.5
     assert type(b) is int and 0 <= b < 9

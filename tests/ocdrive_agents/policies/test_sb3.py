@@ -142,7 +142,7 @@ def test_a_branched_command_model_hands_sb3_the_command(env):
     from ocdrive_agents.policies import ModelConfig
     from ocdrive_agents.policies.config import N_COMMANDS
 
-    ppo = _ppo(env, model=ModelConfig("sparse", command="branch", use_speed=True))
+    ppo = _ppo(env, model=ModelConfig("sparse", command_mode="branch", use_speed=True))
     ex = ppo.policy.features_extractor
     assert ex.features_dim == ex.model.feature_size + N_COMMANDS
     obs, _ = env.reset(seed=0)

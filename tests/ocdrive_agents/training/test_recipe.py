@@ -78,7 +78,7 @@ def test_recipe_drive_trains_a_policy_that_reads_commands_and_steers_softly(data
     s = train(cfg, data, tmp_path / "drive", progress=False, echo=lambda *a: None)
     model, extra = load_checkpoint(tmp_path / "drive")
     c = model.config
-    assert (c.command, c.use_speed, c.speed_head, c.lateral, c.layout) == ("branch", True, True, "expected", (3, 5))
+    assert (c.command_mode, c.use_speed, c.speed_head, c.lateral, c.layout) == ("branch", True, True, "expected", (3, 5))
     assert extra["train"]["soft_lateral"] and extra["train"]["speed_loss"] == RECIPES["drive"]["speed_loss"]
     val = s["history"][-1]["val"]
     assert np.isfinite(val["loss"]) and 0.0 <= val["speed_rmse"] < 20.0
@@ -93,14 +93,58 @@ def test_recipe_drive_trains_a_policy_that_reads_commands_and_steers_softly(data
 
 def test_flags_override_the_recipe():
     args = build_parser().parse_args(["--model", "sparse", "--data", "d", "--out", "o", "--recipe", "drive",
-                                      "--no-soft-lateral", "--layout", "2x4", "--command", "input"])
+                                      "--no-soft-lateral", "--layout", "2x4", "--command-mode", "input"])
     levers = levers_of(args)
-    assert levers == {**RECIPES["drive"], "soft_lateral": False, "layout": (2, 4), "command": "input"}
+    assert levers == {**RECIPES["drive"], "soft_lateral": False, "layout": (2, 4), "command_mode": "input"}
     args = build_parser().parse_args(["--model", "sparse", "--data", "d", "--out", "o", "--lateral", "hybrid",
                                       "--wait-weight", "0.2"])
     assert levers_of(args) == {"lateral": "hybrid", "wait_weight": 0.2}
     assert TrainConfig(**levers_of(args)).model_config().lateral == "hybrid"
     assert levers_of(build_parser().parse_args(["--model", "sparse", "--data", "d", "--out", "o"])) == {}
+
+
+def test_the_old_command_flag_and_keyword_still_work_and_warn(capsys):
+    """``--command`` is the old name of ``--command-mode`` and ``command=`` of ``command_mode=``
+    (the model's command mode, not the route command): both work for now, with a warning."""
+    with pytest.warns(DeprecationWarning, match="--command is deprecated"):
+        args = build_parser().parse_args(["--model", "sparse", "--data", "d", "--out", "o", "--command", "input"])
+    assert levers_of(args) == {"command_mode": "input"} and "warning: --command is deprecated" in capsys.readouterr().err
+    with pytest.warns(DeprecationWarning, match="command= is deprecated"):
+        cfg = TrainConfig(command="branch")
+    assert cfg == TrainConfig(command_mode="branch") and cfg.model_config().command_mode == "branch"
+    with pytest.warns(DeprecationWarning, match=r"\.command is deprecated"):
+        assert cfg.command == "branch"
+    with pytest.raises(TypeError, match="old name"):
+        TrainConfig(command="branch", command_mode="none")
+
+
+def test_a_run_recorded_with_the_old_command_key_resumes(data, tmp_path):
+    """A run whose resume state (and checkpoint) recorded the config with ``command`` (before
+    ``command_mode``) resumes under the new name, and finishes as the same run."""
+    from safetensors.torch import save
+
+    from ocdrive_agents.training.resume import STATE_FILE, _digest, _read
+    from ocdrive_agents.training.config import with_legacy
+
+    cfg = TrainConfig(model="sparse", epochs=1, batch_size=64, command_mode="branch")
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, data, out, progress=False, echo=lambda *a: None, save_every=1, stop_after_steps=2)
+    state = out / "resume" / STATE_FILE
+    meta, tensors = _read(state)
+    doc = json.loads(meta["state"])
+    config = doc["settings"]["config"]
+    doc["settings"]["config"] = {("command" if k == "command_mode" else k): v for k, v in config.items()}
+    meta["state"] = json.dumps(doc)
+    meta["sha256"] = _digest(tensors, meta["state"])
+    state.write_bytes(save(tensors, metadata=meta))
+    assert '"command": "branch"' in meta["state"] and "command_mode" not in meta["state"]
+    said = []
+    s = train(cfg, data, out, resume=True, progress=False, echo=said.append)
+    assert any("resuming" in line for line in said) and s["settings"]["config"]["command_mode"] == "branch"
+    assert with_legacy({"command": "input"})["command_mode"] == "input"
+    with pytest.raises(TrainError, match="old name"):
+        with_legacy({"command": "input", "command_mode": "none"})
 
 
 def test_a_dataset_without_commands_is_refused_for_a_command_model(data, tmp_path):
@@ -120,11 +164,11 @@ def test_a_dataset_without_commands_is_refused_for_a_command_model(data, tmp_pat
                 del f["command"]
     assert not open_dataset(old).has_commands
     with pytest.raises(TrainError, match="has no command field"):
-        train(TrainConfig(model="sparse", epochs=1, command="branch"), old, tmp_path / "run", progress=False,
+        train(TrainConfig(model="sparse", epochs=1, command_mode="branch"), old, tmp_path / "run", progress=False,
               echo=lambda *a: None)
     s = train(TrainConfig(model="sparse", epochs=1, batch_size=64), old, tmp_path / "paper", progress=False,
               echo=lambda *a: None)
-    assert json.loads((tmp_path / "paper" / "train.json").read_text())["settings"]["config"]["command"] == "none"
+    assert json.loads((tmp_path / "paper" / "train.json").read_text())["settings"]["config"]["command_mode"] == "none"
     assert s["history"][-1]["val"]["frames"] > 0
 
 
