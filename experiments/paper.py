@@ -7,7 +7,10 @@ Stages (each one resumable; a rerun of the same command skips what is finished):
    offline test set;
 2. **train**: the six models on each scene, once on ground-truth boxes and once on the noisy
    detector's boxes (``ocdrive_agents.train``, the paper's optimiser), and the town models on
-   ground-truth boxes again with further training seeds (the scale's ``seeds``);
+   ground-truth boxes again with further training seeds (the scale's ``seeds``); with
+   ``--training dagger`` (the default, but for ``--recipe paper``) each model is then trained
+   on-policy: the scale's DAgger rounds on its own states, the expert labelling every frame
+   (``ocdrive_agents.dagger``; the last round is the model);
 3. **evaluate**: every model, the expert and the expert through the PID on the 8 held-out
    locations (6 towns, 2 highway circuits) under the intervention protocol, with the boxes the
    model was trained on (``ocdrive_agents.rollout``); every agent drives the same starts (the
@@ -19,8 +22,9 @@ Stages (each one resumable; a rerun of the same command skips what is finished):
    (:mod:`experiments.relevance`);
 5. **offline**: the Table I study (900-way future speeds over data fractions, each with the
    scale's ``offline_seeds`` training seeds, tested on the held-out towns;
-   ``ocdrive_agents.offline``), and **dagger**: a short DAgger comparison of the sparse model
-   and the baseline in the town (``ocdrive_agents.dagger``);
+   ``ocdrive_agents.offline``), and **dagger**: the DAgger learning curve of the sparse model
+   and the baseline in the town (with ``--training dagger`` their on-policy training itself,
+   evaluated round by round; with ``--training bc`` a short DAgger run of its own);
 6. **report**: ``<out>/results.md`` (tables with 95% intervals beside the paper's numbers where
    the paper prints numbers; each of the paper's claims decided on paired differences over the
    shared starts, :mod:`experiments.claims`; the spread between training seeds; what difference
@@ -28,9 +32,11 @@ Stages (each one resumable; a rerun of the same command skips what is finished):
    figure (Figs. 4-8 shapes, Table I, DAgger).
 
 Scales (see :data:`SCALES`): ``tiny`` is a smoke run of a few minutes (the tests run it),
-``small`` fits about an hour on a 2-core CPU, ``medium`` about 2 hours there (as many paired
-starts as that allows; its report says what difference they detect), ``paper`` is the paper's protocol (1.6 M frames,
-3 epochs at batch 128, 10 rollouts x 10 minutes per location) for a GPU machine (``--device cuda``).
+``small`` and ``medium`` fit a 2-core CPU (about 2 and 5 hours on-policy, 1.5 and 2.7 hours with
+``--training bc``; ``medium`` has as many paired starts as that allows and its report says what
+difference they detect), ``large`` (240k frames, 3 x 10-minute rollouts) is for a GPU machine or a
+Ray cluster, ``paper`` is the paper's protocol (1.6 M frames, 3 epochs at batch 128, 10 rollouts x
+10 minutes per location) for a GPU machine (``--device cuda``).
 
 Intermediate data, runs and evaluations go to ``--work`` (default ``runs/paper-<scale>``), one
 log per stage to ``<work>/logs/<stage>.log``; the results to ``--out`` (default
@@ -58,7 +64,7 @@ from ocdrive_agents.cli import EXIT_USAGE, Parser, UsageError, positive_int, run
 from ocdrive_agents.training.config import RECIPES
 
 from .stages import Study, clear_work
-from .study import ROOT, SCALES, STAGES, StudyError
+from .study import ROOT, SCALES, STAGES, TRAININGS, StudyError
 
 log = console.get_logger("paper")
 
@@ -96,6 +102,11 @@ def build_parser() -> Parser:
                     help="training recipe of every model: drive (route commands, speed, soft lateral labels, layout; "
                          "see python -m ocdrive_agents.train --help) or paper (the paper's own; its models do not "
                          "follow a route); default: drive")
+    ap.add_argument("--training", choices=TRAININGS, default=None,
+                    help="how every model is trained: dagger (behavioural cloning, then the scale's DAgger rounds on "
+                         "the model's own states, the expert labelling every frame and taking over where the "
+                         "protocol would) or bc (behavioural cloning alone); default: bc with --recipe paper (the "
+                         "paper's preset), else dagger")
     ap.add_argument("--only", type=_stages, default=None,
                     help="comma-separated stages to run now (collect, train, evaluate, selection, offline, dagger, "
                          "report); "
@@ -156,7 +167,7 @@ def _open_study(args) -> Study:
     if args.overwrite:
         clear_work(work, out)
     return Study(SCALES[args.scale], work, out, args.workers, args.device, args.seed, ship=args.ship,
-                 recipe=args.recipe)
+                 recipe=args.recipe, training=args.training)
 
 
 def _update_readme(out: Path) -> None:

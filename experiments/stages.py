@@ -27,9 +27,15 @@ from ocdrive_env.spec import RECORDED_BOX_STREAMS, FRAME_HZ, SCENE_ENV_IDS, SCEN
 from ocdrive_agents.names import MODEL_NAMES, OBJECT_MODELS, run_name
 from ocdrive_env.errors import OCDriveError
 
-from .study import (DAGGER_MODELS, DROP_MODEL, REFERENCE, STATE_FILE, Scale, StudyError, dagger_dir, data_dir,
-                    drop_agent, drop_run_dir, eval_dir, foreign_entries, offline_dir, own_stream, run_dir,
-                    selection_dir)
+from .study import (DAGGER_MODELS, DROP_MODEL, REFERENCE, STATE_FILE, TRAININGS, Scale, StudyError, dagger_dir,
+                    data_dir, default_training, drop_agent, drop_run_dir, eval_dir, foreign_entries, offline_dir,
+                    on_policy_curve, onpolicy_dir, own_stream, run_dir, selection_dir)
+
+ONPOLICY_FILE = "onpolicy.json"
+"""In a run folder made by on-policy training: the DAgger run and round its weights come from."""
+COPIED = ("model.safetensors", "config.json", "metrics.csv", "train.json")
+"""The files of a DAgger round that make the study's run folder (weights, config, log, summary)."""
+
 
 @dataclass
 class Task:
@@ -45,10 +51,13 @@ class Study:
     """One study: a scale, a work folder (data, runs, evaluations, logs, ``study.json``) and a results folder."""
 
     def __init__(self, scale: Scale, work: Path, out: Path, workers: int, device: str, seed: int = 0,
-                 ship: bool = False, recipe: str = "drive") -> None:
+                 ship: bool = False, recipe: str = "drive", training: str | None = None) -> None:
         self.s, self.work, self.out = scale, Path(work), Path(out)
         self.workers, self.device, self.seed, self.ship = workers, device, seed, ship
         self.recipe = recipe              # the training recipe of every model (ocdrive_agents.training.config.RECIPES)
+        self.training = default_training(recipe) if training is None else training   # TRAININGS
+        if self.training not in TRAININGS:
+            raise StudyError(f"training={self.training!r} is not one of {', '.join(TRAININGS)}")
         self.progress = True              # the study's progress bar (off with --quiet)
         self.state_path = self.work / STATE_FILE
         self.state = self._load_state()
@@ -58,7 +67,14 @@ class Study:
         settings = {"scale": asdict(self.s), "seed": self.seed}
         if self.recipe != "paper":        # a study of the paper's recipe keeps the settings it always had
             settings["recipe"] = self.recipe
+        if self.training != "bc":         # so does a study of behavioural cloning
+            settings["training"] = self.training
         return settings
+
+    @property
+    def on_policy(self) -> bool:
+        """Whether every model is trained on-policy (``--training dagger`` at a scale with rounds)."""
+        return self.training == "dagger" and self.s.on_policy_rounds > 0
 
     def _load_state(self) -> dict:
         if self.state_path.exists():
@@ -97,12 +113,12 @@ class Study:
                 for model in MODEL_NAMES:
                     if own_stream(model, boxes) != boxes:       # a box-agnostic model: its GT run stands for it
                         continue
-                    cost = 4 + 0.9 * s.frames[scene] * s.epochs / 1400
+                    cost = self._train_cost(scene, on_policy_curve(scene, model, boxes))
                     t.append(Task(f"train/{run_name(scene, model, boxes)}", "train", cost,
                                   lambda sc=scene, m=model, b=boxes: self._train(sc, m, b)))
         for k in range(1, s.seeds):                     # the extra training seeds: town models on GT boxes
             for model in MODEL_NAMES:
-                cost = 4 + 0.9 * s.frames["urban"] * s.epochs / 1400
+                cost = self._train_cost("urban")
                 t.append(Task(f"train/{run_dir(self.work, 'urban', model, 'gt', k).name}", "train", cost,
                               lambda m=model, k=k: self._train("urban", m, "gt", k)))
         per_loc = s.rollouts * s.minutes * 60 * FRAME_HZ / (150 * min(self.workers, 2))
@@ -128,15 +144,36 @@ class Study:
         off = 6 * s.offline_seeds * (4 * len(s.fractions) + 0.9 * sum(s.fractions) * s.frames["urban"]
                                      * s.offline_epochs / 1400)
         t.append(Task("offline/urban", "offline", off, self._offline))
-        for model in DAGGER_MODELS:
-            t.append(Task(f"dagger/{model}", "dagger", self._dagger_cost(), lambda m=model: self._dagger(m)))
+        if not self.on_policy:      # on-policy training makes the learning curve itself (on_policy_curve)
+            for model in DAGGER_MODELS:
+                t.append(Task(f"dagger/{model}", "dagger", self._dagger_cost(), lambda m=model: self._dagger(m)))
         t.append(Task("report", "report", 30, self._report))
         return t
+
+    def _train_cost(self, scene: str, curve: bool = False) -> float:
+        """Estimated seconds of one model's training in ``scene`` (with its on-policy rounds, and
+        with ``curve`` their evaluations: :func:`~experiments.study.on_policy_curve`)."""
+        s, bc = self.s, 4 + 0.9 * self.s.frames[scene] * self.s.epochs / 1400
+        if not self.on_policy:
+            return bc
+        if curve:
+            bc += self._dagger_eval_cost()
+        r, n = s.on_policy_rounds, s.on_policy_frames(scene)
+        aggregate = sum(s.frames[scene] + i * n for i in range(1, r + 1))
+        # learner episodes at about 400 frames/s on 2 cores, then each round's epochs on the aggregate at
+        # about 3,500 frames/s (a quiet 5-round town run of 8,000 frames a round: 305 s for the rounds)
+        return bc + r * (n / 400 + 4) + aggregate * s.on_policy_round_epochs / 3500
 
     def _dagger_cost(self) -> float:
         s, r = self.s, self.s.dagger_rounds
         return r * (s.dagger_frames / 120 + 8 + (s.frames["urban"] + r * s.dagger_frames) * s.dagger_round_epochs
-                    / 1400) + (r + 1) * 6 * s.dagger_eval_rollouts * s.dagger_eval_minutes * 60 * FRAME_HZ / 300
+                    / 1400) + self._dagger_eval_cost(r)
+
+    def _dagger_eval_cost(self, rounds: int | None = None) -> float:
+        """Estimated seconds of evaluating every round of a DAgger learning curve on the held-out towns."""
+        s = self.s
+        r = s.on_policy_rounds if rounds is None else rounds
+        return (r + 1) * 6 * s.dagger_eval_rollouts * s.dagger_eval_minutes * 60 * FRAME_HZ / 300
 
     def run(self, only: set[str] | None = None) -> dict:
         """Run the tasks not finished yet (of the stages in ``only``; the report always), keeping each
@@ -207,6 +244,9 @@ class Study:
         if (out / SUMMARY_FILE).exists():
             print(f"{out} is trained")
             return
+        if self.on_policy:
+            self._train_on_policy(scene, model, boxes, seed_index, out)
+            return
         from ocdrive_agents.training.config import recipe
 
         cfg = TrainConfig(model=model, boxes=boxes, epochs=self.s.epochs, seed=self.seed + seed_index,
@@ -217,6 +257,42 @@ class Study:
         v = summary["history"][-1].get("val", {})
         print(f"{out}: val loss {v.get('loss', float('nan')):.4f}, accuracy {v.get('accuracy', float('nan')):.3f}, "
               f"{summary['frames_per_s']:.0f} frames/s")
+
+    def _train_on_policy(self, scene: str, model: str, boxes: str, seed_index: int, out: Path) -> None:
+        """BC on the scene's demonstrations, then the scale's DAgger rounds (the learner drives on
+        training locations, the expert labels every frame and takes over where the protocol would),
+        in :func:`~experiments.study.onpolicy_dir`; the last round's model becomes ``out``. Only
+        the learning-curve runs (:func:`~experiments.study.on_policy_curve`) evaluate each round."""
+        from ocdrive_agents.dagger.rounds import SUMMARY_NAME, DaggerConfig, run_dagger
+
+        s, curve = self.s, on_policy_curve(scene, model, boxes, seed_index)
+        kind, param = s.on_policy_beta
+        cfg = DaggerConfig(model=model, env_id=SCENE_ENV_IDS[scene], rounds=s.on_policy_rounds,
+                           frames_per_round=s.on_policy_frames(scene), beta=kind, beta_param=param,
+                           seed=self.seed + seed_index, boxes=boxes, epochs=s.epochs,
+                           round_epochs=s.on_policy_round_epochs, episode_s=s.episode_s,
+                           eval_rollouts=s.dagger_eval_rollouts if curve else 0, eval_minutes=s.dagger_eval_minutes,
+                           workers=self.workers, recipe=self.recipe)
+        dag = onpolicy_dir(self.work, scene, model, boxes, seed_index)
+        started = (dag / SUMMARY_NAME).exists()
+        if dag.exists() and not started:            # left before its first record: the study's own, redone
+            shutil.rmtree(dag)
+        doc = run_dagger(cfg, dag, data=data_dir(self.work, scene), resume=started, progress=False,
+                         device=self.device)
+        last = dag / f"round-{cfg.rounds}"
+        print(f"{dag}: " + "; ".join(f"round {r['round']}: {r.get('frames_collected', 0)} frames"
+                                     for r in doc["rounds"]))
+        staging = out.with_name(out.name + ".tmp")    # the run folder appears whole, or not at all
+        if staging.exists():
+            shutil.rmtree(staging)
+        staging.mkdir(parents=True)
+        for name in COPIED:
+            shutil.copy2(last / name, staging / name)
+        write_json(staging / ONPOLICY_FILE, {"dagger_run": str(dag.relative_to(self.work)), "round": cfg.rounds,
+                                             "settings": doc["settings"]}, indent=1)
+        if out.exists():
+            shutil.rmtree(out)
+        staging.rename(out)
 
     # ------------------------------------------------------------------ stage 3
     def _locations(self, scenes=SCENES) -> list[tuple[str, str]]:
@@ -305,7 +381,7 @@ class Study:
 
         paper_report.write(self.s, self.work, self.out, self.state)
         if self.ship:
-            ship_checkpoints(self.s, self.work)
+            ship_checkpoints(self.s, self.work, on_policy=self.on_policy, recipe=self.recipe)
 
 
 def clear_work(work: Path, out: Path | None = None) -> list[str]:
@@ -352,9 +428,10 @@ def _check_state_file(path: Path) -> None:
                          "deleted; choose another --work, or empty it yourself")
 
 
-def ship_checkpoints(scale: Scale, work: Path) -> Path:
+def ship_checkpoints(scale: Scale, work: Path, on_policy: bool = False, recipe: str = "drive") -> Path:
     """Copy every trained model's weights and config (no optimiser state, no logs) of the study in
-    ``work`` into the package."""
+    ``work`` into the package (``on_policy``: the models are the last rounds of their on-policy
+    training; ``recipe``: their training recipe, both said in the package's README)."""
     from ocdrive_agents.drivers import SHIPPED, shipped_checkpoint
     from ocdrive_agents.policies import CONFIG_FILE, WEIGHTS_FILE
 
@@ -369,8 +446,11 @@ def ship_checkpoints(scale: Scale, work: Path) -> Path:
                     atomic_write(dst / name, lambda tmp, f=src / name: shutil.copy2(f, tmp))
     atomic_write_text(
         SHIPPED / "README.md",
-        f"# Shipped checkpoints\n\nTrained by `python -m experiments.paper --scale {scale.name} --ship` "
-        f"({scale.describe()}).\n\n`<scene>-<model>-<boxes>/` holds one model: `model.safetensors` and its "
+        f"# Shipped checkpoints\n\nTrained by `python -m experiments.paper --scale {scale.name} --recipe {recipe} "
+        f"--training {'dagger' if on_policy else 'bc'} --ship` ({scale.describe()}). "
+        + ("Each model is the last DAgger round of its on-policy training. " if on_policy
+           else "Each model is trained by behavioural cloning alone. ")
+        + "\n\n`<scene>-<model>-<boxes>/` holds one model: `model.safetensors` and its "
         "config, loadable with `ocdrive_agents.policies.load_checkpoint(dir)`. `python -m ocdrive_agents.rollout "
         "--model NAME` uses them when there is no `runs/<scene>-<model>-<boxes>` of your own.\n")
     return SHIPPED

@@ -41,6 +41,19 @@ PAPER_FRACTIONS: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 1.0)
 
 STAGES: tuple[str, ...] = ("collect", "train", "evaluate", "selection", "offline", "dagger", "report")
 """The study's stages, in the order they run."""
+TRAININGS: tuple[str, ...] = ("dagger", "bc")
+"""How the study trains every model (``--training``): ``dagger``, behavioural cloning on the
+demonstrations and then :attr:`Scale.on_policy_rounds` DAgger rounds on the model's own states with
+the expert labelling every frame and taking over where the protocol would (the recipe that won
+``experiments/results/ablation/on_policy``); ``bc``, behavioural cloning alone (the paper's)."""
+
+
+def default_training(recipe: str) -> str:
+    """``--training`` when it is not given: ``bc`` for the paper's recipe (the paper's preset is
+    behavioural cloning), ``dagger`` for every other."""
+    return "bc" if recipe == "paper" else "dagger"
+
+
 MAX_SEEDS = 10
 """The most training seeds a scale may ask for (names of the runs the work folder may hold)."""
 MAX_DROP = 32
@@ -81,6 +94,14 @@ class Scale:
     offline_seeds: int = 1           # training seeds of each (model, fraction) of Table I
     drop_top: tuple = ()             # k of the closed-loop counterfactual: the sparse model driving without its top k
     selection_frames: int = 0        # held-out town frames of the relevance and counterfactual tables (0: all)
+    on_policy_rounds: int = 0        # DAgger rounds after BC for every model (--training dagger; 0: BC only)
+    on_policy_share: float = 0.2     # frames per on-policy round, as a share of the scene's demonstration frames
+    on_policy_round_epochs: int = 2  # epochs on the aggregate per on-policy round
+    on_policy_beta: tuple = ("exponential", 0.3)   # the expert's share of each round's frames (kind, parameter)
+
+    def on_policy_frames(self, scene: str) -> int:
+        """Frames per on-policy round in ``scene``."""
+        return max(1, round(self.on_policy_share * self.frames[scene]))
 
     def describe(self) -> str:
         return (f"{self.frames['urban']:,} urban + {self.frames['highway']:,} highway demonstration frames "
@@ -92,29 +113,38 @@ class Scale:
                 f"{self.offline_seeds} seed(s), tested on {self.test_frames:,} frames from the held-out towns; "
                 f"DAgger: {self.dagger_rounds} "
                 f"round(s) of {self.dagger_frames:,} frames, {self.dagger_round_epochs} epoch(s) each, evaluated "
-                f"{self.dagger_eval_rollouts} x {self.dagger_eval_minutes:g} min per held-out town")
+                f"{self.dagger_eval_rollouts} x {self.dagger_eval_minutes:g} min per held-out town; "
+                + (f"on-policy (--training dagger): every model BC then {self.on_policy_rounds} DAgger round(s) of "
+                   f"{self.on_policy_share:.0%} of its scene's frames, {self.on_policy_round_epochs} epoch(s) each"
+                   if self.on_policy_rounds else "on-policy: none at this scale (every model is BC)"))
 
 
 SCALES: dict[str, Scale] = {
     "tiny": Scale("tiny", frames={"urban": 480, "highway": 360}, episode_s=20.0, test_frames=240, epochs=1,
                   rollouts=1, minutes=0.1, fractions=(0.5, 1.0), offline_epochs=1, dagger_rounds=1,
                   dagger_frames=240, dagger_round_epochs=1, dagger_eval_minutes=0.1, seeds=2, offline_seeds=2,
-                  drop_top=(1,)),
+                  drop_top=(1,), on_policy_rounds=0),
     "small": Scale("small", frames={"urban": 20000, "highway": 10000}, episode_s=60.0, test_frames=4000, epochs=3,
                    rollouts=1, minutes=MIN_CLAIM_MINUTES, fractions=PAPER_FRACTIONS, offline_epochs=2, dagger_rounds=2,
                    dagger_frames=3000, dagger_round_epochs=1, dagger_eval_minutes=MIN_CLAIM_MINUTES, seeds=3,
-                   offline_seeds=2, drop_top=(1,), selection_frames=2000),
+                   offline_seeds=2, drop_top=(1,), selection_frames=2000, on_policy_rounds=3),
     "medium": Scale("medium", frames={"urban": 40000, "highway": 20000}, episode_s=60.0, test_frames=8000, epochs=3,
                     rollouts=2, minutes=MIN_CLAIM_MINUTES, fractions=PAPER_FRACTIONS, offline_epochs=1, dagger_rounds=2,
                     dagger_frames=6000, dagger_round_epochs=1, dagger_eval_minutes=MIN_CLAIM_MINUTES, seeds=3,
-                    offline_seeds=3, drop_top=(1, 3), selection_frames=4000),
+                    offline_seeds=3, drop_top=(1, 3), selection_frames=4000, on_policy_rounds=5),
+    "large": Scale("large", frames={"urban": 160_000, "highway": 80_000}, episode_s=120.0, test_frames=16_000,
+                   epochs=3, rollouts=3, minutes=10.0, fractions=PAPER_FRACTIONS, offline_epochs=2, dagger_rounds=5,
+                   dagger_frames=16_000, dagger_round_epochs=2, dagger_eval_minutes=MIN_CLAIM_MINUTES, seeds=3,
+                   offline_seeds=3, drop_top=(1, 3), selection_frames=8000, on_policy_rounds=5),
     "paper": Scale("paper", frames={"urban": 800_000, "highway": 800_000}, episode_s=120.0, test_frames=50_000,
                    epochs=3, rollouts=10, minutes=10.0, fractions=PAPER_FRACTIONS, offline_epochs=3,
                    dagger_rounds=5, dagger_frames=50_000, dagger_round_epochs=1, dagger_eval_minutes=10.0,
-                   dagger_eval_rollouts=3, seeds=3, offline_seeds=3, drop_top=(1, 3)),
+                   dagger_eval_rollouts=3, seeds=3, offline_seeds=3, drop_top=(1, 3), on_policy_rounds=5),
 }
-"""``tiny``: a smoke run of a few minutes (its claims mean nothing); ``small``: about an hour on a
-2-core CPU; ``medium``: about 2 hours there; ``paper``: the paper's protocol, for a GPU machine.
+"""``tiny``: a smoke run of a few minutes (its claims mean nothing; no on-policy rounds); ``small``:
+about 2 hours on a 2-core CPU (1.5 with ``--training bc``); ``medium``: about 5 hours there (2.7);
+``large``: about 18 hours there, for a GPU machine or a Ray cluster; ``paper``: the paper's
+protocol, for a GPU machine. (Times: the progress bar's cost model, :meth:`Study.tasks`.)
 Every scale that reports claims drives rollouts of at least :data:`MIN_CLAIM_MINUTES`, longer than
 both stuck clocks of the protocol (15 s, and 60 s while something holds the car), so a car that
 stands for ever is counted. ``medium`` was measured at 7342 s with 9 rollouts of 1 minute per
@@ -188,6 +218,23 @@ def dagger_dir(work: Path, model: str) -> Path:
     return Path(work) / "dagger" / model
 
 
+def on_policy_curve(scene: str, model: str, boxes: str, seed_index: int = 0) -> bool:
+    """Whether the on-policy training of this run is also the study's DAgger learning curve (each
+    round evaluated on the held-out towns): the first seed of the :data:`DAGGER_MODELS` in town
+    on GT boxes."""
+    return scene == "urban" and model in DAGGER_MODELS and boxes == "gt" and seed_index == 0
+
+
+def onpolicy_dir(work: Path, scene: str, model: str, boxes: str, seed_index: int = 0) -> Path:
+    """The DAgger run behind one model's on-policy training (``--training dagger``): round 0 is its
+    BC run, the last round is the model the study evaluates (copied to :func:`run_dir`).
+    ``onpolicy/<run name>``, or :func:`dagger_dir` where it is the learning curve
+    (:func:`on_policy_curve`)."""
+    if on_policy_curve(scene, model, own_stream(model, boxes), seed_index):
+        return dagger_dir(work, model)
+    return Path(work) / "onpolicy" / run_dir(work, scene, model, boxes, seed_index).name
+
+
 def _own_folders(work: Path) -> dict[str, set[str] | None]:
     """The folders the study writes at the top of ``work``: name -> the names it writes inside
     (``None``: the folder belongs to one tool whole)."""
@@ -200,14 +247,14 @@ def _own_folders(work: Path) -> dict[str, set[str] | None]:
     evals |= {eval_dir(work, drop_agent(DROP_MODEL, k), "gt").name for k in range(1, MAX_DROP + 1)}
     return {"logs": {f"{s}.log" for s in STAGES}, "data": data, "runs": runs, "eval": evals,
             offline_dir(work).name: None, selection_dir(work).name: None,
-            "dagger": {dagger_dir(work, m).name for m in DAGGER_MODELS}}
+            "dagger": {dagger_dir(work, m).name for m in DAGGER_MODELS}, "onpolicy": runs}
 
 
 def foreign_entries(work: Path, out: Path | None = None) -> list[str]:
     """The paths in ``work`` (relative, sorted) that the study does not write: anything at its top
     but the files ``study.json`` (and its temporary file) and the folders ``logs``, ``data``,
-    ``runs``, ``eval``, ``offline`` and ``dagger``, and anything inside those but the study's own
-    stage logs, datasets, runs, evaluations and DAgger runs. The inside of each dataset, run or
+    ``runs``, ``eval``, ``offline``, ``dagger`` and ``onpolicy``, and anything inside those but the
+    study's own stage logs, datasets, runs, evaluations and DAgger runs. The inside of each dataset, run or
     evaluation is its tool's and is not looked at. A results folder ``out`` inside ``work`` is
     the study's too."""
     work = Path(work)
