@@ -32,6 +32,7 @@ from ocdrive_agents.data.dataset import MANIFEST_NAME, DatasetError, check_shard
 from ocdrive_agents.data.manifest import KIND_DAGGER
 from ocdrive_agents.data.shards import copy_shard, rewrite_shard, shard_name
 from ocdrive_agents.files import TMP_SUFFIX
+from ocdrive_agents.perception.label import label
 
 EXPERT_DIR = "expert-data"
 """Round 0's expert collection inside the run directory while it runs (removed once imported)."""
@@ -49,11 +50,14 @@ def shard_entry(path: Path, round_index: int) -> dict:
 
 # ------------------------------------------------------------------------------ round 0
 def import_round0(cfg: DaggerConfig, out: Path, data_dir: Path, data: list[Path] | None,
-                  src_manifests: list[dict] | None, progress: bool) -> tuple[list[dict], dict, dict]:
+                  src_manifests: list[dict] | None, progress: bool,
+                  label_detector: bool = False) -> tuple[list[dict], dict, dict]:
     """Round 0's expert shards copied into ``data_dir`` with the DAgger columns: those of the
     datasets ``data`` (with manifests ``src_manifests``; never modified; the episodes of each
     directory after the last one's), or, without ``data``, of ``cfg.round0_frames`` frames
-    collected here (into ``out/expert-data``, resumable). Returns ``(entries, source record, stats)``."""
+    collected here (into ``out/expert-data``, resumable; with ``label_detector`` then labelled
+    with the learned detector's boxes by :func:`~ocdrive_agents.perception.label.label`, resumable
+    too). Returns ``(entries, source record, stats)``."""
     t0 = time.perf_counter()
     if data is None:
         settings = Settings(env_id=cfg.env_id, frames=cfg.round0_frames, seed=cfg.seed, episode_s=cfg.episode_s,
@@ -63,6 +67,9 @@ def import_round0(cfg: DaggerConfig, out: Path, data_dir: Path, data: list[Path]
         src_manifests = [collect(settings, staging, cfg.workers, resume=again, quiet=not progress)]
         data = [staging]
         source = {"collected": True, "settings": settings.record(), "command": settings.command(staging)}
+        if label_detector:
+            label(str(staging), None)
+            source["labelled"] = f"python -m ocdrive_agents.perception.label --data {staging}"
     else:
         source = {"collected": False, "command": src_manifests[0].get("command"),
                   "n_frames": sum(m.get("n_frames", 0) for m in src_manifests)}

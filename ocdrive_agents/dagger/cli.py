@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from ocdrive_env.errors import OCDriveError
-from ocdrive_env.spec import RECORDED_BOX_STREAMS, ENV_SCENES
+from ocdrive_env.spec import BOX_STREAMS, ENV_SCENES
 
 from ocdrive_agents import backends, cli, console
 from ocdrive_agents.dagger.config import CONFIG_FLAGS, PROG, RETRAIN, DaggerConfig, default_workers
@@ -57,9 +57,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "collect --round0-frames frames)")
     p.add_argument("--round0-checkpoint", type=Path, default=None, metavar="DIR",
                    help="a BC run already trained on --data, used as round 0 (copied into --out)")
-    p.add_argument("--boxes", choices=RECORDED_BOX_STREAMS, default=d.boxes,
-                   help=f"box stream the learner sees and is trained on (default: {d.boxes}; a round records gt and "
-                        "noisy boxes, not the learned detector's)")
+    p.add_argument("--boxes", choices=BOX_STREAMS, default=d.boxes,
+                   help=f"box stream the learner sees and is trained on (default: {d.boxes}). Every round records gt "
+                        "and noisy boxes; with detector (the learned detector's, the shipped weights) it also records "
+                        "the detector's boxes the learner drove on, and --data must be labelled first (python -m "
+                        "ocdrive_agents.perception.label --data DIR; round 0 collected here is labelled here)")
     p.add_argument("--retrain", choices=RETRAIN, default=d.retrain,
                    help="continue: from the last round's weights for --round-epochs; scratch: a fresh model for "
                         f"--epochs (default: {d.retrain})")

@@ -15,11 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from ocdrive_agents.dagger.config import DaggerConfig
-from ocdrive_agents.dagger.mixture import MixtureSpec, drive_mixture_episode, drive_mixture_episodes, make_mixture_env
+from ocdrive_agents.dagger.mixture import DaggerError, MixtureSpec, drive_mixture_episode, drive_mixture_episodes, make_mixture_env
 from ocdrive_agents.dagger.schedule import beta_schedule
 from ocdrive_agents.data.shards import ShardWriter, shard_name
 from ocdrive_agents.data.plan import episode_lengths, group_shards
 from ocdrive_agents.drivers import FORWARD_ROWS, PolicyDriver
+from ocdrive_agents.perception.label import STAMP, weights_digest
 from ocdrive_agents.policies import load_checkpoint
 from ocdrive_agents import backends
 from ocdrive_agents.workers import start_pool
@@ -37,15 +38,17 @@ def episode_seed(seed: int, round_index: int, j: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(round_index), int(j)]).generate_state(1, np.uint32)[0])
 
 
-def plan_round(cfg: DaggerConfig, round_index: int, first_episode: int) -> list[list[MixtureSpec]]:
+def plan_round(cfg: DaggerConfig, round_index: int, first_episode: int,
+               record_detector: bool = False) -> list[list[MixtureSpec]]:
     """Round ``round_index``'s episodes, grouped into shards of consecutive episodes (as collection does).
 
     ``cfg.frames_per_round`` frames in episodes of ``cfg.episode_frames`` (the last one
-    shorter), numbered from ``first_episode``."""
+    shorter), numbered from ``first_episode``; ``record_detector``: they record the learned
+    detector's columns too (:attr:`~ocdrive_agents.dagger.mixture.MixtureSpec.record_detector`)."""
     beta = beta_schedule(cfg.beta, cfg.beta_param, round_index, cfg.rounds)
     specs = [MixtureSpec(env_id=cfg.env_id, index=first_episode + j, seed=episode_seed(cfg.seed, round_index, j),
                          frames=frames, round=round_index, beta=beta, image_size=tuple(cfg.image_size), boxes=cfg.boxes,
-                         takeover_s=float(cfg.takeover_s))
+                         takeover_s=float(cfg.takeover_s), record_detector=bool(record_detector))
              for j, frames in enumerate(episode_lengths(cfg.frames_per_round, cfg.episode_frames))]
     return group_shards(specs, cfg.episode_frames)
 
@@ -65,6 +68,18 @@ def _init_worker(checkpoint: str) -> None:
     torch.set_num_threads(1)
     _WORKER.clear()
     _WORKER["learner"] = _load_learner(checkpoint)
+
+
+def _stamp(env) -> str:
+    """The SHA-256 of the detector weights ``env`` drove with (its episodes are driven: the detector is loaded)."""
+    det = env.learned_detector
+    if det is None:
+        raise DaggerError("the episodes recorded the learned detector's boxes but the env has no detector; "
+                          "this is a bug, please report it")
+    stamps = _WORKER.setdefault("stamps", {})
+    if det.meta["path"] not in stamps:
+        stamps[det.meta["path"]] = weights_digest(det)
+    return stamps[det.meta["path"]]
 
 
 def _collect_shard(task: tuple[str, list[MixtureSpec]]) -> dict:
@@ -91,7 +106,10 @@ def _collect_shards(tasks: list[tuple[str, list[MixtureSpec]]]) -> list[dict]:
         learner_frames = collisions = 0
         takeovers: dict[str, int] = {}
         driven_m = 0.0
-        with ShardWriter(path, attrs={"env_id": mine[0].env_id, "round": int(mine[0].round)}) as writer:
+        attrs = {"env_id": mine[0].env_id, "round": int(mine[0].round)}
+        if mine[0].record_detector:            # the weights its detector columns came from, as labelling stamps them
+            attrs[STAMP] = _stamp(envs[0])
+        with ShardWriter(path, attrs=attrs) as writer:
             for _ in mine:
                 ep = next(episodes)
                 writer.write(ep)
@@ -174,16 +192,18 @@ def _run_tasks(tasks: list, checkpoint: Path, workers: int, progress: bool, desc
 
 
 def collect_round(cfg: DaggerConfig, round_index: int, data_dir: Path, next_shard: int, next_episode: int,
-                  learner: Path, progress: bool) -> tuple[list[dict], dict, int, int]:
+                  learner: Path, progress: bool, record_detector: bool = False) -> tuple[list[dict], dict, int, int]:
     """Collect round ``round_index`` (>= 1) into ``data_dir`` with the learner of the checkpoint
     directory ``learner``; shards are numbered from ``next_shard``, episodes from ``next_episode``.
+    ``record_detector``: the shards also record the learned detector's columns, stamped with its
+    weights as :func:`~ocdrive_agents.perception.label.label` stamps a labelled shard.
 
     Returns ``(manifest entries, stats, next_shard, next_episode)``; stats: ``frames``,
     ``episodes``, ``learner_frames``, ``collisions`` (new contacts), ``beta`` and, with take-overs
     (``cfg.takeover_s > 0``), ``takeovers`` (the incidents of the mixture's driving, by cause)
     and ``driven_m`` (its distance outside take-overs).
     """
-    plan = plan_round(cfg, round_index, next_episode)
+    plan = plan_round(cfg, round_index, next_episode, record_detector)
     tasks = [(str(data_dir / shard_name(next_shard + k)), specs) for k, specs in enumerate(plan)]
     res = _run_tasks(tasks, learner, cfg.workers, progress, f"round {round_index} collect")
     entries = [{k: x[k] for k in ENTRY_KEYS} for x in res]

@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ocdrive_env.errors import OCDriveError
-from ocdrive_env.spec import RECORDED_BOX_STREAMS, ENV_SCENES, IMAGE_SIZE, frames_for
+from ocdrive_env.spec import BOX_STREAMS, ENV_SCENES, IMAGE_SIZE, frames_for
 
 from ocdrive_agents.cli import SEED_MAX, check_image_size, check_number, check_whole, command_line
 from ocdrive_agents.dagger.mixture import DaggerError
@@ -35,10 +35,12 @@ CONFIG_FLAGS: dict[str, str] = {
     "takeover_s": "--takeover-s", "eval_locations": "--eval-locations"}
 """The command-line flag of each field of :class:`DaggerConfig` (``workers`` is no setting)."""
 
-FLAGS: dict[str, str] = {**CONFIG_FLAGS, "data": "--data", "round0_checkpoint": "--round0-checkpoint"}
-"""The flag of every setting recorded in ``dagger.json`` (the config's and round 0's inputs)."""
+FLAGS: dict[str, str] = {**CONFIG_FLAGS, "data": "--data", "round0_checkpoint": "--round0-checkpoint",
+                         "detector_weights_sha256": "the learned detector's weights (SHA-256)"}
+"""The flag of every setting recorded in ``dagger.json`` (the config's and round 0's inputs; with
+``--boxes detector`` also the env's detector weights, which no flag sets: the shipped ones)."""
 
-LEGACY: dict[str, object] = {"takeover_s": 0.0, "eval_locations": "test"}
+LEGACY: dict[str, object] = {"takeover_s": 0.0, "eval_locations": "test", "detector_weights_sha256": None}
 """What a setting that a run's ``dagger.json`` does not record was when that run was made (the
 settings added since): ``--resume`` of an older run compares against these."""
 
@@ -106,7 +108,7 @@ class DaggerConfig:
 
     def _check_names(self) -> None:
         for name, value, choices in (("model", self.model, MODEL_NAMES), ("env_id", self.env_id, sorted(ENV_SCENES)),
-                                     ("boxes", self.boxes, RECORDED_BOX_STREAMS), ("retrain", self.retrain, RETRAIN),
+                                     ("boxes", self.boxes, BOX_STREAMS), ("retrain", self.retrain, RETRAIN),
                                      ("recipe", self.recipe, tuple(RECIPES))):
             if value not in choices:
                 raise DaggerError(f"{name}={value!r} is not valid; choose one of {', '.join(choices)}")

@@ -2,7 +2,9 @@
 
 Per frame the expert acts with probability ``beta`` (its continuous command), else the learner
 (a discrete action through the env's PID, reset at every hand-over from the expert). Every frame
-records what a demonstration does plus :data:`DAGGER_FIELDS`. The episode is the one driving
+records what a demonstration does plus :data:`DAGGER_FIELDS` (and, with
+:attr:`MixtureSpec.record_detector`, the learned detector's columns of a labelled dataset: with
+``boxes="detector"`` the boxes the learner acted on). The episode is the one driving
 loop (:func:`ocdrive_agents.driving.drive`) with the learner at the wheel, the beta coin
 (:class:`ExpertShare`) taking it back, and the demonstrations' recorder
 (:class:`~ocdrive_agents.data.episodes.EpisodeRecorder`).
@@ -33,6 +35,7 @@ from ocdrive_agents.data.episodes import (ENV_SCENES, FRAME_FIELDS, FUTURE_FRAME
                                           episode_attrs, episode_seconds, fits, relevance_columns)
 from ocdrive_agents.driving import Hooks, Seat, SeparateCollisions, drive_together
 from ocdrive_agents.evaluation.protocol import Intervener, Protocol
+from ocdrive_agents.perception.label import DETECTOR_FIELDS, detector_relevant
 
 #: per-frame columns of the aggregate besides FRAME_FIELDS (and the writer's EXTRA_FIELDS)
 DAGGER_FIELDS: dict[str, str] = {"round": "int16", "expert_acted": "bool", "learner_action": "int8"}
@@ -54,7 +57,11 @@ class MixtureSpec:
         round: the DAgger round.
         beta: probability that the expert acts, drawn afresh every frame.
         image_size: ``(height, width)`` of the camera.
-        boxes: the box stream the learner sees (both are recorded).
+        boxes: the box stream the learner sees (``gt`` and ``noisy`` are always recorded).
+        record_detector: also record the learned detector's boxes as the labelled datasets have
+            them (:data:`~ocdrive_agents.perception.label.DETECTOR_FIELDS`): with
+            ``boxes="detector"`` the boxes the learner acted on, which are exactly what
+            :func:`~ocdrive_agents.perception.label.label` gives for the recorded image.
         location: ``"train"`` (a random training location) or a fixed one.
         takeover_s: > 0: the expert takes over where the protocol would, for at least this many
             seconds (:class:`Takeover`); 0: never (the learner drives on after any incident).
@@ -70,6 +77,7 @@ class MixtureSpec:
     boxes: str = "gt"
     location: str = "train"
     takeover_s: float = 0.0
+    record_detector: bool = False
 
 
 def make_mixture_env(spec: MixtureSpec) -> OCDriveEnv:
@@ -137,16 +145,33 @@ class Takeover(Intervener):
 class _MixtureRecorder(EpisodeRecorder):
     def __init__(self, env: OCDriveEnv, spec: MixtureSpec, progress) -> None:
         fields = dict(FRAME_FIELDS)
+        if spec.record_detector:
+            fields.update(DETECTOR_FIELDS)
         fields.update({k: (v, ()) for k, v in DAGGER_FIELDS.items()})
         super().__init__(env, int(spec.frames), fields, progress)
-        self.round = spec.round
+        self.round, self.detector = spec.round, bool(spec.record_detector)
 
     def columns(self, t, obs, info, action, command, driver_acted) -> dict:
         learner_action = int(action) if driver_acted and isinstance(action, (int, np.integer)) else -1
-        return {"label": int(info["expert_action"]),
-                "expert_command": np.asarray(info["expert_command"], dtype=np.float64),
-                "executed_command": command, "round": self.round, "expert_acted": not driver_acted,
-                "learner_action": learner_action, **relevance_columns(self.env, self.env.expert_relevant)}
+        out = {"label": int(info["expert_action"]),
+               "expert_command": np.asarray(info["expert_command"], dtype=np.float64),
+               "executed_command": command, "round": self.round, "expert_acted": not driver_acted,
+               "learner_action": learner_action, **relevance_columns(self.env, self.env.expert_relevant)}
+        if self.detector:
+            out.update(self._detector(t, out["gt_relevant"]))
+        return out
+
+    def _detector(self, t: int, gt_relevant: np.ndarray) -> dict:
+        """The learned detector's columns of frame ``t``: its boxes as the env observes them (the
+        observation's own with ``boxes="detector"``: the detector runs once a frame) and the rows
+        matching the expert's relevant object among the recorded ``gt`` boxes, as
+        :func:`~ocdrive_agents.perception.label.label` writes them."""
+        det = self.env.box_streams(("detector",))["detector"]
+        return {"detector_boxes": det["boxes"], "detector_box_mask": det["box_mask"],
+                "detector_box_class": det["box_class"], "detector_box_score": det["box_score"],
+                "detector_relevant": detector_relevant(det["boxes"], det["box_mask"], det["box_class"],
+                                                       self.out["gt_boxes"][t], self.out["gt_box_class"][t],
+                                                       gt_relevant)}
 
 
 def _check_env(spec: MixtureSpec, env: OCDriveEnv) -> None:

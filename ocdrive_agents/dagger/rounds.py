@@ -32,8 +32,14 @@ Output layout of ``--out``::
                          fields of ocdrive_agents.data.episodes.FRAME_FIELDS plus, per frame, `round`
                          (int16), `expert_acted` (bool) and `learner_action` (int8, -1 when the
                          expert acted); round-0 shards are copies of --data with those columns
-                         added (round 0, expert_acted true). manifest.json lists per shard its
-                         round and per round what was collected and dropped.
+                         added (round 0, expert_acted true). With --boxes detector (or a
+                         labelled --data) every shard also has the learned detector's columns
+                         of a labelled dataset (ocdrive_agents.perception.label.DETECTOR_FIELDS,
+                         stamped with the weights' SHA-256): --data must be labelled first, a
+                         round 0 collected here is labelled here, and the rounds record the
+                         detector's boxes the learner drove on, exactly what labelling gives.
+                         manifest.json lists per shard its round and per round what was
+                         collected and dropped.
     round-<i>/           the training run of round i (a checkpoint for models.load_checkpoint,
                          train.json, metrics.csv); round-0/ may be a copy of --round0-checkpoint
     round-<i>/eval/      its closed-loop evaluation (metrics.json as python -m ocdrive_agents.rollout)
@@ -46,10 +52,11 @@ Output layout of ``--out``::
     dagger.csv, dagger.png  the rows as a table, interventions per 100 m against round
 
 Resume: a round is finished when its row is in ``dagger.json``'s ``rounds``. ``--resume`` checks that the
-settings match (naming the ones that differ) and continues at the first unfinished round: a round
-cut off while collecting is collected again (its partial shards are discarded), one cut off while
-training resumes from the training run's own resume checkpoint, one cut off while evaluating
-reuses its finished rollouts. An existing ``--out`` is refused without ``--resume`` or
+settings match (naming the ones that differ; with ``--boxes detector`` they include the detector
+weights' SHA-256, and an aggregate whose detector columns came from other weights is refused) and
+continues at the first unfinished round: a round cut off while collecting is collected again (its
+partial shards are discarded), one cut off while training resumes from the training run's own
+resume checkpoint, one cut off while evaluating reuses its finished rollouts. An existing ``--out`` is refused without ``--resume`` or
 ``--overwrite``; a lock file keeps a second writer out.
 """
 
@@ -71,13 +78,14 @@ from ocdrive_agents.dagger.collection import collect_round
 from ocdrive_agents.dagger.config import FLAGS, LEGACY, DaggerConfig
 from ocdrive_agents.dagger.mixture import DAGGER_FIELDS, DaggerError
 from ocdrive_agents.dagger.report import evaluation_columns, summary_line, training_columns, write_table
-from ocdrive_agents.data.dataset import open_dataset
+from ocdrive_agents.data.dataset import check_shard, open_dataset
 from ocdrive_agents.data.manifest import write_manifest
 from ocdrive_agents.files import TMP_SUFFIX
 from ocdrive_agents.data.episodes import FRAME_FIELDS
 from ocdrive_agents.evaluation.paired import paired_difference, start_table
 from ocdrive_agents.evaluation.protocol import Protocol
 from ocdrive_agents.evaluation.rollout import resolve_locations, run_evaluation
+from ocdrive_agents.perception.label import DETECTOR_FIELDS, shard_stamp, weights_digest
 from ocdrive_agents.files import lock_directory, unlock_directory, write_json
 from ocdrive_agents.policies import read_checkpoint_config
 from ocdrive_agents.training.config import recipe
@@ -97,8 +105,21 @@ renders at the env's default size."""
 
 
 # ------------------------------------------------------------------------------ the inputs
-def _check_data(cfg: DaggerConfig, dirs: list[Path]) -> list[dict]:
-    """Check that ``dirs`` are expert datasets for ``cfg`` (read as one); returns their manifests."""
+def detector_digest() -> str:
+    """The SHA-256 of the learned detector's weights that the env loads (the shipped ones), which
+    stamps every detector column of a run (:data:`~ocdrive_agents.perception.label.STAMP`)."""
+    from ocdrive_env.sensors.learned_detector import LearnedDetector
+
+    return weights_digest(LearnedDetector())
+
+
+def _short(digest: str | None) -> str:
+    return "none" if digest is None else str(digest)[:12]
+
+
+def _check_data(cfg: DaggerConfig, dirs: list[Path]) -> tuple[list[dict], bool]:
+    """Check that ``dirs`` are expert datasets for ``cfg`` (read as one); returns their manifests
+    and whether they carry the learned detector's columns (then labelled with the env's weights)."""
     with open_dataset(dirs) as src:
         manifest, stored = src.manifest, set(src.field_info)
         manifests = [s.manifest for s in src.sources]
@@ -118,7 +139,24 @@ def _check_data(cfg: DaggerConfig, dirs: list[Path]) -> list[dict]:
     if stored & set(DAGGER_FIELDS):
         raise DaggerError(f"--data {data} already has DAgger columns (is it another run's data/?); give an "
                           "expert dataset written by python -m ocdrive_agents.collect")
-    return manifests
+    unlabelled = sorted(set(DETECTOR_FIELDS) - stored)
+    if cfg.boxes == "detector" and unlabelled:
+        raise DaggerError(f"--data {data} has no learned-detector boxes (no {', '.join(unlabelled)}), which --boxes "
+                          f"detector trains round 0 on; label it first with python -m ocdrive_agents.perception.label "
+                          f"--data {data}")
+    if not unlabelled:
+        _check_stamps(data, [d / e["file"] for d, m in zip(dirs, manifests) for e in m["shards"]], detector_digest())
+    return manifests, not unlabelled
+
+
+def _check_stamps(data: str, shards: list[Path], digest: str) -> None:
+    """Check that the detector columns of ``shards`` come from the weights of SHA-256 ``digest``."""
+    other = sorted({str(stamp) for stamp in map(shard_stamp, shards) if stamp != digest}, key=str)
+    if other:
+        raise DaggerError(f"--data {data} was labelled with other detector weights (SHA-256 "
+                          f"{', '.join(map(_short, other))}) than the env's detector (SHA-256 {_short(digest)}), so its "
+                          f"boxes are not the ones the rounds record; label it again with python -m "
+                          f"ocdrive_agents.perception.label --data {data}")
 
 
 def _check_round0_checkpoint(cfg: DaggerConfig, checkpoint: Path) -> None:
@@ -133,9 +171,12 @@ def _check_round0_checkpoint(cfg: DaggerConfig, checkpoint: Path) -> None:
                           f"{cfg.boxes}; pass --boxes {boxes}")
 
 
-def _settings_doc(cfg: DaggerConfig, data: list[Path] | None, round0_checkpoint: Path | None) -> dict:
+def _settings_doc(cfg: DaggerConfig, data: list[Path] | None, round0_checkpoint: Path | None,
+                  digest: str | None) -> dict:
+    """``dagger.json``'s settings; ``digest``: the learned detector's weights of a ``--boxes detector`` run."""
     return {**cfg.record(), "data": None if data is None else data_record(data, resolve=True),
-            "round0_checkpoint": None if round0_checkpoint is None else str(Path(round0_checkpoint).resolve())}
+            "round0_checkpoint": None if round0_checkpoint is None else str(Path(round0_checkpoint).resolve()),
+            "detector_weights_sha256": digest if cfg.boxes == "detector" else None}
 
 
 def _differences(old: dict, new: dict) -> list[str]:
@@ -188,6 +229,8 @@ class _Run:
     device: str
     doc: dict
     command: str
+    record_detector: bool = False
+    """the aggregate carries the learned detector's columns (``--boxes detector``, or a labelled ``--data``)"""
 
     @property
     def data_dir(self) -> Path:
@@ -205,12 +248,14 @@ def _collect(run: _Run, r: int) -> Aggregate:
         shutil.rmtree(run_dir)          # anything there belongs to an attempt before the data
     cfg = run.cfg
     if r == 0:
-        new, agg.source, stats = import_round0(cfg, run.out, run.data_dir, run.data, run.src_manifests, run.progress)
+        new, agg.source, stats = import_round0(cfg, run.out, run.data_dir, run.data, run.src_manifests, run.progress,
+                                               label_detector=run.record_detector)
         agg.next_shard = len(new)
         agg.next_episode = max(int(e["first_episode"]) + int(e["episodes"]) for e in new)
     else:
         new, stats, agg.next_shard, agg.next_episode = collect_round(
-            cfg, r, run.data_dir, agg.next_shard, agg.next_episode, run.out / f"round-{r - 1}", run.progress)
+            cfg, r, run.data_dir, agg.next_shard, agg.next_episode, run.out / f"round-{r - 1}", run.progress,
+            record_detector=run.record_detector)
     agg.add_round(r, new, stats, run.data_dir, cfg.max_frames, cfg.seed, started=t0)
     write_manifest(run.data_dir, agg.manifest(cfg, run.command))
     clean(run.data_dir)                # shards replaced by rewritten ones
@@ -322,6 +367,26 @@ def _record(run: _Run, row: dict) -> None:
     run.echo(summary_line(row))
 
 
+def _records_detector(run: _Run, wanted: bool) -> bool:
+    """Whether the rounds record the learned detector's columns: as the aggregate's shards do once
+    round 0 is in (its layout is the rule: every shard has the same fields), else ``wanted``
+    (``--boxes detector`` or a labelled ``--data``). An aggregate whose detector columns came from
+    other weights than the env's cannot take more rounds: refused in one line."""
+    agg = Aggregate.read(run.data_dir)
+    if not agg.shards:
+        return wanted
+    paths = [run.data_dir / e["file"] for e in agg.shards]
+    if "detector_boxes" not in check_shard(paths[0])["layout"]:
+        return False
+    digest = detector_digest()
+    other = sorted({str(stamp) for stamp in map(shard_stamp, paths) if stamp != digest})
+    if other:
+        raise DaggerError(f"cannot --resume {run.out}: its aggregate's learned-detector boxes come from other weights "
+                          f"(SHA-256 {', '.join(map(_short, other))}) than the env's detector now (SHA-256 "
+                          f"{_short(digest)}), so new rounds would mix two detectors; start again with --overwrite")
+    return True
+
+
 # ------------------------------------------------------------------------------ the run
 def _start(run: _Run, settings: dict, existing: list[Path], old: dict | None, resume: bool, overwrite: bool) -> None:
     """Empty ``out`` for ``--overwrite``, write the first ``dagger.json`` (or take over the old
@@ -381,11 +446,12 @@ def run_dagger(cfg: DaggerConfig, out: Path, data: Path | Sequence[Path] | None 
         raise DaggerError("--round0-checkpoint needs --data, the dataset it was trained on (round 0's share of the "
                           "aggregate)")
     data = None if data is None else data_paths(data)
-    src_manifests = None if data is None else _check_data(cfg, data)
+    src_manifests, labelled = (None, False) if data is None else _check_data(cfg, data)
     round0_checkpoint = None if round0_checkpoint is None else Path(round0_checkpoint)
     if round0_checkpoint is not None:
         _check_round0_checkpoint(cfg, round0_checkpoint)
-    settings = _settings_doc(cfg, data, round0_checkpoint)
+    digest = detector_digest() if cfg.boxes == "detector" else None
+    settings = _settings_doc(cfg, data, round0_checkpoint, digest)
     existing, old = _check_out(out, settings, resume, overwrite)
     out.mkdir(parents=True, exist_ok=True)
     lock = lock_directory(out / LOCK_NAME, f"another DAgger run is writing to {out} right now; wait for it or "
@@ -395,6 +461,7 @@ def run_dagger(cfg: DaggerConfig, out: Path, data: Path | Sequence[Path] | None 
                    progress=progress, echo=echo, device=device, doc={},
                    command=cfg.command(out, None if data is None else data_record(data), round0_checkpoint))
         _start(run, settings, existing, old, resume, overwrite)
+        run.record_detector = _records_detector(run, cfg.boxes == "detector" or labelled)
         locations = resolve_locations(cfg.eval_locations, cfg.env_id)
         protocol = Protocol(rollouts=max(cfg.eval_rollouts, 1), minutes=float(cfg.eval_minutes))
         finished = {r["round"] for r in run.doc["rounds"]}

@@ -9,7 +9,11 @@ the stored image alone, so they are computed afterwards: per shard, the detector
 ``--weights``) runs on every frame and the columns ``detector_boxes``, ``detector_box_mask``,
 ``detector_box_class``, ``detector_box_score`` (as the env's observation) and
 ``detector_relevant`` (the detections that match a ``gt_relevant`` box of the same class at IoU
-0.5 or more: the expert's relevant object as the detector sees it) are added. Each shard is
+0.5 or more: the expert's relevant object as the detector sees it; :func:`detector_relevant`) are
+added (:data:`DETECTOR_FIELDS`). Each frame is detected alone, as the env detects it, so the
+columns are exactly the boxes an env with ``boxes="detector"`` observes for that image (a batch of
+frames in one forward pass differs from that in the last bits of the floats). DAgger rounds with
+the detector record the same columns as they drive (:mod:`ocdrive_agents.dagger.mixture`). Each shard is
 replaced atomically (copied with the columns, then renamed over), and stamped with the weights'
 SHA-256: a rerun after an interruption labels only the shards not yet labelled with these
 weights, and one with other weights labels them all again.
@@ -39,7 +43,18 @@ from .frames import GT_FIELDS
 log = get_logger("label")
 
 STAMP = "detector_weights_sha256"
-BATCH = 64
+"""Root attribute of a labelled shard: the SHA-256 of the detector weights its columns come from."""
+
+DETECTOR_FIELDS: dict[str, tuple[str, tuple]] = {
+    "detector_boxes": ("float32", ("K", 4)),
+    "detector_box_mask": ("uint8", ("K",)),
+    "detector_box_class": ("uint8", ("K",)),
+    "detector_box_score": ("float32", ("K",)),
+    "detector_relevant": ("uint8", ("K",)),
+}
+"""The columns a labelled dataset has (as :data:`~ocdrive_agents.data.episodes.FRAME_FIELDS`
+writes them: dtype, per-frame shape with ``K`` the box slots); ``detector_relevant`` only where
+the dataset has ``gt_relevant``."""
 
 
 def _sha256(path: str) -> str:
@@ -50,27 +65,48 @@ def _sha256(path: str) -> str:
     return h.hexdigest()
 
 
+def weights_digest(detector: LearnedDetector) -> str:
+    """The SHA-256 of the weights file ``detector`` was loaded from (what :data:`STAMP` records)."""
+    return _sha256(detector.meta["path"])
+
+
+def shard_stamp(path: str | Path) -> str | None:
+    """The :data:`STAMP` of the shard ``path`` (None: never labelled)."""
+    with h5py.File(path, "r", locking=False) as f:
+        stamp = f.attrs.get(STAMP)
+    return None if stamp is None else str(stamp)
+
+
+def detector_relevant(boxes: np.ndarray, box_mask: np.ndarray, box_class: np.ndarray, gt_boxes: np.ndarray,
+                      gt_class: np.ndarray, gt_relevant: np.ndarray) -> np.ndarray:
+    """``uint8[K]``: the detections of one frame (its padded ``boxes``, ``box_mask``, ``box_class``
+    as the observation has them) that match a ``gt_relevant`` row of the same class at IoU 0.5 or more."""
+    out = np.zeros(MAX_BOXES, np.uint8)
+    n = int(np.count_nonzero(box_mask))
+    if n and np.any(gt_relevant):
+        rows = np.flatnonzero(gt_relevant)
+        iou = box_iou(np.asarray(boxes)[:n], np.asarray(gt_boxes)[rows])
+        same = np.asarray(box_class)[:n, None].astype(np.int64) == np.asarray(gt_class)[rows][None, :].astype(np.int64)
+        out[:n] = ((iou >= 0.5) & same).any(axis=1)
+    return out
+
+
 def detector_columns(detector: LearnedDetector, images: np.ndarray, gt_boxes: np.ndarray, gt_class: np.ndarray,
                      gt_relevant: np.ndarray | None) -> dict[str, np.ndarray]:
-    """The ``detector_*`` columns of frames ``images uint8[N, H, W, 3]``."""
+    """The ``detector_*`` columns of frames ``images uint8[N, H, W, 3]``: each frame detected
+    alone (:meth:`~ocdrive_env.sensors.learned_detector.LearnedDetector.detect`, as the env does)."""
     n, K = len(images), MAX_BOXES
-    out = {"detector_boxes": np.zeros((n, K, 4), np.float32), "detector_box_mask": np.zeros((n, K), np.uint8),
-           "detector_box_class": np.zeros((n, K), np.uint8), "detector_box_score": np.zeros((n, K), np.float32)}
-    if gt_relevant is not None:
-        out["detector_relevant"] = np.zeros((n, K), np.uint8)
-    for s in range(0, n, BATCH):
-        for i, det in enumerate(detector.detect_batch(images[s:s + BATCH]), start=s):
-            p = det.padded(K)
-            out["detector_boxes"][i] = p["boxes"]
-            out["detector_box_mask"][i] = p["box_mask"]
-            out["detector_box_class"][i] = p["box_class"]
-            out["detector_box_score"][i] = p["box_score"]
-            if gt_relevant is not None and len(det) and gt_relevant[i].any():
-                rows = np.flatnonzero(gt_relevant[i])
-                iou = box_iou(det.boxes, gt_boxes[i, rows])
-                same = det.box_class[:, None] == gt_class[i, rows][None, :]
-                hit = ((iou >= 0.5) & same).any(axis=1)
-                out["detector_relevant"][i, :len(det)] = hit[:K]
+    out = {name: np.zeros((n,) + tuple(K if d == "K" else d for d in shape), dtype)
+           for name, (dtype, shape) in DETECTOR_FIELDS.items() if name != "detector_relevant" or gt_relevant is not None}
+    for i in range(n):
+        p = detector.detect(images[i]).padded(K)
+        out["detector_boxes"][i] = p["boxes"]
+        out["detector_box_mask"][i] = p["box_mask"]
+        out["detector_box_class"][i] = p["box_class"]
+        out["detector_box_score"][i] = p["box_score"]
+        if gt_relevant is not None:
+            out["detector_relevant"][i] = detector_relevant(p["boxes"], p["box_mask"], p["box_class"], gt_boxes[i],
+                                                            gt_class[i], gt_relevant[i])
     return out
 
 
@@ -82,7 +118,7 @@ def label(directory: str, weights: str | None) -> tuple[int, int]:
         raise DatasetError(f"{directory} is not a complete collection; finish it with python -m ocdrive_agents.collect "
                            "--resume first")
     detector = LearnedDetector(LearnedDetectorConfig(weights=weights))
-    digest = _sha256(detector.meta["path"])
+    digest = weights_digest(detector)
     files = [Path(directory) / s["file"] for s in manifest["shards"]]
     done = skipped = 0
     for path in files:
@@ -137,4 +173,5 @@ if __name__ == "__main__":
     raise SystemExit(main())
 
 
-__all__ = ["label", "detector_columns", "main", "DatasetError"]
+__all__ = ["label", "detector_columns", "detector_relevant", "shard_stamp", "weights_digest", "main", "DatasetError",
+           "DETECTOR_FIELDS", "STAMP"]

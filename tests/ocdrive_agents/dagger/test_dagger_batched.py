@@ -1,5 +1,6 @@
 """DAgger's learner episodes driven together (one batched forward pass of the learner per frame)
-are the episodes driven one at a time, bit for bit, and so are the shards a round writes."""
+are the episodes driven one at a time, bit for bit, and so are the shards a round writes (on
+ground-truth boxes, and on the learned detector's, recorded as they drive)."""
 
 from __future__ import annotations
 
@@ -15,14 +16,16 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 CHECKPOINT = SHIPPED / "urban-sparse-gt"         # a trained learner (96 x 160, GT boxes)
 
 
-def _specs(n: int, frames: int = 48) -> list[MixtureSpec]:
+def _specs(n: int, frames: int = 48, boxes: str = "gt") -> list[MixtureSpec]:
     return [MixtureSpec(env_id="OCDrive-Urban-v0", index=j, seed=40 + j, frames=frames, round=1, beta=0.4,
-                        image_size=(96, 160), takeover_s=1.0 if j % 2 else 0.0) for j in range(n)]
+                        image_size=(96, 160), takeover_s=1.0 if j % 2 else 0.0, boxes=boxes,
+                        record_detector=boxes == "detector") for j in range(n)]
 
 
-def test_episodes_driven_together_are_the_episodes_driven_alone():
+@pytest.mark.parametrize("boxes", ["gt", "detector"])
+def test_episodes_driven_together_are_the_episodes_driven_alone(boxes):
     learner = load_agent("sparse", CHECKPOINT, "urban", "gt")
-    specs = _specs(3, 36)
+    specs = _specs(3, 36, boxes)
     alone = [drive_mixture_episode(s, learner) for s in specs]
     together = drive_mixture_episodes(specs, [learner] + [learner.twin() for _ in specs[1:]])
     assert learner._together == {"checked": True, "exact": True}
@@ -30,6 +33,7 @@ def test_episodes_driven_together_are_the_episodes_driven_alone():
         assert a.attrs == b.attrs and a.frames.keys() == b.frames.keys()
         assert all(np.array_equal(a.frames[k], b.frames[k]) for k in a.frames), a.attrs["seed"]
     assert any(not ep.frames["expert_acted"].all() for ep in alone)          # the learner drove
+    assert ("detector_boxes" in alone[0].frames) == (boxes == "detector")
 
 
 def _shard(path) -> dict:
@@ -39,8 +43,9 @@ def _shard(path) -> dict:
         return out
 
 
-def test_a_round_writes_the_same_shards_for_any_number_driven_together(tmp_path):
-    tasks = {n: [(str(tmp_path / f"t{n}" / f"shard-{k}.h5"), [spec]) for k, spec in enumerate(_specs(3, 24))]
+@pytest.mark.parametrize("boxes", ["gt", "detector"])
+def test_a_round_writes_the_same_shards_for_any_number_driven_together(tmp_path, boxes):
+    tasks = {n: [(str(tmp_path / f"t{n}" / f"shard-{k}.h5"), [spec]) for k, spec in enumerate(_specs(3, 24, boxes))]
              for n in (1, 3)}
     results = {}
     for n, mine in tasks.items():
@@ -51,6 +56,7 @@ def test_a_round_writes_the_same_shards_for_any_number_driven_together(tmp_path)
     for (a, _), (b, _) in zip(tasks[1], tasks[3]):
         x, y = _shard(a), _shard(b)
         assert x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x)
+        assert ("frames/detector_boxes" in x) == (boxes == "detector")
 
 
 def test_shard_groups_fill_the_batch_and_keep_the_workers_busy():
