@@ -28,7 +28,7 @@ UNEQUAL_KEYS = frozenset({
     "wall_s", "frames_per_s",              # a rollout's timing (ocdrive_agents.evaluation.records.TIMING_KEYS)
     "seconds_source", "collect_s", "train_s", "eval_s",   # DAgger's and collection's timings
     "stage_wall_s", "estimate_s", "time_s", "elapsed_s", "started", "finished", "last_run",
-    "command",                             # names the backend flags and the output folder
+    "command_line", "command",             # names the backend flags and the output folder (command: its old name)
     "workers",                             # how many processes or tasks in flight (the results do not depend on it)
     "commit",                              # the checkout's commit a report names (others may commit meanwhile)
 })

@@ -274,6 +274,25 @@ def _format(value: Any) -> str:
     return shlex.quote(str(value))
 
 
+COMMAND_LINE_KEY = "command_line"
+"""The key of the shell command line that a manifest or run record holds (what made it, and how to
+make it again). Records written before it was named so hold it under ``command`` (read by
+:func:`recorded_command_line`); ``command`` elsewhere is the route command."""
+OLD_COMMAND_LINE_KEY = "command"
+
+
+def recorded_command_line(record: Mapping[str, Any] | None) -> str | None:
+    """The shell command line ``record`` (a manifest or run record) holds: its
+    :data:`COMMAND_LINE_KEY`, or for a record written before that name its ``command``; None where
+    it holds none."""
+    if not isinstance(record, Mapping):
+        return None
+    for key in (COMMAND_LINE_KEY, OLD_COMMAND_LINE_KEY):
+        if isinstance(record.get(key), str):
+            return record[key]
+    return None
+
+
 def command_line(prog: str, config: Any, flags: Mapping[str, str], extra: Mapping[str, Any] | None = None) -> str:
     """``python -m <prog>`` with one flag per field of the dataclass ``config`` named in ``flags``
     (field name -> flag; fields left out of ``flags`` are not flags), then ``extra`` flags.

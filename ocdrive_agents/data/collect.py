@@ -109,13 +109,22 @@ class Settings:
         record = {k: v for k, v in self.record().items() if k != "frames_requested"}
         return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 
-    def command(self, out: Path) -> str:
-        """The command line that collects exactly this dataset into ``out``."""
+    def command_line(self, out: Path) -> str:
+        """The command line that collects exactly this dataset into ``out`` (the manifest's
+        ``command_line``)."""
         n = self.noise
         return cli.command_line(PROG, self, FLAGS, extra={"--noise-every": float(n.every_s),
                                                           "--noise-throttle": n.throttle,
                                                           "--noise-share": None if n.share == 1.0 else n.share,
                                                           "--out": str(out)})
+
+    def command(self, out: Path) -> str:
+        """Deprecated: the old name of :meth:`command_line`."""
+        import warnings
+
+        warnings.warn("Settings.command() is deprecated: it is Settings.command_line() now", DeprecationWarning,
+                      stacklevel=2)
+        return self.command_line(out)
 
 
 @dataclass(frozen=True)
@@ -308,7 +317,7 @@ def _manifest(settings: Settings, plans: list[ShardPlan], out: Path, n_workers: 
             "n_frames": sum(p.frames for p in plans if p.index in done),
             "n_episodes": sum(len(p.episodes) for p in plans if p.index in done),
             "n_shards": len(plans), "shards": [p.entry() for p in plans], "complete": complete,
-            "command": settings.command(out)}
+            cli.COMMAND_LINE_KEY: settings.command_line(out)}
     data.update(extra or {})
     return data
 
@@ -330,7 +339,7 @@ def _compare(old: dict, settings: Settings, plans: list[ShardPlan], out: Path) -
             diffs.append(f"{flags.get(k, k)} {was!r} there, {v!r} here")
     if diffs:
         raise DatasetError(f"cannot --resume {out}: it was collected with other settings ({'; '.join(diffs[:3])}); "
-                           f"rerun with its settings ({old.get('command', 'see its manifest.json')}) or pass --overwrite")
+                           f"rerun with its settings ({cli.recorded_command_line(old) or 'see its manifest.json'}) or pass --overwrite")
     if _jsonable([p.entry() for p in plans]) != old.get("shards"):
         raise DatasetError(f"cannot --resume {out}: its shard layout differs from what this ocdrive plans "
                            f"(written by ocdrive {old.get('package_version')}); pass --overwrite to collect it again")

@@ -38,6 +38,7 @@ import ocdrive_env
 from ocdrive_env.spec import ENV_SCENES
 
 from ocdrive_agents import files
+from ocdrive_agents.cli import recorded_command_line
 from ocdrive_agents.data.shards import SCHEMA_VERSION, SHARD_PATTERN, DatasetError, shard_name
 from ocdrive_agents.files import TMP_SUFFIX
 
@@ -148,12 +149,13 @@ def manifest_kind(manifest: Mapping, path: Path | str = MANIFEST_NAME) -> str:
 def resume_hint(manifest: Mapping, directory) -> str:
     """The command that finishes or repairs the collection of ``directory``.
 
-    The manifest records the command that collected the dataset, with the ``--out`` it was
+    The manifest records the command line that collected the dataset (``command_line``;
+    ``command`` in manifests written before that name), with the ``--out`` it was
     collected into; a copied or moved dataset is repaired where it is now, so a collection's
     hint names ``directory`` (a copy's hint used to name the original folder, which that command
     would have "repaired" instead). A DAgger aggregate lives inside its run (``<out>/data``) and
     is remade by the run: the hint of a copy says where that run is."""
-    command = manifest.get("command")
+    command = recorded_command_line(manifest)
     if not command:
         return (f"python -m ocdrive_agents.collect --out {shlex.quote(str(directory))} --resume "
                 "(with the original settings)")

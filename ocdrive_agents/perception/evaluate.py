@@ -195,7 +195,7 @@ def markdown_tables(name: str, res_det: dict, res_noisy: dict) -> str:
 
 def markdown(results: dict) -> str:
     """``results.md``: every table of a run."""
-    out = [f"`{results['command']}`", "", f"Score threshold {results['score_threshold']:g}; IoU 0.5; sizes on "
+    out = [f"`{cli.recorded_command_line(results)}`", "", f"Score threshold {results['score_threshold']:g}; IoU 0.5; sizes on "
            "sqrt(box area): small < 8 px <= medium < 24 px <= large.", ""]
     for d in results["datasets"]:
         out += [markdown_tables(f"{d['env_id']}, {d['locations']} locations of {d['directory']} ({d['frames']} frames, "
@@ -220,7 +220,7 @@ def markdown(results: dict) -> str:
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     detector = LearnedDetector(LearnedDetectorConfig(weights=args.weights, score_threshold=args.threshold))
-    results = {"command": "python -m ocdrive_agents.perception.evaluate " + " ".join(argv),
+    results = {cli.COMMAND_LINE_KEY: "python -m ocdrive_agents.perception.evaluate " + " ".join(argv),
                "weights": detector.meta["path"], "score_threshold": detector.score_threshold, "datasets": []}
     for d in args.data:
         t = time.perf_counter()

@@ -244,7 +244,7 @@ def train(args: argparse.Namespace) -> int:
     save_weights(out / WEIGHTS_FILE, model, threshold, settings)
     command = "python -m ocdrive_agents.train_detector " + " ".join(shlex.quote(a) for a in args.argv)
     write_json(out / REPORT_FILE, {
-        "command": command, "settings": settings, "data": described, "train_frames": len(tr), "val_frames": len(va),
+        cli.COMMAND_LINE_KEY: command, "settings": settings, "data": described, "train_frames": len(tr), "val_frames": len(va),
         "parameters": int(sum(p.numel() for p in model.parameters())), "train_seconds": round(train_s, 1),
         "threads": args.threads, "score_threshold": threshold,
         "val": {k: val[k] for k in ("small", "medium", "large", "all", "by_class")},

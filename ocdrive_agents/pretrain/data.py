@@ -25,6 +25,7 @@ from ocdrive_env.sensors.camera import Camera
 from ocdrive_env.sensors.labels import CLASS_NAMES
 from ocdrive_env.spec import ENV_SCENES, FRAME_HZ
 
+from ocdrive_agents.cli import COMMAND_LINE_KEY, recorded_command_line
 from ocdrive_agents.data.collect import episode_seed
 from ocdrive_agents.data.episodes import Demonstrator
 from ocdrive_agents.data.noise import NoiseConfig
@@ -59,6 +60,15 @@ class LabelSettings:
         return -(-self.frames // self.episode_frames)
 
     def command(self, out: Path) -> str:
+        """Deprecated: the old name of :meth:`command_line`."""
+        import warnings
+
+        warnings.warn("LabelSettings.command() is deprecated: it is LabelSettings.command_line() now",
+                      DeprecationWarning, stacklevel=2)
+        return self.command_line(out)
+
+    def command_line(self, out: Path) -> str:
+        """The command line that collects these labelled frames into ``out`` (the manifest's ``command_line``)."""
         return (f"python -m ocdrive_agents.pretrain collect --env {self.env_id} --frames {self.frames} "
                 f"--seed {self.seed} --every {self.every} --episode-frames {self.episode_frames} --out {out}")
 
@@ -104,12 +114,12 @@ def collect_labelled(settings: LabelSettings, out: str | Path, echo: Callable[[s
     """Drive the episodes of ``settings`` not yet in ``out``; returns the frames in ``out``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    record = {"settings": asdict(settings), "classes": list(CLASS_NAMES), "command": settings.command(out)}
+    record = {"settings": asdict(settings), "classes": list(CLASS_NAMES), COMMAND_LINE_KEY: settings.command_line(out)}
     man = out / MANIFEST
     if man.exists():
         old = json.loads(man.read_text())
         if old.get("settings") != record["settings"]:
-            raise TrainError(f"{out} holds a labelled collection of other settings ({old.get('command')}); "
+            raise TrainError(f"{out} holds a labelled collection of other settings ({recorded_command_line(old)}); "
                              "use the same flags or another --out")
     write_json(man, record)
     total = 0

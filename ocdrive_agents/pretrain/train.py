@@ -34,6 +34,7 @@ import torch.nn.functional as F
 
 from ocdrive_env.sensors.labels import CLASS_NAMES, N_CLASSES
 
+from ocdrive_agents.cli import COMMAND_LINE_KEY, recorded_command_line
 from ocdrive_agents.files import write_json
 from ocdrive_agents.policies import ModelConfig
 from ocdrive_agents.policies.backbones import SmallBackbone
@@ -128,7 +129,7 @@ def score(net: SegmentationNet, images: np.ndarray, labels: np.ndarray, batch: i
 def _settings(cfg: PretrainConfig, data: Sequence[Path]) -> dict:
     manifests = [json.loads((Path(d) / MANIFEST).read_text()) for d in data]
     return {"config": asdict(cfg), "data": [str(Path(d).resolve()) for d in data],
-            "collections": [m.get("command") for m in manifests]}
+            "collections": [recorded_command_line(m) for m in manifests]}   # manifests of either key name
 
 
 def _without_epochs(settings: dict) -> dict:
@@ -209,7 +210,7 @@ def export(out: str | Path, command: str, to: str | Path = BACKBONE_FILE) -> Pat
     state = load_file(str(out / "net.safetensors"))
     backbone = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
     last = doc["history"][-1] if doc["history"] else {}
-    info = {"command": command, "collections": doc["settings"]["collections"], "config": doc["settings"]["config"],
+    info = {COMMAND_LINE_KEY: command, "collections": doc["settings"]["collections"], "config": doc["settings"]["config"],
             "frames": doc["frames"], "classes": list(CLASS_NAMES), "held_out": last.get("val"),
             "train_seconds": last.get("seconds")}
     return save_backbone(backbone, info, to)

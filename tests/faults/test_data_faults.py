@@ -63,7 +63,7 @@ def manifest_state(directory):
     """The manifest without its timing (``last_run``), its own path written as ``<out>``."""
     m = json.loads((directory / "manifest.json").read_text())
     m.pop("last_run", None)
-    m["command"] = m["command"].replace(str(directory), "<out>")
+    m["command_line"] = m["command_line"].replace(str(directory), "<out>")
     return m
 
 

@@ -75,7 +75,7 @@ def test_exported_weights_go_into_every_models_backbone(labelled, tmp_path):
     pretrain(CFG, [labelled], tmp_path / "run", echo=lambda *a: None)
     to = export(tmp_path / "run", "the command", tmp_path / "bb" / "backbone.safetensors")
     info = json.loads((tmp_path / "bb" / "backbone.json").read_text())
-    assert info["command"] == "the command" and info["collections"][0].startswith("python -m ocdrive_agents.pretrain")
+    assert info["command_line"] == "the command" and info["collections"][0].startswith("python -m ocdrive_agents.pretrain")
     want = read_backbone(to)
     net = load_file(str(tmp_path / "run" / "net.safetensors"))
     assert all(torch.equal(want[k], net[f"backbone.{k}"]) for k in want)

@@ -41,7 +41,7 @@ def local_ray():
 def manifest(directory: Path) -> dict:
     doc = json.loads((directory / MANIFEST_NAME).read_text())
     doc.pop("last_run")
-    doc.pop("command")            # names its own --out
+    doc.pop("command_line")       # names its own --out
     return doc
 
 

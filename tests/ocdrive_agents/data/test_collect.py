@@ -107,6 +107,27 @@ def test_resume_with_other_settings_is_refused_and_changes_nothing(tiny, tmp_pat
     assert snapshot(out) == before
 
 
+def test_a_manifest_written_before_command_line_resumes(tiny, tmp_path, capsys):
+    """A manifest that records its shell command line under ``command`` (the name before
+    ``command_line``) resumes, names that command line in a refusal and in its resume hint, and is
+    rewritten with ``command_line``."""
+    from ocdrive_agents.data.manifest import resume_hint
+
+    out = tmp_path / "old"
+    shutil.copytree(tiny, out)
+    m = json.loads((out / "manifest.json").read_text())
+    line = m.pop("command_line")
+    (out / "manifest.json").write_text(json.dumps({**m, "command": line}))
+    assert resume_hint({**m, "command": line}, tiny) == f"{line} --resume"        # the hint of the original
+    code, _, err = run(["--frames", 600, "--episode-s", 5, "--image-size", "48x80", "--seed", 3,
+                        "--out", out, "--resume"], capsys)
+    assert code == 1 and f"rerun with its settings ({line})" in err
+    code, _, err = run(TINY + ["--out", out, "--workers", 2, "--resume"], capsys)
+    assert code == 0, err
+    again = json.loads((out / "manifest.json").read_text())
+    assert again["command_line"] == line.replace(str(tiny), str(out)) and "command" not in again and again["complete"]
+
+
 def test_killed_collection_resumes_to_the_right_frame_count(tmp_path, capsys):
     out = tmp_path / "killed"
     args = ["--frames", "360", "--episode-s", "3", "--image-size", "48x80", "--workers", "2", "--out", str(out)]
@@ -209,7 +230,9 @@ def test_the_manifests_command_line_rebuilds_the_same_settings(locations, tmp_pa
 
     settings = Settings(env_id="OCDrive-Highway-v0", frames=123, seed=9, episode_s=7.5, image_size=(48, 80),
                         driver="expert-pid", noise=NoiseConfig(every_s=12.0), locations=locations)
-    argv = shlex.split(settings.command(tmp_path / "a dir"))
+    argv = shlex.split(settings.command_line(tmp_path / "a dir"))
+    with pytest.warns(DeprecationWarning, match="command_line"):
+        assert settings.command(tmp_path / "a dir") == shlex.join(argv)
     assert argv[:3] == ["python", "-m", "ocdrive_agents.collect"]
     args = build_parser().parse_args(argv[3:])
     again = Settings(env_id=args.env, frames=args.frames, seed=args.seed, episode_s=args.episode_s,

@@ -37,7 +37,7 @@ def trained(frames, tmp_path_factory):
 
 def test_training_writes_weights_report_and_log(trained, frames):
     report = json.loads((trained / "detector.json").read_text())
-    assert report["command"].startswith("python -m ocdrive_agents.train_detector --data")
+    assert report["command_line"].startswith("python -m ocdrive_agents.train_detector --data")
     assert report["data"][0]["directory"] == str(frames) and report["data"][0]["env_id"] == "OCDrive-Urban-v0"
     assert report["train_frames"] + report["val_frames"] <= 48 and report["train_frames"] >= 4
     assert 0.0 < report["score_threshold"] < 1.0
