@@ -293,6 +293,15 @@ def recorded_command_line(record: Mapping[str, Any] | None) -> str | None:
     return None
 
 
+def with_command_line_key(record: Mapping[str, Any]) -> dict[str, Any]:
+    """``record`` with a command line recorded under the old ``command`` key moved to
+    :data:`COMMAND_LINE_KEY` (for a record that is taken over and written again)."""
+    out = dict(record)
+    if COMMAND_LINE_KEY not in out and isinstance(out.get(OLD_COMMAND_LINE_KEY), str):
+        out[COMMAND_LINE_KEY] = out.pop(OLD_COMMAND_LINE_KEY)
+    return out
+
+
 def command_line(prog: str, config: Any, flags: Mapping[str, str], extra: Mapping[str, Any] | None = None) -> str:
     """``python -m <prog>`` with one flag per field of the dataclass ``config`` named in ``flags``
     (field name -> flag; fields left out of ``flags`` are not flags), then ``extra`` flags.

@@ -25,6 +25,7 @@ import ocdrive_env
 from ocdrive_env.expert import ExpertConfig
 from ocdrive_env.spec import ENV_SCENES
 
+from ocdrive_agents.cli import COMMAND_LINE_KEY, recorded_command_line, with_command_line_key
 from ocdrive_agents.dagger.config import DaggerConfig
 from ocdrive_agents.dagger.mixture import DAGGER_FIELDS, DaggerError
 from ocdrive_agents.data.collect import Settings, collect
@@ -66,12 +67,12 @@ def import_round0(cfg: DaggerConfig, out: Path, data_dir: Path, data: list[Path]
         again = staging.is_dir() and any(staging.iterdir())
         src_manifests = [collect(settings, staging, cfg.workers, resume=again, quiet=not progress)]
         data = [staging]
-        source = {"collected": True, "settings": settings.record(), "command": settings.command(staging)}
+        source = {"collected": True, "settings": settings.record(), COMMAND_LINE_KEY: settings.command_line(staging)}
         if label_detector:
             label(str(staging), None)
             source["labelled"] = f"python -m ocdrive_agents.perception.label --data {staging}"
     else:
-        source = {"collected": False, "command": src_manifests[0].get("command"),
+        source = {"collected": False, COMMAND_LINE_KEY: recorded_command_line(src_manifests[0]),
                   "n_frames": sum(m.get("n_frames", 0) for m in src_manifests)}
         source["path"] = str(data[0].resolve()) if len(data) == 1 else [str(d.resolve()) for d in data]
     columns = {name: np.array(ROUND0_VALUES[name], dtype) for name, dtype in DAGGER_FIELDS.items()}
@@ -187,7 +188,8 @@ class Aggregate:
             return cls()
         m = read_manifest(data_dir)
         return cls(shards=list(m["shards"]), rounds=dict(m["rounds"]), next_shard=int(m["next_shard"]),
-                   next_episode=int(m["next_episode"]), source=m["round0_source"])
+                   next_episode=int(m["next_episode"]),
+                   source=None if m["round0_source"] is None else with_command_line_key(m["round0_source"]))
 
     @property
     def n_frames(self) -> int:
@@ -215,7 +217,7 @@ class Aggregate:
             row = self.rounds[str(k)]
             self.rounds[str(k)] = {**row, "dropped": row.get("dropped", 0) + n}
 
-    def manifest(self, cfg: DaggerConfig, command: str) -> dict:
+    def manifest(self, cfg: DaggerConfig, command_line: str) -> dict:
         """The aggregate's ``manifest.json`` (for :func:`~ocdrive_agents.data.manifest.write_manifest`)."""
         return {"package_version": ocdrive_env.__version__, "kind": KIND_DAGGER, "dagger": True, "env_id": cfg.env_id,
                 "scene": ENV_SCENES[cfg.env_id], "image_size": list(cfg.image_size), "seed": cfg.seed,
@@ -223,7 +225,7 @@ class Aggregate:
                 "n_frames": self.n_frames, "n_episodes": int(sum(e["episodes"] for e in self.shards)),
                 "n_shards": len(self.shards), "shards": self.shards, "rounds": self.rounds,
                 "next_shard": int(self.next_shard), "next_episode": int(self.next_episode), "complete": True,
-                "command": command}
+                COMMAND_LINE_KEY: command_line}
 
 
 def _listed(data: Path) -> set[str]:

@@ -149,10 +149,19 @@ class DaggerConfig:
         d["image_size"] = list(self.image_size)
         return json.loads(json.dumps(d))
 
-    def command(self, out: Path, data: Path | None = None, round0_checkpoint: Path | None = None) -> str:
-        """The command line that runs these settings into ``out`` (with round 0's inputs)."""
+    def command_line(self, out: Path, data: Path | None = None, round0_checkpoint: Path | None = None) -> str:
+        """The command line that runs these settings into ``out`` (with round 0's inputs): the
+        ``command_line`` of ``dagger.json`` and of the aggregate's manifest."""
         return command_line(PROG, self, CONFIG_FLAGS,
                             {"--out": out, "--data": data, "--round0-checkpoint": round0_checkpoint})
+
+    def command(self, out: Path, data: Path | None = None, round0_checkpoint: Path | None = None) -> str:
+        """Deprecated: the old name of :meth:`command_line`."""
+        import warnings
+
+        warnings.warn("DaggerConfig.command() is deprecated: it is DaggerConfig.command_line() now",
+                      DeprecationWarning, stacklevel=2)
+        return self.command_line(out, data, round0_checkpoint)
 
 
 __all__ = ["DaggerConfig", "CONFIG_FLAGS", "FLAGS", "LEGACY", "RETRAIN", "PROG", "default_workers"]

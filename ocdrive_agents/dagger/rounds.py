@@ -73,7 +73,7 @@ import ocdrive_env
 from ocdrive_env.spec import IMAGE_SIZE
 
 from ocdrive_agents.dagger.aggregate import Aggregate, clean, import_round0, remove_staging
-from ocdrive_agents.cli import relocated
+from ocdrive_agents.cli import COMMAND_LINE_KEY, recorded_command_line, relocated, with_command_line_key
 from ocdrive_agents.dagger.collection import collect_round
 from ocdrive_agents.dagger.config import FLAGS, LEGACY, DaggerConfig
 from ocdrive_agents.dagger.mixture import DAGGER_FIELDS, DaggerError
@@ -210,7 +210,7 @@ def _check_out(out: Path, settings: dict, resume: bool, overwrite: bool) -> tupl
     diff = _differences({**LEGACY, **old.get("settings", {})}, settings)
     if diff:
         raise DaggerError(f"cannot --resume {out}: it was started with other settings ({'; '.join(diff)}); "
-                          f"rerun with its settings ({old.get('command', 'see ' + SUMMARY_NAME)}) or pass --overwrite")
+                          f"rerun with its settings ({recorded_command_line(old) or 'see ' + SUMMARY_NAME}) or pass --overwrite")
     return existing, old
 
 
@@ -228,7 +228,7 @@ class _Run:
     echo: Callable[[str], None]
     device: str
     doc: dict
-    command: str
+    command_line: str
     record_detector: bool = False
     """the aggregate carries the learned detector's columns (``--boxes detector``, or a labelled ``--data``)"""
 
@@ -257,7 +257,7 @@ def _collect(run: _Run, r: int) -> Aggregate:
             cfg, r, run.data_dir, agg.next_shard, agg.next_episode, run.out / f"round-{r - 1}", run.progress,
             record_detector=run.record_detector)
     agg.add_round(r, new, stats, run.data_dir, cfg.max_frames, cfg.seed, started=t0)
-    write_manifest(run.data_dir, agg.manifest(cfg, run.command))
+    write_manifest(run.data_dir, agg.manifest(cfg, run.command_line))
     clean(run.data_dir)                # shards replaced by rewritten ones
     if r == 0:
         remove_staging(run.out)
@@ -396,9 +396,11 @@ def _start(run: _Run, settings: dict, existing: list[Path], old: dict | None, re
         for p in existing:
             shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
         echo(f"--overwrite: removed the old run in {run.out}")
-    run.doc = old or {"schema_version": SCHEMA_VERSION, "package_version": ocdrive_env.__version__,
-                      "settings": settings, "betas": cfg.betas(), "command": run.command,
-                      "round0": None, "rounds": [], "complete": False}
+    # a run started before the key was command_line says command: taken over under the new name
+    run.doc = with_command_line_key(old) if old else {
+        "schema_version": SCHEMA_VERSION, "package_version": ocdrive_env.__version__,
+        "settings": settings, "betas": cfg.betas(), COMMAND_LINE_KEY: run.command_line,
+        "round0": None, "rounds": [], "complete": False}
     run.doc["workers"] = cfg.workers
     run.doc["eval_image_size"] = list(EVAL_IMAGE_SIZE)
     if tuple(cfg.image_size) != EVAL_IMAGE_SIZE and cfg.eval_rollouts > 0 and not run.doc["rounds"]:
@@ -459,7 +461,7 @@ def run_dagger(cfg: DaggerConfig, out: Path, data: Path | Sequence[Path] | None 
     try:
         run = _Run(cfg=cfg, out=out, data=data, src_manifests=src_manifests, round0_checkpoint=round0_checkpoint,
                    progress=progress, echo=echo, device=device, doc={},
-                   command=cfg.command(out, None if data is None else data_record(data), round0_checkpoint))
+                   command_line=cfg.command_line(out, None if data is None else data_record(data), round0_checkpoint))
         _start(run, settings, existing, old, resume, overwrite)
         run.record_detector = _records_detector(run, cfg.boxes == "detector" or labelled)
         locations = resolve_locations(cfg.eval_locations, cfg.env_id)

@@ -561,7 +561,7 @@ def aggregate(baseline, tmp_path_factory):
     agg = Aggregate(source=source, next_shard=len(entries),
                     next_episode=max(e["first_episode"] + e["episodes"] for e in entries))
     agg.add_round(0, entries, stats, data_dir, cfg.max_frames, cfg.seed, started=time.perf_counter())
-    write_manifest(data_dir, agg.manifest(cfg, cfg.command(out, baseline)))
+    write_manifest(data_dir, agg.manifest(cfg, cfg.command_line(out, baseline)))
     clean(data_dir)
     return data_dir
 

@@ -333,6 +333,31 @@ def test_existing_run_is_not_lost_to_a_bad_command(clean_run, capsys):
     assert (clean_run / "dagger.json").read_bytes() == before
 
 
+def test_a_run_recorded_with_the_old_command_key_resumes(clean_run, round0, tmp_path, capsys):
+    """A run whose dagger.json and aggregate manifest record the shell command line under
+    ``command`` (the name before ``command_line``) resumes, names it in a refusal, and is taken
+    over under the new name."""
+    import shutil
+
+    from ocdrive_agents.dagger.aggregate import Aggregate
+
+    out = tmp_path / "old"
+    shutil.copytree(clean_run, out)
+    for path in (out / "dagger.json", out / "data" / "manifest.json"):
+        doc = json.loads(path.read_text())
+        doc["command"] = doc.pop("command_line")
+        if "round0_source" in doc:
+            doc["round0_source"]["command"] = doc["round0_source"].pop("command_line")
+        path.write_text(json.dumps(doc))
+    line = json.loads((out / "dagger.json").read_text())["command"]
+    assert Aggregate.read(out / "data").source["command_line"] == open_dataset(round0).manifest["command_line"]
+    assert main(["--out", str(out), "--workers", "1", "--resume", "--rounds", "5"]) == 1
+    assert f"rerun with its settings ({line})" in capsys.readouterr().err
+    doc = run_dagger(small_cfg(), out, data=round0, resume=True, **QUIET)
+    assert doc["complete"] and doc["command_line"] == line and "command" not in doc
+    assert json.loads((out / "dagger.json").read_text())["command_line"] == line
+
+
 END_TO_END = ["--model", "sparse", "--env", "OCDrive-Highway-v0", "--rounds", "2", "--frames-per-round", "120",
               "--round0-frames", "240", "--episode-s", "10", "--image-size", "48x80", "--epochs", "1",
               "--eval-rollouts", "1", "--eval-minutes", "0.1", "--quiet", "--beta", "exponential"]

@@ -79,7 +79,7 @@ def test_a_detector_run_records_the_boxes_the_learner_drove_on_and_trains_on_the
     assert [line.split(":")[0] for line in printed.splitlines() if line.startswith("round ")] == ["round 0", "round 1"]
     doc = json.loads((out / "dagger.json").read_text())
     assert doc["complete"] and doc["settings"]["boxes"] == "detector"
-    assert doc["settings"]["detector_weights_sha256"] == digest and "--boxes detector" in doc["command"]
+    assert doc["settings"]["detector_weights_sha256"] == digest and "--boxes detector" in doc["command_line"]
     assert doc["round0"]["source"]["labelled"].startswith("python -m ocdrive_agents.perception.label --data ")
     assert not (out / "expert-data").exists()
 
