@@ -43,6 +43,7 @@ class Evaluations:
     first: dict
     seeds: dict = field(default_factory=dict)
     dropped: dict = field(default_factory=dict)
+    streams: tuple = RECORDED_BOX_STREAMS      # ground truth and the study's second box stream
 
     def group(self, models, boxes: str, scene: str = "urban") -> dict:
         """``{model: [evaluations]}`` for a paired comparison: every seed on GT boxes in the town."""
@@ -65,7 +66,7 @@ def _join(verdicts: list[str]) -> str:
 
 def _claim_object_centric(ev: Evaluations) -> dict:
     parts, verdicts = [], []
-    for boxes in RECORDED_BOX_STREAMS:
+    for boxes in ev.streams:
         d = paired_rate(ev.group(OBJECT_MODELS, boxes), ev.group(OBJECT_AGNOSTIC, boxes))
         verdicts.append(verdict(d))
         parts.append(f"{boxes}: " + _evidence("object-centric", "object-agnostic", d))
@@ -75,7 +76,7 @@ def _claim_object_centric(ev: Evaluations) -> dict:
 
 def _claim_sparse_best(ev: Evaluations) -> dict:
     parts, verdicts = [], []
-    for boxes in RECORDED_BOX_STREAMS:
+    for boxes in ev.streams:
         sparse = ev.group(["sparse"], boxes)
         diffs = {m: paired_rate(sparse, ev.group([m], boxes)) for m in MODEL_NAMES if m != "sparse"}
         vs = [verdict(d) for d in diffs.values()]
@@ -91,7 +92,7 @@ def _claim_sparse_best(ev: Evaluations) -> dict:
 def _claim_learned_selector(ev: Evaluations) -> dict:
     """Non-inferiority of the sparse model to the heuristic selector (see the module)."""
     parts, verdicts = [], []
-    for boxes in RECORDED_BOX_STREAMS:
+    for boxes in ev.streams:
         d = paired_rate(ev.group(["sparse"], boxes), ev.group(["heuristic"], boxes))
         verdicts.append(noninferior(d))
         parts.append(f"{boxes}: " + _evidence("sparse", "heuristic", d) + _margin(d))
@@ -104,12 +105,14 @@ def _margin(d: dict | None) -> str:
 
 
 def _claim_noisy_boxes(ev: Evaluations) -> dict:
-    """Noisy boxes cost little: non-inferiority of the object models on noisy boxes to the same
-    models on ground truth (see the module)."""
+    """Detector boxes cost little: non-inferiority of the object models on the study's second box
+    stream (the noisy detector, or the learned one) to the same models on ground truth (see the module)."""
+    second = ev.streams[1]
     first = {m: [ev.first[(m, "gt")]] for m in OBJECT_MODELS}     # one seed each side: the same training budget
-    d = paired_rate(ev.group(OBJECT_MODELS, "noisy"), first)
-    return {"claim": "Noisy detector boxes cost little (object-centric models, town)", "verdict": noninferior(d),
-            "evidence": _evidence("noisy", "ground truth", d) + _margin(d) + " (first training seed on both)",
+    d = paired_rate(ev.group(OBJECT_MODELS, second), first)
+    name = "Noisy detector boxes" if second == "noisy" else "The learned detector's boxes"
+    return {"claim": f"{name} cost little (object-centric models, town)", "verdict": noninferior(d),
+            "evidence": _evidence(second, "ground truth", d) + _margin(d) + " (first training seed on both)",
             "paired": True, "test": NONINFERIORITY}
 
 
@@ -121,9 +124,9 @@ def _claim_highway(ev: Evaluations) -> dict:
         return ev.first[(agent, boxes)].metrics["per_scene"][scene]["interventions_per_100m"]
 
     # a scene a model drove no distance in has no rate (None): that pair is left out
-    pairs = [(town(x, b, "highway")["mean"], town(x, b, "urban")["mean"]) for x in MODEL_NAMES for b in RECORDED_BOX_STREAMS]
+    pairs = [(town(x, b, "highway")["mean"], town(x, b, "urban")["mean"]) for x in MODEL_NAMES for b in ev.streams]
     easier = [h <= u for h, u in pairs if h is not None and u is not None and math.isfinite(h) and math.isfinite(u)]
-    rs = {sc: [r for x in MODEL_NAMES for b in RECORDED_BOX_STREAMS for r in ev.first[(x, b)].rollouts if r["scene"] == sc]
+    rs = {sc: [r for x in MODEL_NAMES for b in ev.streams for r in ev.first[(x, b)].rollouts if r["scene"] == sc]
           for sc in ("highway", "urban")}
     hw, ur = (summarize(rs[sc], 2000)["interventions_per_100m"] for sc in ("highway", "urban"))
     return {"claim": "The highway is easier than the town, for every model",

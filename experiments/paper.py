@@ -4,9 +4,11 @@ Stages (each one resumable; a rerun of the same command skips what is finished):
 
 1. **collect**: expert demonstrations with noise injection on training locations, urban and
    highway (``ocdrive_agents.collect``), plus urban frames from the held-out towns for the
-   offline test set;
-2. **train**: the six models on each scene, once on ground-truth boxes and once on the noisy
-   detector's boxes (``ocdrive_agents.train``, the paper's optimiser), and the town models on
+   offline test set; with ``--boxes detector``, **label** then adds the learned detector's boxes
+   to every dataset (``ocdrive_agents.perception.label``);
+2. **train**: the six models on each scene, once on ground-truth boxes and once on the second
+   box stream (``--boxes``: the noisy detector's boxes, or the learned detector's;
+   ``ocdrive_agents.train``, the paper's optimiser), and the town models on
    ground-truth boxes again with further training seeds (the scale's ``seeds``); with
    ``--training dagger`` (the default, but for ``--recipe paper``) each model is then trained
    on-policy: the scale's DAgger rounds on its own states, the expert labelling every frame
@@ -64,7 +66,7 @@ from ocdrive_agents.cli import EXIT_USAGE, Parser, UsageError, positive_int, run
 from ocdrive_agents.training.config import RECIPES
 
 from .stages import Study, clear_work
-from .study import ROOT, SCALES, STAGES, TRAININGS, StudyError
+from .study import ROOT, SCALES, SECOND_STREAMS, STAGES, TRAININGS, StudyError
 
 log = console.get_logger("paper")
 
@@ -107,8 +109,13 @@ def build_parser() -> Parser:
                          "the model's own states, the expert labelling every frame and taking over where the "
                          "protocol would) or bc (behavioural cloning alone); default: bc with --recipe paper (the "
                          "paper's preset), else dagger")
+    ap.add_argument("--boxes", choices=SECOND_STREAMS, default="noisy",
+                    help="the box stream every object model is also trained and driven on, beside ground truth: "
+                         "noisy (the statistical detector model every dataset records) or detector (the learned "
+                         "detector shipped in the package; a label stage adds its boxes to the collected data); "
+                         "default: noisy")
     ap.add_argument("--only", type=_stages, default=None,
-                    help="comma-separated stages to run now (collect, train, evaluate, selection, offline, dagger, "
+                    help="comma-separated stages to run now (collect, label, train, evaluate, selection, offline, dagger, "
                          "report); "
                          "default: all that are not finished")
     ap.add_argument("--overwrite", action="store_true",
@@ -167,7 +174,7 @@ def _open_study(args) -> Study:
     if args.overwrite:
         clear_work(work, out)
     return Study(SCALES[args.scale], work, out, args.workers, args.device, args.seed, ship=args.ship,
-                 recipe=args.recipe, training=args.training)
+                 recipe=args.recipe, training=args.training, boxes=args.boxes)
 
 
 def _update_readme(out: Path) -> None:

@@ -26,7 +26,7 @@ from ocdrive_agents.names import LABELS, MODEL_NAMES
 from .claims import Evaluations, claims
 from .study_tables import power_section, seeds_section, selection_section
 from .study import (DAGGER_MODELS, DROP_MODEL, PAPER_FRACTIONS, PAPER_TABLE_I, REFERENCE, STAGES, Scale, dagger_dir,
-                    drop_agent, eval_dir, git_commit, offline_dir, own_stream)
+                    drop_agent, eval_dir, git_commit, offline_dir, own_stream, settings_streams)
 
 METRICS = (("distance_between_interventions_m", "m between interventions", 0),
            ("interventions_per_100m", "interventions / 100 m", 2),
@@ -55,16 +55,16 @@ def progress_share(e, expert, scene: str) -> float | None:
     return sum(mine[k] for k in common) / total if common and total > 0 else None
 
 
-def scene_table(ev: dict, scene: str) -> str:
-    """The closed-loop table of ``scene``: one row per reference and model, both box streams side by
-    side, each with its progress as a share of the expert's on the same starts."""
-    head = ["model"] + [f"{b.upper() if b == 'gt' else 'noisy'}: {name}" for b in RECORDED_BOX_STREAMS
+def scene_table(ev: dict, scene: str, streams: tuple = RECORDED_BOX_STREAMS) -> str:
+    """The closed-loop table of ``scene``: one row per reference and model, both box streams
+    (``streams``) side by side, each with its progress as a share of the expert's on the same starts."""
+    head = ["model"] + [f"{b.upper() if b == 'gt' else b}: {name}" for b in streams
                         for name in [n for _, n, _ in METRICS] + ["progress (of the expert's)"]]
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     expert = ev[("expert", "gt")]
     for agent in REFERENCE + MODEL_NAMES:
         cells = [LABELS[agent]]
-        for boxes in RECORDED_BOX_STREAMS:
+        for boxes in streams:
             e = ev.get((agent, boxes)) or ev.get((agent, "gt"))
             ms = e.metrics["per_scene"][scene]
             share = progress_share(e, expert, scene)
@@ -168,10 +168,10 @@ def slowest_tasks(state: dict, n: int = 5) -> list[tuple[str, float]]:
 
 
 # ------------------------------------------------------------------------------ the report
-def load_evaluations(work: Path, scale: Scale) -> Evaluations:
+def load_evaluations(work: Path, scale: Scale, streams: tuple = RECORDED_BOX_STREAMS) -> Evaluations:
     """The study's evaluations (:class:`~experiments.claims.Evaluations`): the references on GT
-    boxes and every model on both box streams (first training seed), each named as the tables
-    name it; every seed of the town models on GT boxes; the counterfactual evaluations."""
+    boxes and every model on both box streams (``streams``; first training seed), each named as the
+    tables name it; every seed of the town models on GT boxes; the counterfactual evaluations."""
     from ocdrive_agents.evaluation.report import load_evaluation
 
     ev = {}
@@ -179,7 +179,7 @@ def load_evaluations(work: Path, scale: Scale) -> Evaluations:
         e = load_evaluation(eval_dir(work, agent, "gt"))
         e.name = LABELS[agent]
         ev[(agent, "gt")] = e
-    for boxes in RECORDED_BOX_STREAMS:
+    for boxes in streams:
         for model in MODEL_NAMES:
             e = load_evaluation(eval_dir(work, model, boxes))
             e.name = f"{LABELS[model]} ({boxes})"
@@ -187,20 +187,20 @@ def load_evaluations(work: Path, scale: Scale) -> Evaluations:
     seeds = {m: [ev[(m, "gt")]] + [load_evaluation(eval_dir(work, m, "gt", k)) for k in range(1, scale.seeds)]
              for m in MODEL_NAMES}
     dropped = {k: load_evaluation(eval_dir(work, drop_agent(DROP_MODEL, k), "gt")) for k in scale.drop_top}
-    return Evaluations(first=ev, seeds=seeds, dropped=dropped)
+    return Evaluations(first=ev, seeds=seeds, dropped=dropped, streams=tuple(streams))
 
 
-def _closed_loop_outputs(ev: dict, scale: Scale, out: Path) -> list[Path]:
+def _closed_loop_outputs(ev: dict, scale: Scale, out: Path, streams: tuple = RECORDED_BOX_STREAMS) -> list[Path]:
     """Figs. 4-7 and ``table.md``/``table.csv`` of every evaluation, written into ``out``; returns the figures."""
     from ocdrive_agents.evaluation.report import (plot_frames, plot_interventions, plot_maps, plot_performance,
                                                   write_tables)
 
-    order = [ev[(a, "gt")] for a in REFERENCE] + [ev[(m, b)] for m in MODEL_NAMES for b in RECORDED_BOX_STREAMS]
+    order = [ev[(a, "gt")] for a in REFERENCE] + [ev[(m, b)] for m in MODEL_NAMES for b in streams]
     figures = [plot_performance(order, out / "fig5_driving_performance.png"),
                plot_interventions(order, out / "fig6_interventions.png")]
     figures += plot_maps([ev[(a, "gt")] for a in scale.maps], out)
     for model in scale.video:
-        for boxes in dict.fromkeys(own_stream(model, b) for b in RECORDED_BOX_STREAMS):   # box-agnostic: GT only
+        for boxes in dict.fromkeys(own_stream(model, b) for b in streams):   # box-agnostic: GT only
             p = plot_frames(ev[(model, boxes)], out / f"fig4_frames_{model}_{boxes}.png", max_frames=9)
             if p is not None:
                 figures.append(p)
@@ -255,17 +255,20 @@ def _results_md(doc: dict, scale: Scale, ev: dict, state: dict, extra: list[str]
     (``extra``), Table I, DAgger, the figures and the time spent."""
     md = [f"# Results: `python -m experiments.paper --scale {scale.name}`", "",
           f"Commit {doc['commit'] or '?'}, {doc['date']}. {scale.describe()}.", "",
+          f"Recipe `{doc['recipe']}`, training `{doc['training']}`, box streams: ground truth and "
+          f"`{doc['streams'][1]}`.", "",
           "Means over rollouts with [95% bootstrap intervals over rollouts]; rates pool events over distance. "
           "Every model and reference drives the same starts (held-out location, rollout seed); the closed-loop "
           "tables show each model's first training seed. "
           "The expert does not look at boxes; its rows are one evaluation shown under both box streams. "
           "The paper prints Figs. 5-7 as plots without numbers, so only Table I has the paper's numbers beside "
           "ours.", ""]
+    streams = settings_streams(state.get("settings", {}))
     for scene in SCENES:
         md += [f"## Closed loop, {'town' if scene == 'urban' else 'highway'} ({scene}, held-out locations)", "",
-               scene_table(ev, scene), "",
+               scene_table(ev, scene, streams), "",
                "The models that see only pixels (baseline, pixel attention) were trained and driven once: their "
-               "noisy-box rows are their ground-truth runs (what they do does not depend on the boxes).", ""]
+               f"{streams[1]}-box rows are their ground-truth runs (what they do does not depend on the boxes).", ""]
     md += ["## The paper's claims in our world", "",
            "Decided on paired differences over the same starts (model A minus model B, interventions per 100 m; 95 % "
            "interval from a bootstrap over starts and, in the town on GT boxes, over each model's training seeds): "
@@ -342,9 +345,10 @@ def write(scale: Scale, work: Path, out: Path, state: dict) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob("fig*.png"):
         old.unlink()
-    evs = load_evaluations(work, scale)
+    streams = settings_streams(state.get("settings", {}))
+    evs = load_evaluations(work, scale, streams)
     ev = evs.first
-    figures = _closed_loop_outputs(ev, scale, out)
+    figures = _closed_loop_outputs(ev, scale, out, streams)
     offline_doc = _offline_outputs(work, out, figures)
     drows = dagger_rows(work)
     if drows:
@@ -356,7 +360,9 @@ def write(scale: Scale, work: Path, out: Path, state: dict) -> dict:
     times = stage_times(state)
     rows = main_rows(ev)
     _write_csv(rows, out / "main_table.csv")
-    doc = {"scale": scale.name, "describe": scale.describe(), "commit": git_commit(),
+    settings = state.get("settings", {})
+    doc = {"scale": scale.name, "describe": scale.describe(), "recipe": settings.get("recipe", "paper"),
+           "training": settings.get("training", "bc"), "streams": list(streams), "commit": git_commit(),
            "date": _dt.date.today().isoformat(), "stage_wall_s": times, "main": rows, "claims": cl,
            "offline": offline_doc, "dagger": drows, "figures": [p.name for p in figures], "seed_spread": spreads,
            "power": power, **selection}

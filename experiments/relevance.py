@@ -23,7 +23,7 @@ import json
 from pathlib import Path
 
 from ocdrive_agents.files import write_json
-from ocdrive_env.spec import RECORDED_BOX_STREAMS
+from ocdrive_env.spec import BOX_STREAMS
 from ocdrive_agents.names import LABELS, OBJECT_MODELS
 
 SELECTION_FILE = "selection.json"
@@ -84,7 +84,7 @@ def _ci(stat: dict | None, p: int = 2) -> str:
 def _entries(doc: dict) -> list[tuple[str, str, dict]]:
     """``(model, boxes, entry)`` of the first training seed, box stream by box stream, in model order."""
     first = {(e["model"], e["boxes"]): e for e in doc["results"].values() if e["seed"] == 0}
-    return [(m, b, first[(m, b)]) for b in RECORDED_BOX_STREAMS for m in OBJECT_MODELS if (m, b) in first]
+    return [(m, b, first[(m, b)]) for b in BOX_STREAMS for m in OBJECT_MODELS if (m, b) in first]
 
 
 def _over_seeds(doc: dict, model: str, boxes: str, part: str, key: str) -> str:

@@ -23,13 +23,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ocdrive_agents.files import atomic_write, atomic_write_text, write_json
-from ocdrive_env.spec import RECORDED_BOX_STREAMS, FRAME_HZ, SCENE_ENV_IDS, SCENES
+from ocdrive_env.spec import FRAME_HZ, SCENE_ENV_IDS, SCENES
 from ocdrive_agents.names import MODEL_NAMES, OBJECT_MODELS, run_name
 from ocdrive_env.errors import OCDriveError
 
 from .study import (DAGGER_MODELS, DROP_MODEL, REFERENCE, STATE_FILE, TRAININGS, Scale, StudyError, dagger_dir,
                     data_dir, default_training, drop_agent, drop_run_dir, eval_dir, foreign_entries, offline_dir,
-                    on_policy_curve, onpolicy_dir, own_stream, run_dir, selection_dir)
+                    on_policy_curve, onpolicy_dir, own_stream, run_dir, selection_dir, streams)
 
 ONPOLICY_FILE = "onpolicy.json"
 """In a run folder made by on-policy training: the DAgger run and round its weights come from."""
@@ -51,13 +51,15 @@ class Study:
     """One study: a scale, a work folder (data, runs, evaluations, logs, ``study.json``) and a results folder."""
 
     def __init__(self, scale: Scale, work: Path, out: Path, workers: int, device: str, seed: int = 0,
-                 ship: bool = False, recipe: str = "drive", training: str | None = None) -> None:
+                 ship: bool = False, recipe: str = "drive", training: str | None = None,
+                 boxes: str = "noisy") -> None:
         self.s, self.work, self.out = scale, Path(work), Path(out)
         self.workers, self.device, self.seed, self.ship = workers, device, seed, ship
         self.recipe = recipe              # the training recipe of every model (ocdrive_agents.training.config.RECIPES)
         self.training = default_training(recipe) if training is None else training   # TRAININGS
         if self.training not in TRAININGS:
             raise StudyError(f"training={self.training!r} is not one of {', '.join(TRAININGS)}")
+        self.streams = streams(boxes)     # ground truth and the study's second box stream (SECOND_STREAMS)
         self.progress = True              # the study's progress bar (off with --quiet)
         self.state_path = self.work / STATE_FILE
         self.state = self._load_state()
@@ -69,6 +71,8 @@ class Study:
             settings["recipe"] = self.recipe
         if self.training != "bc":         # so does a study of behavioural cloning
             settings["training"] = self.training
+        if self.streams[1] != "noisy":    # and one of the noisy stream
+            settings["boxes"] = self.streams[1]
         return settings
 
     @property
@@ -108,8 +112,11 @@ class Study:
             t.append(Task(f"collect/{scene}", "collect", n / 230, lambda sc=scene, n=n: self._collect(sc, n, "train")))
         t.append(Task("collect/urban-test", "collect", s.test_frames / 230,
                       lambda: self._collect("urban", s.test_frames, "test")))
+        if self.streams[1] == "detector":               # the learned detector's boxes added to every dataset
+            for name, n in [(sc, s.frames[sc]) for sc in SCENES] + [("urban-test", s.test_frames)]:
+                t.append(Task(f"label/{name}", "label", 2 + n / 600, lambda d=name: self._label(d)))
         for scene in SCENES:
-            for boxes in RECORDED_BOX_STREAMS:
+            for boxes in self.streams:
                 for model in MODEL_NAMES:
                     if own_stream(model, boxes) != boxes:       # a box-agnostic model: its GT run stands for it
                         continue
@@ -125,7 +132,7 @@ class Study:
         per_eval, town_eval = 8 * per_loc + 6, 6.6 * per_loc + 6      # every held-out location; the towns
         for agent in REFERENCE:
             t.append(Task(f"evaluate/{agent}-gt", "evaluate", per_eval, lambda a=agent: self._evaluate(a, "gt")))
-        for boxes in RECORDED_BOX_STREAMS:
+        for boxes in self.streams:
             for model in MODEL_NAMES:
                 if own_stream(model, boxes) != boxes:
                     continue
@@ -236,6 +243,14 @@ class Study:
             return
         collect(settings, out, n_workers=self.workers, resume=(out / MANIFEST_NAME).exists(), quiet=False)
 
+    def _label(self, name: str) -> None:
+        """Add the learned detector's boxes to dataset ``name`` (every shard, in place, atomically;
+        a shard already stamped with the shipped weights is skipped, so a rerun finishes the job)."""
+        from ocdrive_agents.perception.label import label
+
+        done, skipped = label(str(data_dir(self.work, name)), None)
+        print(f"{data_dir(self.work, name)}: {done} shard(s) labelled, {skipped} already were")
+
     # ------------------------------------------------------------------ stage 2
     def _train(self, scene: str, model: str, boxes: str, seed_index: int = 0) -> None:
         from ocdrive_agents.training.train import SUMMARY_FILE, TrainConfig, train
@@ -329,7 +344,7 @@ class Study:
     def _selection(self) -> None:
         from experiments.relevance import run_selection
 
-        runs = {(m, b, k): run_dir(self.work, "urban", m, b, k) for m in OBJECT_MODELS for b in RECORDED_BOX_STREAMS
+        runs = {(m, b, k): run_dir(self.work, "urban", m, b, k) for m in OBJECT_MODELS for b in self.streams
                 for k in (range(self.s.seeds) if b == "gt" else (0,))}
         run_selection(runs, data_dir(self.work, "urban-test"), selection_dir(self.work),
                       frames=self.s.selection_frames or None, seed=self.seed)
@@ -381,7 +396,7 @@ class Study:
 
         paper_report.write(self.s, self.work, self.out, self.state)
         if self.ship:
-            ship_checkpoints(self.s, self.work, on_policy=self.on_policy, recipe=self.recipe)
+            ship_checkpoints(self.s, self.work, on_policy=self.on_policy, recipe=self.recipe, boxes=self.streams)
 
 
 def clear_work(work: Path, out: Path | None = None) -> list[str]:
@@ -428,19 +443,21 @@ def _check_state_file(path: Path) -> None:
                          "deleted; choose another --work, or empty it yourself")
 
 
-def ship_checkpoints(scale: Scale, work: Path, on_policy: bool = False, recipe: str = "drive") -> Path:
+def ship_checkpoints(scale: Scale, work: Path, on_policy: bool = False, recipe: str = "drive",
+                     boxes: tuple[str, ...] = streams()) -> Path:
     """Copy every trained model's weights and config (no optimiser state, no logs) of the study in
-    ``work`` into the package (``on_policy``: the models are the last rounds of their on-policy
-    training; ``recipe``: their training recipe, both said in the package's README)."""
+    ``work`` into the package, for each of the study's box streams ``boxes`` (``on_policy``: the
+    models are the last rounds of their on-policy training; ``recipe``: their training recipe, both
+    said in the package's README)."""
     from ocdrive_agents.drivers import SHIPPED, shipped_checkpoint
     from ocdrive_agents.policies import CONFIG_FILE, WEIGHTS_FILE
 
     SHIPPED.mkdir(parents=True, exist_ok=True)
     for scene in SCENES:
         for model in MODEL_NAMES:
-            for boxes in RECORDED_BOX_STREAMS:
-                src = run_dir(work, scene, model, boxes)
-                dst = shipped_checkpoint(scene, model, boxes)
+            for stream in boxes:
+                src = run_dir(work, scene, model, stream)
+                dst = shipped_checkpoint(scene, model, stream)
                 dst.mkdir(parents=True, exist_ok=True)
                 for name in (WEIGHTS_FILE, CONFIG_FILE):
                     atomic_write(dst / name, lambda tmp, f=src / name: shutil.copy2(f, tmp))

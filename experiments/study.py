@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ocdrive_agents.files import TMP_SUFFIX
-from ocdrive_env.spec import RECORDED_BOX_STREAMS, SCENES
+from ocdrive_env.spec import BOX_STREAMS, SCENES
 from ocdrive_agents.names import MODEL_NAMES, OBJECT_AGNOSTIC, REFERENCE_DRIVERS, run_name
 from ocdrive_env.errors import OCDriveError
 
@@ -39,7 +39,7 @@ PAPER_TABLE_I: dict[str, tuple[float, ...]] = {
 PAPER_FRACTIONS: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 1.0)
 """The data fractions of :data:`PAPER_TABLE_I`'s columns."""
 
-STAGES: tuple[str, ...] = ("collect", "train", "evaluate", "selection", "offline", "dagger", "report")
+STAGES: tuple[str, ...] = ("collect", "label", "train", "evaluate", "selection", "offline", "dagger", "report")
 """The study's stages, in the order they run."""
 TRAININGS: tuple[str, ...] = ("dagger", "bc")
 """How the study trains every model (``--training``): ``dagger``, behavioural cloning on the
@@ -52,6 +52,25 @@ def default_training(recipe: str) -> str:
     """``--training`` when it is not given: ``bc`` for the paper's recipe (the paper's preset is
     behavioural cloning), ``dagger`` for every other."""
     return "bc" if recipe == "paper" else "dagger"
+
+
+SECOND_STREAMS: tuple[str, ...] = ("noisy", "detector")
+"""The box stream the study trains and drives every object model on beside ground truth
+(``--boxes``): ``noisy``, the statistical detector model recorded in every dataset, or
+``detector``, the learned detector shipped in the package (its boxes are added to the collected
+datasets by the study's ``label`` stage, :mod:`ocdrive_agents.perception.label`)."""
+
+
+def streams(second: str = "noisy") -> tuple[str, str]:
+    """The study's two box streams: ground truth and ``second`` (:data:`SECOND_STREAMS`)."""
+    if second not in SECOND_STREAMS:
+        raise StudyError(f"boxes={second!r} is not one of {', '.join(SECOND_STREAMS)}")
+    return ("gt", second)
+
+
+def settings_streams(settings: dict) -> tuple[str, str]:
+    """The box streams of the study whose recorded settings (``study.json``) are ``settings``."""
+    return streams(settings.get("boxes", "noisy"))
 
 
 MAX_SEEDS = 10
@@ -240,10 +259,10 @@ def _own_folders(work: Path) -> dict[str, set[str] | None]:
     (``None``: the folder belongs to one tool whole)."""
     data = {data_dir(work, n).name for scene in SCENES for n in (scene, f"{scene}-test")}
     seeds = range(MAX_SEEDS)
-    runs = {run_dir(work, sc, m, b, k).name for sc in SCENES for m in MODEL_NAMES for b in RECORDED_BOX_STREAMS for k in seeds}
+    runs = {run_dir(work, sc, m, b, k).name for sc in SCENES for m in MODEL_NAMES for b in BOX_STREAMS for k in seeds}
     runs |= {drop_run_dir(work, k).name for k in range(1, MAX_DROP + 1)}
     evals = {eval_dir(work, a, "gt").name for a in REFERENCE}
-    evals |= {eval_dir(work, m, b, k).name for m in MODEL_NAMES for b in RECORDED_BOX_STREAMS for k in seeds}
+    evals |= {eval_dir(work, m, b, k).name for m in MODEL_NAMES for b in BOX_STREAMS for k in seeds}
     evals |= {eval_dir(work, drop_agent(DROP_MODEL, k), "gt").name for k in range(1, MAX_DROP + 1)}
     return {"logs": {f"{s}.log" for s in STAGES}, "data": data, "runs": runs, "eval": evals,
             offline_dir(work).name: None, selection_dir(work).name: None,

@@ -6,6 +6,8 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import pytest
+
 from experiments import paper
 from experiments.stages import ONPOLICY_FILE, Study
 from experiments.study import SCALES, Scale, dagger_dir, data_dir, onpolicy_dir, run_dir
@@ -84,3 +86,36 @@ def test_the_training_follows_the_recipe_unless_named_and_is_part_of_the_setting
 def test_an_unknown_training_is_a_usage_error(capsys):
     assert paper.main(["--scale", "tiny", "--training", "rl"]) == 2
     assert "--training" in capsys.readouterr().err
+
+
+def test_the_learned_detector_as_the_study_s_second_box_stream(tmp_path):
+    import h5py
+
+    from experiments.study import SECOND_STREAMS, StudyError, eval_dir, streams
+
+    s = study(tmp_path, boxes="detector")                              # on-policy, on the detector's boxes
+    assert s.streams == ("gt", "detector") and s._settings()["boxes"] == "detector"
+    assert "boxes" not in study(tmp_path / "n")._settings()                 # a noisy-box study keeps its settings
+    keys = [t.key for t in s.tasks()]
+    assert [k for k in keys if k.startswith("label/")] == ["label/urban", "label/highway", "label/urban-test"]
+    assert keys.index("label/urban-test") < keys.index("train/urban-sparse-gt")
+    assert "train/urban-sparse-detector" in keys and "evaluate/sparse-detector" in keys
+    assert not any("noisy" in k for k in keys) and "train/urban-baseline-detector" not in keys   # box-agnostic
+    with pytest.raises(StudyError, match="noisy, detector"):
+        streams("learned")
+    assert SECOND_STREAMS == ("noisy", "detector")
+    # label, train on the detector's boxes, drive on them
+    s._collect("urban", MICRO.frames["urban"], "train")
+    s._label("urban")
+    shards = sorted(data_dir(s.work, "urban").glob("*.h5"))
+    with h5py.File(shards[0], "r") as f:
+        assert f["frames/detector_boxes"].shape[0] == f["frames/gt_boxes"].shape[0]
+    s._train("urban", "sparse", "detector")
+    run = run_dir(s.work, "urban", "sparse", "detector")
+    assert json.loads((run / SUMMARY_FILE).read_text())["settings"]["config"]["boxes"] == "detector"
+    dag = json.loads((onpolicy_dir(s.work, "urban", "sparse", "detector") / SUMMARY_NAME).read_text())
+    assert dag["complete"] and dag["settings"]["boxes"] == "detector"
+    out = eval_dir(s.work, "sparse", "detector")
+    s._drive("sparse", "detector", ("urban",), {"urban": run}, out)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["boxes"] == "detector" and metrics["overall"]["n_rollouts"] == len(metrics["rollouts"]) == 6
