@@ -50,6 +50,13 @@ __getattr__ = relocated(__name__, {           # the writers' names once re-expor
 
 
 # ---------------------------------------------------------------------------------------- reading
+def _detector_only(a: dict, b: dict) -> bool:
+    """Whether two shard layouts differ only by the learned detector's fields, which one of them
+    lacks (what ``perception.label`` adds, shard by shard)."""
+    extra = set(a) ^ set(b)
+    return bool(extra) and all(k.startswith("detector_") for k in extra) and all(a[k] == b[k] for k in set(a) & set(b))
+
+
 def open_dataset(directory: str | os.PathLike | Sequence[str | os.PathLike], fields: Iterable[str] | None = None,
                  cache_bytes: int = 256 << 20) -> "Dataset":
     """Open and validate a dataset directory, or several read as one (:func:`combine_sources`).
@@ -188,6 +195,10 @@ def _check_shards(directory: Path, manifest: dict, kind: str, check) -> list[dic
         except DatasetError as exc:
             raise DatasetError(f"{exc}; recollect it with: {resume_hint(manifest, directory)}") from None
         if infos and info["layout"] != infos[0]["layout"]:
+            if _detector_only(info["layout"], infos[0]["layout"]):      # a labelling that stopped half way
+                raise DatasetError(f"{directory} is labelled with the learned detector's boxes in some shards only "
+                                   f"({path} differs from {directory / shards[0]['file']}); finish it with: "
+                                   f"python -m ocdrive_agents.perception.label --data {directory}")
             raise DatasetError(f"shard {path} has other fields or shapes than {directory / shards[0]['file']}; "
                                "the dataset is mixed up, collect it again with --overwrite")
         last = int(index[-1])

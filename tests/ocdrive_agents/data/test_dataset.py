@@ -211,6 +211,21 @@ def test_field_subset(dataset_dir):
     assert "\n" not in str(err.value)
 
 
+def test_a_labelling_stopped_half_way_says_to_finish_it(dataset_dir, tmp_path):
+    from ocdrive_agents.perception.label import DETECTOR_FIELDS
+
+    half = tmp_path / "half"
+    shutil.copytree(dataset_dir, half)
+    shards = [half / s["file"] for s in read_manifest(half)["shards"]]
+    assert len(shards) >= 2
+    with h5py.File(shards[0], "r") as f:
+        n, k = f["frames/gt_boxes"].shape[:2]
+    add_columns(shards[0], {name: np.zeros((n, k, *shape[1:]), dtype) for name, (dtype, shape) in DETECTOR_FIELDS.items()})
+    with pytest.raises(DatasetError, match=rf"some shards only .*perception\.label --data {half}$") as err:
+        open_dataset(half)
+    assert "\n" not in str(err.value) and "collect it again" not in str(err.value)
+
+
 def test_dataset_survives_pickle_and_dataloader_workers(episodes, dataset_dir):
     torch = pytest.importorskip("torch")
     ds = open_dataset(dataset_dir, fields=["image", "label", "episode"])
