@@ -79,6 +79,7 @@ from ocdrive_env.spec import IMAGE_SIDE_PX
 from ocdrive_env.world.scene import AgentArrays, StaticScene
 
 from .bodies import DARK_LAMP, agent_parts
+from .depth import DEPTH_FAR_M, frame_depth, ground_depth
 from .frame import CameraFrame, Paint, finish_frame
 from .ground import GroundView
 from .labels import GroundLabels, frame_labels
@@ -254,6 +255,7 @@ class Camera:
         self._scratch = np.zeros((H, W), np.uint8)
         self._box_lim = np.array([W + 1.0, H + 1.0, W + 1.0, H + 1.0])
         self._labels: GroundLabels | None = None     # the label clipmap, made by the first render(labels=True)
+        self._depth_bg: np.ndarray | None = None     # the ground's depth, made by the first render(depth=True)
 
     # ------------------------------------------------------------------ geometry
     @property
@@ -383,7 +385,7 @@ class Camera:
 
     # ------------------------------------------------------------------ one frame
     def render(self, ego_x: float, ego_y: float, ego_heading: float, agents: AgentArrays,
-               time_of_day_h: float, labels: bool = False) -> CameraFrame:
+               time_of_day_h: float, labels: bool = False, depth: bool = False) -> CameraFrame:
         """Render one frame from the ego pose.
 
         Args:
@@ -391,6 +393,9 @@ class Camera:
             time_of_day_h: hours, 8.0 .. 19.0 intended (values are clamped to 5 .. 21).
             labels: also fill :attr:`CameraFrame.labels`, the semantic class of every pixel
                 (:mod:`~ocdrive_env.sensors.labels`; the colours are the same either way).
+            depth: also fill :attr:`CameraFrame.depth`, the camera-frame depth of every pixel's
+                surface in metres, clipped at :data:`~ocdrive_env.sensors.depth.DEPTH_FAR_M`
+                (:mod:`~ocdrive_env.sensors.depth`; the colours are the same either way).
         Returns:
             :class:`CameraFrame` (image ``uint8[H,W,3]``, instance ``int32[H,W]``, boxes ...).
         """
@@ -400,6 +405,12 @@ class Camera:
                 self._labels = GroundLabels(self._ground)
             frame.labels = frame_labels(self._labels.labels(cam, c, s), paint, frame.instance, frame.lit_lamp,
                                         agents)
+        if depth:
+            if self._depth_bg is None:
+                self._depth_bg = ground_depth(self._ground, self.fy, self.cy, self._sp, self._cp,
+                                              self.config.mount_height_m, DEPTH_FAR_M)
+            frame.depth = frame_depth(self._depth_bg, paint, (self.fx, self.fy, self.cx, self.cy), self.config.near_m,
+                                      DEPTH_FAR_M)
         return frame
 
     def _render(self, ego_x: float, ego_y: float, ego_heading: float, agents: AgentArrays, time_of_day_h: float
@@ -512,7 +523,8 @@ class Camera:
         fb = np.zeros((self.H, self.W), np.int32)
         fill_faces(fb, verts, starts, SHIFT)
         return Paint(fb=fb, verts=verts, starts=starts, f_part=f_part, f_col=fcol[f_part, f_k], p_obj=parts.obj,
-                     p_role=parts.role, nb=parts.nb, na=parts.na, rank=rank, over=over, obj_dist=parts.obj_dist, obj_box=ob)
+                     p_role=parts.role, nb=parts.nb, na=parts.na, rank=rank, over=over, obj_dist=parts.obj_dist, obj_box=ob,
+                     f_k=f_k, p_pc=parts.pc)
 
     def _faces_in_order(self, parts: _Parts, vis: np.ndarray, straddle: np.ndarray, uvi: np.ndarray,
                         rank: np.ndarray, cam: np.ndarray

@@ -50,6 +50,9 @@ class CameraFrame:
             the pixels where ``instance`` holds that id.
         labels: ``uint8[H, W]`` the class of every pixel (:data:`~ocdrive_env.sensors.labels.CLASS_NAMES`)
             when rendered with ``labels=True``, else None.
+        depth: ``float32[H, W]`` the camera-frame depth (metres) of every pixel's surface, clipped
+            at :data:`~ocdrive_env.sensors.depth.DEPTH_FAR_M` (the sky is that far), when rendered
+            with ``depth=True``, else None.
     """
 
     image: np.ndarray
@@ -61,6 +64,7 @@ class CameraFrame:
     box_distance: np.ndarray
     lit_lamp: np.ndarray
     labels: np.ndarray | None = None
+    depth: np.ndarray | None = None
 
     @staticmethod
     def empty(image: np.ndarray) -> "CameraFrame":
@@ -85,6 +89,9 @@ class Paint:
         (:data:`~ocdrive_env.sensors.bodies.BODY` ...). nb, na: numbers of buildings and agents drawn.
         rank: ``[nb + na]`` painting rank. over: ``bool[n, n]`` screen-box overlaps.
         obj_dist: ``[n]`` horizontal distances. obj_box: ``[n, 4]`` screen boxes.
+        f_k: ``[F]`` face index of each face in its part (:data:`~ocdrive_env.sensors.raster.FACE_IDX`);
+        p_pc: ``float64[P, 8, 3]`` camera-frame corners of each part (both for the depth,
+        :mod:`~ocdrive_env.sensors.depth`).
     """
 
     fb: np.ndarray
@@ -100,6 +107,8 @@ class Paint:
     over: np.ndarray
     obj_dist: np.ndarray
     obj_box: np.ndarray
+    f_k: np.ndarray | None = None
+    p_pc: np.ndarray | None = None
 
 
 def finish_frame(img: np.ndarray, paint: Paint | None, agents: AgentArrays, asel: np.ndarray,
