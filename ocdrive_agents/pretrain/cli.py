@@ -10,14 +10,14 @@ from pathlib import Path
 from ocdrive_agents import cli, console
 from ocdrive_agents.policies.pretrained import BACKBONE_FILE
 from ocdrive_agents.pretrain.data import LabelSettings, collect_labelled
-from ocdrive_agents.pretrain.train import PretrainConfig, export, pretrain
+from ocdrive_agents.pretrain.train import PretrainConfig, export, held_out_line, pretrain
 from ocdrive_env.spec import ENV_SCENES
 
 PROG = "python -m ocdrive_agents.pretrain"
 
 
 def build_parser() -> cli.Parser:
-    ap = cli.Parser(prog=PROG, description="Pretrain the policies' backbone on the renderer's per-pixel classes.",
+    ap = cli.Parser(prog=PROG, description="Pretrain the policies' backbone on the renderer's per-pixel classes (and depth).",
                     epilog="Exit codes: 0 done, 1 error (one line), 2 bad arguments, 130 interrupted "
                            "(collect: rerun the same command; train: add --resume).")
     sub = ap.add_subparsers(dest="what", required=True)
@@ -42,6 +42,9 @@ def build_parser() -> cli.Parser:
     t.add_argument("--val-fraction", type=cli.number(0.0, 0.99, "a fraction"), default=p.val_fraction,
                    help=f"episodes held out (default: {p.val_fraction:g})")
     t.add_argument("--seed", type=cli.seed, default=p.seed, help=f"(default: {p.seed})")
+    t.add_argument("--depth-weight", type=cli.number(0.0, 100.0, "a weight"), default=p.depth_weight, metavar="W",
+                   help="weight of a depth head's log-depth L1 loss beside the classes' (0: classes only; needs "
+                        f"collections with depth) (default: {p.depth_weight:g})")
     t.add_argument("--threads", type=cli.nonneg_int, default=0, help="torch CPU threads (0: torch's choice)")
     t.add_argument("--resume", action="store_true", help="go on from the run's last finished epoch")
     t.add_argument("--export", action="store_true",
@@ -64,11 +67,10 @@ def _run(args: argparse.Namespace, argv: list[str]) -> int:
         import torch
         torch.set_num_threads(args.threads)
     cfg = PretrainConfig(epochs=args.epochs, lr=args.lr, batch_size=args.batch_size, val_fraction=args.val_fraction,
-                         seed=args.seed)
+                         seed=args.seed, depth_weight=args.depth_weight)
     doc = pretrain(cfg, args.data, args.out, resume=args.resume, echo=say)
-    val = (doc["history"][-1].get("val") or {}) if doc["history"] else {}
-    print(f"pretrained for {cfg.epochs} epochs -> {args.out}; held-out pixel accuracy "
-          f"{val.get('pixel_accuracy', float('nan')):.3f}, mean IoU {val.get('mean_iou') or float('nan'):.3f}")
+    val = doc["history"][-1].get("val") if doc["history"] else None
+    print(f"pretrained for {cfg.epochs} epochs -> {args.out}; {held_out_line(val)}")
     if args.export:
         command = f"{PROG} {shlex.join(a for a in argv if a != '--resume')}"
         to = export(args.out, command, args.export_to)

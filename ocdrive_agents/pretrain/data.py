@@ -6,9 +6,12 @@ off its line) on the *training* locations, and keeps one frame every ``--every``
 and its per-pixel classes (:mod:`ocdrive_env.sensors.labels`), re-rendered by a camera of the same
 config from the world's state (the image is the env's, pixel for pixel). Episode ``i`` is seeded
 with ``episode_seed(seed, i)`` (as ``collect``'s) and written to ``DIR/episode-<i>.npz``
-(``image uint8[n, H, W, 3]``, ``labels uint8[n, H, W]``) in one atomic rename, so an interrupted
-collection run again with the same flags keeps the finished episodes and drives the rest.
-``DIR/manifest.json`` records the settings and the command.
+(``image uint8[n, H, W, 3]``, ``labels uint8[n, H, W]``, ``depth float16[n, H, W]``: the
+camera-frame depth in metres, clipped at :data:`~ocdrive_env.sensors.depth.DEPTH_FAR_M`) in one
+atomic rename, so an interrupted collection run again with the same flags keeps the finished
+episodes and drives the rest. ``DIR/manifest.json`` records the settings, the command and the
+fields. Collections made before depth was recorded have no ``depth``: they still load for
+class-only training, and asking them for depth is a one-line error.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import numpy as np
 
 from ocdrive_env.expert import ExpertConfig
 from ocdrive_env.sensors.camera import Camera
+from ocdrive_env.sensors.depth import DEPTH_FAR_M
 from ocdrive_env.sensors.labels import CLASS_NAMES
 from ocdrive_env.spec import ENV_SCENES, FRAME_HZ
 
@@ -33,6 +37,7 @@ from ocdrive_agents.files import atomic_write, write_json
 from ocdrive_agents.training.config import TrainError
 
 MANIFEST = "manifest.json"
+FIELDS = ("image", "labels", "depth")
 
 
 @dataclass(frozen=True)
@@ -78,7 +83,7 @@ def episode_path(out: Path, index: int) -> Path:
 
 
 def drive_labelled(settings: LabelSettings, index: int, frames: int) -> dict[str, np.ndarray]:
-    """One episode: ``frames`` kept frames' ``image`` and ``labels`` (fewer if the env ends it)."""
+    """One episode: ``frames`` kept frames' ``image``, ``labels`` and ``depth`` (fewer if the env ends it)."""
     from ocdrive_env.envs import OCDriveEnv
 
     seed = episode_seed(settings.seed, index)
@@ -89,20 +94,22 @@ def drive_labelled(settings: LabelSettings, index: int, frames: int) -> dict[str
     driver = Demonstrator(ExpertConfig(), NoiseConfig(), discrete=False)
     driver.reset(env, seed=seed)
     camera = Camera(env.world.scene, env.camera_config)
-    images, labels = [], []
+    images, labels, depth = [], [], []
     for t in range(steps):
         if t % settings.every == settings.every - 1:
             w, e = env.world, env.world.ego
-            frame = camera.render(e.x, e.y, e.heading, w.agents(), w.time_of_day_h, labels=True)
+            frame = camera.render(e.x, e.y, e.heading, w.agents(), w.time_of_day_h, labels=True, depth=True)
             images.append(frame.image)
             labels.append(frame.labels)
+            depth.append(frame.depth)
         obs, _, terminated, truncated, _ = env.step(driver.act(obs, env))
         if terminated or truncated:
             break
     env.close()
     H, W = env.camera_config.height_px, env.camera_config.width_px
     return {"image": np.asarray(images, np.uint8).reshape(-1, H, W, 3),
-            "labels": np.asarray(labels, np.uint8).reshape(-1, H, W)}
+            "labels": np.asarray(labels, np.uint8).reshape(-1, H, W),
+            "depth": np.asarray(depth, np.float16).reshape(-1, H, W)}   # float16: 0.06 m steps at 80 m
 
 
 def _save(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -114,13 +121,17 @@ def collect_labelled(settings: LabelSettings, out: str | Path, echo: Callable[[s
     """Drive the episodes of ``settings`` not yet in ``out``; returns the frames in ``out``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    record = {"settings": asdict(settings), "classes": list(CLASS_NAMES), COMMAND_LINE_KEY: settings.command_line(out)}
+    record = {"settings": asdict(settings), "classes": list(CLASS_NAMES), "fields": list(FIELDS),
+              "depth_far_m": DEPTH_FAR_M, COMMAND_LINE_KEY: settings.command_line(out)}
     man = out / MANIFEST
     if man.exists():
         old = json.loads(man.read_text())
         if old.get("settings") != record["settings"]:
             raise TrainError(f"{out} holds a labelled collection of other settings ({recorded_command_line(old)}); "
                              "use the same flags or another --out")
+        if "depth" not in old.get("fields", ()) and any(out.glob("episode-*.npz")):
+            raise TrainError(f"{out} holds a labelled collection made before depth was recorded; its episodes "
+                             "have no depth: collect into another --out")
     write_json(man, record)
     total = 0
     for i in range(settings.episodes):
@@ -135,10 +146,12 @@ def collect_labelled(settings: LabelSettings, out: str | Path, echo: Callable[[s
     return total
 
 
-def load_labelled(dirs: list[Path]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def load_labelled(dirs: list[Path], depth: bool = False) -> tuple[np.ndarray, ...]:
     """Every frame of the collections ``dirs``: ``image uint8[N, H, W, 3]``, ``labels uint8[N, H, W]``
-    and the index of the episode each frame came from ``int64[N]`` (numbered across the folders)."""
-    images, labels, episode = [], [], []
+    and the index of the episode each frame came from ``int64[N]`` (numbered across the folders);
+    with ``depth`` a fourth array, ``depth float16[N, H, W]`` (metres), and a one-line
+    :class:`TrainError` for a collection made before depth was recorded."""
+    images, labels, episode, depths = [], [], [], []
     k = 0
     for d in dirs:
         d = Path(d)
@@ -150,13 +163,21 @@ def load_labelled(dirs: list[Path]) -> tuple[np.ndarray, np.ndarray, np.ndarray]
             try:
                 with np.load(f) as z:
                     im, lab = z["image"], z["labels"]
+                    dep = z["depth"] if depth and "depth" in z.files else None
             except (OSError, ValueError, KeyError) as exc:
                 raise TrainError(f"{f} is damaged ({str(exc).splitlines()[0]}); delete it and collect again") from None
+            if depth:
+                if dep is None:
+                    raise TrainError(f"{d} has no depth (collected before depth was recorded, {f.name}); train on it "
+                                     "with --depth-weight 0, or collect it again with python -m ocdrive_agents.pretrain "
+                                     "collect into another --out")
+                depths.append(dep)
             images.append(im)
             labels.append(lab)
             episode.append(np.full(len(lab), k, np.int64))
             k += 1
-    return np.concatenate(images), np.concatenate(labels), np.concatenate(episode)
+    out = (np.concatenate(images), np.concatenate(labels), np.concatenate(episode))
+    return (*out, np.concatenate(depths)) if depth else out
 
 
-__all__ = ["LabelSettings", "MANIFEST", "collect_labelled", "drive_labelled", "load_labelled", "episode_path"]
+__all__ = ["LabelSettings", "MANIFEST", "FIELDS", "collect_labelled", "drive_labelled", "load_labelled", "episode_path"]
