@@ -13,6 +13,12 @@ A command is ``main(argv) -> int`` built as::
 
 where ``run(args) -> int`` does the work and raises :class:`UsageError` for a bad combination of
 flags, any other :class:`~ocdrive_env.errors.OCDriveError` for a failure while running.
+
+A setting is defined once, as a field of its config dataclass whose metadata is its flag
+(:func:`flag`: the option strings, the help text and argparse's type, choices, action and
+metavar); :func:`add_flag` makes the parser's argument from it, :func:`flags_of` lists a config's
+flags, :func:`settings_of` reads the parsed values back into the config's keywords, and
+:func:`command_line` writes a config back as the command line that gives it.
 """
 
 from __future__ import annotations
@@ -302,17 +308,25 @@ def with_command_line_key(record: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def command_line(prog: str, config: Any, flags: Mapping[str, str], extra: Mapping[str, Any] | None = None) -> str:
+def command_line(prog: str, config: Any, flags: Mapping[str, str] | None = None,
+                 extra: Mapping[str, Any] | None = None) -> str:
     """``python -m <prog>`` with one flag per field of the dataclass ``config`` named in ``flags``
-    (field name -> flag; fields left out of ``flags`` are not flags), then ``extra`` flags.
-    Fields that are None are left out. Every flag in ``flags`` must be a field of ``config``."""
-    names = {f.name for f in dataclasses.fields(config)}
-    unknown = sorted(set(flags) - names)
+    (field name -> flag; fields left out of ``flags`` are not flags; None: the flags of the
+    fields' metadata, :func:`flag_names`), then ``extra`` flags. Fields that are None are left
+    out, but for a field whose :class:`Flag` names the value that gives None (``none``). Every
+    flag in ``flags`` must be a field of ``config``."""
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    if flags is None:
+        flags = flag_names(config)
+    unknown = sorted(set(flags) - set(fields))
     if unknown:
         raise ValueError(f"flags for fields {unknown} that {type(config).__name__} does not have")
     parts = [f"python -m {prog}"]
     for name, flag in flags.items():
         value = getattr(config, name)
+        if value is None:
+            spec = fields[name].metadata.get(FLAG)
+            value = None if spec is None else spec.none
         if value is None or value is False:
             continue
         parts.append(flag if value is True else f"{flag} {_format(value)}")
@@ -321,3 +335,113 @@ def command_line(prog: str, config: Any, flags: Mapping[str, str], extra: Mappin
             continue
         parts.append(flag if value is True else f"{flag} {_format(value)}")
     return " ".join(parts)
+
+
+
+# ------------------------------------------------------------------------------ settings and their flags
+FLAG = "flag"
+"""The key of a dataclass field's metadata that holds its :class:`Flag`."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Flag:
+    """The command-line flag of a config dataclass's field (made by :func:`flag`, read by
+    :func:`flags_of`): one definition for the setting, its flag and its help.
+
+    ``names``: the option strings (the first is the flag; the others old names it still answers
+    to), none for a field that no flag sets. ``help``: what the setting does (the one text: the
+    field's doc and the flag's help); the help shows ``(default: ...)`` after it, the field's
+    default or ``shown_default`` (``""``: none, the help says it). ``lever``: the flag's default is None (not given), so that a
+    value from elsewhere (a training recipe) applies unless the flag is given; its help shows a
+    default only with ``shown_default``. ``none``: the flag's value that gives None (e.g.
+    ``seed``), for :func:`command_line`. ``setting``: False for a flag of the run that is no
+    setting (how many workers): left out of :func:`flag_names` and so of command lines.
+    ``options``: what else ``add_argument`` takes (type,
+    choices, action, metavar, required). ``name`` and ``default`` are the field's (filled in by
+    :func:`flags_of`)."""
+
+    names: tuple[str, ...]
+    help: str
+    options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    lever: bool = False
+    shown_default: str | None = None
+    none: str | None = None
+    setting: bool = True
+    name: str = ""
+    default: Any = None
+
+    @property
+    def option(self) -> str:
+        """The flag (its first option string)."""
+        return self.names[0]
+
+    def help_text(self) -> str:
+        """The help that ``--help`` shows: :attr:`help` and the default."""
+        if self.options.get("required"):
+            return self.help
+        if self.shown_default is not None:
+            return f"{self.help} (default: {self.shown_default})" if self.shown_default else self.help
+        if self.lever or self.options.get("action") is argparse.BooleanOptionalAction:   # argparse shows its own
+            return self.help
+        return f"{self.help} (default: {_shown(self.default)})"
+
+
+def flag(*names: str, help: str, lever: bool = False, shown_default: str | None = None, none: str | None = None,
+         setting: bool = True, **options: Any) -> dict[str, Flag]:
+    """The metadata of a config field that is a setting with a flag, for
+    ``dataclasses.field(default=..., metadata=flag("--lr", help="Adam learning rate", type=...))``:
+    see :class:`Flag`; ``options`` go to ``add_argument`` (type, choices, action, metavar, required)."""
+    if not names or not all(n.startswith("--") for n in names):
+        raise ValueError(f"flag({', '.join(map(repr, names))}): give the option strings, each --name")
+    return {FLAG: Flag(tuple(names), help, dict(options), lever, shown_default, none, setting)}
+
+
+def no_flag(help: str) -> dict[str, Flag]:
+    """The metadata of a config field that no flag sets (code sets it), with its doc ``help``."""
+    return {FLAG: Flag((), help)}
+
+
+def _shown(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, tuple) and len(value) == 2 and all(isinstance(v, int) for v in value):
+        return f"{value[0]}x{value[1]}"
+    return str(value)
+
+
+def flags_of(config: Any) -> dict[str, Flag]:
+    """The flags of the config dataclass ``config`` (a class or an instance): field name ->
+    :class:`Flag` with its name and default, in field order; fields without a flag left out."""
+    out = {}
+    for f in dataclasses.fields(config):
+        spec = f.metadata.get(FLAG)
+        if spec is None or not spec.names:
+            continue
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            default = None
+        out[f.name] = dataclasses.replace(spec, name=f.name, default=default)
+    return out
+
+
+def flag_names(config: Any) -> dict[str, str]:
+    """Field name -> flag of each setting of the config dataclass ``config`` (what
+    :func:`command_line` takes; a flag that is no setting, ``setting=False``, left out)."""
+    return {name: spec.option for name, spec in flags_of(config).items() if spec.setting}
+
+
+def add_flag(parser: Any, spec: Flag, default: Any = dataclasses.MISSING) -> argparse.Action:
+    """Add the argument of ``spec`` (from :func:`flags_of`) to ``parser`` (a parser or an argument
+    group): ``dest`` the field's name, default the field's (None for a lever; or ``default``)."""
+    if default is dataclasses.MISSING:
+        default = None if spec.lever or spec.options.get("required") else spec.default
+    return parser.add_argument(*spec.names, dest=spec.name, default=default, help=spec.help_text(), **spec.options)
+
+
+def settings_of(args: argparse.Namespace, config: Any, levers: bool = False) -> dict[str, Any]:
+    """The keywords of the config dataclass ``config`` that the parsed ``args`` give: every flag's
+    value (with ``levers``; else the flags that are not levers, whose None means "not given")."""
+    return {name: getattr(args, name) for name, spec in flags_of(config).items() if levers or not spec.lever}

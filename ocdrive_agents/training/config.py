@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from ocdrive_env.control import LATERAL_MODES
 from ocdrive_env.errors import OCDriveError
 
-from ocdrive_agents.cli import SEED_MAX, bounded_int, check_number, check_whole, number
+from ocdrive_agents.cli import (SEED_MAX, add_flag, bounded_int, check_number, check_whole, flag, flags_of, fraction,
+                                no_flag, number, positive_int, settings_of)
+from ocdrive_agents.cli import seed as seed_type
 from ocdrive_env.spec import BOX_STREAMS
 from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.policies import ModelConfig, ModelError
@@ -26,42 +28,120 @@ class TrainError(OCDriveError):
     """A training run that cannot start or go on; the message says what to do."""
 
 
+class _RenamedFlag(argparse.Action):
+    """A flag that also answers to its old name (the option strings after the first), which
+    still works but warns: a :class:`DeprecationWarning` and a ``warning:`` line on stderr (the
+    flags are parsed before the console's logging is set up)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if option_string is not None and option_string != self.option_strings[0]:
+            import sys
+            import warnings
+
+            message = f"{option_string} is deprecated: it is {self.option_strings[0]} now"
+            warnings.warn(message, DeprecationWarning, stacklevel=2)
+            print(f"warning: {message}", file=sys.stderr)
+        setattr(namespace, self.dest, values)
+
+
+def _grid(text: str) -> tuple[int, int]:
+    try:
+        rows, cols = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not RxC (e.g. 3x5, or 0x0 for none)") from None
+    return rows, cols
+
+
+def _split_seed(text: str) -> int | None:
+    """``--split-seed``: a seed, or ``seed`` (None: the run's --seed)."""
+    if text.strip() == "seed":
+        return None
+    try:
+        return seed_type(text)
+    except argparse.ArgumentTypeError as exc:
+        raise argparse.ArgumentTypeError(f"{exc}, or 'seed' (split with --seed)") from None
+
+
 @accepts_renamed
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything that decides a training run (stored in ``train.json`` and checked on ``--resume``).
-    ``TrainConfig(command=...)``, the old name of ``command_mode``, still works (deprecated)."""
+    ``TrainConfig(command=...)``, the old name of ``command_mode``, still works (deprecated).
 
-    model: str = "sparse"
-    boxes: str = "gt"
-    epochs: int = 3
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    batch_size: int = 128
-    data_fraction: float = 1.0
-    val_fraction: float = 0.1
-    seed: int = 0                          # the weights' initialisation and the batch order
-    split_seed: int | None = 0             # which episodes are held out for validation and which a data_fraction
-                                           # keeps: fixed across training seeds, so seeds differ only in `seed`'s
-                                           # part; None: the run's seed (every run before this field)
-    keep_flagged: bool = False
-    k: int = 5
-    use_speed: bool = False
-    target: str = "action"                 # "action" (9 classes) or "future" (900 joint speed bins)
-    bins: tuple[float, float] | None = None   # future target: (v_max, w_max) of the speed bins
+    Each field is a setting defined once: its metadata (:func:`~ocdrive_agents.cli.flag`) holds
+    its doc, which is the help of its flag, and the flag itself, from which ``python -m
+    ocdrive_agents.train`` makes its argument (:func:`add_config_arguments`); a lever's flag
+    defaults to the recipe's value (:func:`levers_of`). ``target`` and ``bins`` have no flag
+    (the offline study sets them). The fields are in the order ``--help`` lists their flags."""
+
+    model: str = field(default="sparse", metadata=flag(
+        "--model", required=True, help=f"policy to train: one of {', '.join(MODEL_NAMES)}"))
+    boxes: str = field(default="gt", metadata=flag(
+        "--boxes", choices=BOX_STREAMS, help="box stream the object models see"))
+    epochs: int = field(default=3, metadata=flag("--epochs", type=positive_int, help="passes over the training frames"))
+    lr: float = field(default=1e-3, metadata=flag(
+        "--lr", type=number(0.0, math.inf, "a learning rate", low_open=True), help="Adam learning rate"))
+    weight_decay: float = field(default=1e-4, metadata=flag(
+        "--weight-decay", type=number(0.0, math.inf, "a weight decay"), help="Adam weight decay"))
+    batch_size: int = field(default=128, metadata=flag("--batch-size", type=positive_int, help="frames per step"))
+    data_fraction: float = field(default=1.0, metadata=flag(
+        "--data-fraction", type=fraction, help="fraction of the training episodes to use, in (0, 1]"))
+    val_fraction: float = field(default=0.1, metadata=flag(
+        "--val-fraction", type=number(0.0, 1.0, "a fraction"),
+        help="fraction of the episodes held out for validation, in [0, 1)"))
+    k: int = field(default=5, metadata=flag("--k", type=positive_int, help="objects kept by the sparse heads"))
+    target: str = field(default="action", metadata=no_flag(
+        "what the run learns: action (the expert's action, 9 classes) or future (its future speeds, 900 joint bins)"))
+    bins: tuple[float, float] | None = field(default=None, metadata=no_flag(
+        "the future target's speed bins (v_max, w_max); None for the action target"))
     # the levers of a policy that drives (all off: the paper's recipe; see RECIPES)
-    command_mode: str = "none"             # how the route command enters: none, branch or input (was `command`)
-    speed_loss: float = 0.0                # > 0: a speed-prediction head, its squared error weighted so
-    soft_lateral: bool = False             # soft lateral labels from the expert's steering (objective.soft_labels)
-    lateral: str = "argmax"                # how the trained model is executed: argmax, expected or hybrid
-    corner_accel: float = 0.0              # m/s^2: a full turn is min(1/5.5 m, corner_accel / v^2); 0: 1/5.5 m
-    layout: tuple[int, int] = (0, 0)       # (rows, columns) of the layout grid appended to G; (0, 0) none
-    wait_weight: float = 1.0               # loss weight of waiting frames (standing, labelled stop)
-    turn_weight: float = 1.0               # loss weight of frames labelled left or right
-    keyframe_repeat: int = 1               # times each key frame (around a change between the expert's stop and
-                                           # go labels: setting off, stopping) is seen per epoch (frames.key_frames)
-    backbone_init: str = "scratch"         # how the backbone starts: scratch, or pretrained (the shipped weights
-                                           # of ocdrive_agents.policies.pretrained; the heads start as usual)
+    command_mode: str = field(default="none", metadata=flag(
+        "--command-mode", "--command", lever=True, choices=COMMAND_MODES, action=_RenamedFlag,
+        help="how the route command enters: none, branch (one action head per command) or input "
+             "(a one-hot into the final layer); --command is its old name (deprecated)"))
+    use_speed: bool = field(default=False, metadata=flag(
+        "--use-speed", lever=True, action=argparse.BooleanOptionalAction, help="feed the ego speed to the final layer"))
+    speed_loss: float = field(default=0.0, metadata=flag(
+        "--speed-loss", lever=True, type=number(0.0, 1e6, "a loss weight"),
+        help="weight of the auxiliary speed-prediction loss (0: no speed head)"))
+    soft_lateral: bool = field(default=False, metadata=flag(
+        "--soft-lateral", lever=True, action=argparse.BooleanOptionalAction,
+        help="soft lateral labels: the distribution whose expected curvature is the expert's steering"))
+    lateral: str = field(default="argmax", metadata=flag(
+        "--lateral", lever=True, choices=LATERAL_MODES,
+        help="how the model is executed: argmax (the paper), expected (steer the expected curvature) or "
+             "hybrid (a most probable turn steers its corner, else the expected curvature)"))
+    corner_accel: float = field(default=0.0, metadata=flag(
+        "--corner-accel", lever=True, type=number(0.0, 100.0, "m/s^2"),
+        help="a full turn is the curvature min(1/5.5 m, A / speed^2) (soft labels and execution); "
+             "0: the PID's fixed 5.5 m corner"))
+    layout: tuple[int, int] = field(default=(0, 0), metadata=flag(
+        "--layout", lever=True, type=_grid, metavar="RxC",
+        help="grid of F's cells appended to G (e.g. 3x5), 0x0 for none"))
+    wait_weight: float = field(default=1.0, metadata=flag(
+        "--wait-weight", lever=True, type=number(0.0, 1e6, "a loss weight"),
+        help="loss weight of waiting frames (the ego standing, labelled stop; 1: as any frame)"))
+    turn_weight: float = field(default=1.0, metadata=flag(
+        "--turn-weight", lever=True, type=number(0.0, 1e6, "a loss weight"),
+        help="loss weight of frames labelled left or right (1: as any frame)"))
+    keyframe_repeat: int = field(default=1, metadata=flag(
+        "--keyframe-repeat", lever=True, type=bounded_int(1, 1000), metavar="N",
+        help="each key frame (within half a second of a change between the expert's stop and go labels: "
+             "setting off from a stop line, stopping) is seen N times per epoch (1: as any frame)"))
+    backbone_init: str = field(default="scratch", metadata=flag(
+        "--backbone-init", lever=True, choices=BACKBONE_INITS, shown_default="the recipe's, scratch",
+        help="how the backbone starts: scratch (a fresh initialisation) or pretrained (the package's "
+             "backbone pretrained on the world's per-pixel classes, the same weights for every model; "
+             "docs/pretraining.md)"))
+    keep_flagged: bool = field(default=False, metadata=flag(
+        "--keep-flagged", action="store_true", shown_default="dropped",
+        help="train on the frames under injected noise and the 7 after it too"))
+    seed: int = field(default=0, metadata=flag("--seed", type=seed_type, help="seed of the weights and the batch order"))
+    split_seed: int | None = field(default=0, metadata=flag(
+        "--split-seed", type=_split_seed, metavar="N|seed", none="seed",
+        help="seed of the validation split and the --data-fraction subset, the same for every --seed so "
+             "that training seeds differ only in the weights and the batches; 'seed': the --seed "
+             "(how runs before this flag split)"))
 
     def __post_init__(self) -> None:
         if self.target not in TARGETS:
@@ -164,75 +244,55 @@ def recipe(name: str) -> dict:
     return dict(RECIPES[name])
 
 
-def add_lever_arguments(ap: argparse.ArgumentParser) -> None:
-    """``--recipe`` and the flags of each lever (a flag given overrides the recipe's value)."""
+LEVERS: tuple[str, ...] = tuple(name for name, spec in flags_of(TrainConfig).items() if spec.lever)
+"""The :class:`TrainConfig` fields that are levers (a recipe sets them; a flag given overrides it)."""
+
+
+def add_recipe_arguments(ap: argparse.ArgumentParser) -> argparse._ArgumentGroup:
+    """The ``recipe`` group with ``--recipe`` (its levers' flags are added by :func:`add_config_arguments`)."""
     g = ap.add_argument_group("recipe", "what the policy reads and how it is trained (default: the paper's)")
     g.add_argument("--recipe", choices=tuple(RECIPES), default="paper",
                    help="paper: the paper's recipe; drive: every lever below on (but the backbone's start); "
                         "drive-pretrained: drive from the pretrained backbone (default: paper)")
-    g.add_argument("--command-mode", "--command", dest="command_mode", choices=COMMAND_MODES, default=None,
-                   action=_RenamedFlag,
-                   help="how the route command enters: none, branch (one action head per command) or input "
-                        "(a one-hot into the final layer); --command is its old name (deprecated)")
-    g.add_argument("--use-speed", action=argparse.BooleanOptionalAction, default=None,
-                   help="feed the ego speed to the final layer")
-    g.add_argument("--speed-loss", type=number(0.0, 1e6, "a loss weight"), default=None,
-                   help="weight of the auxiliary speed-prediction loss (0: no speed head)")
-    g.add_argument("--soft-lateral", action=argparse.BooleanOptionalAction, default=None,
-                   help="soft lateral labels: the distribution whose expected curvature is the expert's steering")
-    g.add_argument("--lateral", choices=LATERAL_MODES, default=None,
-                   help="how the model is executed: argmax (the paper), expected (steer the expected curvature) or "
-                        "hybrid (a most probable turn steers its corner, else the expected curvature)")
-    g.add_argument("--corner-accel", type=number(0.0, 100.0, "m/s^2"), default=None,
-                   help="a full turn is the curvature min(1/5.5 m, A / speed^2) (soft labels and execution); "
-                        "0: the PID's fixed 5.5 m corner")
-    g.add_argument("--layout", type=_grid, default=None, metavar="RxC",
-                   help="grid of F's cells appended to G (e.g. 3x5), 0x0 for none")
-    g.add_argument("--wait-weight", type=number(0.0, 1e6, "a loss weight"), default=None,
-                   help="loss weight of waiting frames (the ego standing, labelled stop; 1: as any frame)")
-    g.add_argument("--turn-weight", type=number(0.0, 1e6, "a loss weight"), default=None,
-                   help="loss weight of frames labelled left or right (1: as any frame)")
-    g.add_argument("--keyframe-repeat", type=bounded_int(1, 1000), default=None, metavar="N",
-                   help="each key frame (within half a second of a change between the expert's stop and go labels: "
-                        "setting off from a stop line, stopping) is seen N times per epoch (1: as any frame)")
-    g.add_argument("--backbone-init", choices=BACKBONE_INITS, default=None,
-                   help="how the backbone starts: scratch (a fresh initialisation) or pretrained (the package's "
-                        "backbone pretrained on the world's per-pixel classes, the same weights for every model; "
-                        "docs/pretraining.md) (default: the recipe's, scratch)")
+    return g
 
 
-class _RenamedFlag(argparse.Action):
-    """A flag that also answers to its old name (the option strings after the first), which
-    still works but warns: a :class:`DeprecationWarning` and a ``warning:`` line on stderr (the
-    flags are parsed before the console's logging is set up)."""
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        if option_string is not None and option_string != self.option_strings[0]:
-            import sys
-            import warnings
-
-            message = f"{option_string} is deprecated: it is {self.option_strings[0]} now"
-            warnings.warn(message, DeprecationWarning, stacklevel=2)
-            print(f"warning: {message}", file=sys.stderr)
-        setattr(namespace, self.dest, values)
+def add_config_arguments(ap: argparse.ArgumentParser, exclude: tuple[str, ...] = ()) -> None:
+    """The flag of every :class:`TrainConfig` setting but those of ``exclude``, made from its
+    field, in field order: the plain settings in ``ap`` with the field's default, ``--recipe``
+    and each lever (default None: the recipe's value) in the ``recipe`` group."""
+    group = None
+    for name, spec in flags_of(TrainConfig).items():
+        if name in exclude:
+            continue
+        if spec.lever and group is None:
+            group = add_recipe_arguments(ap)
+        add_flag(group if spec.lever else ap, spec)
 
 
-def _grid(text: str) -> tuple[int, int]:
-    try:
-        rows, cols = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not RxC (e.g. 3x5, or 0x0 for none)") from None
-    return rows, cols
+def add_lever_arguments(ap: argparse.ArgumentParser) -> None:
+    """``--recipe`` and the flag of each lever (a flag given overrides the recipe's value), for a
+    command that trains by a recipe but takes no other :class:`TrainConfig` flag."""
+    group = add_recipe_arguments(ap)
+    for name, spec in flags_of(TrainConfig).items():
+        if spec.lever:
+            add_flag(group, spec)
 
 
 def levers_of(args: argparse.Namespace) -> dict:
     """The :class:`TrainConfig` levers of parsed arguments: the recipe's, with each flag given on top."""
     levers = recipe(args.recipe)
-    for name in ("command_mode", "use_speed", "speed_loss", "soft_lateral", "lateral", "corner_accel", "layout",
-                 "wait_weight", "turn_weight", "keyframe_repeat", "backbone_init"):
+    for name in LEVERS:
         if getattr(args, name) is not None:
             levers[name] = getattr(args, name)
     return levers
 
 
-__all__ = ["TARGETS", "TrainError", "TrainConfig", "RECIPES", "LEGACY", "with_legacy", "recipe", "add_lever_arguments", "levers_of"]
+def config_of(args: argparse.Namespace) -> TrainConfig:
+    """The :class:`TrainConfig` of parsed arguments (:func:`add_config_arguments`): each plain
+    setting's flag, and the levers of :func:`levers_of`; :class:`TrainError` for a bad value."""
+    return TrainConfig(**settings_of(args, TrainConfig), **levers_of(args))
+
+
+__all__ = ["TARGETS", "TrainError", "TrainConfig", "RECIPES", "LEGACY", "LEVERS", "with_legacy", "recipe",
+           "add_config_arguments", "add_recipe_arguments", "add_lever_arguments", "levers_of", "config_of"]

@@ -51,18 +51,15 @@ import numpy as np
 import torch
 
 from ocdrive_agents import console
-from ocdrive_agents.cli import (EXIT_OK, Parser, UsageError, fraction, nonneg_int, number, positive_int, run_main,
-                                seed)
+from ocdrive_agents.cli import EXIT_OK, Parser, UsageError, add_flag, flags_of, nonneg_int, number, positive_int, run_main
 from ocdrive_agents.data.dataset import open_dataset
 from ocdrive_agents.files import write_json
-from ocdrive_env.spec import BOX_STREAMS
-from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.policies import (CONFIG_FILE, CheckpointError, OCDrivePolicy, build_model,
                                      load_weights_into, read_checkpoint_config, read_checkpoint_weights,
                                      save_checkpoint)
 from ocdrive_agents.policies.config import ModelError
 from ocdrive_agents.policies.pretrained import load_pretrained_backbone
-from ocdrive_agents.training.config import TrainConfig, TrainError, add_lever_arguments, levers_of, with_legacy
+from ocdrive_agents.training.config import TrainConfig, TrainError, add_config_arguments, config_of, with_legacy
 from ocdrive_agents.training.distributed import (DEFAULT_TIMEOUT_S, World, check_batch_size, check_same, env_rank, joined,
                                                  on_main,
                                                  quiet_unless_main, shard_loss, silence_usage_errors, world_from_env,
@@ -506,43 +503,22 @@ def _loop(run: _Run, stores) -> None:
 
 # --------------------------------------------------------------------------- CLI
 def build_parser() -> Parser:
-    """The flags of ``python -m ocdrive_agents.train``."""
-    d = TrainConfig()
+    """The flags of ``python -m ocdrive_agents.train``: those of the :class:`TrainConfig` settings
+    made from its fields (:func:`~ocdrive_agents.training.config.add_config_arguments`), then the
+    run's own (where the data and the run are, how it is paced and run)."""
     ap = Parser(prog="python -m ocdrive_agents.train", description=__doc__.split("\n\n")[0].replace("``", ""),
                 formatter_class=argparse.RawDescriptionHelpFormatter,
                 epilog=f"One run at a time writes in --out ({LOCK_FILE}); a second one is refused. "
                        "Exit codes: 0 done, 1 error (one line on stderr), 2 bad arguments, "
                        "130 interrupted (rerun with --resume).")
-    ap.add_argument("--model", required=True, help=f"policy to train: one of {', '.join(MODEL_NAMES)}")
+    add_flag(ap, flags_of(TrainConfig)["model"])
     ap.add_argument("--data", required=True, type=Path, nargs="+", metavar="DIR",
                     help="dataset directory written by ocdrive_agents.collect; several (collections of the same "
                          "settings with other seeds, e.g. from several machines) are read as one")
     ap.add_argument("--out", required=True, type=Path,
                     help=f"run directory, created if missing; empty unless --resume or --overwrite. Train writes "
                          f"only {', '.join(RUN_FILES)} there")
-    ap.add_argument("--boxes", default=d.boxes, choices=BOX_STREAMS,
-                    help=f"box stream the object models see (default: {d.boxes})")
-    ap.add_argument("--epochs", type=positive_int, default=d.epochs,
-                    help=f"passes over the training frames (default: {d.epochs})")
-    ap.add_argument("--lr", type=number(0.0, math.inf, "a learning rate", low_open=True), default=d.lr,
-                    help=f"Adam learning rate (default: {d.lr:g})")
-    ap.add_argument("--weight-decay", type=number(0.0, math.inf, "a weight decay"), default=d.weight_decay,
-                    help=f"Adam weight decay (default: {d.weight_decay:g})")
-    ap.add_argument("--batch-size", type=positive_int, default=d.batch_size,
-                    help=f"frames per step (default: {d.batch_size})")
-    ap.add_argument("--data-fraction", type=fraction, default=d.data_fraction,
-                    help="fraction of the training episodes to use, in (0, 1] (default: 1)")
-    ap.add_argument("--val-fraction", type=number(0.0, 1.0, "a fraction"), default=d.val_fraction,
-                    help=f"fraction of the episodes held out for validation, in [0, 1) (default: {d.val_fraction:g})")
-    ap.add_argument("--k", type=positive_int, default=d.k, help=f"objects kept by the sparse heads (default: {d.k})")
-    add_lever_arguments(ap)
-    ap.add_argument("--keep-flagged", action="store_true",
-                    help="train on the frames under injected noise and the 7 after it too (default: dropped)")
-    ap.add_argument("--seed", type=seed, default=d.seed, help="seed of the weights and the batch order (default: 0)")
-    ap.add_argument("--split-seed", type=_split_seed, default=d.split_seed, metavar="N|seed",
-                    help="seed of the validation split and the --data-fraction subset, the same for every --seed so "
-                         "that training seeds differ only in the weights and the batches; 'seed': the --seed "
-                         f"(how runs before this flag split) (default: {d.split_seed})")
+    add_config_arguments(ap, exclude=("model",))     # every other TrainConfig field's flag, from the field
     ap.add_argument("--log-every", type=positive_int, default=50, help="steps between training log rows (default: 50)")
     ap.add_argument("--save-every", type=positive_int, default=200,
                     help="steps between resume checkpoints (default: 200)")
@@ -568,23 +544,11 @@ def build_parser() -> Parser:
     return ap
 
 
-def _split_seed(text: str) -> int | None:
-    """``--split-seed``: a seed, or ``seed`` (None: the run's --seed)."""
-    if text.strip() == "seed":
-        return None
-    try:
-        return seed(text)
-    except argparse.ArgumentTypeError as exc:
-        raise argparse.ArgumentTypeError(f"{exc}, or 'seed' (split with --seed)") from None
-
-
 def _config(args: argparse.Namespace) -> TrainConfig:
+    """The run's :class:`TrainConfig` (:func:`~ocdrive_agents.training.config.config_of`); a bad
+    value is a :class:`~ocdrive_agents.cli.UsageError`."""
     try:
-        return TrainConfig(model=args.model, boxes=args.boxes, epochs=args.epochs, lr=args.lr,
-                           weight_decay=args.weight_decay, batch_size=args.batch_size, data_fraction=args.data_fraction,
-                           val_fraction=args.val_fraction, seed=args.seed, split_seed=args.split_seed,
-                           keep_flagged=args.keep_flagged, k=args.k,
-                           **levers_of(args))
+        return config_of(args)
     except TrainError as exc:
         raise UsageError(str(exc)) from None
 
