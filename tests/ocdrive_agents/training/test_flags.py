@@ -74,11 +74,11 @@ def test_a_parsed_command_line_round_trips_through_command_line(parser, argv):
 
 
 def test_the_help_names_every_flag_and_its_text(parser):
-    text = " ".join(parser.format_help().split())
+    text = "".join(parser.format_help().split())   # (argparse wraps at spaces and hyphens)
     for spec in cli.flags_of(TrainConfig).values():
         for option in spec.names:
             assert option in text
-        assert " ".join(spec.help_text().split()) in text
+        assert "".join(spec.help_text().split()) in text
 
 
 def test_a_flag_needs_option_strings():
