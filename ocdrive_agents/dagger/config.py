@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -10,9 +11,12 @@ from pathlib import Path
 from ocdrive_env.errors import OCDriveError
 from ocdrive_env.spec import BOX_STREAMS, ENV_SCENES, IMAGE_SIZE, frames_for
 
-from ocdrive_agents.cli import SEED_MAX, check_image_size, check_number, check_whole, command_line
+from ocdrive_agents.cli import (SEED_MAX, check_image_size, check_number, check_whole, command_line, flag, flag_names,
+                                nonneg_int, number, positive_int, seconds)
+from ocdrive_agents.cli import image_size as image_size_type
+from ocdrive_agents.cli import seed as seed_type
 from ocdrive_agents.dagger.mixture import DaggerError
-from ocdrive_agents.dagger.schedule import beta_schedule
+from ocdrive_agents.dagger.schedule import BETA_KINDS, DEFAULT_EXPONENTIAL_P, beta_schedule
 from ocdrive_agents.names import MODEL_NAMES
 from ocdrive_agents.policies import ModelConfig, ModelError
 from ocdrive_agents.training.config import RECIPES
@@ -26,24 +30,6 @@ RETRAIN: tuple[str, ...] = ("continue", "scratch")
 MANY = 10 ** 12
 """Upper bound of the frame counts (a bound that no run reaches)."""
 
-CONFIG_FLAGS: dict[str, str] = {
-    "model": "--model", "env_id": "--env", "rounds": "--rounds", "frames_per_round": "--frames-per-round",
-    "beta": "--beta", "beta_param": "--beta-param", "max_frames": "--max-frames", "seed": "--seed",
-    "boxes": "--boxes", "retrain": "--retrain", "epochs": "--epochs", "round_epochs": "--round-epochs",
-    "round0_frames": "--round0-frames", "episode_s": "--episode-s", "image_size": "--image-size",
-    "eval_rollouts": "--eval-rollouts", "eval_minutes": "--eval-minutes", "recipe": "--recipe",
-    "takeover_s": "--takeover-s", "eval_locations": "--eval-locations"}
-"""The command-line flag of each field of :class:`DaggerConfig` (``workers`` is no setting)."""
-
-FLAGS: dict[str, str] = {**CONFIG_FLAGS, "data": "--data", "round0_checkpoint": "--round0-checkpoint",
-                         "detector_weights_sha256": "the learned detector's weights (SHA-256)"}
-"""The flag of every setting recorded in ``dagger.json`` (the config's and round 0's inputs; with
-``--boxes detector`` also the env's detector weights, which no flag sets: the shipped ones)."""
-
-LEGACY: dict[str, object] = {"takeover_s": 0.0, "eval_locations": "test", "detector_weights_sha256": None}
-"""What a setting that a run's ``dagger.json`` does not record was when that run was made (the
-settings added since): ``--resume`` of an older run compares against these."""
-
 
 def default_workers() -> int:
     """Worker processes when none are asked for: one per CPU core."""
@@ -54,31 +40,68 @@ def default_workers() -> int:
 class DaggerConfig:
     """Everything that decides a DAgger run (all but ``workers`` must match on resume).
 
-    The fields are the command's flags (:data:`CONFIG_FLAGS`; see ``python -m
-    ocdrive_agents.dagger --help``). Raises :class:`DaggerError` for a value out of range.
+    Each field is a setting defined once: its metadata (:func:`~ocdrive_agents.cli.flag`) holds
+    its doc, which is the help of its flag (see ``python -m ocdrive_agents.dagger --help``), and
+    the flag, from which the command makes its argument (:data:`CONFIG_FLAGS`); ``workers`` is a
+    flag but no setting. The fields are in the order ``--help`` lists their flags. Raises
+    :class:`DaggerError` for a value out of range.
     """
 
-    model: str = "sparse"
-    env_id: str = "OCDrive-Urban-v0"
-    rounds: int = 3
-    frames_per_round: int = 3000
-    beta: str = "linear"
-    beta_param: float | None = None
-    max_frames: int | None = None
-    seed: int = 0
-    boxes: str = "gt"
-    retrain: str = "continue"
-    epochs: int = 3
-    round_epochs: int = 1
-    round0_frames: int = 20000
-    episode_s: float = 60.0
-    image_size: tuple[int, int] = IMAGE_SIZE
-    eval_rollouts: int = 1
-    eval_minutes: float = 2.0
-    recipe: str = "paper"
-    takeover_s: float = 5.0
-    eval_locations: str = "test"
-    workers: int = field(default_factory=default_workers)
+    model: str = field(default="sparse", metadata=flag("--model", choices=MODEL_NAMES, help="policy to train"))
+    env_id: str = field(default="OCDrive-Urban-v0", metadata=flag("--env", choices=sorted(ENV_SCENES), help="environment"))
+    rounds: int = field(default=3, metadata=flag(
+        "--rounds", type=positive_int, metavar="N", help="DAgger rounds after round 0, >= 1"))
+    frames_per_round: int = field(default=3000, metadata=flag(
+        "--frames-per-round", type=positive_int, metavar="N", help="frames collected per round"))
+    beta: str = field(default="linear", metadata=flag("--beta", choices=BETA_KINDS, help="beta schedule"))
+    beta_param: float | None = field(default=None, metadata=flag(
+        "--beta-param", type=number(-math.inf, math.inf, "a finite number"), metavar="X", shown_default="",
+        help="linear: N, the round where beta reaches 0 (> 0, default --rounds); exponential: p in [0, 1] "
+             f"(default {DEFAULT_EXPONENTIAL_P:g})"))
+    max_frames: int | None = field(default=None, metadata=flag(
+        "--max-frames", type=positive_int, metavar="N", shown_default="no bound",
+        help="bound on the aggregate dataset; the oldest rounds are subsampled first"))
+    seed: int = field(default=0, metadata=flag("--seed", type=seed_type, metavar="N", help="seed of everything"))
+    boxes: str = field(default="gt", metadata=flag(
+        "--boxes", choices=BOX_STREAMS,
+        help="box stream the learner sees and is trained on. Every round records gt "
+             "and noisy boxes; with detector (the learned detector's, the shipped weights) it also records "
+             "the detector's boxes the learner drove on, and --data must be labelled first (python -m "
+             "ocdrive_agents.perception.label --data DIR; round 0 collected here is labelled here)"))
+    retrain: str = field(default="continue", metadata=flag(
+        "--retrain", choices=RETRAIN,
+        help="continue: from the last round's weights for --round-epochs; scratch: a fresh model for --epochs"))
+    epochs: int = field(default=3, metadata=flag(
+        "--epochs", type=positive_int, help="round-0 epochs (and per round with --retrain scratch)"))
+    round_epochs: int = field(default=1, metadata=flag(
+        "--round-epochs", type=positive_int, help="epochs per round with --retrain continue"))
+    round0_frames: int = field(default=20000, metadata=flag(
+        "--round0-frames", type=positive_int, metavar="N", help="expert frames collected for round 0 without --data"))
+    episode_s: float = field(default=60.0, metadata=flag(
+        "--episode-s", type=seconds(1.0, 3600.0), metavar="S", help="seconds per episode, 1..3600"))
+    image_size: tuple[int, int] = field(default=IMAGE_SIZE, metadata=flag(
+        "--image-size", type=image_size_type, metavar="HxW", help="camera image size"))
+    eval_rollouts: int = field(default=1, metadata=flag(
+        "--eval-rollouts", type=nonneg_int, metavar="N",
+        help="closed-loop rollouts per held-out location per round, 0 = none"))
+    eval_minutes: float = field(default=2.0, metadata=flag(
+        "--eval-minutes", type=number(0.0, 24 * 60.0, "minutes", low_open=True), metavar="M",
+        help="minutes per evaluation rollout"))
+    takeover_s: float = field(default=5.0, metadata=flag(
+        "--takeover-s", type=seconds(0.0, 3600.0, allow_zero=True), metavar="S",
+        help="the expert takes over where the closed-loop protocol would (a collision, leaving the road, "
+             "stuck) for at least S seconds and until recovered, then the learner drives again; 0: never "
+             "(the learner drives on after any incident)"))
+    eval_locations: str = field(default="test", metadata=flag(
+        "--eval-locations", metavar="LOCS",
+        help="where each round is evaluated: test (the held-out locations), names like urban/test-2, or "
+             "fresh seeds >= 10000, comma-separated"))
+    recipe: str = field(default="paper", metadata=flag(
+        "--recipe", choices=tuple(RECIPES),
+        help="training recipe of every round (see python -m ocdrive_agents.train --help)"))
+    workers: int = field(default_factory=default_workers, metadata=flag(
+        "--workers", type=positive_int, metavar="N", setting=False,
+        shown_default=f"the number of CPU cores, {default_workers()} here", help="worker processes"))
 
     def __post_init__(self) -> None:
         self._check_names()
@@ -162,6 +185,20 @@ class DaggerConfig:
         warnings.warn("DaggerConfig.command() is deprecated: it is DaggerConfig.command_line() now",
                       DeprecationWarning, stacklevel=2)
         return self.command_line(out, data, round0_checkpoint)
+
+
+CONFIG_FLAGS: dict[str, str] = flag_names(DaggerConfig)
+"""The command-line flag of each setting of :class:`DaggerConfig` (``workers`` is no setting),
+from its fields (:func:`~ocdrive_agents.cli.flag_names`)."""
+
+FLAGS: dict[str, str] = {**CONFIG_FLAGS, "data": "--data", "round0_checkpoint": "--round0-checkpoint",
+                         "detector_weights_sha256": "the learned detector's weights (SHA-256)"}
+"""The flag of every setting recorded in ``dagger.json`` (the config's and round 0's inputs; with
+``--boxes detector`` also the env's detector weights, which no flag sets: the shipped ones)."""
+
+LEGACY: dict[str, object] = {"takeover_s": 0.0, "eval_locations": "test", "detector_weights_sha256": None}
+"""What a setting that a run's ``dagger.json`` does not record was when that run was made (the
+settings added since): ``--resume`` of an older run compares against these."""
 
 
 __all__ = ["DaggerConfig", "CONFIG_FLAGS", "FLAGS", "LEGACY", "RETRAIN", "PROG", "default_workers"]
