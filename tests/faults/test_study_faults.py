@@ -1,12 +1,13 @@
 """Fault injection for the study (``python -m experiments.paper``), with real processes and real
-files: ``kill -9`` at seeded random moments (and once in the report) then the same study again (the uninterrupted run's
+files: ``kill -9`` at a seeded random moment of each stage then the same study again (the uninterrupted run's
 tables, figures, datasets, weights and rollouts, but for timings), pool workers that must die
 with the study, ``--overwrite`` of folders that are not a study's, and bad or unwritable places.
 Every case recovers exactly or stops with one line, a non-zero exit code, and nothing lost.
 
 The kill test runs a study smaller than ``tiny`` (defined here, through the Python API: every
 task of the study, on fewer frames and shorter rollouts) and only the stages whose results the
-report reads (collect, train, evaluate, report), so that two runs and four kills fit a test.
+report reads (collect, train, evaluate, report), so that two runs and four kills fit a test; the
+uninterrupted run goes on beside the killed ones (each is one process on one core).
 /proc is read to find the study's children: Linux only."""
 
 import hashlib
@@ -31,20 +32,21 @@ from ocdrive_agents.policies.checkpoint import file_sha256
 
 REPO = Path(__file__).resolve().parents[2]
 STAGES = "collect,train,evaluate,report"
-RUNNER = """
+MICRO = Scale("micro", frames={"urban": 240, "highway": 120}, episode_s=10.0, test_frames=120, epochs=1,
+              rollouts=1, minutes=0.02, fractions=(1.0,), offline_epochs=1, dagger_rounds=1, dagger_frames=120,
+              dagger_round_epochs=1, dagger_eval_minutes=0.02, video=(), maps=())
+"""A study of 240 + 120 demonstration frames and 1.2 s rollouts without videos or maps."""
+RUNNER = f"""
 import sys
 from pathlib import Path
 
 from experiments.stages import Study
 from experiments.study import Scale
 
-MICRO = Scale("micro", frames={"urban": 240, "highway": 120}, episode_s=10.0, test_frames=120, epochs=1,
-              rollouts=1, minutes=0.02, fractions=(1.0,), offline_epochs=1, dagger_rounds=1, dagger_frames=120,
-              dagger_round_epochs=1, dagger_eval_minutes=0.02, video=(), maps=())
+MICRO = {MICRO!r}
 Study(MICRO, Path(sys.argv[1]), Path(sys.argv[2]), workers=1, device="cpu").run(set(sys.argv[3].split(",")))
 """
-"""A study of 240 + 120 demonstration frames and 1.2 s rollouts without videos or maps, run in its own
-process on one core (the pool's own kill is the orphan test's)."""
+"""The :data:`MICRO` study, run in its own process on one core (the pool's own kill is the orphan test's)."""
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
@@ -109,7 +111,8 @@ def results(work: Path, out: Path) -> dict[str, object]:
     * every file the report wrote into ``out`` byte for byte (``main_table.csv``, ``table.csv``,
       ``table.md``, every figure), but ``results.json`` without ``commit``, ``date`` and
       ``stage_wall_s`` and ``results.md`` without its commit line and its "Where the time went"
-      section;
+      section, and with the work folder's path written ``<work>`` (``table.csv`` names the
+      evaluation folders; the uninterrupted run has a folder of its own);
     * every collected shard (``data/*/shard-*.h5``) byte for byte, and every trained model
       (``runs/*/model.safetensors``): its tensors byte for byte, its header as a map;
     * every rollout record (``eval/*/rollouts/*.json``) without its timing (:data:`TIMING_KEYS`)
@@ -128,6 +131,10 @@ def results(work: Path, out: Path) -> dict[str, object]:
             got[p.name] = "\n".join(ln for ln in md.splitlines() if not ln.startswith("Commit "))
         else:
             got[p.name] = p.read_bytes()
+        if isinstance(got[p.name], str):
+            got[p.name] = got[p.name].replace(str(work), "<work>")
+        else:
+            got[p.name] = got[p.name].replace(str(work).encode(), b"<work>")
     got.update({str(p.relative_to(work)): p.read_bytes() for p in sorted(work.glob("data/*/shard-*.h5"))})
     got.update({str(p.relative_to(work)): _safetensors(p) for p in sorted(work.glob("runs/*/model.safetensors"))})
     runs = {file_sha256(p): _content_sha256(p) for p in work.glob("runs/*/model.safetensors")}
@@ -144,19 +151,11 @@ def results(work: Path, out: Path) -> dict[str, object]:
 
 
 # ------------------------------------------------------------------------------ kill -9 and resume
-@pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory):
-    """The micro study run once, uninterrupted: (its folder, its results, its wall seconds). Its
-    work and results folders are removed afterwards, so that the killed run uses the same paths
-    (the tables name the evaluation folders)."""
-    root = tmp_path_factory.mktemp("study")
-    work, out, log = root / "work", root / "out", root / "uninterrupted.txt"
-    t0 = time.monotonic()
-    run_to_end(micro_cmd(work, out), log)
-    want, wall = results(work, out), time.monotonic() - t0
-    shutil.rmtree(work)
-    shutil.rmtree(out)
-    return root, want, wall
+KILLS = (("collect", 1.0), ("train", 0.15), ("evaluate", 0.4), ("report", 1.0))
+"""Where the kill test kills the micro study, one start each: in a seeded random task of the stage
+(any but its last, so that a kill late in the task still falls in the stage), at a seeded random
+moment in the first this many seconds of that task (on this 2-core machine a micro collection
+takes 1 to 2.5 s, a training run 0.2 s, an evaluation 0.5 s, the report 2 s)."""
 
 
 def _task_in_progress(work: Path) -> str:
@@ -180,9 +179,12 @@ def _first_difference(got: dict, want: dict, differ: list[str]) -> str:
                                         for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k))
 
 
-def _report_starts(work: Path) -> int:
-    log = work / "logs" / "report.log"
-    return log.read_text(errors="replace").count("==== report") if log.exists() else 0
+def _task_starts(work: Path, stage: str) -> int:
+    """How many tasks of ``stage`` the study has started so far (the ``====`` headers of its log)."""
+    log = work / "logs" / f"{stage}.log"
+    if not log.exists():
+        return 0
+    return sum(ln.startswith("==== ") for ln in log.read_text(errors="replace").splitlines())
 
 
 def _kill_after(proc: subprocess.Popen, wait, work: Path, hit: list[str]) -> None:
@@ -198,33 +200,42 @@ def _kill_after(proc: subprocess.Popen, wait, work: Path, hit: list[str]) -> Non
 
 
 @pytest.mark.slow
-def test_kill9_at_random_moments_then_resume_equals_the_uninterrupted_study(uninterrupted):
-    """Three kills at seeded random moments (a fraction of the uninterrupted run's time after
-    each start), one more at a random moment of the report, then the same study to its end."""
-    root, want, wall = uninterrupted
+def test_kill9_in_every_stage_then_resume_equals_the_uninterrupted_study(tmp_path):
+    """Four starts of the micro study, each killed at a seeded random moment of one stage
+    (:data:`KILLS`: collect, train, evaluate, the report), then the same study to its end: it
+    reproduces the uninterrupted study, which runs meanwhile in a folder of its own."""
     rng = random.Random(14)
-    work, out, log = root / "work", root / "out", root / "killed.txt"
+    tasks = Study(MICRO, tmp_path / "listed", tmp_path / "listed-out", workers=1, device="cpu").tasks()
+    stages = set(STAGES.split(","))
+    ref_work, ref_out, ref_log = tmp_path / "uninterrupted" / "work", tmp_path / "uninterrupted" / "out", \
+        tmp_path / "uninterrupted.txt"
+    work, out, log = tmp_path / "killed" / "work", tmp_path / "killed" / "out", tmp_path / "killed.txt"
     hit: list[str] = []
-    for attempt in range(4):
-        proc = start(micro_cmd(work, out), log)
-        try:
-            if attempt < 3:
-                _kill_after(proc, lambda: time.sleep(rng.uniform(0.1, 0.45) * wall), work, hit)
-            else:
-                seen, delay = _report_starts(work), rng.uniform(0.0, 1.0)
+    ref = start(micro_cmd(ref_work, ref_out), ref_log)
+    try:
+        for stage, within in KILLS:
+            n = sum(t.stage == stage for t in tasks if t.stage in stages)
+            seen = _task_starts(work, stage)
+            nth, delay = seen + rng.randint(1, max(1, n - 1)), rng.uniform(0.0, within)
+            proc = start(micro_cmd(work, out), log)
 
-                def in_report():
-                    while _report_starts(work) == seen and proc.poll() is None:
-                        time.sleep(0.05)
-                    time.sleep(delay)
+            def in_stage():
+                while _task_starts(work, stage) < nth and proc.poll() is None:
+                    time.sleep(0.02)
+                time.sleep(delay)
 
-                _kill_after(proc, in_report, work, hit)
-        finally:
-            kill_group(proc)               # whatever another room's pool left behind: not this test's case
-    run_to_end(micro_cmd(work, out), log)
+            try:
+                _kill_after(proc, in_stage, work, hit)
+            finally:
+                kill_group(proc)           # whatever another room's pool left behind: not this test's case
+        run_to_end(micro_cmd(work, out), log)
+        rc = ref.wait(timeout=400)
+    finally:
+        kill_group(ref)
+    assert rc == 0, ref_log.read_text()[-3000:]
     print(f"killed in {hit}")
-    assert len(hit) == 4 and hit[-1] == "report", f"the study finished before its kills: killed in {hit}"
-    got = results(work, out)
+    assert [h.split("/")[0] for h in hit] == [stage for stage, _ in KILLS], f"killed in {hit}"
+    want, got = results(ref_work, ref_out), results(work, out)
     assert sorted(got) == sorted(want), f"killed in {hit}"
     differ = [k for k in want if got[k] != want[k]]
     assert not differ, f"killed in {hit}; {len(differ)} differ: {differ[:5]}; {_first_difference(got, want, differ)}"
@@ -239,14 +250,11 @@ def test_a_kill_at_a_run_s_first_resume_save_then_the_study_trains_it_to_the_uni
     resume from"), to the weights of the uninterrupted run."""
     from ocdrive_agents.training import train as train_module
 
-    micro = Scale("micro", frames={"urban": 240, "highway": 120}, episode_s=10.0, test_frames=120, epochs=1,
-                  rollouts=1, minutes=0.02, fractions=(1.0,), offline_epochs=1, dagger_rounds=1, dagger_frames=120,
-                  dagger_round_epochs=1, dagger_eval_minutes=0.02, video=(), maps=())      # RUNNER's
     data = collect_urban("study-train", frames=240, seed=5, episode_s=10.0, workers=1)
     studies = {}
     for name in ("whole", "cut"):
         shutil.copytree(data, data_dir(tmp_path / name, "urban"))
-        studies[name] = Study(micro, tmp_path / name, tmp_path / f"{name}-out", workers=1, device="cpu")
+        studies[name] = Study(MICRO, tmp_path / name, tmp_path / f"{name}-out", workers=1, device="cpu")
     studies["whole"]._train("urban", "baseline", "gt")
 
     def killed_writing_it(out, *args):
