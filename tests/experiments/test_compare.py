@@ -11,6 +11,7 @@ import pytest
 
 from experiments import compare
 from ocdrive_agents.evaluation.paired import paired_difference, start_table
+from ocdrive_agents.evaluation.rollout import main as rollout_main
 
 
 @pytest.fixture(scope="module")
@@ -21,8 +22,7 @@ def evaluations(tmp_path_factory):
     out = {}
     for name, who in (("expert", ["--expert"]), ("straight", ["--model", "straight-fast"])):
         out[name] = root / name
-        subprocess.run([sys.executable, "-m", "ocdrive_agents.rollout", *who, *common, "--out", str(out[name])],
-                       check=True, capture_output=True)
+        assert rollout_main([*who, *common, "--out", str(out[name])]) == 0      # python -m ocdrive_agents.rollout
     return out
 
 
