@@ -93,7 +93,9 @@ def full(tmp_path_factory):
 
 # ------------------------------------------------------------------------------ kill -9, then again
 @pytest.mark.parametrize("trial", [0, 1, 4, 11])
-def test_kill_9_then_the_same_command_gives_the_uninterrupted_metrics(full, tmp_path, trial):
+def test_kill_9_then_the_same_command_gives_the_uninterrupted_metrics(full, tmp_path, trial, capsys):
+    """``kill -9`` of the command after 0 to 3 of its 4 rollouts finished, then the same command
+    (here in this process) drives only the others, to the uninterrupted metrics."""
     ref, seconds = full
     out = tmp_path / "ev"
     proc = subprocess.Popen(rollout_cmd(out, *EVAL, "--workers", "2"), cwd=REPO, stdout=subprocess.PIPE,
@@ -112,10 +114,9 @@ def test_kill_9_then_the_same_command_gives_the_uninterrupted_metrics(full, tmp_
             os.killpg(proc.pid, signal.SIGKILL)
     assert "Traceback" not in proc.stderr.read()
     kept = {k: v for k, v in snapshot(out).items() if k.startswith("rollouts/") and k.endswith(".json")}
-    done = subprocess.run(rollout_cmd(out, *EVAL, "--workers", "2"), cwd=REPO, capture_output=True, text=True,
-                          timeout=300)
-    assert done.returncode == 0, done.stderr
-    assert f"{len(kept)} finished, {4 - len(kept)} to drive" in done.stderr.splitlines()[0]
+    rc, err = cli(capsys, *EVAL, "--workers", "2", "--out", out)
+    assert rc == 0, err
+    assert f"{len(kept)} finished, {4 - len(kept)} to drive" in err[0]
     after = snapshot(out)
     assert all(after[k] == v for k, v in kept.items())          # finished rollouts reused, not driven again
     assert untimed(metrics(out)) == untimed(metrics(ref))
