@@ -120,10 +120,11 @@ def assert_same_run(a, b):
 
 
 # ------------------------------------------------------------------------------ kill -9 and resume
-def test_kill9_at_random_moments_resumes_to_the_uninterrupted_run(data, full, tmp_path):
+def test_kill9_at_random_moments_resumes_to_the_uninterrupted_run(data, full, tmp_path, capsys):
     """Five kills at seeded random moments of one run, each followed by ``--resume`` (the first
-    kill may come before any save); the resumed run ends with the uninterrupted run's weights bit
-    for bit, its history, and logs that hold every step once."""
+    kill may come before any save; the last ``--resume``, to the end, in this process); the
+    resumed run ends with the uninterrupted run's weights bit for bit, its history, and logs that
+    hold every step once."""
     loop_s = json.loads((full / "train.json").read_text())["train_seconds"]
     rng = np.random.default_rng(14)
     out = tmp_path / "cut"
@@ -136,8 +137,8 @@ def test_kill9_at_random_moments_resumes_to_the_uninterrupted_run(data, full, tm
             ready = (lambda: stamp(out / "resume") not in (None, before))
         cmd = train_cmd(data, out) if i == 0 else train_cmd(data, out, "--resume")
         kills += kill_when_running(cmd, ready, rng.uniform(0.0, loop_s / 4))
-    done = subprocess.run(train_cmd(data, out, "--resume"), cwd=REPO, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
+    rc, err = cli(capsys, "--data", data, "--out", out, *RUN, "--resume")
+    assert rc == 0, err
     assert kills >= 3
     assert_same_run(full, out)
 
