@@ -88,7 +88,7 @@ def test_an_agents_pixels_have_the_depth_of_its_box(frames):
     assert checked >= 5
 
 
-def test_sky_is_far_and_only_the_sky_and_the_haze_are(frames):
+def test_the_sky_is_at_the_clip_and_agents_nearer(frames):
     _, out = frames
     for _, f, _, _ in out:
         assert (f.depth[f.labels == SKY] == DEPTH_FAR_M).all()
