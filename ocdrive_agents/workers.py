@@ -143,16 +143,26 @@ def sigint_held():
     lost. A process starts with its parent's signal mask (across ``fork`` and ``exec``), so the
     children start with ``SIGINT`` blocked too: a Ctrl-C while one is still importing prints no
     traceback from it (a pool worker's :func:`watch_parent` then ignores it for good, which
-    discards one pending there, and unblocks it). A no-op off the main thread or where the
-    platform has no ``pthread_sigmask``."""
+    discards one pending there, and unblocks it).
+
+    Blocking covers the calling thread only: a process-directed ``SIGINT`` is delivered to any
+    thread that does not block it (a progress bar's monitor thread, say), and Python then runs
+    its handler in the main thread at once. So the Python handler is deferred too: a ``SIGINT``
+    that arrives through another thread is recorded and raised again on leaving the window. A
+    no-op off the main thread or where the platform has no ``pthread_sigmask``."""
     if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
         yield
         return
+    arrived: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: arrived.append(signum))
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        signal.signal(signal.SIGINT, signal.SIG_DFL if previous is None else previous)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})   # one pending here is delivered now
+        if arrived:
+            signal.raise_signal(signal.SIGINT)      # one that came through another thread, delivered now
 
 
 def portable(exc: BaseException) -> BaseException:

@@ -20,6 +20,30 @@ def test_a_sigint_while_workers_start_is_delivered_afterwards():
     assert reached
 
 
+def test_a_sigint_that_another_thread_receives_is_held_too():
+    """With the main thread blocking SIGINT the kernel hands a process-directed one to another
+    thread (a progress bar's monitor); Python would run its handler in the main thread at once."""
+    import threading
+    import time
+
+    done = threading.Event()
+    other = threading.Thread(target=done.wait, daemon=True)
+    other.start()
+    reached = False
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with workers.sigint_held():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.3)                           # long enough for the other thread to take it
+                reached = True
+            pytest.fail("the held SIGINT should have been delivered on leaving the window")
+    finally:
+        done.set()
+        other.join()
+    assert reached
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler     # the handler is put back
+
+
 CHILD = """
 import os, signal, sys, time
 from ocdrive_agents.workers import start_pool
