@@ -80,6 +80,10 @@ def cut_tensorboard(tb: Path, step: int) -> None:
         atomic_write(path, write)
 
 
+
+FLUSH_S = 5
+"""Seconds between the TensorBoard writer's flushes, and so the longest its ``close()`` waits."""
+
 class TrainLog:
     """``metrics.csv`` and, if available, TensorBoard; ``resume_step``: go on from that step
     (the rows after it dropped), None for a new run."""
@@ -98,7 +102,10 @@ class TrainLog:
                 return
             if resume_step is not None:
                 cut_tensorboard(out / TENSORBOARD_DIR, resume_step)
-            self.tb = SummaryWriter(str(out / TENSORBOARD_DIR))
+            # flush_secs bounds how long close() can wait: a Ctrl-C that lands while the writer's
+            # thread is being woken has been seen to leave it asleep for the whole flush period
+            # (120 s by default) before the interrupted run could exit
+            self.tb = SummaryWriter(str(out / TENSORBOARD_DIR), flush_secs=FLUSH_S)
 
     def row(self, epoch: int, step: int, split: str, metrics: dict[str, Any], fps: float = float("nan"),
             elapsed: float = float("nan"), lr: float | None = None) -> None:
