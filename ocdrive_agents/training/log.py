@@ -80,9 +80,9 @@ def cut_tensorboard(tb: Path, step: int) -> None:
         atomic_write(path, write)
 
 
-
 FLUSH_S = 5
 """Seconds between the TensorBoard writer's flushes, and so the longest its ``close()`` waits."""
+
 
 class TrainLog:
     """``metrics.csv`` and, if available, TensorBoard; ``resume_step``: go on from that step
