@@ -464,7 +464,8 @@ def ship_checkpoints(scale: Scale, work: Path, on_policy: bool = False, recipe: 
     atomic_write_text(
         SHIPPED / "README.md",
         f"# Shipped checkpoints\n\nTrained by `python -m experiments.paper --scale {scale.name} --recipe {recipe} "
-        f"--training {'dagger' if on_policy else 'bc'} --ship` ({scale.describe()}). "
+        f"--training {'dagger' if on_policy else 'bc'}{'' if boxes[1] == 'noisy' else ' --boxes ' + boxes[1]} --ship` "
+        f"({scale.describe()}). "
         + ("Each model is the last DAgger round of its on-policy training. " if on_policy
            else "Each model is trained by behavioural cloning alone. ")
         + "\n\n`<scene>-<model>-<boxes>/` holds one model: `model.safetensors` and its "

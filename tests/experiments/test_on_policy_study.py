@@ -9,7 +9,7 @@ import json
 import pytest
 
 from experiments import paper
-from experiments.stages import ONPOLICY_FILE, Study
+from experiments.stages import ONPOLICY_FILE, Study, ship_checkpoints
 from experiments.study import SCALES, Scale, dagger_dir, data_dir, onpolicy_dir, run_dir
 from ocdrive_agents.dagger.rounds import SUMMARY_NAME
 from ocdrive_agents.policies import load_checkpoint
@@ -25,7 +25,7 @@ def study(tmp_path, **kw) -> Study:
     return Study(MICRO, tmp_path / "work", tmp_path / "out", workers=1, device="cpu", **kw)
 
 
-def test_a_model_trained_on_policy_is_its_last_dagger_round(tmp_path):
+def test_a_model_trained_on_policy_is_its_last_dagger_round(tmp_path, monkeypatch):
     s = study(tmp_path)
     assert s.on_policy and s.training == "dagger"
     s._collect("urban", MICRO.frames["urban"], "train")
@@ -51,6 +51,28 @@ def test_a_model_trained_on_policy_is_its_last_dagger_round(tmp_path):
     stamp = (run / SUMMARY_FILE).stat().st_mtime_ns
     s._train("urban", "dense", "gt")
     assert (run / SUMMARY_FILE).stat().st_mtime_ns == stamp
+    # --ship copies the study's streams into the package and says how they were trained
+    import shutil
+
+    from ocdrive_agents import drivers
+    from ocdrive_agents.names import MODEL_NAMES
+
+    for scene in ("urban", "highway"):
+        for model in MODEL_NAMES:
+            for boxes in ("gt", "detector"):
+                other = run_dir(s.work, scene, model, boxes)
+                if not other.exists():
+                    shutil.copytree(run, other)                  # stand-ins: every run the package needs
+    shipped = tmp_path / "package"
+    monkeypatch.setattr(drivers, "SHIPPED", shipped)
+    monkeypatch.setattr(drivers, "shipped_checkpoint", lambda sc, m, b: shipped / f"{sc}-{m}-{b}")
+    ship_checkpoints(MICRO, s.work, on_policy=True, recipe="drive", boxes=("gt", "detector"))
+    names = sorted(p.name for p in shipped.iterdir() if p.is_dir())
+    assert len(names) == 24 and "urban-sparse-detector" in names and not any("noisy" in n for n in names)
+    readme = (shipped / "README.md").read_text()
+    assert "--training dagger --boxes detector --ship" in readme and "last DAgger round" in readme
+    assert (shipped / "urban-baseline-detector" / "model.safetensors").read_bytes() == \
+        (run_dir(s.work, "urban", "baseline", "gt") / "model.safetensors").read_bytes()
 
 
 def test_on_policy_training_makes_the_learning_curve_and_replaces_the_dagger_stage(tmp_path):
