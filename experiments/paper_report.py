@@ -255,8 +255,10 @@ def _results_md(doc: dict, scale: Scale, ev: dict, state: dict, extra: list[str]
     (``extra``), Table I, DAgger, the figures and the time spent."""
     md = [f"# Results: `python -m experiments.paper --scale {scale.name}`", "",
           f"Commit {doc['commit'] or '?'}, {doc['date']}. {scale.describe()}.", "",
-          f"Recipe `{doc['recipe']}`, training `{doc['training']}`, box streams: ground truth and "
-          f"`{doc['streams'][1]}`.", "",
+          f"Recipe `{doc['recipe']}`, training `{doc['training']}`"
+          + (" (this scale has no on-policy rounds: every model is BC)"
+             if doc["training"] == "dagger" and not scale.on_policy_rounds else "")
+          + f", box streams: ground truth and `{doc['streams'][1]}`.", "",
           "Means over rollouts with [95% bootstrap intervals over rollouts]; rates pool events over distance. "
           "Every model and reference drives the same starts (held-out location, rollout seed); the closed-loop "
           "tables show each model's first training seed. "

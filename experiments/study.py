@@ -141,7 +141,7 @@ class Scale:
 SCALES: dict[str, Scale] = {
     "tiny": Scale("tiny", frames={"urban": 480, "highway": 360}, episode_s=20.0, test_frames=240, epochs=1,
                   rollouts=1, minutes=0.1, fractions=(0.5, 1.0), offline_epochs=1, dagger_rounds=1,
-                  dagger_frames=120, dagger_round_epochs=1, dagger_eval_minutes=0.05, seeds=2, offline_seeds=2,
+                  dagger_frames=120, dagger_round_epochs=1, dagger_eval_minutes=0.1, seeds=2, offline_seeds=2,
                   drop_top=(1,), on_policy_rounds=0),
     "small": Scale("small", frames={"urban": 20000, "highway": 10000}, episode_s=60.0, test_frames=4000, epochs=3,
                    rollouts=1, minutes=MIN_CLAIM_MINUTES, fractions=PAPER_FRACTIONS, offline_epochs=2, dagger_rounds=2,
