@@ -22,14 +22,14 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from ocdrive_agents.files import atomic_write, atomic_write_text, write_json
+from ocdrive_agents.files import atomic_write, atomic_write_text, replace_directory, write_json
 from ocdrive_env.spec import FRAME_HZ, SCENE_ENV_IDS, SCENES
 from ocdrive_agents.names import MODEL_NAMES, OBJECT_MODELS, run_name
 from ocdrive_env.errors import OCDriveError
 
 from .study import (DAGGER_MODELS, DROP_MODEL, REFERENCE, STATE_FILE, TRAININGS, Scale, StudyError, dagger_dir,
                     data_dir, default_training, drop_agent, drop_run_dir, eval_dir, foreign_entries, offline_dir,
-                    on_policy_curve, onpolicy_dir, own_stream, run_dir, selection_dir, streams)
+                    on_policy_curve, onpolicy_dir, onpolicy_staging, own_stream, run_dir, selection_dir, streams)
 
 ONPOLICY_FILE = "onpolicy.json"
 """In a run folder made by on-policy training: the DAgger run and round its weights come from."""
@@ -297,7 +297,7 @@ class Study:
         last = dag / f"round-{cfg.rounds}"
         print(f"{dag}: " + "; ".join(f"round {r['round']}: {r.get('frames_collected', 0)} frames"
                                      for r in doc["rounds"]))
-        staging = out.with_name(out.name + ".tmp")    # the run folder appears whole, or not at all
+        staging, aside = onpolicy_staging(self.work, out.name)   # the run folder appears whole, or not at all
         if staging.exists():
             shutil.rmtree(staging)
         staging.mkdir(parents=True)
@@ -305,9 +305,7 @@ class Study:
             shutil.copy2(last / name, staging / name)
         write_json(staging / ONPOLICY_FILE, {"dagger_run": str(dag.relative_to(self.work)), "round": cfg.rounds,
                                              "settings": doc["settings"]}, indent=1)
-        if out.exists():
-            shutil.rmtree(out)
-        staging.rename(out)
+        replace_directory(staging, out, aside)
 
     # ------------------------------------------------------------------ stage 3
     def _locations(self, scenes=SCENES) -> list[tuple[str, str]]:

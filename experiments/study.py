@@ -254,6 +254,13 @@ def onpolicy_dir(work: Path, scene: str, model: str, boxes: str, seed_index: int
     return Path(work) / "onpolicy" / run_dir(work, scene, model, boxes, seed_index).name
 
 
+def onpolicy_staging(work: Path, name: str) -> tuple[Path, Path]:
+    """Where run ``name``'s folder is put together from its last DAgger round, and where the one it
+    replaces waits (:func:`~ocdrive_agents.files.replace_directory`): beside the DAgger runs."""
+    root = Path(work) / "onpolicy"
+    return root / f"{name}.staging", root / f"{name}.replaced"
+
+
 def _own_folders(work: Path) -> dict[str, set[str] | None]:
     """The folders the study writes at the top of ``work``: name -> the names it writes inside
     (``None``: the folder belongs to one tool whole)."""
@@ -264,9 +271,10 @@ def _own_folders(work: Path) -> dict[str, set[str] | None]:
     evals = {eval_dir(work, a, "gt").name for a in REFERENCE}
     evals |= {eval_dir(work, m, b, k).name for m in MODEL_NAMES for b in BOX_STREAMS for k in seeds}
     evals |= {eval_dir(work, drop_agent(DROP_MODEL, k), "gt").name for k in range(1, MAX_DROP + 1)}
+    onpolicy = runs | {p.name for n in runs for p in onpolicy_staging(work, n)}
     return {"logs": {f"{s}.log" for s in STAGES}, "data": data, "runs": runs, "eval": evals,
             offline_dir(work).name: None, selection_dir(work).name: None,
-            "dagger": {dagger_dir(work, m).name for m in DAGGER_MODELS}, "onpolicy": runs}
+            "dagger": {dagger_dir(work, m).name for m in DAGGER_MODELS}, "onpolicy": onpolicy}
 
 
 def foreign_entries(work: Path, out: Path | None = None) -> list[str]:

@@ -10,7 +10,7 @@ import pytest
 
 from experiments import paper
 from experiments.stages import ONPOLICY_FILE, Study, ship_checkpoints
-from experiments.study import SCALES, Scale, dagger_dir, data_dir, onpolicy_dir, run_dir
+from experiments.study import SCALES, Scale, dagger_dir, data_dir, onpolicy_dir, onpolicy_staging, run_dir
 from ocdrive_agents.dagger.rounds import SUMMARY_NAME
 from ocdrive_agents.policies import load_checkpoint
 from ocdrive_agents.training.train import SUMMARY_FILE
@@ -46,7 +46,7 @@ def test_a_model_trained_on_policy_is_its_last_dagger_round(tmp_path, monkeypatc
     origin = json.loads((run / ONPOLICY_FILE).read_text())
     assert origin["dagger_run"] == f"onpolicy/{run.name}" and origin["round"] == 1
     assert load_checkpoint(run)[0].config.name == "dense"
-    assert not run.with_name(run.name + ".tmp").exists()
+    assert not any(p.exists() for p in onpolicy_staging(s.work, run.name))     # nothing left of the copy
     # a finished training is not redone
     stamp = (run / SUMMARY_FILE).stat().st_mtime_ns
     s._train("urban", "dense", "gt")
