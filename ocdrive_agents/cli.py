@@ -357,8 +357,9 @@ class Flag:
     ``seed``), for :func:`command_line`. ``setting``: False for a flag of the run that is no
     setting (how many workers): left out of :func:`flag_names` and so of command lines.
     ``options``: what else ``add_argument`` takes (type,
-    choices, action, metavar, required). ``name`` and ``default`` are the field's (filled in by
-    :func:`flags_of`)."""
+    choices, action, metavar, required; ``dest``: the parsed value's name, where it is not the
+    field's). ``name`` and ``default`` are the field's (filled in by :func:`flags_of`; the
+    ``default`` given to :func:`flag` is the flag's default for a field that has none)."""
 
     names: tuple[str, ...]
     help: str
@@ -375,6 +376,11 @@ class Flag:
         """The flag (its first option string)."""
         return self.names[0]
 
+    @property
+    def dest(self) -> str:
+        """The name of the parsed value (``options``' ``dest``, else the field's name)."""
+        return self.options.get("dest", self.name)
+
     def help_text(self) -> str:
         """The help that ``--help`` shows: :attr:`help` and the default."""
         if self.options.get("required"):
@@ -390,10 +396,13 @@ def flag(*names: str, help: str, lever: bool = False, shown_default: str | None 
          setting: bool = True, **options: Any) -> dict[str, Flag]:
     """The metadata of a config field that is a setting with a flag, for
     ``dataclasses.field(default=..., metadata=flag("--lr", help="Adam learning rate", type=...))``:
-    see :class:`Flag`; ``options`` go to ``add_argument`` (type, choices, action, metavar, required)."""
+    see :class:`Flag`; ``options`` go to ``add_argument`` (type, choices, action, metavar, required,
+    dest), but ``default``: the flag's default where the field has none (a library caller must
+    give it, the command defaults it)."""
     if not names or not all(n.startswith("--") for n in names):
         raise ValueError(f"flag({', '.join(map(repr, names))}): give the option strings, each --name")
-    return {FLAG: Flag(tuple(names), help, dict(options), lever, shown_default, none, setting)}
+    default = options.pop("default", None)
+    return {FLAG: Flag(tuple(names), help, dict(options), lever, shown_default, none, setting, default=default)}
 
 
 def no_flag(help: str) -> dict[str, Flag]:
@@ -411,7 +420,8 @@ def _shown(value: Any) -> str:
 
 def flags_of(config: Any) -> dict[str, Flag]:
     """The flags of the config dataclass ``config`` (a class or an instance): field name ->
-    :class:`Flag` with its name and default, in field order; fields without a flag left out."""
+    :class:`Flag` with its name and default (the field's; for a field without one, the flag's own
+    or None), in field order; fields without a flag left out."""
     out = {}
     for f in dataclasses.fields(config):
         spec = f.metadata.get(FLAG)
@@ -422,7 +432,7 @@ def flags_of(config: Any) -> dict[str, Flag]:
         elif f.default_factory is not dataclasses.MISSING:
             default = f.default_factory()
         else:
-            default = None
+            default = spec.default
         out[f.name] = dataclasses.replace(spec, name=f.name, default=default)
     return out
 
@@ -435,13 +445,15 @@ def flag_names(config: Any) -> dict[str, str]:
 
 def add_flag(parser: Any, spec: Flag, default: Any = dataclasses.MISSING) -> argparse.Action:
     """Add the argument of ``spec`` (from :func:`flags_of`) to ``parser`` (a parser or an argument
-    group): ``dest`` the field's name, default the field's (None for a lever; or ``default``)."""
+    group): ``dest`` the field's name (or the flag's ``dest``), default the field's (None for a
+    lever; or ``default``)."""
     if default is dataclasses.MISSING:
         default = None if spec.lever or spec.options.get("required") else spec.default
-    return parser.add_argument(*spec.names, dest=spec.name, default=default, help=spec.help_text(), **spec.options)
+    options = {"dest": spec.name, **spec.options}
+    return parser.add_argument(*spec.names, default=default, help=spec.help_text(), **options)
 
 
 def settings_of(args: argparse.Namespace, config: Any, levers: bool = False) -> dict[str, Any]:
     """The keywords of the config dataclass ``config`` that the parsed ``args`` give: every flag's
     value (with ``levers``; else the flags that are not levers, whose None means "not given")."""
-    return {name: getattr(args, name) for name, spec in flags_of(config).items() if levers or not spec.lever}
+    return {name: getattr(args, spec.dest) for name, spec in flags_of(config).items() if levers or not spec.lever}

@@ -43,6 +43,7 @@ from ocdrive_env.locations import N_TEST
 from ocdrive_env.spec import ENV_SCENES, FRAME_HZ, IMAGE_SIDE_PX, IMAGE_SIZE, frames_for
 
 from ocdrive_agents import backends, cli, console, workers
+from ocdrive_agents.cli import flag, no_flag
 from ocdrive_agents.data.dataset import (KIND_COLLECTION, MANIFEST_NAME, SETTINGS_DIGEST, DatasetError, dataset_files,
                                          read_manifest, verify_shard)
 from ocdrive_agents.data.manifest import lock_directory, write_manifest
@@ -57,25 +58,47 @@ LOCATIONS = ("train", "test")
 MAX_FRAMES = 100_000_000      # 1e8 frames (about 3.2 simulated months; 530 GB of shards): the largest job accepted
 PROG = "ocdrive_agents.collect"
 
-#: Settings field -> its command-line flag (the command line is rebuilt from these)
-FLAGS = {"env_id": "--env", "frames": "--frames", "seed": "--seed", "episode_s": "--episode-s",
-         "image_size": "--image-size", "driver": "--driver", "locations": "--locations"}
-
 
 # ------------------------------------------------------------------------------------ the plan
 @dataclass(frozen=True)
 class Settings:
-    """What determines the dataset's contents (``--workers`` does not)."""
+    """What determines the dataset's contents (``--workers`` does not).
 
-    env_id: str
-    frames: int
-    seed: int = 0
-    episode_s: float = 60.0
-    image_size: tuple[int, int] = IMAGE_SIZE
-    driver: str = "expert"
-    noise: NoiseConfig = field(default_factory=NoiseConfig)
-    expert: ExpertConfig = field(default_factory=ExpertConfig)
-    locations: str = "train"
+    Each field is a setting defined once: its metadata (:func:`~ocdrive_agents.cli.flag`) holds
+    its doc, which is the help of its flag, and the flag, from which ``python -m
+    ocdrive_agents.collect`` makes its argument (:func:`build_parser`) and the command line is
+    rebuilt (:data:`FLAGS`). ``noise`` is set by :class:`~ocdrive_agents.data.noise.NoiseConfig`'s
+    own flags (``--noise-*``), ``expert`` by none. ``env_id`` and ``frames`` have no default
+    here (the command's ``--env`` has one). The fields are in the order ``--help`` lists their
+    flags (the noise's after ``--seed``)."""
+
+    env_id: str = field(metadata=flag(
+        "--env", dest="env", choices=sorted(ENV_SCENES), default="OCDrive-Urban-v0",
+        help="environment to drive in: the urban town or the highway circuit"))
+    frames: int = field(metadata=flag(
+        "--frames", type=cli.bounded_int(1, MAX_FRAMES), required=True, metavar="N",
+        help=f"total frames to collect, 1..{MAX_FRAMES:.0e} ({FRAME_HZ:g} frames per simulated second; required)"))
+    seed: int = field(default=0, metadata=flag(
+        "--seed", type=cli.seed, metavar="N",
+        help="job seed, 0..2**32-1; episode i is seeded by numpy SeedSequence([seed, i])"))
+    episode_s: float = field(default=60.0, metadata=flag(
+        "--episode-s", type=cli.seconds(1.0, 3600.0), metavar="S", shown_default="60 s",
+        help="seconds per episode, 1..3600; each episode has a new training location, traffic and "
+             "route, and the last one is shorter when --frames does not divide evenly"))
+    image_size: tuple[int, int] = field(default=IMAGE_SIZE, metadata=flag(
+        "--image-size", type=cli.image_size, metavar="HxW",
+        help=f"camera image height x width in pixels, each {IMAGE_SIDE_PX[0]}..{IMAGE_SIDE_PX[1]}"))
+    driver: str = field(default="expert", metadata=flag(
+        "--driver", choices=DRIVERS,
+        help="expert: its continuous command is executed; expert-pid: its discretised label is "
+             "executed by the shared PID controller"))
+    noise: NoiseConfig = field(default_factory=NoiseConfig, metadata=no_flag(
+        "the noise injection; its own fields' flags set it (--noise-every, --noise-throttle, --noise-share)"))
+    expert: ExpertConfig = field(default_factory=ExpertConfig, metadata=no_flag("the expert's settings"))
+    locations: str = field(default="train", metadata=flag(
+        "--locations", choices=LOCATIONS, shown_default="",
+        help="train: a random training location per episode (default); test: the held-out locations in "
+             "turn, for evaluation data (the offline study's test set; never train on it)"))
 
     def __post_init__(self) -> None:
         if self.env_id not in ENV_SCENES:
@@ -111,11 +134,11 @@ class Settings:
 
     def command_line(self, out: Path) -> str:
         """The command line that collects exactly this dataset into ``out`` (the manifest's
-        ``command_line``)."""
-        n = self.noise
-        return cli.command_line(PROG, self, FLAGS, extra={"--noise-every": float(n.every_s),
-                                                          "--noise-throttle": n.throttle,
-                                                          "--noise-share": None if n.share == 1.0 else n.share,
+        ``command_line``): the flag of each setting, then the noise flags of what the manifest
+        records (:meth:`NoiseConfig.record`: ``--noise-share`` only off its default)."""
+        noise = self.noise.record()
+        return cli.command_line(PROG, self, FLAGS, extra={**{spec.option: noise.get(name) for name, spec
+                                                             in cli.flags_of(NoiseConfig).items()},
                                                           "--out": str(out)})
 
     def command(self, out: Path) -> str:
@@ -125,6 +148,12 @@ class Settings:
         warnings.warn("Settings.command() is deprecated: it is Settings.command_line() now", DeprecationWarning,
                       stacklevel=2)
         return self.command_line(out)
+
+
+FLAGS: dict[str, str] = cli.flag_names(Settings)
+"""Settings field -> its command-line flag (the command line is rebuilt from these), from the
+fields (:func:`~ocdrive_agents.cli.flag_names`); the noise flags are
+:class:`~ocdrive_agents.data.noise.NoiseConfig`'s."""
 
 
 @dataclass(frozen=True)
@@ -461,7 +490,9 @@ def _kept_shards(out: Path, plans: list[ShardPlan], settings: Settings, say) -> 
 
 # ------------------------------------------------------------------------------------ the CLI
 def build_parser() -> argparse.ArgumentParser:
-    cores = os.cpu_count() or 1
+    """The command's flags: each setting's (:class:`Settings`' fields, and after ``--seed`` the
+    noise's, :class:`~ocdrive_agents.data.noise.NoiseConfig`'s), made from its field, with the
+    run's own (where it writes, how many workers, the backend, --resume/--overwrite) among them."""
     p = cli.Parser(prog="python -m ocdrive_agents.collect",
                 description="Collect a demonstration dataset: the privileged expert drives random routes through "
                             "training locations, with periodic noise injection, and every frame is written to "
@@ -469,38 +500,11 @@ def build_parser() -> argparse.ArgumentParser:
                             "not on --workers.",
                 epilog="Exit codes: 0 done, 1 error (message on stderr), 2 bad arguments (nothing written), "
                        "130 interrupted (complete shards kept; rerun the same command with --resume).")
-    p.add_argument("--env", choices=sorted(ENV_SCENES), default="OCDrive-Urban-v0",
-                   help="environment to drive in: the urban town or the highway circuit (default: OCDrive-Urban-v0)")
-    p.add_argument("--frames", type=cli.bounded_int(1, MAX_FRAMES), required=True, metavar="N",
-                   help=f"total frames to collect, 1..{MAX_FRAMES:.0e} ({FRAME_HZ:g} frames per simulated second; required)")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR",
-                   help="dataset directory to write, created if missing; must be empty unless --resume or "
-                        "--overwrite (required)")
-    p.add_argument("--workers", type=cli.positive_int, default=cores, metavar="N",
-                   help=f"worker processes; does not change the data (default: the number of CPU cores, {cores} here)")
-    p.add_argument("--seed", type=cli.seed, default=0, metavar="N",
-                   help="job seed, 0..2**32-1; episode i is seeded by numpy SeedSequence([seed, i]) (default: 0)")
-    shortest = NoiseConfig().duration_max_s      # a period must fit the longest impulse
-    p.add_argument("--noise-every", type=cli.seconds(shortest, 3600.0, allow_zero=True), default=30.0, metavar="S",
-                   help=f"seconds of driving between two injected steering impulses, {shortest:g}..3600, or 0 to "
-                        "disable noise (default: 30 s; recovery data in the way of CIL and Roach: a few seconds)")
-    p.add_argument("--noise-throttle", action="store_true",
-                   help="also inject longitudinal impulses (a throttle or brake pulse with each steering one)")
-    p.add_argument("--noise-share", type=cli.number(0.0, 1.0, "a fraction"), default=1.0, metavar="P",
-                   help="fraction of the episodes that are perturbed, each by its own seeded coin; the others are "
-                        "driven clean (default: 1, every episode)")
-    p.add_argument("--episode-s", type=cli.seconds(1.0, 3600.0), default=60.0, metavar="S",
-                   help="seconds per episode, 1..3600; each episode has a new training location, traffic and "
-                        "route, and the last one is shorter when --frames does not divide evenly (default: 60 s)")
-    p.add_argument("--image-size", type=cli.image_size, default=IMAGE_SIZE, metavar="HxW",
-                   help=f"camera image height x width in pixels, each {IMAGE_SIDE_PX[0]}..{IMAGE_SIDE_PX[1]} "
-                        f"(default: {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]})")
-    p.add_argument("--driver", choices=DRIVERS, default="expert",
-                   help="expert: its continuous command is executed; expert-pid: its discretised label is "
-                        "executed by the shared PID controller (default: expert)")
-    p.add_argument("--locations", choices=LOCATIONS, default="train",
-                   help="train: a random training location per episode (default); test: the held-out locations in "
-                        "turn, for evaluation data (the offline study's test set; never train on it)")
+    after = {"frames": _add_out, "seed": _add_noise}      # the run's own flags and the noise's, after these
+    for name, spec in cli.flags_of(Settings).items():
+        cli.add_flag(p, spec)
+        if name in after:
+            after[name](p)
     console.add_verbosity(p, "print only the final line: no plan, no progress bar")
     backends.add_arguments(p)
     mode = p.add_mutually_exclusive_group()
@@ -512,6 +516,29 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _add_out(p: argparse.ArgumentParser) -> None:
+    cores = os.cpu_count() or 1
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="dataset directory to write, created if missing; must be empty unless --resume or "
+                        "--overwrite (required)")
+    p.add_argument("--workers", type=cli.positive_int, default=cores, metavar="N",
+                   help=f"worker processes; does not change the data (default: the number of CPU cores, {cores} here)")
+
+
+def _add_noise(p: argparse.ArgumentParser) -> None:
+    for spec in cli.flags_of(NoiseConfig).values():
+        cli.add_flag(p, spec)
+
+
+def settings_of(args: argparse.Namespace) -> Settings:
+    """The :class:`Settings` of parsed arguments (:func:`build_parser`): each setting's flag and
+    the noise's; :class:`~ocdrive_agents.cli.UsageError` for a bad value."""
+    try:
+        return Settings(**cli.settings_of(args, Settings), noise=NoiseConfig(**cli.settings_of(args, NoiseConfig)))
+    except OCDriveError as exc:
+        raise cli.UsageError(str(exc)) from None
+
+
 def _interrupted(args: argparse.Namespace) -> str:
     kept = sum(1 for _ in Path(args.out).glob("shard-*.h5")) if Path(args.out).is_dir() else 0
     return (f"interrupted: {kept} complete shards kept in {args.out}; run the same command with --resume "
@@ -519,14 +546,7 @@ def _interrupted(args: argparse.Namespace) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    try:
-        settings = Settings(env_id=args.env, frames=args.frames, seed=args.seed, episode_s=args.episode_s,
-                            image_size=tuple(args.image_size), driver=args.driver,
-                            noise=NoiseConfig(every_s=float(args.noise_every), throttle=bool(args.noise_throttle),
-                                              share=float(args.noise_share)),
-                            locations=args.locations)
-    except OCDriveError as exc:
-        raise cli.UsageError(str(exc)) from None
+    settings = settings_of(args)
     t0 = time.perf_counter()
     manifest = collect(settings, args.out, args.workers, resume=args.resume, overwrite=args.overwrite,
                        quiet=args.quiet, backend=backends.from_args(args))

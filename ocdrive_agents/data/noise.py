@@ -13,15 +13,24 @@ Recovery data in the way of CIL and Roach perturbs far more often: ``every_s`` o
 ``throttle`` pulses beside the steering ones, and ``share`` of the episodes perturbed (Roach:
 about 25 lateral spikes a minute on a fifth of its episodes); train with ``--keep-flagged`` to
 learn from the perturbed frames, whose labels are the expert's clean ones.
+
+``every_s``, ``throttle`` and ``share`` are settings of ``python -m ocdrive_agents.collect``
+(``--noise-every``, ``--noise-throttle``, ``--noise-share``): each field's metadata holds its flag
+(:func:`~ocdrive_agents.cli.flag`), from which the command makes its argument.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from ocdrive_env.errors import OCDriveError, check_range
+
+from ocdrive_agents.cli import flag, number, seconds
+
+DURATION_MAX_S = 1.25
+"""The default longest impulse (``duration_max_s``), and so the shortest ``--noise-every`` period."""
 
 
 @dataclass(frozen=True)
@@ -40,15 +49,24 @@ class NoiseConfig:
             seed); the others are driven clean. 1: every episode (the paper).
     """
 
-    every_s: float = 30.0
+    every_s: float = field(default=30.0, metadata=flag(
+        "--noise-every", dest="noise_every", type=seconds(DURATION_MAX_S, 3600.0, allow_zero=True), metavar="S",
+        shown_default="30 s; recovery data in the way of CIL and Roach: a few seconds",
+        help=f"seconds of driving between two injected steering impulses, {DURATION_MAX_S:g}..3600, or 0 to "
+             "disable noise"))
     steer_min: float = 0.15
     steer_max: float = 0.45
     duration_min_s: float = 0.5
-    duration_max_s: float = 1.25
-    throttle: bool = False
+    duration_max_s: float = DURATION_MAX_S
+    throttle: bool = field(default=False, metadata=flag(
+        "--noise-throttle", dest="noise_throttle", action="store_true", shown_default="",
+        help="also inject longitudinal impulses (a throttle or brake pulse with each steering one)"))
     throttle_max: float = 0.5
     after_frames: int = 7
-    share: float = 1.0
+    share: float = field(default=1.0, metadata=flag(
+        "--noise-share", dest="noise_share", type=number(0.0, 1.0, "a fraction"), metavar="P",
+        shown_default="1, every episode",
+        help="fraction of the episodes that are perturbed, each by its own seeded coin; the others are driven clean"))
 
     def __post_init__(self) -> None:
         check_range("noise every_s", self.every_s, 0.0, 3600.0)
