@@ -232,8 +232,11 @@ def test_a_full_disk_is_one_line_and_resume_after_freeing_space_gives_the_uninte
 
 # ------------------------------------------------------------------------------ a worker killed under a shard
 def collect_workers(pid):
-    """The worker processes of the collection ``pid``: its children but multiprocessing's resource tracker."""
-    return [k for k in children(pid) if b"resource_tracker" not in cmdline(k)]
+    """The pool workers of the collection ``pid``: its children that run ``spawn_main``. Not
+    multiprocessing's resource tracker, and not a child between its fork and its exec, which
+    still shows the collection's own command line (under load, the resource tracker being started
+    was once taken for a worker and killed in its place)."""
+    return [k for k in children(pid) if b"spawn_main" in cmdline(k)]
 
 
 RETRYING = "running a task; running it again in a new worker (tasks are seeded: the same result)"
