@@ -50,13 +50,23 @@ def _csv_text(rows: list[list[Any]]) -> str:
     return buf.getvalue()
 
 
-def _summary_after(event: Any, step: int) -> bool:
-    return event.HasField("summary") and event.step > step
+HPARAMS_PREFIXES = (f"{HPARAMS_TAG}/", "_hparams_/")
+"""Tags of the summaries :meth:`TrainLog.hparams` writes at a run's end (its final metrics, and
+the HParams plugin's own)."""
+
+
+def _dropped(event: Any, step: int) -> bool:
+    """A summary logged after ``step``, or one of a run's end (:data:`HPARAMS_PREFIXES`): a run
+    killed after its last resume save but before it exited has written those already, and its
+    resume writes them again at the same step."""
+    return event.HasField("summary") and (
+        event.step > step or any(v.tag.startswith(HPARAMS_PREFIXES) for v in event.summary.value))
 
 
 def cut_tensorboard(tb: Path, step: int) -> None:
-    """Drop the summaries logged after ``step`` from every event file in ``tb`` (each file that
-    changes is rewritten atomically; a record cut off by a kill goes too)."""
+    """Drop the summaries logged after ``step``, and those of a run's end, from every event file
+    in ``tb`` (each file that changes is rewritten atomically; a record cut off by a kill goes
+    too)."""
     if not tb.is_dir():
         return
     from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
@@ -68,7 +78,7 @@ def cut_tensorboard(tb: Path, step: int) -> None:
             path.unlink()                             # a rewrite cut off by a kill
             continue
         records = list(RawEventFileLoader(str(path)).Load())
-        kept = [r for r in records if not _summary_after(Event.FromString(r), step)]
+        kept = [r for r in records if not _dropped(Event.FromString(r), step)]
         if len(kept) == len(records) and path.stat().st_size == sum(len(r) + 16 for r in records):
             continue
 
