@@ -10,7 +10,8 @@ Train writes only these (:data:`RUN_FILES`), and their temporary ``<name>.tmp`` 
 
 A directory is a *training run* when it holds at least one of ``train.json``, a ``config.json``
 of an OCDrive checkpoint (format ``ocdrive-policy``), ``resume/``, or a ``metrics.csv`` that is
-empty or starts with train's header. A new run needs an empty (or missing) ``--out``;
+empty or starts with train's header, or when all it holds are train's ``.tmp`` files (a run
+killed while it wrote its first file, before any of those existed). A new run needs an empty (or missing) ``--out``;
 ``--resume`` and ``--overwrite`` need a training run. ``--overwrite`` deletes the files above
 (``tb/`` and ``resume/`` whole) and nothing else: any other file (yours, a dataset, an
 evaluation) is kept and named. A directory that is not a training run is refused in one line,
@@ -60,11 +61,20 @@ def _is_metrics(path: Path) -> bool:
     return first.rstrip("\r\n") in ("", HEADER)
 
 
+def _only_run_tmp_files(out: Path) -> bool:
+    """Whether ``out`` holds train's ``<name>.tmp`` files and nothing else (but a lock): a run
+    killed while it wrote its first file (``metrics.csv.tmp``, before its rename)."""
+    contents = _contents(out)
+    return bool(contents) and all(p.is_file() and p.name.endswith(TMP_SUFFIX) and is_run_file(p.name)
+                                  for p in contents)
+
+
 def is_training_run(out: Path) -> bool:
     """Whether the directory ``out`` is a training run (see the module docstring)."""
     return ((out / SUMMARY_FILE).is_file() or (out / RESUME_DIR).is_dir()
             or ((out / CONFIG_FILE).is_file() and _is_checkpoint_config(out / CONFIG_FILE))
-            or ((out / METRICS_FILE).is_file() and _is_metrics(out / METRICS_FILE)))
+            or ((out / METRICS_FILE).is_file() and _is_metrics(out / METRICS_FILE))
+            or _only_run_tmp_files(out))
 
 
 def _contents(out: Path) -> list[Path]:

@@ -338,6 +338,25 @@ def test_overwrite_refuses_what_is_not_a_run_touching_nothing(data, tmp_path, ca
     assert (mine / "notes.txt").read_text() == "my notes"
 
 
+def test_a_run_killed_writing_its_first_file_is_a_run_to_resume_or_overwrite(data, tmp_path, capsys):
+    """A kill while a new run writes its first file leaves only ``metrics.csv.tmp`` (seen in the
+    study's kill test under load): that is train's own, so ``--resume`` starts that run again from
+    its beginning (it never saved) and ``--overwrite`` replaces it, where both used to refuse it as
+    "not a training run". A ``.tmp`` that is not of train's files is still refused."""
+    for flag in ("--resume", "--overwrite"):
+        out = tmp_path / flag.strip("-")
+        out.mkdir()
+        (out / "metrics.csv.tmp").write_text("epoch,st")
+        rc, err = cli(capsys, "--data", data, "--out", out, *RUN, "--epochs", "1", flag)
+        assert rc == 0, err
+        assert not (out / "metrics.csv.tmp").exists() and (out / "train.json").is_file()
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt.tmp").write_text("mine")
+    rc, err = cli(capsys, "--data", data, "--out", tmp_path / "mine", *RUN, "--overwrite")
+    assert rc == 1 and len(err) == 1 and "not a training run" in err[0], err
+    assert (tmp_path / "mine" / "notes.txt.tmp").read_text() == "mine"
+
+
 def test_overwrite_of_a_run_deletes_only_what_train_writes(data, tmp_path, capsys):
     out = tmp_path / "run"
     rc, err = cli(capsys, "--data", data, "--out", out, *RUN, "--epochs", "1")
