@@ -12,10 +12,10 @@ A directory is a *training run* when it holds at least one of ``train.json``, a 
 of an OCDrive checkpoint (format ``ocdrive-policy``), ``resume/``, or a ``metrics.csv`` that is
 empty or starts with train's header, or when all it holds are train's ``.tmp`` files (a run
 killed while it wrote its first file, before any of those existed). A new run needs an empty
-(or missing) ``--out``; ``--resume`` and ``--overwrite`` need a training run. ``--overwrite`` deletes the files above
-(``tb/`` and ``resume/`` whole) and nothing else: any other file (yours, a dataset, an
-evaluation) is kept and named. A directory that is not a training run is refused in one line,
-touching nothing.
+(or missing) ``--out``; ``--resume`` and ``--overwrite`` need a training run. ``--overwrite``
+deletes the files above (``tb/`` and ``resume/`` whole) and nothing else: any other file (yours,
+a dataset, an evaluation) is kept and named. A directory that is not a training run is refused
+in one line, touching nothing.
 """
 
 from __future__ import annotations
