@@ -27,7 +27,8 @@ from ocdrive_env.spec import FRAME_HZ, SCENE_ENV_IDS, SCENES
 from ocdrive_agents.names import MODEL_NAMES, OBJECT_MODELS, run_name
 from ocdrive_env.errors import OCDriveError
 
-from .study import (DAGGER_MODELS, DROP_MODEL, REFERENCE, STATE_FILE, TRAININGS, Scale, StudyError, dagger_dir,
+from .study import (DAGGER_MODELS, DROP_MODEL, REFERENCE, SECOND_STREAMS, STATE_FILE, TRAININGS, Scale, StudyError,
+                    dagger_dir,
                     data_dir, default_training, drop_agent, drop_run_dir, eval_dir, foreign_entries, offline_dir,
                     on_policy_curve, onpolicy_dir, onpolicy_staging, own_stream, run_dir, selection_dir, streams)
 
@@ -446,7 +447,8 @@ def ship_checkpoints(scale: Scale, work: Path, on_policy: bool = False, recipe: 
     """Copy every trained model's weights and config (no optimiser state, no logs) of the study in
     ``work`` into the package, for each of the study's box streams ``boxes`` (``on_policy``: the
     models are the last rounds of their on-policy training; ``recipe``: their training recipe, both
-    said in the package's README)."""
+    said in the package's README). Shipped models of a stream this study did not train (the
+    ``noisy`` ones after a ``--boxes detector`` study) are left as they are, and the README says so."""
     from ocdrive_agents.drivers import SHIPPED, shipped_checkpoint
     from ocdrive_agents.policies import CONFIG_FILE, WEIGHTS_FILE
 
@@ -459,6 +461,8 @@ def ship_checkpoints(scale: Scale, work: Path, on_policy: bool = False, recipe: 
                 dst.mkdir(parents=True, exist_ok=True)
                 for name in (WEIGHTS_FILE, CONFIG_FILE):
                     atomic_write(dst / name, lambda tmp, f=src / name: shutil.copy2(f, tmp))
+    left = [s for s in SECOND_STREAMS if s not in boxes
+            and any(shipped_checkpoint(sc, m, s).is_dir() for sc in SCENES for m in MODEL_NAMES)]
     atomic_write_text(
         SHIPPED / "README.md",
         f"# Shipped checkpoints\n\nTrained by `python -m experiments.paper --scale {scale.name} --recipe {recipe} "
@@ -466,6 +470,9 @@ def ship_checkpoints(scale: Scale, work: Path, on_policy: bool = False, recipe: 
         f"({scale.describe()}). "
         + ("Each model is the last DAgger round of its on-policy training. " if on_policy
            else "Each model is trained by behavioural cloning alone. ")
+        + "".join(f"The `<scene>-<model>-{s}` models are not this study's: it did not train on the `{s}` boxes, "
+                  "so they are left from an earlier `--ship` (their `config.json` says how they were trained). "
+                  for s in left)
         + "\n\n`<scene>-<model>-<boxes>/` holds one model: `model.safetensors` and its "
         "config, loadable with `ocdrive_agents.policies.load_checkpoint(dir)`. `python -m ocdrive_agents.rollout "
         "--model NAME` uses them when there is no `runs/<scene>-<model>-<boxes>` of your own.\n")

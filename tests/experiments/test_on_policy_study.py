@@ -66,11 +66,14 @@ def test_a_model_trained_on_policy_is_its_last_dagger_round(tmp_path, monkeypatc
     shipped = tmp_path / "package"
     monkeypatch.setattr(drivers, "SHIPPED", shipped)
     monkeypatch.setattr(drivers, "shipped_checkpoint", lambda sc, m, b: shipped / f"{sc}-{m}-{b}")
+    (shipped / "urban-sparse-noisy").mkdir(parents=True)     # shipped by an earlier study of the noisy stream
     ship_checkpoints(MICRO, s.work, on_policy=True, recipe="drive", boxes=("gt", "detector"))
     names = sorted(p.name for p in shipped.iterdir() if p.is_dir())
-    assert len(names) == 24 and "urban-sparse-detector" in names and not any("noisy" in n for n in names)
+    assert len(names) == 25 and "urban-sparse-detector" in names and [n for n in names if "noisy" in n] == \
+        ["urban-sparse-noisy"]
     readme = (shipped / "README.md").read_text()
     assert "--training dagger --boxes detector --ship" in readme and "last DAgger round" in readme
+    assert "`<scene>-<model>-noisy` models are not this study's" in readme and "-detector` models are not" not in readme
     assert (shipped / "urban-baseline-detector" / "model.safetensors").read_bytes() == \
         (run_dir(s.work, "urban", "baseline", "gt") / "model.safetensors").read_bytes()
 
