@@ -31,7 +31,14 @@ def alive(pid: int) -> bool:
         return False
 
 
-def wait_gone(pids: list[int], seconds: float) -> list[int]:
+ORPHAN_S = 30.0
+"""How long the children of a killed command may take to go. A pool worker learns of its parent's
+death only once its interpreter has started (its imports, torch among them, come before
+``workers.watch_parent``); a worker spawned just before the kill can take several seconds for that
+on a loaded 2-core machine (the suite beside a study), and then exits."""
+
+
+def wait_gone(pids: list[int], seconds: float = ORPHAN_S) -> list[int]:
     """Wait up to ``seconds`` for ``pids`` to end; returns those still running."""
     t0 = time.monotonic()
     while any(alive(p) for p in pids) and time.monotonic() - t0 < seconds:

@@ -108,7 +108,7 @@ def test_kill_9_then_the_same_command_gives_the_uninterrupted_metrics(full, tmp_
         kids = children(proc.pid)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
-        assert wait_gone(kids, 5.0) == []
+        assert wait_gone(kids) == []
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -139,7 +139,7 @@ def test_workers_die_quietly_with_their_parent_and_a_second_writer_is_refused(tm
         assert rc == 1 and len(err) == 1 and "being written by another evaluation" in err[0], err
         kids = children(proc.pid)                           # the workers and multiprocessing's resource tracker
         os.kill(proc.pid, signal.SIGKILL)
-        assert wait_gone(kids, 5.0) == []
+        assert wait_gone(kids) == []
         _, stderr = proc.communicate(timeout=10)            # EOF: nobody holds the pipe any more
     finally:
         if proc.poll() is None:
@@ -164,7 +164,7 @@ def test_ctrl_c_of_the_terminal_stops_workers_quietly_with_one_line(tmp_path):
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 130 and len(kids) == 2 and wait_gone(kids, 5.0) == []
+    assert proc.returncode == 130 and len(kids) == 2 and wait_gone(kids) == []
     assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
     assert stderr.strip().splitlines()[-1].startswith("interrupted; 0 rollouts kept in"), stderr
 

@@ -27,7 +27,7 @@ from experiments import paper
 from experiments.stages import Study
 from experiments.study import SCALES, STATE_FILE, Scale, data_dir, run_dir
 from ocdrive_agents.evaluation.records import DIGEST_KEY, TIMING_KEYS
-from processes import children, wait_gone  # tests/faults/processes.py
+from processes import ORPHAN_S, children, wait_gone  # tests/faults/processes.py
 from ocdrive_agents.policies.checkpoint import file_sha256
 
 REPO = Path(__file__).resolve().parents[2]
@@ -196,7 +196,7 @@ def _kill_after(proc: subprocess.Popen, wait, work: Path, hit: list[str]) -> Non
         hit.append(_task_in_progress(work))
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
-        wait_gone(kids, 5.0)
+        wait_gone(kids)
 
 
 @pytest.mark.slow
@@ -308,8 +308,8 @@ def test_killed_study_leaves_no_pool_workers_and_no_traceback(tmp_path):
     try:
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
-        left = wait_gone(kids, 5.0)
-        assert not left, f"children still running 5 s after the study was killed: {left}"
+        left = wait_gone(kids)
+        assert not left, f"children still running {ORPHAN_S:.0f} s after the study was killed: {left}"
         assert_quiet(log)
     finally:
         kill_group(proc)
@@ -322,7 +322,7 @@ def test_ctrl_c_stops_the_study_and_its_workers_in_one_line(tmp_path):
     try:
         os.killpg(proc.pid, signal.SIGINT)
         assert proc.wait(timeout=60) == 130
-        assert not wait_gone(kids, 5.0)
+        assert not wait_gone(kids)
         text = assert_quiet(log)
     finally:
         kill_group(proc)
