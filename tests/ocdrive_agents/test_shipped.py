@@ -1,6 +1,6 @@
-"""The models shipped in the package (trained by ``python -m experiments.paper --scale small --ship``)
-are complete, load, and are what ``python -m ocdrive_agents.rollout --model NAME`` uses on a
-fresh clone."""
+"""The models shipped in the package (trained by ``python -m experiments.paper --scale medium --ship``;
+``ocdrive_agents/checkpoints/README.md`` says how) are complete, load, and are what ``python -m
+ocdrive_agents.rollout --model NAME`` uses on a fresh clone."""
 
 import json
 
@@ -15,13 +15,16 @@ from ocdrive_agents.policies import build_model, load_checkpoint, save_checkpoin
 
 
 @pytest.mark.parametrize("scene", ["urban", "highway"])
-@pytest.mark.parametrize("boxes", ["gt", "noisy"])
+@pytest.mark.parametrize("boxes", ["gt", "noisy", "detector"])
 def test_every_model_is_shipped_and_loads(scene, boxes):
     for name in MODEL_NAMES:
         path = SHIPPED / f"{scene}-{name}-{boxes}"
         model, meta = load_checkpoint(path)
         assert model.config.name == name and tuple(model.config.image_size) == (96, 160)
-        assert meta["train"]["boxes"] == boxes           # trained on the box stream its name says
+        if model.config.reads_boxes:                    # trained on the box stream its name says
+            assert meta["train"]["boxes"] == boxes
+        else:                                           # a model that sees only pixels: any stream's run stands for it
+            assert meta["train"]["boxes"] in (boxes, "gt")
 
 
 def test_shipped_set_is_small():

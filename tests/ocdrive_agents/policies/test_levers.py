@@ -87,19 +87,21 @@ def test_the_layout_grid_sees_where_things_are():
 
 def test_every_lever_off_is_the_paper_policy():
     """Defaults build the same modules and weights as before the levers (a seed gives the same
-    net), and the shipped checkpoints (the small study's, trained with the drive recipe) load and
-    act on an observation with its route command."""
+    net), and the shipped checkpoints (trained with the drive recipe; the older ones recorded
+    before command_mode had its name) load and act on an observation with its route command."""
     config = ModelConfig("sparse")
     assert (config.command_mode, config.speed_head, config.layout, config.lateral) == ("none", False, (0, 0), "argmax")
     torch.manual_seed(0)
     model = build_model("sparse")
     assert model.layout_proj is None and model.speed_out is None and model.action_head.out_features == 9
     shipped = sorted(p for p in SHIPPED.iterdir() if (p / "config.json").exists())
-    assert shipped
-    assert '"command": "branch"' in (shipped[0] / "config.json").read_text()    # written before command_mode
-    net, meta = load_checkpoint(shipped[0])
-    assert meta["train"]["command_mode"] == "branch" and "command" not in meta["train"]
-    assert net.config.command_mode == "branch" and net.config.lateral == "argmax" and net.config.use_speed
+    assert len(shipped) >= 24
+    for path in shipped:
+        text = (path / "config.json").read_text()                # the -noisy ones written before command_mode
+        assert '"command": "branch"' in text or '"command_mode": "branch"' in text, path
+        net, meta = load_checkpoint(path)
+        assert meta["train"]["command_mode"] == "branch" and "command" not in meta["train"], path
+        assert net.config.command_mode == "branch" and net.config.lateral == "argmax" and net.config.use_speed
     h, w = net.config.image_size
     out = net(torch.zeros(1, h, w, 3, dtype=torch.uint8), torch.zeros(1, 32, 4), torch.zeros(1, 32, dtype=torch.bool),
               speed=torch.zeros(1), command=torch.tensor([2]))
