@@ -28,9 +28,9 @@ from ocdrive_agents.names import MODEL_NAMES, OBJECT_MODELS, run_name
 from ocdrive_env.errors import OCDriveError
 
 from .study import (DAGGER_MODELS, DROP_MODEL, REFERENCE, SECOND_STREAMS, STATE_FILE, TRAININGS, Scale, StudyError,
-                    dagger_dir,
-                    data_dir, default_training, drop_agent, drop_run_dir, eval_dir, foreign_entries, offline_dir,
-                    on_policy_curve, onpolicy_dir, onpolicy_staging, own_stream, run_dir, selection_dir, streams)
+                    dagger_dir, data_dir, default_training, drop_agent, drop_run_dir, eval_dir, foreign_entries,
+                    offline_dir, on_policy_curve, onpolicy_dir, onpolicy_staging, own_stream, run_dir, selection_dir,
+                    streams)
 
 ONPOLICY_FILE = "onpolicy.json"
 """In a run folder made by on-policy training: the DAgger run and round its weights come from."""
