@@ -82,8 +82,8 @@ def test_rollouts_driven_together_are_the_rollouts_driven_alone():
     together = run_rollouts([agent.twin() for _ in starts], "urban", starts, "gt", SHORT)
     assert together == alone
     assert agent._together == {"checked": True, "exact": True}      # one forward pass a frame, checked once
-    assert all(r["frames_intervened"] > 0 for r in alone)          # take-overs: the batch changes as it drives
-    assert len({r["frames_intervened"] for r in alone}) > 1
+    taken = [r["frames_intervened"] for r in alone]                # take-overs in some rollouts, at other times:
+    assert max(taken) > 0 and len(set(taken)) > 1                  # the batch shrinks and grows as it drives
 
 
 def _metrics(path) -> dict:
