@@ -268,3 +268,37 @@ def test_results_go_to_the_work_folder_unless_out_names_the_tracked_ones(tmp_pat
     text = page.read_text()
     assert "## Closed loop" in text and "](../experiments/results/tiny/fig5_driving_performance.png)" in text
     assert text.startswith("# Results\n\nintro") and text.rstrip().endswith("after") and "old" not in text
+
+
+def test_rollouts_cut_at_their_first_seconds_keep_what_happened_before(study, capsys):
+    """``experiments.first_minutes`` on the tiny study's real rollouts: cut at the whole length a
+    record is itself; cut at an incident's time its odometer is the incident's recorded distance;
+    cut earlier it keeps only the incidents before, and never drives further (up to the 1 cm to
+    which a record rounds its incidents' distances)."""
+    from experiments import first_minutes as fm
+
+    work, _ = study
+    records = [json.loads(f.read_text()) for d in (work / "eval").iterdir() for f in (d / "rollouts").glob("*.json")]
+    with_incidents = [r for r in records if r["incidents"]]
+    assert with_incidents, "the tiny study's rollouts have no incident to cut at"
+    for r in records:
+        whole = fm.cut(r, float("inf"))
+        assert whole["distance_m"] == r["distance_m"] and whole["interventions"] == r["interventions"]
+        end = 60.0 * r["minutes"]
+        marks = [fm.odometer(r, s) for s in np.linspace(0.0, end, 7)]
+        assert marks[0] == 0.0 and np.all(np.diff(marks) >= -0.01), marks
+        assert abs(marks[-1] - r["distance_m"]) < 1e-6
+    for r in with_incidents:
+        for i in r["incidents"]:
+            assert abs(fm.odometer(r, i["time_s"]) - i["distance_m"]) < 1e-6, (r["location"], i)
+        first = r["incidents"][0]
+        before = fm.cut(r, first["time_s"])        # the incident at that very time is not yet counted
+        assert sum(before["interventions"].values()) == 0
+        after = fm.cut(r, first["time_s"] + 1e-6)
+        assert after["interventions"][first["cause"]] == 1 and sum(after["interventions"].values()) == 1
+
+    assert fm.main([str(eval_dir(work, "sparse", "gt")), "--seconds", "3"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("| evaluation |") and {ln.split(" | ")[1] for ln in lines[2:]} == set(SCENES)
+    assert fm.main(["--work", str(work / "nowhere")]) == 2
+    assert "no eval/ folder" in capsys.readouterr().err
