@@ -166,10 +166,11 @@ about 2 hours on a 2-core CPU (1.5 with ``--training bc``); ``medium``: about 5 
 protocol, for a GPU machine. (Times: the progress bar's cost model, :meth:`Study.tasks`.)
 Every scale that reports claims drives rollouts of at least :data:`MIN_CLAIM_MINUTES`, longer than
 both stuck clocks of the protocol (15 s, and 60 s while something holds the car), so a car that
-stands for ever is counted. ``medium`` was measured at 7342 s with 9 rollouts of 1 minute per
-location (54 town starts x 3 seeds; it detected a paired difference of 0.65 interventions per
-100 m, about 92 % of its mean rate: the report's power table, :func:`experiments.paired.power_table`);
-its 2 x 5-minute protocol drives 11 % more and has not been rerun yet."""
+stands for ever is counted. ``medium``'s BC study (9 rollouts of 1 minute per location) was
+measured at 7342 s; its on-policy rerun on 2 x 5 minutes (``--boxes detector``) at about 13,200 s
+of quiet-machine task time (docs/study.md), and it detected a paired difference of 0.41
+interventions per 100 m, 34 % of its mean rate (the report's power table,
+:func:`experiments.paired.power_table`)."""
 
 
 # ------------------------------------------------------------------------------ the work folder
