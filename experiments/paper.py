@@ -201,7 +201,8 @@ def _run(args) -> int:
     study.progress = console.progress_enabled(args)
     study.prepare()                    # the work folder and its study.json, before the first line of output
     t0 = time.perf_counter()
-    log.info(f"study {args.scale}: {study.s.describe()}\nwork in {work}, logs in {work / 'logs'}, results in {out}")
+    log.info(f"study {args.scale}: {study.s.describe(study.training == 'dagger')}\n"
+             f"work in {work}, logs in {work / 'logs'}, results in {out}")
     with backends.using(backend):
         study.run(args.only)
     if args.readme and (out / "results.md").exists():

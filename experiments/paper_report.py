@@ -254,7 +254,7 @@ def _results_md(doc: dict, scale: Scale, ev: dict, state: dict, extra: list[str]
     """``results.md``: the closed-loop tables, the claims, the seeds, the power, the selectors
     (``extra``), Table I, DAgger, the figures and the time spent."""
     md = [f"# Results: `python -m experiments.paper --scale {scale.name}`", "",
-          f"Commit {doc['commit'] or '?'}, {doc['date']}. {scale.describe()}.", "",
+          f"Commit {doc['commit'] or '?'}, {doc['date']}. {doc['describe']}.", "",
           f"Recipe `{doc['recipe']}`, training `{doc['training']}`"
           + (" (this scale has no on-policy rounds: every model is BC)"
              if doc["training"] == "dagger" and not scale.on_policy_rounds else "")
@@ -363,7 +363,8 @@ def write(scale: Scale, work: Path, out: Path, state: dict) -> dict:
     rows = main_rows(ev)
     _write_csv(rows, out / "main_table.csv")
     settings = state.get("settings", {})
-    doc = {"scale": scale.name, "describe": scale.describe(), "recipe": settings.get("recipe", "paper"),
+    on_policy = settings.get("training", "bc") == "dagger"
+    doc = {"scale": scale.name, "describe": scale.describe(on_policy), "recipe": settings.get("recipe", "paper"),
            "training": settings.get("training", "bc"), "streams": list(streams), "commit": git_commit(),
            "date": _dt.date.today().isoformat(), "stage_wall_s": times, "main": rows, "claims": cl,
            "offline": offline_doc, "dagger": drows, "figures": [p.name for p in figures], "seed_spread": spreads,

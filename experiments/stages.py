@@ -467,7 +467,7 @@ def ship_checkpoints(scale: Scale, work: Path, on_policy: bool = False, recipe: 
         SHIPPED / "README.md",
         f"# Shipped checkpoints\n\nTrained by `python -m experiments.paper --scale {scale.name} --recipe {recipe} "
         f"--training {'dagger' if on_policy else 'bc'}{'' if boxes[1] == 'noisy' else ' --boxes ' + boxes[1]} --ship` "
-        f"({scale.describe()}). "
+        f"({scale.describe(on_policy)}). "
         + ("Each model is the last DAgger round of its on-policy training. " if on_policy
            else "Each model is trained by behavioural cloning alone. ")
         + "".join(f"The `<scene>-<model>-{s}` models are not this study's: it did not train on the `{s}` boxes, "

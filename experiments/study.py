@@ -122,7 +122,17 @@ class Scale:
         """Frames per on-policy round in ``scene``."""
         return max(1, round(self.on_policy_share * self.frames[scene]))
 
-    def describe(self) -> str:
+    def describe(self, on_policy: bool = True) -> str:
+        """The scale in one sentence. ``on_policy``: the study trains on-policy (``--training
+        dagger``); then the DAgger learning curve is the town sparse and baseline models' own
+        on-policy rounds, not the DAgger stage's rounds."""
+        curve = on_policy and self.on_policy_rounds > 0
+        dagger = (f"DAgger curve: the on-policy rounds of the town {' and '.join(DAGGER_MODELS)} models (GT boxes), "
+                  f"each round evaluated {self.dagger_eval_rollouts} x {self.dagger_eval_minutes:g} min per held-out "
+                  "town; " if curve else
+                  f"DAgger: {self.dagger_rounds} round(s) of {self.dagger_frames:,} frames, {self.dagger_round_epochs} "
+                  f"epoch(s) each, evaluated {self.dagger_eval_rollouts} x {self.dagger_eval_minutes:g} min per held-out "
+                  "town; ")
         return (f"{self.frames['urban']:,} urban + {self.frames['highway']:,} highway demonstration frames "
                 f"({self.episode_s:g} s episodes, noise injection), {self.epochs} epochs at batch 128; "
                 f"{self.seeds} training seed(s) of the town models on GT boxes; "
@@ -130,12 +140,11 @@ class Scale:
                 f"(the same starts for every model); "
                 f"offline: fractions {', '.join(f'{f:g}' for f in self.fractions)} x {self.offline_epochs} epochs, "
                 f"{self.offline_seeds} seed(s), tested on {self.test_frames:,} frames from the held-out towns; "
-                f"DAgger: {self.dagger_rounds} "
-                f"round(s) of {self.dagger_frames:,} frames, {self.dagger_round_epochs} epoch(s) each, evaluated "
-                f"{self.dagger_eval_rollouts} x {self.dagger_eval_minutes:g} min per held-out town; "
+                + dagger
                 + (f"on-policy (--training dagger): every model BC then {self.on_policy_rounds} DAgger round(s) of "
                    f"{self.on_policy_share:.0%} of its scene's frames, {self.on_policy_round_epochs} epoch(s) each"
-                   if self.on_policy_rounds else "on-policy: none at this scale (every model is BC)"))
+                   if curve else "on-policy: none at this scale (every model is BC)" if not self.on_policy_rounds
+                   else "on-policy: none (--training bc: every model is BC)"))
 
 
 SCALES: dict[str, Scale] = {

@@ -106,6 +106,13 @@ def test_the_training_follows_the_recipe_unless_named_and_is_part_of_the_setting
     # a scale without rounds trains BC whatever --training says (tiny, the smoke run)
     assert not Study(SCALES["tiny"], tmp_path / "f", tmp_path / "g", 1, "cpu").on_policy
     assert dataclasses.replace(MICRO, on_policy_rounds=0).describe().endswith("every model is BC)")
+    # the sentence names the DAgger curve the study really makes: the on-policy rounds, or the DAgger stage's
+    medium = SCALES["medium"]
+    assert "DAgger curve: the on-policy rounds of the town sparse and baseline models" in medium.describe()
+    assert f"DAgger: {medium.dagger_rounds} round(s) of {medium.dagger_frames:,} frames" not in medium.describe()
+    as_bc = medium.describe(on_policy=False)
+    assert f"DAgger: {medium.dagger_rounds} round(s) of {medium.dagger_frames:,} frames" in as_bc
+    assert as_bc.endswith("(--training bc: every model is BC)")
 
 
 def test_an_unknown_training_is_a_usage_error(capsys):
