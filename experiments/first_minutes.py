@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from ocdrive_env.errors import OCDriveError
+from ocdrive_env.spec import COLLISION_KINDS
+from ocdrive_agents.evaluation.protocol import summarize
 from ocdrive_agents.names import INCIDENT_CAUSES
 
 #: the earlier studies' rollout length
@@ -57,29 +59,31 @@ def odometer(record: dict, seconds: float) -> float:
 
 
 def cut(record: dict, seconds: float = ONE_MINUTE_S) -> dict:
-    """``record`` as if it had ended after ``seconds``: its distance, its interventions by cause,
-    and how many of its ``stuck`` interventions the 60 s clock fired (``hard_stuck``)."""
+    """``record`` as if it had ended after ``seconds``: a rollout record (the fields
+    :func:`~ocdrive_agents.evaluation.protocol.summarize` reads) of what happened before then, and
+    how many of its ``stuck`` interventions the 60 s clock fired (``hard_stuck``)."""
     if not record.get("trajectory") or not record["trajectory"].get("t"):
         raise OCDriveError(f"{record.get('location', 'a rollout')}: the record has no trajectory to cut; "
                            "evaluate again with this version (rollout records keep one)")
     kept = [i for i in record["incidents"] if float(i["time_s"]) < seconds]
-    causes = {c: sum(i["cause"] == c for i in kept) for c in INCIDENT_CAUSES}
+    stretches = np.diff([0.0] + [float(i["distance_m"]) for i in kept]).round(2).tolist()
     return {"scene": record["scene"], "location": record["location"], "seconds": min(seconds, 60.0 * record["minutes"]),
-            "distance_m": odometer(record, seconds), "interventions": causes,
+            "distance_m": odometer(record, seconds), "incidents": kept,
+            "interventions": {c: sum(i["cause"] == c for i in kept) for c in INCIDENT_CAUSES},
+            "collisions": {k: sum(i["cause"] == "collision" and i.get("kind") == k for i in kept)
+                           for k in COLLISION_KINDS},
+            "red_lights": [x for x in record.get("red_lights") or () if float(x["time_s"]) < seconds],
+            "distance_between_interventions_m": stretches,
             "hard_stuck": sum(i["cause"] == "stuck" and i.get("limit") == "hard_stuck_s" for i in kept)}
 
 
-def rate(rows: list[dict], n_boot: int = 2000, seed: int = 0) -> dict:
-    """Interventions per 100 m pooled over ``rows`` (cut records), with a 95 % bootstrap interval
-    over them, as the protocol pools its rates."""
-    dist = np.array([r["distance_m"] for r in rows], float)
-    niv = np.array([sum(r["interventions"].values()) for r in rows], float)
-    idx = np.random.default_rng(seed).integers(0, len(rows), size=(n_boot, len(rows)))
-    boot = niv[idx].sum(1) / np.maximum(dist[idx].sum(1), 1e-9) * 100.0
-    return {"mean": float(niv.sum() / max(dist.sum(), 1e-9) * 100.0),
-            "ci_low": float(np.percentile(boot, 2.5)), "ci_high": float(np.percentile(boot, 97.5)),
-            "interventions": int(niv.sum()), "stuck": int(sum(r["interventions"]["stuck"] for r in rows)),
-            "hard_stuck": int(sum(r["hard_stuck"] for r in rows)), "distance_m": float(dist.sum())}
+def rate(rows: list[dict]) -> dict:
+    """Interventions per 100 m pooled over ``rows`` (cut records) with its 95 % bootstrap interval,
+    the protocol's own (:func:`~ocdrive_agents.evaluation.protocol.summarize`), and the counts."""
+    m = summarize(rows)
+    return {**m["interventions_per_100m"], "interventions": int(sum(m["interventions_by_cause"].values())),
+            "stuck": m["interventions_by_cause"]["stuck"], "hard_stuck": int(sum(r["hard_stuck"] for r in rows)),
+            "distance_m": float(sum(r["distance_m"] for r in rows))}
 
 
 def compare(eval_dir: Path, seconds: float = ONE_MINUTE_S) -> dict:
